@@ -1,0 +1,357 @@
+"""Rig specification: the sensors of a vehicle, their intrinsics and their extrinsics (DESIGN §9).
+
+A rig is a tree of frames rooted at ``base_frame``. Every sensor (and every optional intermediate static frame) has an
+``extrinsic`` = ``parent_T_sensor``: the sensor's pose in its parent frame, as ROS tf publishes it. Quaternions are
+stored with named keys (``qw, qx, qy, qz``) so that no reader can silently transpose them.
+
+Validation errors are raised as :class:`calibbev.errors.RigValidationError` by :meth:`Rig.parse` / :meth:`Rig.load`
+with one line per problem, each naming the field (``sensors[2].intrinsics.fx: ...``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from calibbev.errors import BadInputError, NotFoundError, RigValidationError
+from calibbev.geometry import make_se3, matrix_to_quat, quat_to_matrix, se3_inverse
+
+SCHEMA_VERSION = 1
+#: A quaternion whose norm is within this of 1 is normalised silently; further off is rejected.
+QUAT_NORM_TOLERANCE = 0.01
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+FrameId = Annotated[str, Field(min_length=1, max_length=256, pattern=r"^[A-Za-z0-9_./\-]+$")]
+ExtrinsicSource = Literal["cad", "prior", "calibrated", "measured"]
+DISTORTION_LENGTHS = {"none": (0,), "plumb_bob": (4, 5, 8), "equidistant": (4,)}
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Translation(_Model):
+    x: Finite
+    y: Finite
+    z: Finite
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.x, self.y, self.z], dtype=np.float64)
+
+
+class Rotation(_Model):
+    """A unit quaternion with named keys. Slightly off-unit input (within 1 %) is normalised; anything further off
+    is rejected, since it usually means a wrong key order or a typo rather than rounding."""
+
+    qw: Finite
+    qx: Finite
+    qy: Finite
+    qz: Finite
+
+    @model_validator(mode="before")
+    @classmethod
+    def _normalise(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or not all(isinstance(data.get(k), (int, float)) for k in ("qw", "qx", "qy", "qz")):
+            return data  # let field validation report missing/non-numeric keys
+        n = math.sqrt(sum(float(data[k]) ** 2 for k in ("qw", "qx", "qy", "qz")))
+        if not math.isfinite(n) or abs(n - 1.0) > QUAT_NORM_TOLERANCE:
+            raise ValueError(
+                f"quaternion norm is {n:.6g}, expected 1 (±{QUAT_NORM_TOLERANCE}); check the key order and values"
+            )
+        return {**data, **{k: float(data[k]) / n for k in ("qw", "qx", "qy", "qz")}}
+
+    def as_wxyz(self) -> np.ndarray:
+        return np.array([self.qw, self.qx, self.qy, self.qz], dtype=np.float64)
+
+    @classmethod
+    def from_matrix(cls, R: np.ndarray) -> Rotation:
+        w, x, y, z = (float(v) for v in matrix_to_quat(np.asarray(R, dtype=np.float64)))
+        return cls(qw=w, qx=x, qy=y, qz=z)
+
+
+class Extrinsic(_Model):
+    """``parent_T_sensor``: maps points in the sensor frame into ``parent``."""
+
+    parent: FrameId
+    translation: Translation
+    rotation: Rotation
+    source: ExtrinsicSource = "cad"
+
+    @property
+    def parent_T_sensor(self) -> np.ndarray:
+        """4x4 float64."""
+        return make_se3(quat_to_matrix(self.rotation.as_wxyz()), self.translation.as_array())
+
+    @classmethod
+    def from_matrix(cls, parent: str, parent_T_sensor: np.ndarray, source: ExtrinsicSource = "cad") -> Extrinsic:
+        T = _check_se3("parent_T_sensor", parent_T_sensor)
+        t = T[:3, 3]
+        return cls(
+            parent=parent,
+            translation=Translation(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+            rotation=Rotation.from_matrix(T[:3, :3]),
+            source=source,
+        )
+
+
+class Intrinsics(_Model):
+    """Pinhole intrinsics in pixels with an optional distortion model (OpenCV conventions)."""
+
+    model: Literal["pinhole"] = "pinhole"
+    width: int = Field(gt=0, le=65535)
+    height: int = Field(gt=0, le=65535)
+    fx: Finite = Field(gt=0)
+    fy: Finite = Field(gt=0)
+    cx: Finite
+    cy: Finite
+    distortion_model: Literal["none", "plumb_bob", "equidistant"] = "none"
+    D: list[Finite] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check_distortion(self) -> Intrinsics:
+        allowed = DISTORTION_LENGTHS[self.distortion_model]
+        if self.distortion_model == "none" and self.D and any(d != 0 for d in self.D):
+            raise ValueError("D has non-zero coefficients but distortion_model is 'none'")
+        if self.distortion_model != "none" and len(self.D) not in allowed:
+            raise ValueError(
+                f"D must have {' or '.join(map(str, allowed))} coefficients for {self.distortion_model}, got {len(self.D)}"
+            )
+        return self
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 float64 camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def is_distorted(self) -> bool:
+        return self.distortion_model != "none" and any(d != 0 for d in self.D)
+
+    @classmethod
+    def from_K(cls, K: np.ndarray, width: int, height: int, **kw: Any) -> Intrinsics:
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise BadInputError(f"K must be 3x3, got {K.shape}")
+        return cls(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], **kw)
+
+
+class StaticFrame(_Model):
+    """An intermediate frame that is not a sensor (e.g. a sensor-kit mount), so imported tf trees keep their shape."""
+
+    frame_id: FrameId
+    extrinsic: Extrinsic
+
+
+class Sensor(_Model):
+    id: FrameId
+    type: Literal["camera", "lidar"]
+    frame_id: FrameId
+    topic: str | None = None
+    camera_info_topic: str | None = None
+    intrinsics: Intrinsics | None = None
+    extrinsic: Extrinsic
+
+    @model_validator(mode="after")
+    def _check_kind(self) -> Sensor:
+        if self.type == "camera" and self.intrinsics is None:
+            raise ValueError(f"camera {self.id!r} needs intrinsics")
+        if self.type == "lidar" and (self.intrinsics is not None or self.camera_info_topic is not None):
+            raise ValueError(f"lidar {self.id!r} must not have intrinsics or camera_info_topic")
+        return self
+
+
+class Rig(_Model):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    name: str = Field(min_length=1, max_length=256)
+    base_frame: FrameId = "base_link"
+    sensors: list[Sensor] = Field(min_length=1)
+    frames: list[StaticFrame] = Field(default_factory=list)
+    metadata: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("sensors")
+    @classmethod
+    def _unique_ids(cls, sensors: list[Sensor]) -> list[Sensor]:
+        seen: set[str] = set()
+        for s in sensors:
+            if s.id in seen:
+                raise ValueError(f"duplicate sensor id {s.id!r}")
+            seen.add(s.id)
+        return sensors
+
+    @model_validator(mode="after")
+    def _check_tree(self) -> Rig:
+        parents: dict[str, str] = {}
+        owners: dict[str, str] = {}
+        for where, frame_id, ext in self._frame_entries():
+            if frame_id == self.base_frame:
+                raise ValueError(f"{where}.frame_id {frame_id!r} is the base frame; sensors need their own frame")
+            if frame_id in parents:
+                raise ValueError(f"{where}.frame_id {frame_id!r} is already used by {owners[frame_id]}")
+            parents[frame_id] = ext.parent
+            owners[frame_id] = where
+        for frame_id, parent in parents.items():
+            if parent != self.base_frame and parent not in parents:
+                raise ValueError(
+                    f"{owners[frame_id]}.extrinsic.parent {parent!r} is neither the base frame {self.base_frame!r} "
+                    "nor another frame of the rig"
+                )
+        for frame_id in parents:
+            chain = [frame_id]
+            cur = frame_id
+            while cur != self.base_frame:
+                cur = parents[cur]
+                if cur in chain:
+                    raise ValueError(f"{owners[frame_id]}: parent chain has a cycle: {' -> '.join([*chain, cur])}")
+                chain.append(cur)
+        return self
+
+    # -- construction / IO ---------------------------------------------------------------------------------------------
+
+    def _frame_entries(self) -> Iterable[tuple[str, str, Extrinsic]]:
+        for i, s in enumerate(self.sensors):
+            yield f"sensors[{i}] ({s.id})", s.frame_id, s.extrinsic
+        for i, f in enumerate(self.frames):
+            yield f"frames[{i}]", f.frame_id, f.extrinsic
+
+    @classmethod
+    def parse(cls, data: dict[str, Any] | str | bytes) -> Rig:
+        """Validate a dict or JSON text; raise :class:`RigValidationError` naming every bad field."""
+        try:
+            if isinstance(data, (str, bytes)):
+                return cls.model_validate_json(data)
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise RigValidationError(format_validation_error(exc), detail={"errors": _error_list(exc)}) from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> Rig:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise NotFoundError(f"rig file not found: {p}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BadInputError(f"cannot read rig file {p}: {exc}") from None
+        try:
+            json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise RigValidationError(f"{p}: not valid JSON: {exc}") from None
+        return cls.parse(text)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json() + "\n", encoding="utf-8")
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return self.model_dump_json(indent=indent, exclude_none=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json", exclude_none=True)
+
+    # -- queries -------------------------------------------------------------------------------------------------------
+
+    def sensor(self, sensor_id: str) -> Sensor:
+        for s in self.sensors:
+            if s.id == sensor_id:
+                return s
+        raise NotFoundError(f"sensor {sensor_id!r} is not in rig {self.name!r} (sensors: {', '.join(self.sensor_ids)})")
+
+    @property
+    def sensor_ids(self) -> list[str]:
+        return [s.id for s in self.sensors]
+
+    @property
+    def cameras(self) -> list[Sensor]:
+        return [s for s in self.sensors if s.type == "camera"]
+
+    @property
+    def lidars(self) -> list[Sensor]:
+        return [s for s in self.sensors if s.type == "lidar"]
+
+    @property
+    def frame_ids(self) -> list[str]:
+        return [self.base_frame, *(f for _, f, _ in self._frame_entries())]
+
+    def _resolve(self, name: str) -> str:
+        """A frame id, or a sensor id standing for its frame."""
+        if name == self.base_frame:
+            return name
+        for _, frame_id, _ in self._frame_entries():
+            if frame_id == name:
+                return name
+        for s in self.sensors:
+            if s.id == name:
+                return s.frame_id
+        raise NotFoundError(f"{name!r} is neither a frame nor a sensor of rig {self.name!r}")
+
+    def base_T(self, name: str) -> np.ndarray:
+        """``base_T_frame`` (4x4 float64) for a frame id or sensor id, by walking the parent chain."""
+        frame = self._resolve(name)
+        ext = {f: e for _, f, e in self._frame_entries()}
+        T = np.eye(4)
+        while frame != self.base_frame:
+            T = ext[frame].parent_T_sensor @ T
+            frame = ext[frame].parent
+        return T
+
+    def T(self, a: str, b: str) -> np.ndarray:
+        """``a_T_b`` (4x4 float64) between any two frames (or sensors) of the rig."""
+        return se3_inverse(self.base_T(a)) @ self.base_T(b)
+
+    # -- edits (rigs are immutable; these return new rigs) -------------------------------------------------------------
+
+    def with_sensor_pose(self, sensor_id: str, base_T_sensor: np.ndarray, source: ExtrinsicSource) -> Rig:
+        """A copy whose sensor has pose ``base_T_sensor`` (expressed in its existing parent frame)."""
+        s = self.sensor(sensor_id)
+        parent_T_sensor = se3_inverse(self.base_T(s.extrinsic.parent)) @ _check_se3("base_T_sensor", base_T_sensor)
+        new = s.model_copy(update={"extrinsic": Extrinsic.from_matrix(s.extrinsic.parent, parent_T_sensor, source)})
+        return self.replace_sensor(new)
+
+    def replace_sensor(self, sensor: Sensor) -> Rig:
+        self.sensor(sensor.id)
+        sensors = [sensor if s.id == sensor.id else s for s in self.sensors]
+        return Rig.parse({**self.to_dict(), "sensors": [s.model_dump(mode="json") for s in sensors]})
+
+
+def _check_se3(name: str, T: np.ndarray, tol: float = 1e-5) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise BadInputError(f"{name} must be 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise BadInputError(f"{name} has non-finite values")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=tol * 100) or np.linalg.det(R) < 0 or not np.allclose(
+        T[3], [0, 0, 0, 1], atol=tol
+    ):
+        raise BadInputError(f"{name} is not a rigid transform (rotation not orthonormal or last row not [0 0 0 1])")
+    return T
+
+
+def _loc(err: dict[str, Any]) -> str:
+    out = ""
+    for part in err.get("loc", ()):
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "rig"
+
+
+def _error_list(exc: ValidationError) -> list[dict[str, str]]:
+    return [{"field": _loc(e), "message": e["msg"].removeprefix("Value error, ")} for e in exc.errors()]
+
+
+def format_validation_error(exc: ValidationError) -> str:
+    """One line per error: ``field.path: message``."""
+    lines = [f"{e['field']}: {e['message']}" for e in _error_list(exc)]
+    return "invalid rig: " + "; ".join(lines)
+
+
+def rig_json_schema() -> dict[str, Any]:
+    """The JSON Schema of the rig format (committed as ``rigs/rig.schema.json``)."""
+    schema = Rig.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["$id"] = "https://calibbev.dev/schemas/rig.schema.json"
+    return schema
