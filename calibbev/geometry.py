@@ -29,11 +29,12 @@ from calibbev.errors import ShapeError
 Array = TypeVar("Array", torch.Tensor, np.ndarray)
 
 __all__ = [
+    "VOL_R_RIG",
     "angles_to_sincos",
     "axis_angle_to_matrix",
     "compose",
-    "euler_zyx_to_matrix",
     "euler_xzy_extrinsic",
+    "euler_zyx_to_matrix",
     "make_se3",
     "matrix_to_axis_angle",
     "matrix_to_euler_zyx",
@@ -50,7 +51,6 @@ __all__ = [
     "transform_points",
     "translation_error_m",
     "vol_T_rig",
-    "VOL_R_RIG",
 ]
 
 _F = TypeVar("_F", bound=Callable[..., Any])
@@ -106,7 +106,7 @@ def _rot_from_cos_sin(c: torch.Tensor, s: torch.Tensor, axis: int) -> torch.Tens
 
 @numpy_compatible
 def euler_zyx_to_matrix(angles: torch.Tensor) -> torch.Tensor:
-    """Angles ``(..., 3)`` = (θ about x, φ about y, ψ about z) in radians -> ``R = Rz(ψ) Ry(φ) Rx(θ)``, ``(..., 3, 3)``."""
+    """Angles ``(..., 3)`` = (θ about x, φ about y, ψ about z), radians -> ``R = Rz(ψ) Ry(φ) Rx(θ)`` ``(..., 3, 3)``."""
     _check_trailing("angles", angles, (3,))
     c, s = torch.cos(angles), torch.sin(angles)
     return _compose_xyz(c, s)
@@ -217,7 +217,8 @@ def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
     tr = m00 + m11 + m22
     pivots = torch.stack([tr, m00, m11, m22], dim=-1)  # ..., 4
     # Candidate 4*(w, x, y, z) * component for each pivot choice.
-    c_w = torch.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    c_w = torch.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                       R[..., 1, 0] - R[..., 0, 1]], -1)
     c_x = torch.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0],
                        R[..., 0, 2] + R[..., 2, 0]], -1)
     c_y = torch.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22,

@@ -57,7 +57,8 @@ class Rotation(_Model):
     @model_validator(mode="before")
     @classmethod
     def _normalise(cls, data: Any) -> Any:
-        if not isinstance(data, dict) or not all(isinstance(data.get(k), (int, float)) for k in ("qw", "qx", "qy", "qz")):
+        keys = ("qw", "qx", "qy", "qz")
+        if not isinstance(data, dict) or not all(isinstance(data.get(k), (int, float)) for k in keys):
             return data  # let field validation report missing/non-numeric keys
         n = math.sqrt(sum(float(data[k]) ** 2 for k in ("qw", "qx", "qy", "qz")))
         if not math.isfinite(n) or abs(n - 1.0) > QUAT_NORM_TOLERANCE:
@@ -120,7 +121,8 @@ class Intrinsics(_Model):
             raise ValueError("D has non-zero coefficients but distortion_model is 'none'")
         if self.distortion_model != "none" and len(self.D) not in allowed:
             raise ValueError(
-                f"D must have {' or '.join(map(str, allowed))} coefficients for {self.distortion_model}, got {len(self.D)}"
+                f"D must have {' or '.join(map(str, allowed))} coefficients for {self.distortion_model}, "
+                f"got {len(self.D)}"
             )
         return self
 

@@ -3,7 +3,8 @@
     python rigs/make_examples.py [--real ../shared/data/real]
 
 * ``rig.schema.json``: from the pydantic models (``tests/calibbev/test_rig.py`` fails when it is stale).
-* ``kitti_2011_09_26.json``: from ``kitti_object_openpcdet_pr653/training/calib/000001.txt`` (the 2011_09_26 calibration).
+* ``kitti_2011_09_26.json``: from ``kitti_object_openpcdet_pr653/training/calib/000001.txt``
+  (the 2011_09_26 calibration).
 * ``nuscenes_n015.json``: from ``nuscenes_mmdet3d_demo/calib_from_pkl.json`` (cam2ego, lidar2ego, cam2img).
 * ``synthetic_surround6.json``: a nuScenes-like 6-camera surround rig (640x320 images) with one top LiDAR, for the
   simulator. Its placements are rounded nuScenes n015 values; its LiDAR is yawed by -90° as nuScenes' LIDAR_TOP is.
@@ -71,9 +72,9 @@ def synthetic() -> Rig:
             intrinsics=Intrinsics(width=W, height=H, fx=f, fy=f, cx=W / 2, cy=H / 2),
             extrinsic=Extrinsic.from_matrix("base_link", make_se3(base_R_cam, np.array([x, y, z])), "cad")))
     base_R_lidar = euler_zyx_to_matrix(np.array([0.0, 0.0, np.deg2rad(-90.0)]))
+    base_T_lidar = make_se3(base_R_lidar, np.array([0.94, 0.0, 1.84]))
     sensors.append(Sensor(id="lidar_top", type="lidar", frame_id="lidar_top", topic="/lidar_top/points",
-                          extrinsic=Extrinsic.from_matrix("base_link", make_se3(base_R_lidar, np.array([0.94, 0.0, 1.84])),
-                                                          "cad")))
+                          extrinsic=Extrinsic.from_matrix("base_link", base_T_lidar, "cad")))
     return Rig(name="synthetic-surround6", base_frame="base_link", sensors=sensors,
                metadata={"source": "calibbev rigs/make_examples.py (synthetic, nuScenes-like)", "lidar_beams": 32})
 

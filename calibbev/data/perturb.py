@@ -3,7 +3,8 @@
 A perturbation ``P`` is defined in the **volume frame** (x right, y down = vertical, z forward; see
 :data:`calibbev.geometry.VOL_R_RIG`) and applied to the LiDAR: the mis-calibrated initial guess is
 
-    vol_T_lidar_init = P @ vol_T_lidar_gt        (equivalently rig_T_lidar_init = rig_T_vol @ P @ vol_T_rig @ rig_T_lidar_gt)
+    vol_T_lidar_init = P @ vol_T_lidar_gt
+    (equivalently rig_T_lidar_init = rig_T_vol @ P @ vol_T_rig @ rig_T_lidar_gt)
 
 so the correction the network has to predict, in the volume frame, is ``Δ_vol = inv(P)``.
 

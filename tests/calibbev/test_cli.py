@@ -1,0 +1,34 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from calibbev import __version__
+from calibbev.cli import main
+
+
+def test_help_and_version_from_the_console_script():
+    exe = Path(sys.executable).with_name("calibbev")
+    out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, check=True)
+    assert "usage: calibbev" in out.stdout and "rig" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "calibbev", "--version"], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == f"calibbev {__version__}"
+
+
+def test_rig_validate_and_schema(capsys, rigs_dir):
+    assert main(["rig", "validate", str(rigs_dir / "synthetic_surround6.json")]) == 0
+    out = capsys.readouterr().out
+    assert "cam_back_left" in out and "valid" in out
+    assert main(["rig", "schema"]) == 0
+    assert json.loads(capsys.readouterr().out)["title"] == "Rig"
+
+
+def test_rig_validate_bad_file_exits_nonzero_with_reason(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"name": "x", "sensors": [{"id": "l", "type": "lidar", "frame_id": "l",
+                                                         "extrinsic": {"parent": "base_link"}}]}))
+    assert main(["rig", "validate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "sensors[0].extrinsic.translation: Field required" in err
