@@ -1,3 +1,8 @@
-"""Sub-commands of the ``calibbev`` CLI, one module per group. Importing this package registers them all."""
+"""Sub-commands of the ``calibbev`` CLI, one module per group. Importing this package imports every module in it,
+which registers their sub-commands (so adding a command is adding a module, with no central list to edit)."""
 
-from calibbev.commands import rig_cmds  # noqa: F401
+import importlib
+import pkgutil
+
+for _mod in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+    importlib.import_module(f"{__name__}.{_mod}")

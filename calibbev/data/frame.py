@@ -1,0 +1,111 @@
+"""One time-synchronised snapshot of a rig: N camera images and the LiDAR sweeps they were matched to.
+
+Everything downstream (preprocessing, the model, the engine) eats :class:`Frame` objects; every reader (KITTI,
+nuScenes, MCAP, uploaded files, the simulator) produces them. Arrays are validated on construction so that a bad
+reader fails where the bug is, not three stages later.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from calibbev.errors import BadInputError, ShapeError
+from calibbev.rig import Rig
+
+
+@dataclass
+class CameraImage:
+    """An RGB image ``(H, W, 3) uint8`` with its capture stamp (ns)."""
+
+    image: np.ndarray  # H, W, 3 uint8 RGB
+    stamp_ns: int
+
+    def __post_init__(self) -> None:
+        im = self.image
+        if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
+            got = f"{im.shape} {im.dtype}" if isinstance(im, np.ndarray) else type(im).__name__
+            raise ShapeError(f"image must be an (H, W, 3) uint8 RGB array, got {got}")
+        if im.shape[0] == 0 or im.shape[1] == 0:
+            raise ShapeError(f"image is empty: {im.shape}")
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+
+@dataclass
+class LidarSweep:
+    """A point cloud ``(P, 4) float32`` = (x, y, z, intensity) in the LiDAR's own frame, with its stamp (ns).
+
+    Non-finite points are not allowed here; readers drop them (and count them) before building a sweep.
+    """
+
+    points: np.ndarray  # P, 4 float32: x, y, z, intensity (LiDAR frame)
+    stamp_ns: int
+
+    def __post_init__(self) -> None:
+        p = self.points
+        if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] != 4 or p.dtype != np.float32:
+            got = f"{p.shape} {p.dtype}" if isinstance(p, np.ndarray) else type(p).__name__
+            raise ShapeError(f"points must be a (P, 4) float32 array (x, y, z, intensity), got {got}")
+        if not np.isfinite(p).all():
+            raise BadInputError("points contain NaN or infinite values")
+
+    @property
+    def xyz(self) -> np.ndarray:
+        return self.points[:, :3]
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass
+class Frame:
+    """Images per camera id and sweeps per LiDAR id, synchronised to ``timestamp_ns`` (the reference sweep's stamp).
+
+    ``gt_rig`` is the ground-truth rig when the source knows it (simulator, datasets); ``meta`` holds reader-specific
+    provenance (file names, sequence ids, sync offsets).
+    """
+
+    timestamp_ns: int
+    images: dict[str, CameraImage] = field(default_factory=dict)
+    clouds: dict[str, LidarSweep] = field(default_factory=dict)
+    gt_rig: Rig | None = None
+    index: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def check_against(self, rig: Rig) -> None:
+        """Raise :class:`BadInputError` if the frame names sensors the rig lacks, of the wrong type, or images whose
+        size differs from the camera's intrinsics."""
+        cams = {s.id: s for s in rig.cameras}
+        lidars = {s.id for s in rig.lidars}
+        for cid, img in self.images.items():
+            if cid not in cams:
+                raise BadInputError(f"frame {self.index}: image for {cid!r}, which is not a camera of rig {rig.name!r}")
+            intr = cams[cid].intrinsics
+            assert intr is not None
+            if (img.width, img.height) != (intr.width, intr.height):
+                raise BadInputError(
+                    f"frame {self.index}: image {cid!r} is {img.width}x{img.height}, the rig says "
+                    f"{intr.width}x{intr.height}"
+                )
+        for lid in self.clouds:
+            if lid not in lidars:
+                raise BadInputError(f"frame {self.index}: cloud for {lid!r}, which is not a LiDAR of rig {rig.name!r}")
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """What every reader returns: the rig it describes and a lazy iterator of frames."""
+
+    rig: Rig
+
+    def __iter__(self) -> Iterator[Frame]: ...
