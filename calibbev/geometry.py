@@ -38,6 +38,7 @@ __all__ = [
     "make_se3",
     "matrix_to_axis_angle",
     "matrix_to_euler_zyx",
+    "matrix_to_euler_zyx_upright",
     "matrix_to_quat",
     "project_points",
     "quat_to_matrix",
@@ -134,6 +135,22 @@ def matrix_to_euler_zyx(R: torch.Tensor) -> torch.Tensor:
     theta = torch.where(locked, torch.atan2(-R[..., 1, 2], R[..., 1, 1]), torch.atan2(R[..., 2, 1], R[..., 2, 2]))
     psi = torch.where(locked, torch.zeros_like(phi), torch.atan2(R[..., 1, 0], R[..., 0, 0]))
     return torch.stack([theta, phi, psi], dim=-1)
+
+
+@numpy_compatible
+def matrix_to_euler_zyx_upright(R: torch.Tensor) -> torch.Tensor:
+    """Like :func:`matrix_to_euler_zyx`, but on the branch with |θ|, |ψ| <= π/2 and φ in (-π, π].
+
+    ``R = Rz(ψ) Ry(φ) Rx(θ)`` has two solutions, ``(θ, φ, ψ)`` and ``(θ+π, π−φ, ψ+π)``. In the volume frame y is
+    vertical, so this branch keeps a rotation about the vertical axis (any yaw, small tilts) as one angle φ — the
+    natural coordinates for the planar 360° protocol. ``(..., 3, 3)`` -> ``(..., 3)``.
+    """
+    a = matrix_to_euler_zyx(R)
+    theta, phi, psi = a.unbind(-1)
+    flip = (theta.abs() > math.pi / 2) | (psi.abs() > math.pi / 2)
+    wrap = lambda x: torch.atan2(torch.sin(x), torch.cos(x))  # noqa: E731
+    alt = torch.stack([wrap(theta + math.pi), wrap(math.pi - phi), wrap(psi + math.pi)], dim=-1)
+    return torch.where(flip.unsqueeze(-1), alt, a)
 
 
 @numpy_compatible

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -58,14 +59,22 @@ class Rotation(_Model):
     @classmethod
     def _normalise(cls, data: Any) -> Any:
         keys = ("qw", "qx", "qy", "qz")
-        if not isinstance(data, dict) or not all(isinstance(data.get(k), (int, float)) for k in keys):
+        if not isinstance(data, dict):
+            return data
+        for k in keys:
+            if isinstance(data.get(k), bool):
+                raise ValueError(f"{k} must be a number, got {data[k]!r}")
+        if not all(isinstance(data.get(k), (int, float)) for k in keys):
             return data  # let field validation report missing/non-numeric keys
-        n = math.sqrt(sum(float(data[k]) ** 2 for k in ("qw", "qx", "qy", "qz")))
+        values = [float(data[k]) for k in keys]
+        n = math.hypot(*values)  # no overflow for huge components, unlike a sum of squares
         if not math.isfinite(n) or abs(n - 1.0) > QUAT_NORM_TOLERANCE:
             raise ValueError(
                 f"quaternion norm is {n:.6g}, expected 1 (±{QUAT_NORM_TOLERANCE}); check the key order and values"
             )
-        return {**data, **{k: float(data[k]) / n for k in ("qw", "qx", "qy", "qz")}}
+        if abs(n - 1.0) <= 4 * sys.float_info.epsilon:
+            return data  # already unit: leave it bit-identical so that save/load round trips are exact
+        return {**data, **dict(zip(keys, (v / n for v in values), strict=True))}
 
     def as_wxyz(self) -> np.ndarray:
         return np.array([self.qw, self.qx, self.qy, self.qz], dtype=np.float64)
@@ -140,6 +149,8 @@ class Intrinsics(_Model):
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise BadInputError(f"K must be 3x3, got {K.shape}")
+        if abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or not np.allclose(K[1, 0], 0) or not np.allclose(K[2], [0, 0, 1]):
+            raise BadInputError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.tolist()}")
         return cls(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], **kw)
 
 

@@ -15,6 +15,13 @@ def _configure(p: argparse.ArgumentParser) -> None:
     v.add_argument("path", help="rig JSON file")
     v.add_argument("--json", action="store_true", help="print the normalised rig JSON instead of a table")
     sub.add_parser("schema", help="print the rig JSON Schema")
+    c = sub.add_parser("convert", help="convert a rig between formats (see docs/RIG_FORMATS.md)")
+    c.add_argument("path", help="input file")
+    c.add_argument("--from", dest="src", default="calibbev", help="input format (default: calibbev)")
+    c.add_argument("--to", dest="dst", required=True, help="output format")
+    c.add_argument("--base-rig", help="calibbev rig JSON that formats without a base frame or types need "
+                   "(kalibr, autoware, koide imports)")
+    c.add_argument("--out", help="output file (default: stdout)")
 
 
 @command("rig", "validate rig specifications and print their JSON Schema", _configure)
@@ -24,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rig_action == "schema":
         print(json.dumps(rig_json_schema(), indent=2))
         return 0
+    if args.rig_action == "convert":
+        return _convert(args)
     rig = Rig.load(args.path)
     if args.json:
         print(rig.to_json())
@@ -46,4 +55,24 @@ def run(args: argparse.Namespace) -> int:
                       *(f"{v:.2f}" for v in rpy), s.extrinsic.source, img)
     Console(file=sys.stdout, width=200).print(table)
     print("valid")
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from calibbev.errors import NotFoundError
+    from calibbev.rig import Rig
+    from calibbev.rig_formats import export_rig, import_rig
+
+    src = Path(args.path)
+    if not src.is_file():
+        raise NotFoundError(f"input file not found: {src}")
+    opts = {"base_rig": Rig.load(args.base_rig)} if args.base_rig else {}
+    rig = import_rig(src.read_bytes(), args.src, **opts)
+    text = export_rig(rig, args.dst)
+    if args.out:
+        Path(args.out).write_text(text if text.endswith("\n") else text + "\n", encoding="utf-8")
+    else:
+        sys.stdout.write(text if text.endswith("\n") else text + "\n")
     return 0

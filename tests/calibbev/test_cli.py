@@ -32,3 +32,17 @@ def test_rig_validate_bad_file_exits_nonzero_with_reason(tmp_path, capsys):
     assert main(["rig", "validate", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "sensors[0].extrinsic.translation: Field required" in err
+
+
+def test_rig_convert_round_trip(tmp_path, rigs_dir):
+    from calibbev.rig import Rig
+
+    src = rigs_dir / "nuscenes_n015.json"
+    out = tmp_path / "ns.json"
+    assert main(["rig", "convert", str(src), "--to", "nuscenes", "--out", str(out)]) == 0
+    back = tmp_path / "back.json"
+    assert main(["rig", "convert", str(out), "--from", "nuscenes", "--to", "calibbev", "--out", str(back)]) == 0
+    a, b = Rig.load(src), Rig.load(back)
+    for s in a.sensors:
+        assert abs(a.base_T(s.id) - b.base_T(s.id)).max() < 1e-9
+    assert main(["rig", "convert", str(src), "--to", "nope"]) == 2

@@ -202,3 +202,20 @@ def test_nuscenes_rig_matches_static_lidar2cam(real_data, rigs_dir):
     for cam_id, c in data["cameras"].items():
         np.testing.assert_allclose(rig.T(cam_id, "LIDAR_TOP"), np.array(c["lidar2cam_static"]), atol=1e-6)
         np.testing.assert_allclose(rig.sensor(cam_id).intrinsics.K, np.array(c["cam2img"]), atol=1e-9)
+
+
+def test_quaternion_edge_cases():
+    with pytest.raises(RigValidationError, match="qw must be a number"):
+        Rig.parse(rig_dict(cam(), {**lidar(), "extrinsic": {**ext(), "rotation": {"qw": True, "qx": 0, "qy": 0,
+                                                                                    "qz": 0}}}))
+    with pytest.raises(RigValidationError, match="quaternion norm"):
+        Rig.parse(rig_dict(cam(), lidar(q=(1e200, 0, 0, 0))))
+    rig = Rig.parse(rig_dict(cam(), lidar(q=(0.5, 0.5, 0.5, 0.5))))
+    assert Rig.parse(rig.to_json()) == rig  # unit quaternions are kept bit-identical
+
+
+def test_intrinsics_from_K_refuses_skew():
+    from calibbev.rig import Intrinsics
+
+    with pytest.raises(BadInputError, match="no skew"):
+        Intrinsics.from_K(np.array([[500.0, 3.0, 320], [0, 500, 160], [0, 0, 1]]), 640, 320)

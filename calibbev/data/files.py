@@ -1,0 +1,694 @@
+"""Decoding single image and point-cloud files (from bytes or paths), and a reader for "a folder of frames".
+
+Everything here validates strictly, because it also serves uploads: a file that is not what its name claims, is
+truncated, lies in its header or exceeds a :class:`DecodeLimits` limit raises a :mod:`calibbev.errors` exception that
+names the file and the problem (the service turns these into 4xx problem responses).
+
+Formats
+-------
+* Images: ``.png``, ``.jpg`` / ``.jpeg``. The magic bytes must match the extension; the dimensions are read from the
+  header and checked against the limits *before* decoding (no decompression bombs); PNGs must end with an ``IEND``
+  chunk and JPEGs with an EOI marker (truncated uploads are refused even where a decoder would return a partial
+  image). Decoded with OpenCV ignoring EXIF orientation (the intrinsics describe the sensor's pixel grid, not a
+  rotated view) and returned as ``(H, W, 3) uint8`` **RGB**; grey images are expanded to 3 channels, alpha dropped.
+* Clouds, all returned as ``(P, 4) float32`` = x, y, z, intensity:
+  - ``.bin`` (also ``.pcd.bin``): little-endian float32 records of ``point_fields`` values (4 for KITTI, 5 for
+    nuScenes' x, y, z, intensity, ring). The file size must be a multiple of ``4 * point_fields``; the first four
+    values of each record are kept. The field count is never guessed from the size (a size divisible by both 16 and
+    20 is common).
+  - ``.npy``: a numeric ``(P, 3)`` or ``(P, >=4)`` float32/float64 array, loaded with ``allow_pickle=False``
+    (object/pickle arrays are refused); ``(P, 3)`` gets zero intensity, extra columns are dropped.
+  - ``.pcd`` (PCL): header ``VERSION/FIELDS/SIZE/TYPE/COUNT/WIDTH/HEIGHT/VIEWPOINT/POINTS/DATA`` with ``DATA
+    ascii``, ``binary`` or ``binary_compressed`` (LZF). Fields ``x y z`` are required; intensity is taken from a
+    field named ``intensity``, ``i`` or ``reflectance`` (zero when absent). ``POINTS`` must equal ``WIDTH*HEIGHT`` and
+    the data must hold exactly that many points. ``VIEWPOINT`` is ignored (PCL does not apply it to the points either).
+* Non-finite points (NaN/inf in x, y, z or intensity): ``on_nonfinite="error"`` (the default, for uploads) refuses
+  the file; ``"drop"`` removes them and reports how many in :attr:`DecodedCloud.n_nonfinite`.
+
+Frame folders
+-------------
+:class:`FolderFrameSource` reads a folder whose files are named ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>``
+(two underscores), e.g. ``cam_front__000003.png``, ``lidar_top__000003.bin``, ``lidar_top__3__1700000000123456789.pcd``:
+``sensor_id`` is a sensor id of the rig (cameras take image files, LiDARs cloud files), ``frame_index`` a decimal
+integer grouping the files of one frame (leading zeros do not matter), and the optional ``stamp_ns`` the capture time
+in integer nanoseconds (0 when absent). See ``docs/DATA_READERS.md``.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.errors import (
+    BadInputError,
+    CorruptFileError,
+    InsufficientDataError,
+    LimitExceededError,
+    NotFoundError,
+    ShapeError,
+    UnsupportedFormatError,
+)
+from calibbev.rig import Rig
+
+NonFinite = Literal["drop", "error"]
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+CLOUD_EXTENSIONS = (".bin", ".npy", ".pcd")
+#: Files with these extensions (and dot-files) are ignored in a frame folder (notes, a rig file, checksums...).
+IGNORED_EXTENSIONS = (".json", ".yaml", ".yml", ".md", ".txt", ".sha256")
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+@dataclass(frozen=True)
+class DecodeLimits:
+    """Upper bounds checked before (or while) decoding, so that a hostile file cannot exhaust memory."""
+
+    max_bytes: int = 512 * 2**20  # size of one file
+    max_image_side: int = 8192  # width and height, pixels
+    max_image_pixels: int = 40_000_000  # width * height
+    max_points: int = 5_000_000  # points in one cloud (before dropping non-finite ones)
+
+
+DEFAULT_LIMITS = DecodeLimits()
+
+
+@dataclass
+class DecodedCloud:
+    """A decoded point cloud: ``points (P, 4) float32`` (x, y, z, intensity), all finite."""
+
+    points: np.ndarray  # P, 4 float32
+    n_nonfinite: int  # points removed because a value was NaN/inf (always 0 with on_nonfinite="error")
+    fmt: str  # "bin", "npy", "pcd-ascii", "pcd-binary", "pcd-binary_compressed"
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Images
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _image_kind(name: str) -> str:
+    ext = Path(name).suffix.lower()
+    if ext == ".png":
+        return "png"
+    if ext in (".jpg", ".jpeg"):
+        return "jpeg"
+    raise UnsupportedFormatError(f"{name}: unsupported image extension {ext!r}; expected one of "
+                                 f"{', '.join(IMAGE_EXTENSIONS)}")
+
+
+def _png_size(data: bytes, name: str) -> tuple[int, int]:
+    # Signature (8) + IHDR chunk: length (4) 'IHDR' (4) width (4) height (4) ...
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise CorruptFileError(f"{name}: PNG has no IHDR header chunk")
+    w, h = struct.unpack(">II", data[16:24])
+    return int(w), int(h)
+
+
+# JPEG start-of-frame markers carry the image size (C4 = DHT, C8 = JPG extension, CC = DAC are not SOF).
+_SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(data: bytes, name: str) -> tuple[int, int]:
+    """Walk the JPEG marker segments up to the first SOF and read its height/width."""
+    i = 2
+    n = len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise CorruptFileError(f"{name}: JPEG marker expected at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if length < 2:
+            raise CorruptFileError(f"{name}: JPEG segment at byte {i} has length {length}")
+        if marker in _SOF_MARKERS:
+            if i + 9 > n:
+                break
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(w), int(h)
+        if marker == 0xDA:  # start of scan before any SOF
+            break
+        i += 2 + length
+    raise CorruptFileError(f"{name}: JPEG has no start-of-frame header (truncated or not a JPEG)")
+
+
+def image_size_from_bytes(data: bytes, name: str) -> tuple[int, int]:
+    """``(width, height)`` from a PNG/JPEG header without decoding; checks the magic against the extension."""
+    kind = _image_kind(name)
+    if data.startswith(_PNG_MAGIC):
+        actual = "png"
+    elif data.startswith(_JPEG_MAGIC):
+        actual = "jpeg"
+    else:
+        raise CorruptFileError(f"{name}: not a PNG or JPEG file (magic bytes {data[:8]!r})")
+    if actual != kind:
+        raise CorruptFileError(f"{name}: the name says {kind.upper()} but the content is {actual.upper()}")
+    return _png_size(data, name) if kind == "png" else _jpeg_size(data, name)
+
+
+def _check_image_limits(w: int, h: int, name: str, limits: DecodeLimits) -> None:
+    if w <= 0 or h <= 0:
+        raise CorruptFileError(f"{name}: image header says {w}x{h}")
+    if w > limits.max_image_side or h > limits.max_image_side or w * h > limits.max_image_pixels:
+        raise LimitExceededError(
+            f"{name}: image is {w}x{h}, the limit is {limits.max_image_side} pixels per side and "
+            f"{limits.max_image_pixels} pixels in all"
+        )
+
+
+def decode_image_bytes(data: bytes, name: str, limits: DecodeLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """Decode a PNG/JPEG file's bytes into ``(H, W, 3) uint8`` RGB (see the module docstring for the checks)."""
+    if len(data) > limits.max_bytes:
+        raise LimitExceededError(f"{name}: {len(data)} bytes, the limit is {limits.max_bytes}")
+    if not data:
+        raise CorruptFileError(f"{name}: empty file")
+    w, h = image_size_from_bytes(data, name)
+    _check_image_limits(w, h, name, limits)
+    if data.startswith(_PNG_MAGIC):
+        if data.rfind(b"IEND", max(0, len(data) - 64)) < 0:
+            raise CorruptFileError(f"{name}: PNG is truncated (no IEND chunk at the end)")
+    elif data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
+        raise CorruptFileError(f"{name}: JPEG is truncated (no end-of-image marker)")
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise CorruptFileError(f"{name}: image data does not decode")
+    if bgr.shape[:2] != (h, w):
+        raise CorruptFileError(f"{name}: decoded {bgr.shape[1]}x{bgr.shape[0]}, the header says {w}x{h}")
+    if bgr.dtype != np.uint8:  # IMREAD_COLOR already converts 16-bit to 8-bit; keep the guarantee explicit
+        bgr = cv2.convertScaleAbs(bgr)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _read_bytes(path: str | Path, limits: DecodeLimits) -> bytes:
+    p = Path(path)
+    if not p.is_file():
+        raise NotFoundError(f"file not found: {p}")
+    size = p.stat().st_size
+    if size > limits.max_bytes:
+        raise LimitExceededError(f"{p}: {size} bytes, the limit is {limits.max_bytes}")
+    return p.read_bytes()
+
+
+def read_image(path: str | Path, limits: DecodeLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """:func:`decode_image_bytes` of a file (``(H, W, 3) uint8`` RGB); :class:`NotFoundError` if it is missing."""
+    return decode_image_bytes(_read_bytes(path, limits), str(path), limits)
+
+
+def read_image_size(path: str | Path) -> tuple[int, int]:
+    """``(width, height)`` of a PNG/JPEG file from its header (reads at most 1 MiB)."""
+    p = Path(path)
+    if not p.is_file():
+        raise NotFoundError(f"file not found: {p}")
+    with p.open("rb") as f:
+        head = f.read(1 << 20)
+    return image_size_from_bytes(head, str(p))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Point clouds
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _finish_cloud(xyzi: np.ndarray, name: str, fmt: str, on_nonfinite: NonFinite) -> DecodedCloud:
+    """``xyzi (P, 4)`` any float dtype -> validated float32 cloud, non-finite points handled per ``on_nonfinite``."""
+    if on_nonfinite not in ("drop", "error"):
+        raise BadInputError(f"on_nonfinite must be 'drop' or 'error', got {on_nonfinite!r}")
+    pts = np.ascontiguousarray(xyzi, dtype=np.float32)
+    finite = np.isfinite(pts).all(axis=1)
+    n_bad = int(pts.shape[0] - finite.sum())
+    if n_bad:
+        if on_nonfinite == "error":
+            raise BadInputError(f"{name}: {n_bad} of {pts.shape[0]} points have NaN or infinite values "
+                                "(pass on_nonfinite='drop' to remove them)")
+        pts = pts[finite]
+    return DecodedCloud(points=pts, n_nonfinite=n_bad, fmt=fmt)
+
+
+def _check_points(n: int, name: str, limits: DecodeLimits) -> None:
+    if n > limits.max_points:
+        raise LimitExceededError(f"{name}: {n} points, the limit is {limits.max_points}")
+
+
+def decode_bin_bytes(
+    data: bytes, name: str, point_fields: int = 4, on_nonfinite: NonFinite = "error",
+    limits: DecodeLimits = DEFAULT_LIMITS,
+) -> DecodedCloud:
+    """KITTI/nuScenes-style raw float32 records of ``point_fields`` values -> ``(P, 4)`` (first four kept)."""
+    if point_fields < 4:
+        raise BadInputError(f"point_fields must be >= 4 (x, y, z, intensity, ...), got {point_fields}")
+    rec = 4 * point_fields
+    if len(data) % rec:
+        raise CorruptFileError(
+            f"{name}: {len(data)} bytes is not a multiple of {rec} (float32 x{point_fields} per point); the file is "
+            "truncated or has another field count"
+        )
+    n = len(data) // rec
+    _check_points(n, name, limits)
+    arr = np.frombuffer(data, dtype="<f4").reshape(n, point_fields)[:, :4]
+    return _finish_cloud(arr, name, "bin", on_nonfinite)
+
+
+def decode_npy_bytes(
+    data: bytes, name: str, on_nonfinite: NonFinite = "error", limits: DecodeLimits = DEFAULT_LIMITS
+) -> DecodedCloud:
+    """A ``(P, 3)`` or ``(P, >=4)`` float32/float64 ``.npy`` array -> ``(P, 4)``; pickles are refused."""
+    buf = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(buf)
+        if version == (1, 0):
+            shape, _fortran, dtype = np.lib.format.read_array_header_1_0(buf)
+        else:
+            shape, _fortran, dtype = np.lib.format.read_array_header_2_0(buf)
+    except Exception as exc:  # numpy raises ValueError/EOFError/SyntaxError for bad headers
+        raise CorruptFileError(f"{name}: not a valid .npy file ({exc})") from None
+    if dtype.hasobject or dtype.names is not None:
+        raise UnsupportedFormatError(f"{name}: .npy arrays of dtype {dtype} are refused (object/pickled or "
+                                     "structured); save a plain (P, 3) or (P, 4) float32 array")
+    if dtype.kind != "f" or dtype.itemsize not in (4, 8):
+        raise UnsupportedFormatError(f"{name}: .npy dtype must be float32 or float64, got {dtype}")
+    if len(shape) != 2 or shape[1] < 3:
+        raise ShapeError(f"{name}: .npy array must have shape (P, 3) or (P, >=4), got {shape}")
+    _check_points(int(shape[0]), name, limits)
+    expected = int(np.prod(shape)) * dtype.itemsize
+    if len(data) - buf.tell() != expected:
+        raise CorruptFileError(f"{name}: .npy header says {shape} {dtype} ({expected} bytes of data) but the file "
+                               f"holds {len(data) - buf.tell()}")
+    buf.seek(0)
+    try:
+        arr = np.load(buf, allow_pickle=False)
+    except Exception as exc:
+        raise CorruptFileError(f"{name}: .npy does not load ({exc})") from None
+    if arr.shape[1] == 3:
+        arr = np.concatenate([arr, np.zeros((arr.shape[0], 1), dtype=arr.dtype)], axis=1)
+    return _finish_cloud(arr[:, :4], name, "npy", on_nonfinite)
+
+
+# -- PCD ---------------------------------------------------------------------------------------------------------------
+
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
+              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+_PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
+_INTENSITY_NAMES = ("intensity", "i", "reflectance")
+_MAX_PCD_HEADER = 64 * 1024
+
+
+def lzf_decompress(data: bytes, expected_size: int) -> bytes:
+    """Decompress an LZF block (liblzf's format, used by PCL's ``binary_compressed``) into exactly ``expected_size``
+    bytes; :class:`CorruptFileError` on any inconsistency.
+
+    Hand-written because the maintained binding (``python-lzf``) ships only as a C source distribution; LZF is a
+    20-line format. Pure Python: about 5-20 MB/s, fine for single clouds.
+    """
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        ctrl = data[i]
+        i += 1
+        if ctrl < 32:  # literal run of ctrl + 1 bytes
+            run = ctrl + 1
+            if i + run > n:
+                raise CorruptFileError("LZF literal run past the end of the data")
+            out += data[i : i + run]
+            i += run
+        else:  # back reference: length (3 bits, extended by one byte if 7) + 2, offset (13 bits) + 1
+            length = ctrl >> 5
+            if length == 7:
+                if i >= n:
+                    raise CorruptFileError("LZF back reference truncated")
+                length += data[i]
+                i += 1
+            if i >= n:
+                raise CorruptFileError("LZF back reference truncated")
+            ref = len(out) - ((ctrl & 0x1F) << 8) - data[i] - 1
+            i += 1
+            length += 2
+            if ref < 0:
+                raise CorruptFileError("LZF back reference before the start of the output")
+            if ref + length <= len(out):
+                out += out[ref : ref + length]
+            else:  # overlapping copy: repeat the period
+                period = out[ref:]
+                reps = -(-length // len(period))
+                out += (period * reps)[:length]
+        if len(out) > expected_size:
+            raise CorruptFileError(f"LZF data decompresses to more than the {expected_size} bytes announced")
+    if len(out) != expected_size:
+        raise CorruptFileError(f"LZF data decompresses to {len(out)} bytes, {expected_size} announced")
+    return bytes(out)
+
+
+@dataclass
+class _PcdHeader:
+    fields: list[str]
+    sizes: list[int]
+    types: list[str]
+    counts: list[int]
+    width: int
+    height: int
+    points: int
+    data: str
+    data_offset: int  # byte offset of the data section
+
+
+def _parse_pcd_header(data: bytes, name: str) -> _PcdHeader:
+    head = data[:_MAX_PCD_HEADER]
+    values: dict[str, list[str]] = {}
+    pos = 0
+    first = True
+    while True:
+        nl = head.find(b"\n", pos)
+        if nl < 0:
+            raise CorruptFileError(f"{name}: PCD header has no DATA line in its first {_MAX_PCD_HEADER} bytes"
+                                   if not first else f"{name}: not a PCD file (no header lines)")
+        line = head[pos:nl].decode("ascii", errors="replace").strip()
+        pos = nl + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *rest = line.split()
+        if first and key not in _PCD_KEYS:
+            raise CorruptFileError(f"{name}: not a PCD file (first header line {line[:40]!r})")
+        first = False
+        if key not in _PCD_KEYS:
+            raise CorruptFileError(f"{name}: unknown PCD header line {line[:60]!r}")
+        values[key] = rest
+        if key == "DATA":
+            break
+
+    def need(key: str) -> list[str]:
+        if key not in values:
+            raise CorruptFileError(f"{name}: PCD header has no {key} line")
+        return values[key]
+
+    def ints(key: str) -> list[int]:
+        try:
+            out = [int(v) for v in need(key)]
+        except ValueError:
+            raise CorruptFileError(f"{name}: PCD {key} must be integers, got {' '.join(values[key])!r}") from None
+        if any(v < 0 for v in out):
+            raise CorruptFileError(f"{name}: PCD {key} has negative values")
+        return out
+
+    fields = need("FIELDS")
+    sizes = ints("SIZE")
+    types = [t.upper() for t in need("TYPE")]
+    counts = ints("COUNT") if "COUNT" in values else [1] * len(fields)
+    if not fields or not (len(fields) == len(sizes) == len(types) == len(counts)):
+        raise CorruptFileError(f"{name}: PCD FIELDS/SIZE/TYPE/COUNT have different lengths "
+                               f"({len(fields)}/{len(sizes)}/{len(types)}/{len(counts)})")
+    for f, s, t, c in zip(fields, sizes, types, counts, strict=True):
+        if (t, s) not in _PCD_TYPES:
+            raise UnsupportedFormatError(f"{name}: PCD field {f!r} has TYPE {t} SIZE {s}, which is not a known type")
+        if c < 1:
+            raise CorruptFileError(f"{name}: PCD field {f!r} has COUNT {c}")
+    (width,) = ints("WIDTH")[:1] or [0]
+    (height,) = ints("HEIGHT")[:1] or [0]
+    points_list = ints("POINTS") if "POINTS" in values else [width * height]
+    points = points_list[0] if points_list else -1
+    if points != width * height:
+        raise CorruptFileError(f"{name}: PCD header says POINTS {points} but WIDTH x HEIGHT = {width} x {height}")
+    mode = values["DATA"][0].lower() if values["DATA"] else ""
+    if mode not in ("ascii", "binary", "binary_compressed"):
+        raise UnsupportedFormatError(f"{name}: PCD DATA {mode!r} is not ascii, binary or binary_compressed")
+    return _PcdHeader(fields, sizes, types, counts, width, height, points, mode, pos)
+
+
+def decode_pcd_bytes(
+    data: bytes, name: str, on_nonfinite: NonFinite = "error", limits: DecodeLimits = DEFAULT_LIMITS
+) -> DecodedCloud:
+    """A PCL ``.pcd`` file (ascii, binary or binary_compressed) -> ``(P, 4)`` x, y, z, intensity."""
+    h = _parse_pcd_header(data, name)
+    lower = [f.lower() for f in h.fields]
+    for axis in ("x", "y", "z"):
+        if axis not in lower:
+            raise CorruptFileError(f"{name}: PCD has no {axis!r} field (FIELDS {' '.join(h.fields)})")
+    _check_points(h.points, name, limits)
+    # One structured dtype for a point; padding fields ("_") and duplicates get unique names.
+    names: list[str] = []
+    for k, f in enumerate(lower):
+        names.append(f if f not in names and f != "_" else f"_pad{k}")
+    formats = [("<" + _PCD_TYPES[(t, s)], (c,)) if c > 1 else "<" + _PCD_TYPES[(t, s)]
+               for t, s, c in zip(h.types, h.sizes, h.counts, strict=True)]
+    point_dtype = np.dtype({"names": names, "formats": formats})
+    body = data[h.data_offset :]
+    n = h.points
+    if h.data == "ascii":
+        arrays = _pcd_ascii(body, h, name)
+    elif h.data == "binary":
+        need = n * point_dtype.itemsize
+        if len(body) != need:
+            raise CorruptFileError(f"{name}: PCD header says {n} points ({need} bytes of binary data) but the file "
+                                   f"holds {len(body)} bytes")
+        rec = np.frombuffer(body, dtype=point_dtype, count=n)
+        arrays = {f: rec[f] for f in names}
+    else:
+        arrays = _pcd_compressed(body, h, names, name)
+    if n == 0:
+        return _finish_cloud(np.zeros((0, 4)), name, f"pcd-{h.data}", on_nonfinite)
+    inten_name = next((c for c in _INTENSITY_NAMES if c in names), None)
+    cols = [np.asarray(arrays[a], dtype=np.float64).reshape(n, -1)[:, 0] for a in ("x", "y", "z")]
+    cols.append(np.asarray(arrays[inten_name], dtype=np.float64).reshape(n, -1)[:, 0] if inten_name
+                else np.zeros(n))
+    return _finish_cloud(np.stack(cols, axis=1), name, f"pcd-{h.data}", on_nonfinite)
+
+
+def _pcd_ascii(body: bytes, h: _PcdHeader, name: str) -> dict[str, np.ndarray]:
+    per_point = sum(h.counts)
+    try:
+        text = body.decode("ascii")
+    except UnicodeDecodeError:
+        raise CorruptFileError(f"{name}: PCD ascii data has non-ASCII bytes") from None
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if len(lines) != h.points:
+        raise CorruptFileError(f"{name}: PCD header says {h.points} points, the ascii data has {len(lines)} lines")
+    tokens = text.split()
+    if len(tokens) != h.points * per_point:
+        raise CorruptFileError(f"{name}: PCD ascii data has {len(tokens)} values, expected {h.points} x {per_point}")
+    try:
+        vals = np.array(tokens, dtype=np.float64).reshape(h.points, per_point)
+    except ValueError:
+        raise CorruptFileError(f"{name}: PCD ascii data has non-numeric values") from None
+    out: dict[str, np.ndarray] = {}
+    col = 0
+    for k, (f, c) in enumerate(zip(h.fields, h.counts, strict=True)):
+        key = f.lower() if f.lower() not in out and f != "_" else f"_pad{k}"
+        out[key] = vals[:, col : col + c]
+        col += c
+    return out
+
+
+def _pcd_compressed(body: bytes, h: _PcdHeader, names: list[str], name: str) -> dict[str, np.ndarray]:
+    if len(body) < 8:
+        raise CorruptFileError(f"{name}: PCD binary_compressed data is truncated (no size header)")
+    comp_size, raw_size = struct.unpack("<II", body[:8])
+    expected = h.points * sum(s * c for s, c in zip(h.sizes, h.counts, strict=True))
+    if raw_size != expected:
+        raise CorruptFileError(f"{name}: PCD binary_compressed announces {raw_size} bytes, {h.points} points need "
+                               f"{expected}")
+    if len(body) - 8 < comp_size:
+        raise CorruptFileError(f"{name}: PCD binary_compressed data is truncated ({len(body) - 8} of {comp_size} "
+                               "compressed bytes)")
+    try:
+        raw = lzf_decompress(body[8 : 8 + comp_size], raw_size) if raw_size else b""
+    except CorruptFileError as exc:
+        raise CorruptFileError(f"{name}: {exc.message}") from None
+    # binary_compressed stores the fields one after another (structure of arrays), each for all points.
+    out: dict[str, np.ndarray] = {}
+    off = 0
+    for key, t, s, c in zip(names, h.types, h.sizes, h.counts, strict=True):
+        nbytes = h.points * s * c
+        out[key] = np.frombuffer(raw, dtype="<" + _PCD_TYPES[(t, s)], count=h.points * c, offset=off)
+        off += nbytes
+    return out
+
+
+def cloud_kind(name: str) -> str:
+    """``"bin"``, ``"npy"`` or ``"pcd"`` from a file name (``.pcd.bin`` is ``"bin"``)."""
+    ext = Path(name).suffix.lower()
+    if ext in (".bin", ".npy", ".pcd"):
+        return ext[1:]
+    raise UnsupportedFormatError(f"{name}: unsupported point-cloud extension {ext!r}; expected one of "
+                                 f"{', '.join(CLOUD_EXTENSIONS)}")
+
+
+def decode_cloud_bytes(
+    data: bytes,
+    name: str,
+    point_fields: int = 4,
+    on_nonfinite: NonFinite = "error",
+    limits: DecodeLimits = DEFAULT_LIMITS,
+) -> DecodedCloud:
+    """Decode a point-cloud file's bytes by its extension (``.bin`` with ``point_fields`` float32 values per point,
+    ``.npy``, ``.pcd``) into ``(P, 4) float32`` x, y, z, intensity. Empty clouds are valid (P = 0)."""
+    if len(data) > limits.max_bytes:
+        raise LimitExceededError(f"{name}: {len(data)} bytes, the limit is {limits.max_bytes}")
+    kind = cloud_kind(name)
+    if kind == "bin":
+        return decode_bin_bytes(data, name, point_fields, on_nonfinite, limits)
+    if not data:
+        raise CorruptFileError(f"{name}: empty file")
+    if kind == "npy":
+        return decode_npy_bytes(data, name, on_nonfinite, limits)
+    return decode_pcd_bytes(data, name, on_nonfinite, limits)
+
+
+def read_cloud(
+    path: str | Path,
+    point_fields: int = 4,
+    on_nonfinite: NonFinite = "error",
+    limits: DecodeLimits = DEFAULT_LIMITS,
+) -> DecodedCloud:
+    """:func:`decode_cloud_bytes` of a file; :class:`NotFoundError` if it is missing."""
+    return decode_cloud_bytes(_read_bytes(path, limits), str(path), point_fields, on_nonfinite, limits)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# A folder of frames
+# ----------------------------------------------------------------------------------------------------------------------
+
+_TAIL = re.compile(r"^(\d{1,18})(?:__(\d{1,20}))?$")
+
+
+@dataclass(frozen=True)
+class FrameFile:
+    """One file of a frame folder, parsed from its name ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>``."""
+
+    path: Path
+    sensor_id: str
+    frame_index: int
+    stamp_ns: int
+
+
+def parse_frame_file_name(name: str, sensor_ids: list[str]) -> tuple[str, int, int]:
+    """``(sensor_id, frame_index, stamp_ns)`` from a file name; the sensor id is matched against ``sensor_ids``
+    (longest match wins, so ids may themselves contain ``__``). :class:`BadInputError` if the name does not fit."""
+    stem = name
+    for ext in (".pcd.bin", *IMAGE_EXTENSIONS, *CLOUD_EXTENSIONS):
+        if stem.lower().endswith(ext):
+            stem = stem[: -len(ext)]
+            break
+    else:
+        raise UnsupportedFormatError(f"{name}: unsupported extension; expected one of "
+                                     f"{', '.join(IMAGE_EXTENSIONS + CLOUD_EXTENSIONS)}")
+    for sid in sorted(sensor_ids, key=len, reverse=True):
+        if stem.startswith(sid + "__"):
+            m = _TAIL.match(stem[len(sid) + 2 :])
+            if m:
+                return sid, int(m.group(1)), int(m.group(2) or 0)
+    raise BadInputError(
+        f"{name}: expected '<sensor_id>__<frame_index>[__<stamp_ns>].<ext>' with a sensor id of the rig "
+        f"({', '.join(sensor_ids)})"
+    )
+
+
+class FolderFrameSource:
+    """Frames from a folder of files named ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>`` (see the module
+    docstring). The folder is scanned on construction (names only, so naming errors surface at once); files are
+    decoded lazily, frame by frame, in increasing ``frame_index``.
+
+    A frame's ``timestamp_ns`` is its first LiDAR file's stamp (else its first image's; 0 when the names carry
+    none). Cameras or LiDARs missing from a frame are simply absent from it. Frames are checked against the rig
+    (image sizes must match the camera intrinsics). ``meta`` holds ``files`` (sensor id -> file name) and
+    ``nonfinite_dropped`` (LiDAR id -> count, with ``on_nonfinite="drop"``).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        rig: Rig,
+        point_fields: int = 4,
+        on_nonfinite: NonFinite = "error",
+        limits: DecodeLimits = DEFAULT_LIMITS,
+        max_frames: int = 100_000,
+    ) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise NotFoundError(f"frame folder not found: {self.root}")
+        self.rig = rig
+        self.point_fields = point_fields
+        self.on_nonfinite: NonFinite = on_nonfinite
+        self.limits = limits
+        kinds = {s.id: s.type for s in rig.sensors}
+        frames: dict[int, dict[str, FrameFile]] = {}
+        problems: list[str] = []
+        for p in sorted(self.root.iterdir()):
+            if p.name.startswith(".") or p.suffix.lower() in IGNORED_EXTENSIONS:
+                continue
+            if not p.is_file():
+                problems.append(f"{p.name}: not a regular file")
+                continue
+            try:
+                sid, idx, stamp = parse_frame_file_name(p.name, list(kinds))
+                is_image = p.suffix.lower() in IMAGE_EXTENSIONS
+                if (kinds[sid] == "camera") != is_image:
+                    want = "an image (.png/.jpg)" if kinds[sid] == "camera" else "a cloud (.bin/.npy/.pcd)"
+                    raise BadInputError(f"{p.name}: sensor {sid!r} is a {kinds[sid]}, expected {want}")
+            except BadInputError as exc:
+                problems.append(exc.message)
+                continue
+            slot = frames.setdefault(idx, {})
+            if sid in slot:
+                problems.append(f"{p.name}: frame {idx} already has {slot[sid].path.name} for {sid!r}")
+                continue
+            slot[sid] = FrameFile(p, sid, idx, stamp)
+        if problems:
+            shown = "; ".join(problems[:10]) + (f"; ... ({len(problems) - 10} more)" if len(problems) > 10 else "")
+            raise BadInputError(f"{self.root}: {len(problems)} file(s) do not fit the frame naming: {shown}",
+                                detail={"problems": problems})
+        if not frames:
+            raise InsufficientDataError(f"{self.root}: no frame files (expected names like "
+                                          f"'{rig.sensors[0].id}__000000.<ext>')")
+        if len(frames) > max_frames:
+            raise LimitExceededError(f"{self.root}: {len(frames)} frames, the limit is {max_frames}")
+        self._frames = [frames[i] for i in sorted(frames)]
+        self._indices = sorted(frames)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    @property
+    def frame_indices(self) -> list[int]:
+        return list(self._indices)
+
+    def load(self, position: int) -> Frame:
+        """Decode the ``position``-th frame (0-based, in frame-index order)."""
+        files = self._frames[position]
+        images: dict[str, CameraImage] = {}
+        clouds: dict[str, LidarSweep] = {}
+        dropped: dict[str, int] = {}
+        for sid, ff in files.items():
+            if ff.path.suffix.lower() in IMAGE_EXTENSIONS:
+                images[sid] = CameraImage(read_image(ff.path, self.limits), ff.stamp_ns)
+            else:
+                dc = read_cloud(ff.path, self.point_fields, self.on_nonfinite, self.limits)
+                clouds[sid] = LidarSweep(dc.points, ff.stamp_ns)
+                dropped[sid] = dc.n_nonfinite
+        stamps = [files[s].stamp_ns for s in clouds] or [files[s].stamp_ns for s in images]
+        frame = Frame(
+            timestamp_ns=stamps[0] if stamps else 0,
+            images=images,
+            clouds=clouds,
+            gt_rig=None,
+            index=self._indices[position],
+            meta={"files": {sid: ff.path.name for sid, ff in files.items()}, "nonfinite_dropped": dropped},
+        )
+        frame.check_against(self.rig)
+        return frame
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self._frames)):
+            yield self.load(i)
