@@ -1,0 +1,1 @@
+"""The CalibBEV network: encoders, multi-camera volumes, BEV alignment (implicit + explicit), losses, presets."""

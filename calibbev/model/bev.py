@@ -1,0 +1,77 @@
+"""BEV flattening, modality fusion, the ResNet-18 alignment decoder and its pose heads."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from calibbev.errors import ShapeError
+from calibbev.geometry import make_se3, sincos_to_matrix
+from calibbev.model.image_encoder import ResNet
+
+#: sin/cos of zero angles in the interleaved layout (sin θ, cos θ, sin φ, cos φ, sin ψ, cos ψ).
+IDENTITY_SINCOS = (0.0, 1.0, 0.0, 1.0, 0.0, 1.0)
+
+
+def volume_to_bev(volume: torch.Tensor) -> torch.Tensor:
+    """Fold the vertical axis into channels: ``(B, C, Z, Y, X)`` -> ``(B, C·Y, Z, X)`` (channel ``c·Y + y``)."""
+    if volume.dim() != 5:
+        raise ShapeError(f"volume must be (B, C, Z, Y, X), got {tuple(volume.shape)}")
+    B, C, Z, Y, X = volume.shape
+    return volume.permute(0, 1, 3, 2, 4).reshape(B, C * Y, Z, X)
+
+
+class Fusion(nn.Module):
+    """``φ(BEV_rgb ⊕ BEV_pts)``: one 3x3 conv over the concatenated BEVs, InstanceNorm and ReLU."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, c_out, 3, padding=1, bias=False)
+        self.norm = nn.InstanceNorm2d(c_out, affine=True)
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, bev_rgb: torch.Tensor, bev_pts: torch.Tensor) -> torch.Tensor:
+        return self.act(self.norm(self.conv(torch.cat([bev_rgb, bev_pts], dim=1))))  # B, c_out, Z, X
+
+
+class PoseHead(nn.Module):
+    """Two 2-layer MLPs with ReLU: translation ``(B, 3)`` and interleaved sin/cos of three angles ``(B, 6)``.
+
+    The output layers start at zero weight with biases at the identity transform, so an untrained decoder predicts
+    "no correction" and early training is stable.
+    """
+
+    def __init__(self, c_in: int, hidden: int) -> None:
+        super().__init__()
+        self.trans = nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
+        self.rot = nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 6))
+        for head, bias in ((self.trans, (0.0, 0.0, 0.0)), (self.rot, IDENTITY_SINCOS)):
+            nn.init.normal_(head[-1].weight, std=1e-3)
+            with torch.no_grad():
+                head[-1].bias.copy_(torch.tensor(bias))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.trans(x), self.rot(x)
+
+
+class AlignmentDecoder(nn.Module):
+    """ResNet-18 over the fused BEV, global average pool of C5, and a :class:`PoseHead`.
+
+    ``bev (B, C_in, Z, X)`` -> ``(t (B, 3) metres, sincos (B, 6))``.
+    """
+
+    def __init__(self, c_in: int, depth: int, width: int, hidden: int, translation_scale: float,
+                 norm: str = "group") -> None:
+        super().__init__()
+        self.resnet = ResNet(depth=depth, width=width, in_channels=c_in, num_stages=4, norm=norm)
+        self.head = PoseHead(self.resnet.stage_channels[-1], hidden)
+        self.translation_scale = translation_scale
+
+    def forward(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        t, sc = self.head(self.resnet(bev))
+        return t * self.translation_scale, sc
+
+
+def pose_from_head(t: torch.Tensor, sincos: torch.Tensor) -> torch.Tensor:
+    """``t (B, 3)``, ``sincos (B, 6)`` -> ``[Rz(ψ) Ry(φ) Rx(θ) | t] (B, 4, 4)`` through :mod:`calibbev.geometry`."""
+    return make_se3(sincos_to_matrix(sincos), t)

@@ -1,0 +1,187 @@
+"""Point Transformer encoder in pure PyTorch (as VP2P-Match uses it): set abstraction with vector self-attention down
+to a global feature, feature propagation back up to every input point.
+
+Every neighbour search goes through :func:`knn`, which processes the query points in blocks of ``chunk`` rows, so the
+largest distance matrix held at once is ``B x chunk x N``: 40,960 points run at batch 8 on a GPU and at batch 1 on a
+laptop CPU. Grouping uses k nearest neighbours rather than a ball query: every centroid gets exactly ``k`` neighbours
+at any point density (LiDAR density falls with range), and it needs no radius per level.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from calibbev.errors import ShapeError
+from calibbev.model.config import PointEncoderConfig
+
+
+def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """Indices ``(B, m)`` of ``m`` farthest-point-sampled points of ``xyz (B, N, 3)``, starting from point 0.
+
+    Deterministic (the callers sample the cloud randomly beforehand). ``m >= N`` returns ``arange(N)`` padded by
+    repeating the last index.
+    """
+    B, N, _ = xyz.shape
+    if m >= N:
+        idx = torch.arange(N, device=xyz.device).expand(B, N)
+        return torch.cat([idx, idx[:, -1:].expand(B, m - N)], dim=1) if m > N else idx
+    idx = torch.zeros(B, m, dtype=torch.long, device=xyz.device)
+    dist = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=xyz.device)
+    far = torch.zeros(B, dtype=torch.long, device=xyz.device)
+    batch = torch.arange(B, device=xyz.device)
+    for i in range(m):
+        idx[:, i] = far
+        centre = xyz[batch, far].unsqueeze(1)  # B, 1, 3
+        dist = torch.minimum(dist, ((xyz - centre) ** 2).sum(-1))
+        far = dist.argmax(dim=1)
+    return idx
+
+
+def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+    """k nearest neighbours of ``query (B, M, 3)`` among ``ref (B, N, 3)``.
+
+    Returns ``(idx (B, M, k) long, dist2 (B, M, k))`` sorted by distance. Memory is bounded by ``B * chunk * N``.
+    """
+    if query.dim() != 3 or ref.dim() != 3 or query.shape[-1] != 3 or ref.shape[-1] != 3:
+        raise ShapeError(f"knn expects (B, M, 3) and (B, N, 3), got {tuple(query.shape)} and {tuple(ref.shape)}")
+    k = min(k, ref.shape[1])
+    idx_out, d_out = [], []
+    ref_sq = (ref * ref).sum(-1).unsqueeze(1)  # B, 1, N
+    for start in range(0, query.shape[1], chunk):
+        q = query[:, start:start + chunk]
+        # |q - r|² = |q|² - 2 q·r + |r|²; clamp the round-off below zero.
+        d2 = ((q * q).sum(-1, keepdim=True) - 2 * q @ ref.transpose(1, 2) + ref_sq).clamp_min(0)
+        d, i = d2.topk(k, dim=-1, largest=False)
+        idx_out.append(i)
+        d_out.append(d)
+    return torch.cat(idx_out, 1), torch.cat(d_out, 1)
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x (B, N, C)`` gathered by ``idx (B, ...)`` -> ``(B, ..., C)``."""
+    B = x.shape[0]
+    flat = idx.reshape(B, -1)
+    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(B, flat.shape[1], x.shape[-1]))
+    return out.reshape(*idx.shape, x.shape[-1])
+
+
+def _mlp(widths: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for cin, cout in itertools.pairwise(widths):
+        layers += [nn.Linear(cin, cout), nn.LayerNorm(cout), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+class PointTransformerLayer(nn.Module):
+    """Vector self-attention over the k nearest neighbours (Zhao et al., Point Transformer), with a residual.
+
+    ``y_i = Σ_j softmax_j(γ(φ(x_i) − ψ(x_j) + δ_ij)) ⊙ (α(x_j) + δ_ij)``, ``δ_ij = θ(p_i − p_j)``; the softmax is per
+    channel over the neighbours.
+    """
+
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.q, self.k, self.v = nn.Linear(c, c), nn.Linear(c, c), nn.Linear(c, c)
+        self.pos = nn.Sequential(nn.Linear(3, c), nn.ReLU(inplace=True), nn.Linear(c, c))
+        self.attn = nn.Sequential(nn.Linear(c, c), nn.ReLU(inplace=True), nn.Linear(c, c))
+        self.out = nn.Linear(c, c)
+        self.norm = nn.LayerNorm(c)
+
+    def forward(self, x: torch.Tensor, xyz: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
+        # x: B, M, C; xyz: B, M, 3; nbr: B, M, k (indices into the same M points)
+        q = self.q(x).unsqueeze(2)  # B, M, 1, C
+        k = gather(self.k(x), nbr)  # B, M, k, C
+        v = gather(self.v(x), nbr)  # B, M, k, C
+        delta = self.pos(xyz.unsqueeze(2) - gather(xyz, nbr))  # B, M, k, C
+        w = torch.softmax(self.attn(q - k + delta) / x.shape[-1] ** 0.5, dim=2)
+        y = (w * (v + delta)).sum(2)  # B, M, C
+        return self.norm(x + self.out(y))
+
+
+class SetAbstraction(nn.Module):
+    """FPS to ``m`` centroids, kNN grouping, shared MLP on (relative xyz, features), max-pool, then self-attention."""
+
+    def __init__(self, m: int, k: int, cin: int, cout: int, chunk: int) -> None:
+        super().__init__()
+        self.m, self.k, self.chunk = m, k, chunk
+        self.mlp = _mlp([cin + 3, cout, cout])
+        self.attn = PointTransformerLayer(cout)
+
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # xyz: B, N, 3; feat: B, N, Cin -> centroids B, m, 3 and features B, m, Cout
+        cidx = farthest_point_sample(xyz, self.m)
+        c_xyz = gather(xyz, cidx)
+        nbr, _ = knn(c_xyz, xyz, self.k, self.chunk)  # B, m, k
+        grouped = torch.cat([gather(xyz, nbr) - c_xyz.unsqueeze(2), gather(feat, nbr)], dim=-1)
+        f = self.mlp(grouped).max(dim=2).values  # B, m, Cout
+        self_nbr, _ = knn(c_xyz, c_xyz, self.k, self.chunk)
+        return c_xyz, self.attn(f, c_xyz, self_nbr)
+
+
+class FeaturePropagation(nn.Module):
+    """Inverse-distance interpolation from the 3 nearest coarse points, concatenated with the fine skip features."""
+
+    def __init__(self, c_coarse: int, c_fine: int, cout: int, chunk: int) -> None:
+        super().__init__()
+        self.chunk = chunk
+        self.mlp = _mlp([c_coarse + c_fine, cout, cout])
+
+    def forward(self, xyz_fine: torch.Tensor, feat_fine: torch.Tensor, xyz_coarse: torch.Tensor,
+                feat_coarse: torch.Tensor) -> torch.Tensor:
+        if xyz_coarse.shape[1] == 1:  # from the global feature: broadcast
+            interp = feat_coarse.expand(-1, xyz_fine.shape[1], -1)
+        else:
+            idx, d2 = knn(xyz_fine, xyz_coarse, 3, self.chunk)
+            w = 1.0 / (d2 + 1e-8)
+            w = w / w.sum(-1, keepdim=True)
+            interp = (gather(feat_coarse, idx) * w.unsqueeze(-1)).sum(2)
+        return self.mlp(torch.cat([interp, feat_fine], dim=-1))
+
+
+class PointEncoder(nn.Module):
+    """``points (B, P, 4)`` (x, y, z in metres, intensity) -> ``F_pts (B, P, C_pts)`` and projection ``(B, P, C)``.
+
+    Levels: per-point embedding of intensity -> SA(centroids[0]) -> SA(centroids[1]) -> ... -> global feature, then
+    FP back through every level to all P points. Features are built from relative coordinates only, so a shifted
+    cloud gets the same features (the misalignment is left for the BEV decoder to see).
+    """
+
+    def __init__(self, cfg: PointEncoderConfig, c_out: int) -> None:
+        super().__init__()
+        if len(cfg.widths) != len(cfg.centroids) + 1:
+            raise ShapeError(f"points.widths needs {len(cfg.centroids) + 1} entries (embedding + one per SA level), "
+                             f"got {len(cfg.widths)}")
+        w = list(cfg.widths)
+        self.embed = _mlp([1, w[0]])
+        self.sa = nn.ModuleList(SetAbstraction(m, cfg.k, w[i], w[i + 1], cfg.chunk)
+                                for i, m in enumerate(cfg.centroids))
+        self.global_mlp = _mlp([w[-1] + 3, cfg.global_width])
+        # FP: global -> last SA level -> ... -> first SA level -> every point.
+        fp, c_prev = [], cfg.global_width
+        for c_skip in reversed(w):
+            fp.append(FeaturePropagation(c_prev, c_skip, max(c_skip, cfg.c_pts), cfg.chunk))
+            c_prev = max(c_skip, cfg.c_pts)
+        self.fp = nn.ModuleList(fp)
+        self.head = nn.Linear(c_prev, cfg.c_pts)
+        self.proj = nn.Linear(cfg.c_pts, c_out)
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if points.dim() != 3 or points.shape[-1] != 4:
+            raise ShapeError(f"points must be (B, P, 4), got {tuple(points.shape)}")
+        xyz = points[..., :3].contiguous()
+        levels = [(xyz, self.embed(points[..., 3:4]))]
+        for sa in self.sa:
+            levels.append(sa(*levels[-1]))
+        l_xyz, l_feat = levels[-1]
+        centre = l_xyz.mean(1, keepdim=True)
+        g = self.global_mlp(torch.cat([l_xyz - centre, l_feat], -1)).max(dim=1, keepdim=True).values  # B, 1, G
+        coarse_xyz, coarse = centre, g
+        for fp, (fine_xyz, fine) in zip(self.fp, reversed(levels), strict=True):
+            coarse = fp(fine_xyz, fine, coarse_xyz, coarse)
+            coarse_xyz = fine_xyz
+        f_pts = self.head(coarse)  # B, P, C_pts
+        return f_pts, self.proj(F.relu(f_pts))  # B, P, C

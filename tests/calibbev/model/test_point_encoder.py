@@ -1,0 +1,82 @@
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from calibbev.model.config import PointEncoderConfig
+from calibbev.model.point_encoder import PointEncoder, PointTransformerLayer, farthest_point_sample, gather, knn
+
+
+def naive_fps(xyz: np.ndarray, m: int) -> list[int]:
+    chosen = [0]
+    d = np.full(len(xyz), np.inf)
+    for _ in range(m - 1):
+        d = np.minimum(d, ((xyz - xyz[chosen[-1]]) ** 2).sum(1))
+        chosen.append(int(d.argmax()))
+    return chosen
+
+
+def test_fps_matches_naive_and_spreads_points():
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.randn(2, 300, 3, generator=g, dtype=torch.float64)
+    idx = farthest_point_sample(xyz, 40)
+    for b in range(2):
+        assert idx[b].tolist() == naive_fps(xyz[b].numpy(), 40)
+        assert len(set(idx[b].tolist())) == 40
+    # On two tight clusters, the second sample jumps to the other cluster.
+    two = torch.cat([torch.zeros(1, 10, 3), torch.full((1, 10, 3), 5.0)], dim=1) + 0.01 * torch.rand(1, 20, 3)
+    first_two = farthest_point_sample(two, 2)[0]
+    assert (first_two < 10).sum() == 1
+
+
+def test_knn_matches_bruteforce_and_is_chunk_independent():
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(2, 70, 3, generator=g, dtype=torch.float64)
+    r = torch.randn(2, 90, 3, generator=g, dtype=torch.float64)
+    idx, d2 = knn(q, r, 5, chunk=1000)
+    ref = torch.cdist(q, r) ** 2
+    ref_d, ref_i = ref.topk(5, dim=-1, largest=False)
+    torch.testing.assert_close(d2, ref_d)
+    assert torch.equal(idx, ref_i)
+    idx_c, d2_c = knn(q, r, 5, chunk=7)
+    assert torch.equal(idx_c, idx)
+    torch.testing.assert_close(d2_c, d2)
+
+
+def test_gather():
+    x = torch.arange(12.0).view(1, 4, 3)
+    idx = torch.tensor([[[3, 0], [1, 1]]])
+    assert gather(x, idx).tolist() == [[[[9, 10, 11], [0, 1, 2]], [[3, 4, 5], [3, 4, 5]]]]
+
+
+def test_attention_layer_is_permutation_equivariant():
+    torch.manual_seed(0)
+    layer = PointTransformerLayer(8).double()
+    x = torch.randn(1, 50, 8, dtype=torch.float64)
+    xyz = torch.randn(1, 50, 3, dtype=torch.float64)
+    nbr, _ = knn(xyz, xyz, 6)
+    y = layer(x, xyz, nbr)
+    perm = torch.randperm(50)
+    inv = torch.argsort(perm)
+    nbr_p, _ = knn(xyz[:, perm], xyz[:, perm], 6)
+    y_p = layer(x[:, perm], xyz[:, perm], nbr_p)
+    torch.testing.assert_close(y_p[:, inv], y)
+
+
+def test_encoder_is_translation_invariant_and_bounded_by_chunk():
+    torch.manual_seed(0)
+    cfg = PointEncoderConfig(num_points=512, centroids=(64, 16), k=8, widths=(8, 16, 32), global_width=32, c_pts=16,
+                             chunk=50)
+    enc = PointEncoder(cfg, c_out=12).double().eval()
+    pts = torch.randn(2, 512, 4, dtype=torch.float64) * 5
+    f, proj = enc(pts)
+    assert f.shape == (2, 512, 16) and proj.shape == (2, 512, 12)
+    shifted = pts.clone()
+    shifted[..., :3] += torch.tensor([3.0, -2.0, 7.0], dtype=torch.float64)
+    f2, _ = enc(shifted)
+    torch.testing.assert_close(f2, f)
+    enc.sa[0].chunk = enc.sa[1].chunk = 10_000
+    for fp in enc.fp:
+        fp.chunk = 10_000
+    f3, _ = enc(pts)
+    torch.testing.assert_close(f3, f)
