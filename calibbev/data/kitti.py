@@ -168,11 +168,20 @@ class KittiOdometrySource:
         return sum(len(s.frame_ids) for s in self._sequences)
 
     def __iter__(self) -> Iterator[Frame]:
-        k = 0
+        for k in range(len(self)):
+            yield self[k]
+
+    def __getitem__(self, i: int) -> Frame:
+        """Random access to frame ``i`` (counting through the sequences in order)."""
+        n = len(self)
+        k = i + n if i < 0 else i
+        if not 0 <= k < n:
+            raise IndexError(f"frame {i} is out of range ({n} frames)")
         for seq in self._sequences:
-            for fid, stamp in zip(seq.frame_ids, seq.stamps_ns, strict=True):
-                yield self._load(seq, fid, stamp, k)
-                k += 1
+            if k < len(seq.frame_ids):
+                return self._load(seq, seq.frame_ids[k], seq.stamps_ns[k], i % n)
+            k -= len(seq.frame_ids)
+        raise AssertionError("unreachable")
 
     def _load(self, seq: _Sequence, fid: str, stamp: int, index: int) -> Frame:
         images = {sid: CameraImage(read_image(seq.path / folder / f"{fid}.png", DATASET_LIMITS), stamp)
@@ -244,6 +253,9 @@ class KittiObjectSource:
     def __iter__(self) -> Iterator[Frame]:
         for k, fid in enumerate(self.frame_ids):
             yield self.load(fid, k)
+
+    def __getitem__(self, i: int) -> Frame:
+        return self.load(self.frame_ids[i], i % len(self.frame_ids))
 
     def load(self, frame_id: str, index: int = 0) -> Frame:
         """Read one frame by its ``NNNNNN`` id."""

@@ -335,6 +335,11 @@ class NuScenesSource:
         for k, (scene, tok) in enumerate(self._samples):
             yield self._load(scene, tok, k)
 
+    def __getitem__(self, i: int) -> Frame:
+        """Random access to keyframe ``i`` (training shuffles)."""
+        scene, tok = self._samples[i]
+        return self._load(scene, tok, i % len(self._samples))
+
     def _load(self, scene: dict[str, Any], sample_token: str, index: int) -> Frame:
         lidar, cams = self._sample_data(sample_token)
         rig = self.rig_for_sample(sample_token)

@@ -59,6 +59,7 @@ class ModelConfig:
     preset: str = "lite"
     channels: int = 32  # C: common feature width of both modalities in the volume
     image_size: tuple[int, int] = (160, 320)  # network input H, W (after preprocessing)
+    default_cameras: int = 6  # cameras per frame the preset is sized for (model-info, benchmarks)
     image: ImageEncoderConfig = field(default_factory=ImageEncoderConfig)
     points: PointEncoderConfig = field(default_factory=PointEncoderConfig)
     volume: VolumeConfig = field(default_factory=VolumeConfig)
@@ -72,7 +73,8 @@ PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(
         preset="paper",
         channels=128,
-        image_size=(160, 320),
+        image_size=(160, 512),  # KITTI (the paper's main table); nuScenes uses (160, 320)
+        default_cameras=1,
         image=ImageEncoderConfig(depth=50, width=64, c_rgb=256),
         points=PointEncoderConfig(num_points=40960, centroids=(1024, 256), k=16, widths=(64, 128, 256),
                                   global_width=512, c_pts=128, chunk=1024),

@@ -1,0 +1,158 @@
+"""``calibbev inspect LOG.mcap``: the inventory of an MCAP log and how its sensors synchronise.
+
+Exit codes: 0 when the log was read whole; 1 when it is damaged but messages were salvaged (the report says how
+many); 2 (from the CLI's error handler) when it cannot be read at all, with the reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from calibbev.cli import command
+
+
+def _configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="MCAP file")
+    p.add_argument("--rig", help="rig JSON; default: the rig embedded in the log, else one drafted from it")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    p.add_argument("--tolerance-ms", type=float, default=50.0, help="sync tolerance in ms (default 50)")
+    p.add_argument("--reference-lidar", help="LiDAR sensor id to sync on (default: the rig's first LiDAR)")
+    p.add_argument("--allow-partial", action="store_true", help="count frames that lack some cameras as synced")
+    p.add_argument("--max-frames", type=int, help="stop the sync after this many frames")
+    p.add_argument("--decode", action="store_true",
+                   help="also decode every synced image and cloud (slower; finds corrupt pixel data)")
+
+
+def _sync_info(log: Any, rig_path: str | None) -> tuple[Any, str | None, list[str]]:
+    """(rig, where it came from, notes)."""
+    from calibbev.errors import CalibBEVError, CorruptFileError
+    from calibbev.rig import Rig
+
+    notes: list[str] = []
+    if rig_path:
+        return Rig.load(rig_path), "file", notes
+    try:
+        rig = log.embedded_rig()
+    except CorruptFileError as exc:
+        notes.append(f"embedded rig unusable: {exc.message}")
+        rig = None
+    if rig is not None:
+        return rig, "embedded", notes
+    try:
+        rig = log.draft_rig()
+    except CalibBEVError as exc:
+        notes.append(f"no rig given, none embedded, and none could be drafted: {exc.message}")
+        return None, None, notes
+    notes.extend(rig.metadata.get("draft_notes", []))
+    return rig, "drafted", notes
+
+
+def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float = 50.0,
+                reference_lidar: str | None = None, allow_partial: bool = False, max_frames: int | None = None,
+                decode: bool = False) -> dict[str, Any]:
+    """The ``--json`` document: ``topics``, ``start_ns``, ``end_ns``, ``sensors_matched``, ``frames_synced``,
+    ``skipped`` plus ``summary_present``, ``warnings``, ``notes``, ``rig_source``, ``inventory`` and ``sync``."""
+    import warnings as _warnings
+
+    from calibbev.data.mcap_log import McapSalvageWarning, SyncOptions, open_log
+
+    log = open_log(path)
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", McapSalvageWarning)  # the warnings are reported in the document
+        inv = log.inventory()
+        rig, source, notes = _sync_info(log, rig_path)
+        report = None
+        if rig is not None and not rig.lidars:
+            notes.append(f"rig {rig.name!r} has no LiDAR: nothing to synchronise on")
+        elif rig is not None:
+            opt = SyncOptions(tolerance_ns=round(tolerance_ms * 1e6), reference_lidar=reference_lidar,
+                              allow_partial=allow_partial, max_frames=max_frames, attach_gt_rig=False)
+            if decode:
+                for _ in log.iter_frames(rig, opt):
+                    pass
+                report = log.sync_report
+            else:
+                report = log.sync(rig, opt)
+    warnings_ = list(inv.warnings)
+    if report is not None:
+        warnings_ += [w for w in report.warnings if w not in warnings_]
+    doc: dict[str, Any] = {
+        "topics": [{"name": t.name, "schema": t.schema, "encoding": t.message_encoding, "count": t.count}
+                   for t in inv.topics],
+        "start_ns": inv.start_ns,
+        "end_ns": inv.end_ns,
+        "sensors_matched": report.sensors_matched if report else {},
+        "frames_synced": report.frames_synced if report else 0,
+        "skipped": report.skipped if report else {"sweeps": {}, "images": {}},
+        "summary_present": inv.summary_present,
+        "complete": inv.complete and (report.complete if report else True),
+        "warnings": warnings_,
+        "notes": notes,
+        "rig_source": source,
+        "rig_name": rig.name if rig is not None else None,
+        "inventory": inv.to_dict(),
+        "sync": report.to_dict() if report else None,
+    }
+    return doc
+
+
+def _print_tables(doc: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console(file=sys.stdout, width=160)
+    inv = doc["inventory"]
+    dur = inv["duration_s"]
+    title = (f"{inv['path']}  ({inv['size_bytes'] / 1e6:.1f} MB, profile {inv['profile'] or '-'}, "
+             f"{inv['message_count']} messages, {dur:.2f} s, "
+             f"summary {'yes' if doc['summary_present'] else 'no (streamed)'})")
+    t = Table(title=title)
+    for col in ("topic", "schema", "encoding", "messages", "kind"):
+        t.add_column(col, justify="right" if col == "messages" else "left")
+    for tp in inv["topics"]:
+        t.add_row(tp["name"], tp["schema"], tp["encoding"], str(tp["count"]), tp["kind"] or "")
+    con.print(t)
+    sync = doc["sync"]
+    if sync is None:
+        con.print(f"frames synced: 0 (no rig: {'; '.join(doc['notes']) or 'none given'})")
+    else:
+        s = Table(title=f"sync on {sync['reference_lidar']} (rig {doc['rig_name']!r}, {doc['rig_source']}), "
+                        f"tolerance {sync['tolerance_ns'] / 1e6:g} ms")
+        for col in ("sensor", "topic", "matched by", "messages", "mean |dt| ms", "max |dt| ms", "missing"):
+            s.add_column(col)
+        offs = sync["offsets_ms"]
+        for sid, m in sync["sensors_matched"].items():
+            o = offs.get(sid, {})
+            s.add_row(sid, m["topic"], m["by"], str(m["messages"]), str(o.get("mean", "")), str(o.get("max", "")),
+                      str(sync["missing"].get(sid, "")))
+        for sid, why in sync["sensors_unmatched"].items():
+            if sid not in sync["sensors_matched"]:
+                s.add_row(sid, "-", "unmatched", "0", "", "", why)
+        con.print(s)
+        con.print(f"frames synced: [bold]{sync['frames_synced']}[/bold] of {sync['sweeps_seen']} sweeps "
+                  f"({sync['sweeps_skipped']} skipped)")
+        for group in ("sweeps", "images"):
+            for reason, n in sync["skipped"][group].items():
+                con.print(f"  skipped {group[:-1]}: {reason} x{n}")
+        for n in doc["notes"]:
+            con.print(f"note: {n}")
+    for w in doc["warnings"]:
+        con.print(f"[yellow]warning:[/yellow] {w}")
+
+
+@command("inspect", "print an MCAP log's topics and how its sensors synchronise", _configure)
+def run(args: argparse.Namespace) -> int:
+    doc = inspect_log(args.log, args.rig, tolerance_ms=args.tolerance_ms, reference_lidar=args.reference_lidar,
+                      allow_partial=args.allow_partial, max_frames=args.max_frames, decode=args.decode)
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        _print_tables(doc)
+    if not doc["complete"]:
+        print(f"calibbev inspect: {args.log} is damaged: {doc['warnings'][0] if doc['warnings'] else 'see report'}",
+              file=sys.stderr)
+        return 1
+    return 0

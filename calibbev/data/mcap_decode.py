@@ -1,0 +1,768 @@
+"""Message decoders for MCAP logs: ROS 2 (CDR), ROS 1, Foxglove protobuf and Foxglove JSON, normalised to a few
+small message types (:class:`CloudMessage`, :class:`ImageMessage`, :class:`CameraInfoMessage`,
+:class:`TransformsMessage`).
+
+The wire decoding is done by the maintained libraries (``mcap-ros2-support``, ``mcap-ros1-support``,
+``mcap-protobuf-support``; JSON by :mod:`json`). What is hand-written here is what those libraries leave to the user:
+turning a packed ``data`` byte blob into numpy arrays. Big arrays (PointCloud2 / Image ``data``) arrive as ``bytes``
+and are *viewed* with numpy (``np.ndarray`` over the buffer with explicit strides), never iterated in Python. Pixel and
+point conversion is lazy (:meth:`ImageMessage.to_rgb`, :meth:`CloudMessage.points`) so that a synchroniser can read
+stamps and frame ids of every message and pay for pixels only for the messages it keeps.
+
+Every failure to make sense of one message raises :class:`MessageDecodeError` (a :class:`CorruptFileError`) whose
+message names the topic and the field; sizes beyond :class:`McapLimits` raise :class:`LimitExceededError`; a schema or
+encoding we do not read raises :class:`UnsupportedFormatError`.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from calibbev.errors import CorruptFileError, LimitExceededError, UnsupportedFormatError
+
+MiB = 1024 * 1024
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Limits
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class McapLimits:
+    """Upper bounds checked before anything big is allocated. Exceeding one raises :class:`LimitExceededError`."""
+
+    max_record_bytes: int = 256 * MiB  # any top-level record, and a chunk's compressed and uncompressed size
+    max_message_bytes: int = 256 * MiB  # one message's payload
+    max_image_width: int = 8192  # pixels
+    max_image_height: int = 8192  # pixels
+    max_points: int = 4_000_000  # points in one cloud (width * height, before dropping invalid points)
+    max_channels: int = 10_000  # channels in one file
+    max_schemas: int = 10_000  # schemas in one file
+    max_metadata_bytes: int = 16 * MiB  # the rig JSON embedded as metadata, and any metadata record we parse
+
+
+DEFAULT_LIMITS = McapLimits()
+
+
+class MessageDecodeError(CorruptFileError):
+    """One message could not be decoded (malformed payload, inconsistent sizes). Readers count and skip these."""
+
+    code = "message-decode-error"
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Schema names -> kinds
+# ----------------------------------------------------------------------------------------------------------------------
+
+MessageKind = Literal["cloud", "image", "camera_info", "tf"]
+
+#: Normalised schema name (ROS ``pkg/msg/Type`` written as ``pkg/Type``) -> kind.
+SCHEMA_KINDS: dict[str, MessageKind] = {
+    "sensor_msgs/PointCloud2": "cloud",
+    "foxglove.PointCloud": "cloud",
+    "sensor_msgs/Image": "image",
+    "sensor_msgs/CompressedImage": "image",
+    "foxglove.RawImage": "image",
+    "foxglove.CompressedImage": "image",
+    "sensor_msgs/CameraInfo": "camera_info",
+    "foxglove.CameraCalibration": "camera_info",
+    "tf2_msgs/TFMessage": "tf",
+    "foxglove.FrameTransform": "tf",
+    "foxglove.FrameTransforms": "tf",
+}
+
+#: MCAP message encoding -> the schema encodings we can decode it with.
+SUPPORTED_ENCODINGS: dict[str, tuple[str, ...]] = {
+    "cdr": ("ros2msg",),
+    "ros1": ("ros1msg",),
+    "protobuf": ("protobuf",),
+    "json": ("jsonschema", ""),
+}
+
+
+def normalise_schema_name(name: str) -> str:
+    """``sensor_msgs/msg/Image`` -> ``sensor_msgs/Image`` (ROS 2 and ROS 1 spellings compare equal)."""
+    return name.replace("/msg/", "/")
+
+
+def kind_of(schema_name: str | None) -> MessageKind | None:
+    """The kind of message a schema carries, or ``None`` for schemas this module does not decode."""
+    if not schema_name:
+        return None
+    return SCHEMA_KINDS.get(normalise_schema_name(schema_name))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Packed point clouds
+# ----------------------------------------------------------------------------------------------------------------------
+
+#: ROS ``sensor_msgs/PointField`` datatype -> numpy type code (without byte order).
+ROS_POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+#: Foxglove ``PackedElementField.NumericType`` -> numpy type code. NOT the same numbering as ROS.
+FOXGLOVE_NUMERIC_TYPES = {1: "u1", 2: "i1", 3: "u2", 4: "i2", 5: "u4", 6: "i4", 7: "f4", 8: "f8"}
+_FOXGLOVE_NUMERIC_NAMES = {"UINT8": 1, "INT8": 2, "UINT16": 3, "INT16": 4, "UINT32": 5, "INT32": 6, "FLOAT32": 7,
+                           "FLOAT64": 8}
+#: Field names accepted for the intensity channel, in order of preference.
+INTENSITY_NAMES = ("intensity", "reflectivity", "i")
+
+
+@dataclass(frozen=True)
+class PointField:
+    """One field of a packed point record: ``name`` at byte ``offset`` with numpy type code ``dtype`` (``'f4'``...)."""
+
+    name: str
+    offset: int
+    dtype: str
+    count: int = 1
+
+
+@dataclass(frozen=True)
+class CloudLayout:
+    """How points are packed in ``data``: ``height`` rows of ``width`` points, ``point_step`` bytes apart, rows
+    ``row_step`` bytes apart."""
+
+    fields: tuple[PointField, ...]
+    point_step: int
+    width: int
+    height: int = 1
+    row_step: int = 0  # 0 means width * point_step
+    big_endian: bool = False
+
+    @property
+    def n_points(self) -> int:
+        return self.width * self.height
+
+
+def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, topic: str = "",
+                  drop_origin: bool = True) -> tuple[np.ndarray, int, int]:
+    """Packed point records -> ``(points (P, 4) float32 = x, y, z, intensity, n_nonfinite, n_origin)``.
+
+    Builds a numpy structured dtype from the field offsets/types/``point_step`` and views ``data`` with explicit row
+    and point strides (so padding between fields, after each point and after each row is skipped, organised clouds
+    work and nothing is copied before the four columns are gathered). Intensity is the first of
+    :data:`INTENSITY_NAMES` present (0 when none is). Points with a non-finite coordinate or intensity are dropped
+    and counted; so are points exactly at the origin when ``drop_origin`` (the "no return" convention of several
+    drivers, e.g. Ouster's organised clouds), counted separately.
+    """
+    where = f"point cloud on {topic or '?'}"
+    by_name = {f.name: f for f in layout.fields}
+    missing = [c for c in ("x", "y", "z") if c not in by_name]
+    if missing:
+        raise MessageDecodeError(
+            f"{where}: no {'/'.join(missing)} field (fields: {', '.join(by_name) or 'none'})"
+        )
+    inten = next((by_name[n] for n in INTENSITY_NAMES if n in by_name), None)
+    use = [by_name["x"], by_name["y"], by_name["z"], *([inten] if inten is not None else [])]
+    step, width, height = int(layout.point_step), int(layout.width), int(layout.height)
+    row_step = int(layout.row_step) or width * step
+    if step <= 0 and width * height > 0:
+        raise MessageDecodeError(f"{where}: point_step is {step}")
+    order = ">" if layout.big_endian else "<"
+    names, formats, offsets = [], [], []
+    for f in use:
+        try:
+            dt = np.dtype(order + f.dtype)
+        except TypeError:
+            raise MessageDecodeError(f"{where}: field {f.name!r} has unknown type {f.dtype!r}") from None
+        if f.offset < 0 or f.offset + dt.itemsize > step:
+            raise MessageDecodeError(
+                f"{where}: field {f.name!r} at offset {f.offset} ({dt.itemsize} bytes) does not fit in "
+                f"point_step {step}"
+            )
+        names.append(f.name)
+        formats.append(dt)
+        offsets.append(f.offset)
+    n = width * height
+    if n == 0:
+        return np.zeros((0, 4), np.float32), 0, 0
+    if row_step < width * step:
+        raise MessageDecodeError(f"{where}: row_step {row_step} < width {width} * point_step {step}")
+    need = (height - 1) * row_step + width * step
+    if len(data) < need:
+        raise MessageDecodeError(
+            f"{where}: data has {len(data)} bytes, the layout ({height}x{width}, point_step {step}, "
+            f"row_step {row_step}) needs {need}"
+        )
+    rec = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    view = np.ndarray((height, width), dtype=rec, buffer=data, offset=0, strides=(row_step, step))
+    out = np.empty((height, width, 4), np.float32)  # H, W, 4
+    for i, f in enumerate(use):
+        out[..., i] = view[f.name]  # strided gather + cast (handles f8, ints, big-endian)
+    if inten is None:
+        out[..., 3] = 0.0
+    out = out.reshape(n, 4)  # P, 4
+    finite = np.isfinite(out).all(axis=1)
+    n_nonfinite = int(n - np.count_nonzero(finite))
+    keep = finite
+    n_origin = 0
+    if drop_origin:
+        origin = (out[:, 0] == 0) & (out[:, 1] == 0) & (out[:, 2] == 0)
+        n_origin = int(np.count_nonzero(origin & finite))
+        keep = finite & ~origin
+    if n_nonfinite or n_origin:
+        out = out[keep]
+    return out, n_nonfinite, n_origin
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Raw and compressed images
+# ----------------------------------------------------------------------------------------------------------------------
+
+#: Raw image encodings we convert to RGB: encoding -> (bytes per pixel, channels, converter name).
+_RAW_ENCODINGS: dict[str, tuple[int, str]] = {
+    "rgb8": (3, "rgb"), "bgr8": (3, "bgr"), "rgba8": (4, "rgba"), "bgra8": (4, "bgra"),
+    "mono8": (1, "mono8"), "8uc1": (1, "mono8"), "8uc3": (3, "bgr"), "8uc4": (4, "bgra"),
+    "mono16": (2, "mono16"), "16uc1": (2, "mono16"),
+}
+
+
+def raw_image_to_rgb(data: bytes | bytearray | memoryview, width: int, height: int, encoding: str, step: int,
+                     big_endian: bool = False, *, topic: str = "") -> np.ndarray:
+    """A raw image buffer -> ``(H, W, 3) uint8`` RGB (a fresh, writable array).
+
+    Honours ``step`` (row padding). Encodings: rgb8, bgr8, rgba8, bgra8 (alpha dropped), mono8 / 8UC1 (grey
+    replicated), mono16 / 16UC1 (the high byte, i.e. ``v >> 8``, so a full 16-bit range maps to 0..255), 8UC3 / 8UC4
+    (BGR order, as cv_bridge reads them).
+    """
+    where = f"image on {topic or '?'}"
+    spec = _RAW_ENCODINGS.get(encoding.lower())
+    if spec is None:
+        raise UnsupportedFormatError(
+            f"{where}: raw encoding {encoding!r} is not supported (supported: {', '.join(sorted(_RAW_ENCODINGS))})"
+        )
+    bpp, conv = spec
+    width, height, step = int(width), int(height), int(step) or int(width) * spec[0]
+    if width <= 0 or height <= 0:
+        raise MessageDecodeError(f"{where}: image is {width}x{height}")
+    if step < width * bpp:
+        raise MessageDecodeError(f"{where}: step {step} < width {width} * {bpp} bytes per pixel ({encoding})")
+    need = (height - 1) * step + width * bpp
+    if len(data) < need:
+        raise MessageDecodeError(
+            f"{where}: data has {len(data)} bytes, a {width}x{height} {encoding} image with step {step} needs {need}"
+        )
+    if conv == "mono16":
+        dt = np.dtype(">u2" if big_endian else "<u2")
+        px = np.ndarray((height, width), dtype=dt, buffer=data, strides=(step, 2))
+        grey = (px >> 8).astype(np.uint8)
+        return np.repeat(grey[:, :, None], 3, axis=2)
+    ch = bpp
+    px = np.ndarray((height, width, ch), dtype=np.uint8, buffer=data, strides=(step, ch, 1))
+    if conv == "rgb":
+        return np.array(px, copy=True)
+    if conv == "bgr":
+        return np.ascontiguousarray(px[:, :, ::-1])
+    if conv == "rgba":
+        return np.ascontiguousarray(px[:, :, :3])
+    if conv == "bgra":
+        return np.ascontiguousarray(px[:, :, 2::-1])
+    return np.repeat(px[:, :, :1], 3, axis=2)  # mono8
+
+
+def compressed_image_size(data: bytes | bytearray | memoryview) -> tuple[int, int] | None:
+    """``(width, height)`` read from a PNG or JPEG header without decoding pixels, or ``None`` if not found.
+
+    Hand-written because OpenCV has no header-only query; it lets the dimension limit be checked before
+    ``cv2.imdecode`` allocates the pixels.
+    """
+    b = bytes(data[:65536]) if len(data) > 65536 else bytes(data)
+    if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24 and b[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", b[16:24])
+        return int(w), int(h)
+    if b[:2] == b"\xff\xd8":
+        i = 2
+        while i + 4 <= len(b):
+            if b[i] != 0xFF:
+                i += 1
+                continue
+            marker = b[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+                i += 1 if marker == 0xFF else 2
+                continue
+            seg_len = struct.unpack(">H", b[i + 2:i + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                if i + 9 <= len(b):
+                    h, w = struct.unpack(">HH", b[i + 5:i + 9])
+                    return int(w), int(h)
+                return None
+            i += 2 + seg_len
+    return None
+
+
+def compressed_image_to_rgb(data: bytes | bytearray | memoryview, fmt: str, *, topic: str = "",
+                            limits: McapLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """JPEG / PNG bytes -> ``(H, W, 3) uint8`` RGB with ``cv2.imdecode`` (BGR converted to RGB).
+
+    The dimensions are checked against ``limits`` from the file header before decoding.
+    """
+    import cv2
+
+    where = f"compressed image on {topic or '?'}"
+    size = compressed_image_size(data)
+    if size is not None:
+        check_image_size(size[0], size[1], topic, limits)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise MessageDecodeError(f"{where}: cv2.imdecode could not decode {len(data)} bytes (format {fmt!r})")
+    check_image_size(img.shape[1], img.shape[0], topic, limits)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def check_image_size(width: int, height: int, topic: str, limits: McapLimits) -> None:
+    if width > limits.max_image_width or height > limits.max_image_height:
+        raise LimitExceededError(
+            f"image on {topic} is {width}x{height}, over the limit of {limits.max_image_width}x"
+            f"{limits.max_image_height} (McapLimits.max_image_width/max_image_height)",
+            detail={"topic": topic, "width": width, "height": height},
+        )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Normalised messages
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CloudMessage:
+    """A point cloud message: header fields now, points on demand (:meth:`points`)."""
+
+    topic: str
+    frame_id: str
+    stamp_ns: int  # header stamp, 0 when the message has none
+    layout: CloudLayout
+    data: bytes | bytearray | memoryview = field(repr=False)
+    #: Foxglove ``PointCloud.pose`` (``frame_T_cloud``, 4x4) or None for identity.
+    frame_T_cloud: np.ndarray | None = None
+    n_nonfinite: int = 0
+    n_origin: int = 0
+
+    @property
+    def n_points_raw(self) -> int:
+        return self.layout.n_points
+
+    def points(self, drop_origin: bool = True) -> np.ndarray:
+        """``(P, 4) float32`` x, y, z, intensity in ``frame_id`` (the Foxglove pose applied); invalid points dropped
+        (their counts land in ``n_nonfinite`` / ``n_origin``)."""
+        pts, self.n_nonfinite, self.n_origin = unpack_points(self.data, self.layout, topic=self.topic,
+                                                             drop_origin=drop_origin)
+        if self.frame_T_cloud is not None and pts.shape[0]:
+            T = self.frame_T_cloud
+            xyz = pts[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+            pts[:, :3] = xyz.astype(np.float32)
+        return pts
+
+
+@dataclass
+class ImageMessage:
+    """An image message (raw or compressed): header fields now, pixels on demand (:meth:`to_rgb`)."""
+
+    topic: str
+    frame_id: str
+    stamp_ns: int
+    compressed: bool
+    encoding: str  # raw encoding (rgb8, ...) or compressed format (jpeg, png)
+    data: bytes | bytearray | memoryview = field(repr=False)
+    width: int = 0  # 0 when unknown (compressed without a parsable header)
+    height: int = 0
+    step: int = 0
+    big_endian: bool = False
+
+    def to_rgb(self, limits: McapLimits = DEFAULT_LIMITS) -> np.ndarray:
+        """``(H, W, 3) uint8`` RGB."""
+        if self.compressed:
+            return compressed_image_to_rgb(self.data, self.encoding, topic=self.topic, limits=limits)
+        return raw_image_to_rgb(self.data, self.width, self.height, self.encoding, self.step, self.big_endian,
+                                topic=self.topic)
+
+
+@dataclass
+class CameraInfoMessage:
+    """``sensor_msgs/CameraInfo`` or ``foxglove.CameraCalibration``."""
+
+    topic: str
+    frame_id: str
+    stamp_ns: int
+    width: int
+    height: int
+    K: np.ndarray  # 3, 3
+    D: list[float]
+    distortion_model: str
+
+
+@dataclass
+class StampedTransform:
+    parent: str
+    child: str
+    parent_T_child: np.ndarray  # 4, 4 float64
+    stamp_ns: int = 0
+
+
+@dataclass
+class TransformsMessage:
+    topic: str
+    transforms: list[StampedTransform]
+    stamp_ns: int = 0
+
+    @property
+    def frame_id(self) -> str:
+        return self.transforms[0].parent if self.transforms else ""
+
+
+Decoded = CloudMessage | ImageMessage | CameraInfoMessage | TransformsMessage
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Field access shared by ROS objects, protobuf objects and JSON dicts
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _get(obj: Any, name: str, default: Any = None) -> Any:
+    if isinstance(obj, dict):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+def _first(obj: Any, *names: str, default: Any = None) -> Any:
+    for n in names:
+        v = _get(obj, n)
+        if v is not None:
+            return v
+    return default
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """A ROS 2 (``sec``/``nanosec``), ROS 1 (``secs``/``nsecs``), protobuf (``seconds``/``nanos``) or Foxglove JSON
+    (``sec``/``nsec``) time -> integer nanoseconds (0 when absent)."""
+    if stamp is None:
+        return 0
+    sec = _first(stamp, "sec", "secs", "seconds", default=0)
+    nsec = _first(stamp, "nanosec", "nsecs", "nanos", "nsec", default=0)
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def _header(obj: Any) -> tuple[str, int]:
+    h = _get(obj, "header")
+    if h is not None:
+        return str(_get(h, "frame_id", "") or ""), stamp_to_ns(_get(h, "stamp"))
+    ts = _get(obj, "timestamp")
+    if isinstance(obj, dict) or ts is None or not hasattr(obj, "HasField"):
+        return str(_get(obj, "frame_id", "") or ""), stamp_to_ns(ts)
+    return str(_get(obj, "frame_id", "") or ""), stamp_to_ns(ts) if obj.HasField("timestamp") else 0
+
+
+def _bytes(v: Any, where: str) -> bytes | bytearray | memoryview:
+    """``data`` fields: bytes from the binary decoders, base64 text in Foxglove JSON (or a list of ints)."""
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        return v
+    if isinstance(v, str):
+        try:
+            return base64.b64decode(v, validate=True)
+        except (ValueError, TypeError):
+            raise MessageDecodeError(f"{where}: 'data' is not valid base64") from None
+    if isinstance(v, (list, tuple)):
+        try:
+            return bytes(v)
+        except (ValueError, TypeError):
+            raise MessageDecodeError(f"{where}: 'data' is a list that is not bytes") from None
+    if v is None:
+        return b""
+    raise MessageDecodeError(f"{where}: 'data' has type {type(v).__name__}")
+
+
+def _matrix_from_tq(t: Any, q: Any, where: str) -> np.ndarray:
+    from calibbev.geometry import make_se3, quat_to_matrix
+
+    tx, ty, tz = (float(_get(t, k, 0.0) or 0.0) for k in ("x", "y", "z")) if t is not None else (0.0, 0.0, 0.0)
+    if q is None:
+        qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+    else:
+        qx, qy, qz, qw = (float(_get(q, k, 0.0) or 0.0) for k in ("x", "y", "z", "w"))
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    vals = (tx, ty, tz, qw, qx, qy, qz)
+    if not all(math.isfinite(v) for v in vals):
+        raise MessageDecodeError(f"{where}: transform has non-finite values {vals}")
+    if n < 1e-9:
+        raise MessageDecodeError(f"{where}: rotation quaternion is all zeros")
+    R = quat_to_matrix(np.array([qw, qx, qy, qz]) / n)
+    return make_se3(R, np.array([tx, ty, tz]))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Converters: decoded object -> normalised message
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _check_points(n: int, topic: str, limits: McapLimits) -> None:
+    if n > limits.max_points:
+        raise LimitExceededError(
+            f"point cloud on {topic} has {n} points, over the limit of {limits.max_points} (McapLimits.max_points)",
+            detail={"topic": topic, "points": n},
+        )
+
+
+def _ros_cloud(msg: Any, topic: str, limits: McapLimits) -> CloudMessage:
+    frame_id, stamp = _header(msg)
+    fields = []
+    for f in _get(msg, "fields") or []:
+        code = int(_get(f, "datatype", 0))
+        if code not in ROS_POINTFIELD_TYPES:
+            raise MessageDecodeError(f"PointCloud2 on {topic}: field {_get(f, 'name')!r} has datatype {code}, "
+                                     "expected 1..8 (sensor_msgs/PointField)")
+        fields.append(PointField(str(_get(f, "name")), int(_get(f, "offset")), ROS_POINTFIELD_TYPES[code],
+                                 int(_get(f, "count", 1) or 1)))
+    layout = CloudLayout(tuple(fields), int(_get(msg, "point_step")), int(_get(msg, "width")),
+                         int(_get(msg, "height")), int(_get(msg, "row_step")), bool(_get(msg, "is_bigendian")))
+    _check_points(layout.n_points, topic, limits)
+    return CloudMessage(topic, frame_id, stamp, layout, _bytes(_get(msg, "data"), f"PointCloud2 on {topic}"))
+
+
+def _foxglove_numeric(v: Any, where: str) -> str:
+    if isinstance(v, str):
+        v = _FOXGLOVE_NUMERIC_NAMES.get(v.upper(), v)
+    try:
+        return FOXGLOVE_NUMERIC_TYPES[int(v)]
+    except (KeyError, ValueError, TypeError):
+        raise MessageDecodeError(f"{where}: numeric type {v!r} is not 1..8 (foxglove.NumericType)") from None
+
+
+def _foxglove_cloud(msg: Any, topic: str, limits: McapLimits) -> CloudMessage:
+    where = f"foxglove.PointCloud on {topic}"
+    frame_id, stamp = _header(msg)
+    fields = tuple(
+        PointField(str(_get(f, "name")), int(_get(f, "offset", 0) or 0), _foxglove_numeric(_get(f, "type"), where))
+        for f in _get(msg, "fields") or []
+    )
+    data = _bytes(_get(msg, "data"), where)
+    stride = int(_get(msg, "point_stride", 0) or 0)
+    if stride <= 0:
+        if len(data):
+            raise MessageDecodeError(f"{where}: point_stride is {stride}")
+        n = 0
+    else:
+        if len(data) % stride:
+            raise MessageDecodeError(f"{where}: data has {len(data)} bytes, not a multiple of point_stride {stride}")
+        n = len(data) // stride
+    _check_points(n, topic, limits)
+    pose = _get(msg, "pose")
+    has_pose = pose is not None and (not hasattr(msg, "HasField") or msg.HasField("pose"))
+    T = None
+    if has_pose:
+        q = _get(pose, "orientation")
+        qv = [float(_get(q, k, 0.0) or 0.0) for k in ("x", "y", "z", "w")] if q is not None else [0.0] * 4
+        if not any(qv):
+            q = None  # an unset orientation means identity
+        T = _matrix_from_tq(_get(pose, "position"), q, where)
+        if np.allclose(T, np.eye(4)):
+            T = None
+    return CloudMessage(topic, frame_id, stamp, CloudLayout(fields, max(stride, 1), n), data, frame_T_cloud=T)
+
+
+def _ros_image(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
+    frame_id, stamp = _header(msg)
+    w, h = int(_get(msg, "width")), int(_get(msg, "height"))
+    check_image_size(w, h, topic, limits)
+    return ImageMessage(topic, frame_id, stamp, False, str(_get(msg, "encoding")), _bytes(_get(msg, "data"), topic),
+                        w, h, int(_get(msg, "step", 0) or 0), bool(_get(msg, "is_bigendian", False)))
+
+
+def _compressed_format(fmt: str, data: bytes | bytearray | memoryview) -> str:
+    f = fmt.lower()
+    if "png" in f or bytes(data[:4]) == b"\x89PNG":
+        return "png"
+    if "jpeg" in f or "jpg" in f or bytes(data[:2]) == b"\xff\xd8":
+        return "jpeg"
+    return f
+
+
+def _compressed_image(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
+    frame_id, stamp = _header(msg)
+    data = _bytes(_get(msg, "data"), topic)
+    fmt = _compressed_format(str(_get(msg, "format", "") or ""), data)
+    if fmt not in ("jpeg", "png"):
+        raise UnsupportedFormatError(f"compressed image on {topic}: format {fmt!r} is not supported (jpeg, png)")
+    size = compressed_image_size(data)
+    w, h = size if size is not None else (0, 0)
+    if size is not None:
+        check_image_size(w, h, topic, limits)
+    return ImageMessage(topic, frame_id, stamp, True, fmt, data, w, h)
+
+
+def _camera_info(msg: Any, topic: str, limits: McapLimits) -> CameraInfoMessage:
+    frame_id, stamp = _header(msg)
+    K = list(_first(msg, "k", "K", default=[]) or [])
+    if len(K) != 9:
+        raise MessageDecodeError(f"camera info on {topic}: K has {len(K)} values, expected 9")
+    D = [float(v) for v in (_first(msg, "d", "D", default=[]) or [])]
+    w, h = int(_get(msg, "width", 0) or 0), int(_get(msg, "height", 0) or 0)
+    check_image_size(w, h, topic, limits)
+    return CameraInfoMessage(topic, frame_id, stamp, w, h, np.asarray(K, dtype=np.float64).reshape(3, 3), D,
+                             str(_get(msg, "distortion_model", "") or ""))
+
+
+def _ros_tf(msg: Any, topic: str, limits: McapLimits) -> TransformsMessage:
+    out = []
+    for i, ts in enumerate(_get(msg, "transforms") or []):
+        parent, stamp = _header(ts)
+        tr = _get(ts, "transform")
+        T = _matrix_from_tq(_get(tr, "translation"), _get(tr, "rotation"), f"TFMessage on {topic} transforms[{i}]")
+        out.append(StampedTransform(parent, str(_get(ts, "child_frame_id", "")), T, stamp))
+    return TransformsMessage(topic, out, out[0].stamp_ns if out else 0)
+
+
+def _foxglove_tf_one(msg: Any, topic: str, where: str) -> StampedTransform:
+    _, stamp = _header(msg)
+    T = _matrix_from_tq(_get(msg, "translation"), _get(msg, "rotation"), where)
+    return StampedTransform(str(_get(msg, "parent_frame_id", "")), str(_get(msg, "child_frame_id", "")), T, stamp)
+
+
+def _foxglove_tf(msg: Any, topic: str, limits: McapLimits) -> TransformsMessage:
+    if _get(msg, "transforms") is not None and _get(msg, "child_frame_id") is None:
+        out = [_foxglove_tf_one(m, topic, f"foxglove.FrameTransforms on {topic} transforms[{i}]")
+               for i, m in enumerate(_get(msg, "transforms") or [])]
+    else:
+        out = [_foxglove_tf_one(msg, topic, f"foxglove.FrameTransform on {topic}")]
+    return TransformsMessage(topic, out, out[0].stamp_ns if out else 0)
+
+
+_Converter = Callable[[Any, str, McapLimits], Decoded]
+
+#: Normalised schema name -> converter (decoded object or JSON dict -> normalised message).
+CONVERTERS: dict[str, _Converter] = {
+    "sensor_msgs/PointCloud2": _ros_cloud,
+    "foxglove.PointCloud": _foxglove_cloud,
+    "sensor_msgs/Image": _ros_image,
+    "foxglove.RawImage": _ros_image,
+    "sensor_msgs/CompressedImage": _compressed_image,
+    "foxglove.CompressedImage": _compressed_image,
+    "sensor_msgs/CameraInfo": _camera_info,
+    "foxglove.CameraCalibration": _camera_info,
+    "tf2_msgs/TFMessage": _ros_tf,
+    "foxglove.FrameTransform": _foxglove_tf,
+    "foxglove.FrameTransforms": _foxglove_tf,
+}
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The decoder
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _json_decoder(data: bytes) -> Any:
+    return json.loads(data)
+
+
+class MessageDecoder:
+    """Decodes MCAP messages of the supported schemas into normalised messages, caching one decoder per channel.
+
+    ``decode(schema, channel, message)`` returns a :data:`Decoded` message, ``None`` for schemas this module does not
+    handle, and raises :class:`UnsupportedFormatError` for a supported schema in an encoding we cannot read
+    (e.g. ``ros2idl``) and :class:`MessageDecodeError` for a malformed payload.
+    """
+
+    def __init__(self, limits: McapLimits = DEFAULT_LIMITS) -> None:
+        self.limits = limits
+        self._factories: list[Any] | None = None
+        self._cache: dict[int, tuple[Callable[[bytes], Any], _Converter] | None] = {}
+
+    def _load_factories(self) -> list[Any]:
+        if self._factories is None:
+            from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+            from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+            facs: list[Any] = [Ros2Factory(), ProtobufFactory()]
+            try:
+                from mcap_ros1.decoder import DecoderFactory as Ros1Factory
+
+                facs.append(Ros1Factory())
+            except ImportError:  # optional: ROS 1 logs are then refused with a clear message
+                pass
+            self._factories = facs
+        return self._factories
+
+    def _setup(self, schema: Any, channel: Any) -> tuple[Callable[[bytes], Any], _Converter] | None:
+        name = normalise_schema_name(schema.name) if schema is not None else ""
+        conv = CONVERTERS.get(name)
+        if conv is None:
+            return None
+        enc = channel.message_encoding
+        schema_enc = schema.encoding
+        if enc not in SUPPORTED_ENCODINGS or schema_enc not in SUPPORTED_ENCODINGS[enc]:
+            hint = ""
+            if schema_enc == "ros2idl":
+                hint = " (ros2idl schemas have no Python decoder; record with ros2msg definitions)"
+            raise UnsupportedFormatError(
+                f"topic {channel.topic}: {schema.name} in message encoding {enc!r} / schema encoding "
+                f"{schema_enc!r} is unsupported{hint}; supported: cdr/ros2msg, ros1/ros1msg, protobuf, json"
+            )
+        if enc == "json":
+            return _json_decoder, conv
+        for fac in self._load_factories():
+            try:
+                fn = fac.decoder_for(enc, schema)
+            except Exception as exc:  # a schema the library cannot parse
+                raise UnsupportedFormatError(f"topic {channel.topic}: cannot parse schema {schema.name!r} "
+                                             f"({schema_enc}): {exc}") from None
+            if fn is not None:
+                return fn, conv
+        if enc == "ros1":
+            raise UnsupportedFormatError(
+                f"topic {channel.topic}: message encoding 'ros1' is unsupported without the mcap-ros1-support "
+                "package (pip install mcap-ros1-support)"
+            )
+        raise UnsupportedFormatError(f"topic {channel.topic}: no decoder for {enc!r} / {schema_enc!r}")
+
+    def supports(self, schema: Any, channel: Any) -> bool:
+        """Whether messages of this channel decode to something (raises like :meth:`decode` on bad encodings)."""
+        return self._entry(schema, channel) is not None
+
+    def _entry(self, schema: Any, channel: Any) -> tuple[Callable[[bytes], Any], _Converter] | None:
+        cid = channel.id
+        if cid not in self._cache:
+            self._cache[cid] = self._setup(schema, channel)
+        return self._cache[cid]
+
+    def decode(self, schema: Any, channel: Any, message: Any) -> Decoded | None:
+        entry = self._entry(schema, channel)
+        if entry is None:
+            return None
+        fn, conv = entry
+        try:
+            obj = fn(message.data)
+        except Exception as exc:  # the libraries raise assorted errors (struct.error, IndexError, DecodeError...)
+            raise MessageDecodeError(
+                f"topic {channel.topic}: cannot decode {schema.name} message at log time {message.log_time}: "
+                f"{type(exc).__name__}: {exc}"
+            ) from None
+        try:
+            return conv(obj, channel.topic, self.limits)
+        except (LimitExceededError, UnsupportedFormatError, MessageDecodeError):
+            raise
+        except (AttributeError, TypeError, ValueError, KeyError, IndexError) as exc:
+            raise MessageDecodeError(
+                f"topic {channel.topic}: malformed {schema.name} message at log time {message.log_time}: "
+                f"{type(exc).__name__}: {exc}"
+            ) from None
+
+
+def message_stamp(decoded: Decoded, log_time_ns: int, source: Literal["header", "log_time"] = "header") -> tuple[
+        int, str]:
+    """The stamp a reader uses for ``decoded``: the header stamp when present and non-zero (``source='header'``),
+    else the MCAP log time. Returns ``(stamp_ns, 'header' | 'log_time')``."""
+    if source == "header" and decoded.stamp_ns > 0:
+        return int(decoded.stamp_ns), "header"
+    return int(log_time_ns), "log_time"
+
+
+__all__ = [
+    "DEFAULT_LIMITS", "FOXGLOVE_NUMERIC_TYPES", "ROS_POINTFIELD_TYPES", "CameraInfoMessage", "CloudLayout",
+    "CloudMessage", "Decoded", "ImageMessage", "McapLimits", "MessageDecodeError", "MessageDecoder", "PointField",
+    "StampedTransform", "TransformsMessage", "compressed_image_size", "compressed_image_to_rgb", "kind_of",
+    "message_stamp", "normalise_schema_name", "raw_image_to_rgb", "stamp_to_ns", "unpack_points",
+]
