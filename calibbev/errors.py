@@ -85,3 +85,10 @@ class ConflictError(CalibBEVError):
 
     status = 409
     code = "conflict"
+
+
+class CancelledError(CalibBEVError):
+    """A long-running operation (a calibration job) was cancelled by its caller between two units of work."""
+
+    status = 409
+    code = "cancelled"

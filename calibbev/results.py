@@ -1,0 +1,117 @@
+"""The calibration result: what a fleet engineer gets back (docs/RESULTS.md). Pydantic, JSON-serialisable.
+
+Transforms follow the project's ``a_T_b`` rule: ``rig_T_lidar`` maps LiDAR points into the rig (base) frame,
+``cam_T_lidar`` maps them into a camera's optical frame. Matrices are 4x4 nested lists (row-major); the same pose is
+also given as a translation and a named-key quaternion.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from calibbev.geometry import matrix_to_quat
+
+CameraStatus = Literal["ok", "suspect", "insufficient_data"]
+Matrix4 = list[list[float]]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Vec3(_Model):
+    x: float
+    y: float
+    z: float
+
+
+class Quat(_Model):
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+
+
+class RotTrans(_Model):
+    """A rotation angle (degrees) and a translation distance (metres)."""
+
+    rot_deg: float
+    trans_m: float
+
+
+class Interval(_Model):
+    """A two-sided bootstrap interval of the aggregated estimate's deviation from itself (rot deg, trans m)."""
+
+    level: float = Field(description="coverage of the interval, e.g. 0.95")
+    rot_deg: float
+    trans_m: float
+
+
+class Uncertainty(_Model):
+    rot_deg: float = Field(description="spread of the per-frame rotations around the aggregate (median geodesic, deg)")
+    trans_m: float = Field(description="spread of the per-frame translations around the aggregate (median distance, m)")
+    bootstrap: Interval | None = None
+
+
+class CameraDiagnostics(_Model):
+    camera_id: str
+    cam_T_lidar: Matrix4
+    status: CameraStatus
+    message: str
+    points_in_view: int = Field(description="mean number of LiDAR points projecting into the image per frame")
+    coverage: float = Field(description="share of the image's grid cells that hold at least one projected point")
+    feature_score: float | None = Field(None, description="learned pixel/point feature similarity at the projections")
+    edge_score: float | None = Field(None, description="image edges vs LiDAR depth discontinuities (0..1)")
+    disagreement: RotTrans | None = Field(None, description="this camera's own estimate vs the fused one")
+    estimate_rig_T_lidar: Matrix4 | None = Field(None, description="the LiDAR pose estimated from this camera alone")
+    overlay: str | None = Field(None, description="artifact name of the before/after overlay PNG")
+
+
+class LidarResult(_Model):
+    lidar_id: str
+    rig_T_lidar: Matrix4
+    translation: Vec3
+    rotation: Quat
+    uncertainty: Uncertainty
+    prior_rig_T_lidar: Matrix4
+    delta_from_prior: RotTrans
+    drift: bool
+    frames_used: int
+    frames_rejected: int
+    cameras: list[CameraDiagnostics]
+    warnings: list[str] = Field(default_factory=list)
+
+
+class ModelInfo(_Model):
+    id: str = Field(description="checkpoint id (first 12 hex digits of its SHA-256)")
+    preset: str
+    version: str = Field(description="calibbev version that produced the result")
+    checkpoint_sha256: str
+
+
+class CalibrationResult(_Model):
+    schema_version: Literal[1] = 1
+    rig_name: str
+    lidars: list[LidarResult]
+    model: ModelInfo
+    timings_s: dict[str, float] = Field(default_factory=dict)
+    frames_total: int = 0
+    warnings: list[str] = Field(default_factory=list)
+    artifacts: list[str] = Field(default_factory=list, description="names of the files written next to the result")
+
+    def lidar(self, lidar_id: str) -> LidarResult:
+        for r in self.lidars:
+            if r.lidar_id == lidar_id:
+                return r
+        raise KeyError(lidar_id)
+
+
+def pose_fields(T: np.ndarray) -> tuple[Matrix4, Vec3, Quat]:
+    """4x4 -> (nested list, translation, named quaternion)."""
+    T = np.asarray(T, dtype=np.float64)
+    w, x, y, z = (float(v) for v in matrix_to_quat(T[:3, :3]))
+    t = T[:3, 3]
+    return T.tolist(), Vec3(x=float(t[0]), y=float(t[1]), z=float(t[2])), Quat(qw=w, qx=x, qy=y, qz=z)
