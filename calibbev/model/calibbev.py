@@ -30,6 +30,11 @@ from calibbev.model.volume import VoxelGrid, lift_images, scatter_points, warp_v
 STAGES = ("implicit", "explicit")
 
 
+def _fp32(ref: torch.Tensor) -> torch.autocast:
+    """Disable autocast for geometry (projections, voxel indices, pose decoding), which bf16 would ruin."""
+    return torch.autocast(device_type=ref.device.type, enabled=False)
+
+
 @dataclass
 class CalibBatch:
     """Network input. ``B`` frames, ``NC`` camera slots (``cam_mask`` marks the real ones), ``P`` points."""
@@ -172,13 +177,15 @@ class CalibBEV(nn.Module):
         f_rgb, f_c = self.image_encoder(batch.images.flatten(0, 1))  # B·NC, C_rgb, h, w / B·NC, C, h, w
         f_rgb = f_rgb.unflatten(0, (B, NC))
         f_c = f_c.unflatten(0, (B, NC))
-        cam_T_vol = se3_inverse(batch.rig_T_cam) @ se3_inverse(batch.vol_T_rig).unsqueeze(1)  # B, NC, 4, 4
-        vol_rgb, valid = lift_images(f_c, batch.K, cam_T_vol, (H, W), self.grid, batch.cam_mask,
-                                     stride=self.image_encoder.stride)
-        xyz_vol = transform_points(batch.vol_T_rig, batch.points[..., :3])  # B, P, 3
+        with _fp32(batch.images):  # projections and voxel indices in float32 even under bf16 autocast
+            cam_T_vol = se3_inverse(batch.rig_T_cam) @ se3_inverse(batch.vol_T_rig).unsqueeze(1)  # B, NC, 4, 4
+            vol_rgb, valid = lift_images(f_c.float(), batch.K, cam_T_vol, (H, W), self.grid, batch.cam_mask,
+                                         stride=self.image_encoder.stride)
+            xyz_vol = transform_points(batch.vol_T_rig, batch.points[..., :3])  # B, P, 3
         pts_vol = torch.cat([xyz_vol, batch.points[..., 3:4]], dim=-1)
         f_pts, f_pts_c = self.point_encoder(pts_vol)  # B, P, C_pts / B, P, C
-        vol_pts, occupancy = scatter_points(f_pts_c, xyz_vol, self.grid, batch.point_mask)
+        with _fp32(batch.images):
+            vol_pts, occupancy = scatter_points(f_pts_c.float(), xyz_vol, self.grid, batch.point_mask)
         enc = _Encoded(volume_to_bev(vol_rgb), vol_pts, batch.vol_T_rig)
         extras = {"f_rgb": f_rgb, "f_pts": f_pts, "coverage": valid.flatten(2).mean(-1), "occupancy": occupancy,
                   "xyz_vol": xyz_vol}
@@ -189,9 +196,12 @@ class CalibBEV(nn.Module):
 
         Also the unit of test-time refinement: call again with ``Δ_fine @ delta_vol`` to iterate.
         """
-        warped = warp_volume(enc.vol_pts, delta_vol, self.grid)
+        with _fp32(enc.vol_pts):
+            warped = warp_volume(enc.vol_pts.float(), delta_vol.float(), self.grid)
         t, sc = self.explicit(self.fusion(enc.bev_rgb, volume_to_bev(warped)))
-        return pose_from_head(t, sc), t, sc
+        with _fp32(t):
+            t, sc = t.float(), sc.float()
+            return pose_from_head(t, sc), t, sc
 
     def forward(self, batch: CalibBatch, run_explicit: bool | None = None) -> CalibOutput:
         """``run_explicit`` defaults to True in the explicit stage and False in the implicit one."""
@@ -200,7 +210,9 @@ class CalibBEV(nn.Module):
         with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen_front):
             enc, extras = self.encode(batch)
             t_c, sc_c = self.implicit(self.fusion(enc.bev_rgb, volume_to_bev(enc.vol_pts)))
-            delta_coarse = pose_from_head(t_c, sc_c)
+            with _fp32(t_c):
+                t_c, sc_c = t_c.float(), sc_c.float()
+                delta_coarse = pose_from_head(t_c, sc_c)
         B = delta_coarse.shape[0]
         eye = torch.eye(4, dtype=delta_coarse.dtype, device=delta_coarse.device).expand(B, 4, 4)
         t_f = sc_f = None

@@ -1,0 +1,82 @@
+"""``calibbev train`` and ``calibbev evaluate``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from calibbev.cli import command
+
+
+def _configure_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="lite", help="model + schedule preset: lite or paper")
+    p.add_argument("--data", default="synthetic", help="data spec: synthetic[:RIG_JSON], kitti:ROOT, "
+                   "nuscenes:ROOT[:VERSION], mcap:LOG[:GT_RIG_JSON]")
+    p.add_argument("--protocol", default=None, help="perturbations: planar360, sixdof, drift or mix (default: mix)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl, config.json)")
+    p.add_argument("--stage", default="both", choices=["implicit", "explicit", "both"])
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (refuses a different config)")
+    p.add_argument("--init", help="checkpoint to initialise from (for --stage explicit on a fresh run)")
+    p.add_argument("--config", help="JSON or YAML file of config overrides (nested or dotted keys)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override any config field, e.g. --set batch_size=8 --set model.points.num_points=8192")
+    p.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda when available)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
+
+
+@command("train", "train the CalibBEV model (both stages; torchrun for several processes)", _configure_train)
+def run_train(args: argparse.Namespace) -> int:
+    from calibbev.model.config import load_config_file, parse_set_args
+    from calibbev.train import get_train_config, train
+
+    overrides: dict = {}
+    if args.config:
+        overrides.update(load_config_file(args.config))
+    overrides.update({"data": args.data})
+    if args.protocol:
+        overrides["protocol"] = args.protocol
+    overrides.update(parse_set_args(args.set))
+    cfg = get_train_config(args.preset, overrides)
+    path = train(cfg, args.out, stage=args.stage, resume=args.resume, device=args.device,
+                 progress=not args.no_progress, init=args.init)
+    print(f"model: {path}")
+    return 0
+
+
+def _configure_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default=None, help="checkpoint file (default: the shipped calibbev/weights)")
+    p.add_argument("--data", default="synthetic", help="data spec (the held-out split is used)")
+    p.add_argument("--protocol", default="drift", help="planar360, sixdof or drift")
+    p.add_argument("--frames", type=int, default=200, help="number of frames")
+    p.add_argument("--seed", type=int, default=0, help="seed of the perturbations (and of synthetic test scenes)")
+    p.add_argument("--cameras", type=int, help="use only the first N cameras of each frame")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--cache-dir", help="where synthetic test frames are rendered and cached (default var/cache)")
+    p.add_argument("--histogram", help="error histogram PNG (default: next to the checkpoint)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+
+
+@command("evaluate", "evaluate a checkpoint: RTE/RRE mean ± std, accuracy, coarse and final", _configure_eval)
+def run_eval(args: argparse.Namespace) -> int:
+    from calibbev.evaluate import evaluate_checkpoint, format_table, json_summary, write_histogram
+    from calibbev.weights import default_checkpoint
+
+    ckpt = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
+    res = evaluate_checkpoint(ckpt, args.data, args.protocol, frames=args.frames, seed=args.seed,
+                              batch_size=args.batch_size, device=args.device, cache_dir=args.cache_dir,
+                              progress=lambda m: print(m, file=sys.stderr), max_cameras=args.cameras)
+    hist = Path(args.histogram) if args.histogram else ckpt.with_name(
+        f"{ckpt.stem}-{args.protocol}-errors.png")
+    try:
+        write_histogram(res, hist, title=f"{ckpt.name} on {args.data} ({args.protocol}, n={res['final']['n']})")
+    except OSError as exc:  # a read-only checkpoint folder must not lose the numbers
+        print(f"could not write the histogram {hist}: {exc}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({**json_summary(res), "meta": res["meta"], "histogram": str(hist)}, indent=2))
+    else:
+        print(format_table(res, f"{ckpt} — {args.data}, {args.protocol}, seed {args.seed}"))
+        print(f"histogram: {hist}")
+    return 0

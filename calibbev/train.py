@@ -1,0 +1,541 @@
+"""Training: both stages of DESIGN §5.8 with one trainer and named parameter groups.
+
+``calibbev train --preset lite --data synthetic --protocol mix --out runs/lite`` trains the implicit stage, then the
+explicit stage initialised from it (``--stage both``, the default). A stage is data (:class:`StageConfig`: which
+parameter groups train, learning rate, schedule, steps). Single process on CPU or one GPU, or several through
+``torchrun`` (DistributedDataParallel; gloo on CPU, nccl on CUDA). Checkpoints every ``ckpt_every`` steps carry the
+config, model, optimiser, schedule, RNG states and data position; ``--resume`` continues bit-identically on CPU and
+refuses a run directory made with a different config.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from calibbev import __version__
+from calibbev.data.frame import Frame
+from calibbev.data.perturb import PROTOCOL_NAMES, sample_perturbations
+from calibbev.data.preprocess import CROP_PRESETS, preprocess_frame, spec_for_size
+from calibbev.data.specs import FrameDataset, SyntheticOptions, open_frames, parse_data_spec
+from calibbev.errors import BadInputError, ConfigMismatchError, NotFoundError
+from calibbev.model.calibbev import STAGES, CalibBEV
+from calibbev.model.config import ModelConfig, apply_overrides, config_to_dict, get_config
+from calibbev.model.inputs import ModelSample, collate, make_training_sample
+from calibbev.model.losses import LossWeights, calibbev_losses
+
+CHECKPOINT_FORMAT = "calibbev-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class StageConfig:
+    steps: int = 2000  # optimiser steps of this stage
+    lr: float = 5e-4  # Adam learning rate
+    lr_halve_every: int = 1000  # the learning rate halves every this many steps
+    weight_decay: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "lite"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: str = "synthetic"
+    val_data: str | None = None  # default: the same spec, held-out split
+    protocol: str = "mix"  # planar360 | sixdof | drift | mix
+    batch_size: int = 4  # per process
+    implicit: StageConfig = field(default_factory=StageConfig)
+    explicit: StageConfig = field(default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
+    clip_weight: float = 0.5  # α of the CLIP loss (0 disables it: the ablation's "implicit only")
+    grad_clip: float = 10.0  # max gradient norm
+    seed: int = 0
+    crop: str | None = None  # crop preset (kitti, nuscenes, synthetic); default from the data kind
+    num_workers: int = 0  # DataLoader worker processes per training process
+    ckpt_every: int = 250
+    val_every: int = 250
+    val_frames: int = 48
+    log_every: int = 10
+    synthetic: SyntheticOptions = field(default_factory=SyntheticOptions)
+
+
+# Fields that may change between a run and its resume (bookkeeping, not the experiment).
+RESUME_SAFE = {"num_workers", "ckpt_every", "val_every", "log_every", "val_frames", "synthetic.workers",
+               "synthetic.cache_dir"}
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's schedule: batch 8, Adam 1e-4 halved every 51k, 260k stage-1 and 120k stage-2 iterations.
+    "paper": {"batch_size": 8, "implicit": {"steps": 260_000, "lr": 1e-4, "lr_halve_every": 51_000},
+              "explicit": {"steps": 120_000, "lr": 1e-5, "lr_halve_every": 51_000}, "ckpt_every": 5000,
+              "val_every": 5000, "val_frames": 500},
+    # Sized for two CPU cores (a few hours); see docs/MODEL_CARD.md for the run that made the shipped weights.
+    "lite": {"batch_size": 4, "implicit": {"steps": 6000, "lr": 5e-4, "lr_halve_every": 2000},
+             "explicit": {"steps": 2000, "lr": 1e-4, "lr_halve_every": 1000}},
+}
+
+
+def get_train_config(preset: str = "lite", overrides: dict[str, Any] | None = None) -> TrainConfig:
+    if preset not in TRAIN_PRESETS:
+        raise BadInputError(f"unknown training preset {preset!r}; expected one of {', '.join(TRAIN_PRESETS)}")
+    cfg = TrainConfig(preset=preset, model=get_config(preset))
+    apply_overrides(cfg, TRAIN_PRESETS[preset])
+    overrides = dict(overrides or {})
+    # "model.x" and bare model fields both work on the command line
+    apply_overrides(cfg, overrides)
+    if cfg.protocol not in PROTOCOL_NAMES:
+        raise BadInputError(f"unknown protocol {cfg.protocol!r}; expected one of {', '.join(PROTOCOL_NAMES)}")
+    parse_data_spec(cfg.data)
+    return cfg
+
+
+def crop_for(cfg: TrainConfig, frame: Frame) -> Any:
+    """The crop preset of the data kind (``crop`` overrides it) when it yields the model's input size; otherwise a
+    crop derived from the image size (:func:`calibbev.data.preprocess.spec_for_size`)."""
+    H, W = cfg.model.image_size
+    name = cfg.crop or parse_data_spec(cfg.data).kind
+    preset = CROP_PRESETS.get(name)
+    if cfg.crop and preset is None:
+        raise BadInputError(f"unknown crop preset {cfg.crop!r}; expected one of {', '.join(CROP_PRESETS)}")
+    if preset is not None and (preset.out_h, preset.out_w) == (H, W):
+        return preset
+    img = next(iter(frame.images.values()))
+    return spec_for_size(img.width, img.height, out=(H, W))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Samples
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def sample_rng(seed: int, epoch: int, index: int, salt: int = 0) -> np.random.Generator:
+    """The generator of one training draw: depends only on (seed, epoch, index), so resumed runs draw the same."""
+    return np.random.default_rng([seed, salt, epoch, index])
+
+
+def build_sample(frame: Frame, cfg: TrainConfig, protocol: str, rng: np.random.Generator, mode: str,
+                 lidar_id: str | None = None) -> ModelSample:
+    """Preprocess a frame (random or centre crop), sample points, perturb the LiDAR by the protocol."""
+    rig = frame.gt_rig
+    if rig is None:
+        raise BadInputError(f"frame {frame.index} has no ground-truth rig; training and evaluation need one")
+    lidars = [s.id for s in rig.lidars if s.id in frame.clouds]
+    if not lidars:
+        raise BadInputError(f"frame {frame.index} has no LiDAR sweep")
+    lid = lidar_id or lidars[int(rng.integers(len(lidars)))]
+    pf = preprocess_frame(frame, rig, crop_for(cfg, frame), cfg.model.points.num_points, mode=mode, rng=rng,
+                          lidar_ids=[lid])
+    P = sample_perturbations(protocol, 1, rng)[0]
+    return make_training_sample(pf, lid, P)
+
+
+class TrainingSamples(torch.utils.data.Dataset):
+    """Map-style dataset over ``(epoch, index)`` keys: a random crop and a fresh perturbation every draw."""
+
+    def __init__(self, frames: FrameDataset, cfg: TrainConfig) -> None:
+        self.frames = frames
+        self.cfg = cfg
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, key: tuple[int, int]) -> ModelSample:
+        epoch, i = key
+        rng = sample_rng(self.cfg.seed, epoch, i)
+        return build_sample(self.frames[i], self.cfg, self.cfg.protocol, rng, mode="random")
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """A seeded permutation per epoch, sharded over ranks, that can start at any global position.
+
+    Yields ``(epoch, index)``. The global position counts samples consumed by all ranks together; rank r takes every
+    ``world``-th element of the global order starting at ``r``.
+    """
+
+    def __init__(self, n: int, seed: int, rank: int = 0, world: int = 1, start: int = 0) -> None:
+        if n <= 0:
+            raise BadInputError("the training set is empty")
+        self.n, self.seed, self.rank, self.world, self.start = n, seed, rank, world, start
+
+    def order(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng([self.seed, 7, epoch]).permutation(self.n)
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        pos = self.start
+        while True:
+            epoch, offset = divmod(pos, self.n)
+            order = self.order(epoch)
+            for j in range(offset, self.n):
+                if (j - self.rank) % self.world == 0:
+                    yield epoch, int(order[j])
+            pos = (epoch + 1) * self.n
+
+    def __len__(self) -> int:  # infinite stream; len is one epoch per rank, for progress estimates only
+        return math.ceil(self.n / self.world)
+
+
+def _collate_list(items: list[ModelSample]) -> list[ModelSample]:
+    return items
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any], ignore: set[str] = RESUME_SAFE) -> list[str]:
+    fa, fb = _flat(a), _flat(b)
+    return sorted(k for k in set(fa) | set(fb) if k not in ignore and fa.get(k) != fb.get(k))
+
+
+def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str, step: int, done: bool,
+                    optimizer: torch.optim.Optimizer | None, scheduler: Any, position: int,
+                    metrics: dict[str, Any] | None = None, half: bool = False) -> None:
+    """Write atomically. ``half`` stores float tensors as float16 (the shipped weights; inference only)."""
+    state = model.state_dict()
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    blob = {
+        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "calibbev_version": __version__,
+        "config": config_to_dict(cfg), "stage": stage, "step": step, "stage_done": done, "model": state,
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "position": position, "metrics": metrics or {},
+        "rng": {"torch": torch.get_rng_state()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise NotFoundError(f"checkpoint not found: {p}")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a truncated or foreign file: torch raises many kinds
+        raise BadInputError(f"{p}: not a readable checkpoint: {exc}") from None
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise BadInputError(f"{p}: not a calibbev checkpoint")
+    if blob.get("version") != CHECKPOINT_VERSION:
+        raise BadInputError(f"{p}: checkpoint version {blob.get('version')} is not supported")
+    return blob
+
+
+def config_from_checkpoint(blob: dict[str, Any]) -> TrainConfig:
+    cfg = TrainConfig()
+    apply_overrides(cfg, blob["config"])
+    return cfg
+
+
+def model_from_checkpoint(blob: dict[str, Any], device: str | torch.device = "cpu") -> CalibBEV:
+    cfg = config_from_checkpoint(blob)
+    model = CalibBEV(cfg.model)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in blob["model"].items()}
+    model.load_state_dict(state)
+    return model.to(device).eval()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Distributed
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str | None = None) -> Dist:
+    """From torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK); single process otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    want = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if world == 1:
+        return Dist(device=torch.device(want))
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if want.startswith("cuda"):
+        torch.cuda.set_device(local)
+        dev = torch.device("cuda", local)
+        backend = "nccl"
+    else:
+        dev = torch.device("cpu")
+        backend = "gloo"
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend=backend)
+    return Dist(rank=rank, world=world, local_rank=local, device=dev)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The trainer
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class Trainer:
+    """Runs the stages of a :class:`TrainConfig` into ``out_dir``.
+
+    Files: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step and per validation),
+    ``checkpoints/last.pt`` (rolling, for resume), ``checkpoints/<stage>-step<N>.pt``, ``<stage>.pt`` (final weights
+    of each stage), ``model.pt`` (the final model).
+    """
+
+    def __init__(self, cfg: TrainConfig, out_dir: str | Path, *, stages: tuple[str, ...] = STAGES,
+                 resume: bool = False, device: str | None = None, progress: bool = True,
+                 init: str | Path | None = None, log: Callable[[str], None] = print) -> None:
+        self.cfg, self.out = cfg, Path(out_dir)
+        self.stages = stages
+        self.dist = init_distributed(device)
+        self.progress = progress and self.dist.main
+        self.log = log if self.dist.main else (lambda _m: None)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ckpt_dir = self.out / "checkpoints"
+        self._resume_blob = self._check_resume(resume)
+        if self.dist.main:
+            (self.out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+        torch.manual_seed(cfg.seed)
+        self.model = CalibBEV(cfg.model).to(self.dist.device)
+        if init is not None and self._resume_blob is None:
+            blob = load_checkpoint(init)
+            diff = config_differences(blob["config"]["model"], config_to_dict(cfg.model), ignore=set())
+            if diff:
+                raise ConfigMismatchError(f"--init {init}: its model config differs ({', '.join(diff[:6])})")
+            self.model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                                        for k, v in blob["model"].items()})
+            self.log(f"initialised from {init} ({blob['stage']} step {blob['step']})")
+        self._train_frames: FrameDataset | None = None
+        self._val: list[ModelSample] | None = None
+
+    # -- resume --------------------------------------------------------------------------------------------------------
+
+    def _check_resume(self, resume: bool) -> dict[str, Any] | None:
+        last = self.ckpt_dir / "last.pt"
+        if not resume:
+            if last.exists():
+                raise ConfigMismatchError(f"{self.out} already holds a run (checkpoints/last.pt); pass --resume to "
+                                          "continue it or choose another --out")
+            return None
+        if not last.exists():
+            self.log(f"--resume: no checkpoint in {self.ckpt_dir}, starting fresh")
+            return None
+        blob = load_checkpoint(last)
+        diff = config_differences(blob["config"], config_to_dict(self.cfg))
+        if diff:
+            fa, fb = _flat(blob["config"]), _flat(config_to_dict(self.cfg))
+            shown = "; ".join(f"{k}: run {fa.get(k)!r} vs now {fb.get(k)!r}" for k in diff[:6])
+            raise ConfigMismatchError(f"cannot resume {self.out}: the config differs ({shown})")
+        return blob
+
+    # -- data ----------------------------------------------------------------------------------------------------------
+
+    def train_frames(self) -> FrameDataset:
+        if self._train_frames is None:
+            self._train_frames = open_frames(self.cfg.data, "train", synthetic=self.cfg.synthetic,
+                                             cache_dir=self.out / "cache", progress=self.log)
+        return self._train_frames
+
+    def val_samples(self) -> list[ModelSample]:
+        """A fixed validation set: held-out frames, centre crops, perturbations seeded once."""
+        if self._val is None:
+            spec = self.cfg.val_data or self.cfg.data
+            frames = open_frames(spec, "val", synthetic=self.cfg.synthetic, cache_dir=self.out / "cache",
+                                 progress=self.log)
+            n = min(self.cfg.val_frames, len(frames))
+            protocol = self.cfg.protocol
+            self._val = [build_sample(frames[i], self.cfg, protocol, sample_rng(self.cfg.seed, 0, i, salt=99),
+                                      mode="center") for i in range(n)]
+        return self._val
+
+    # -- loop ----------------------------------------------------------------------------------------------------------
+
+    def _optimizer(self, stage: str, net: torch.nn.Module) -> tuple[torch.optim.Optimizer, Any]:
+        sc: StageConfig = getattr(self.cfg, stage)
+        groups = self.model.param_groups()
+        param_groups = [{"params": groups[name], "name": name} for name in self.model.trainable_groups(stage)]
+        opt = torch.optim.Adam(param_groups, lr=sc.lr, weight_decay=sc.weight_decay)
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, sc.lr_halve_every), gamma=0.5)
+        return opt, sched
+
+    def run(self) -> Path:
+        """Train every requested stage (skipping finished ones on resume); returns the final model path."""
+        start_stage, start_step, position = None, 0, 0
+        blob = self._resume_blob
+        if blob is not None:
+            self.model.load_state_dict(blob["model"])
+            start_stage, start_step, position = blob["stage"], blob["step"], blob["position"]
+            if blob["stage_done"]:
+                nxt = STAGES.index(start_stage) + 1
+                start_stage = STAGES[nxt] if nxt < len(STAGES) else None
+                start_step, position = 0, 0
+                if start_stage is None:
+                    self.log("the run is complete")
+                    return self._final_path()
+        for stage in self.stages:
+            if start_stage is not None and STAGES.index(stage) < STAGES.index(start_stage):
+                continue
+            resuming = blob is not None and stage == blob["stage"] and not blob["stage_done"]
+            if stage == "explicit" and not resuming:
+                self.model.init_explicit_from_implicit()
+            self._train_stage(stage, start_step if resuming else 0, position if resuming else 0,
+                              blob if resuming else None)
+        return self._final_path()
+
+    def _final_path(self) -> Path:
+        return self.out / "model.pt"
+
+    def _train_stage(self, stage: str, step: int, position: int, blob: dict[str, Any] | None) -> None:
+        cfg, dist = self.cfg, self.dist
+        sc: StageConfig = getattr(cfg, stage)
+        model = self.model.set_stage(stage)
+        net: torch.nn.Module = model
+        if dist.world > 1:
+            net = torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+        opt, sched = self._optimizer(stage, net)
+        if blob is not None:
+            opt.load_state_dict(blob["optimizer"])
+            sched.load_state_dict(blob["scheduler"])
+            torch.set_rng_state(blob["rng"]["torch"])
+        frames = self.train_frames()
+        data = TrainingSamples(frames, cfg)
+        sampler = EpochSampler(len(data), cfg.seed, dist.rank, dist.world, start=position)
+        loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler,
+                                             num_workers=cfg.num_workers, collate_fn=_collate_list,
+                                             persistent_workers=cfg.num_workers > 0)
+        weights = LossWeights(clip=cfg.clip_weight)
+        autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=dist.device.type == "cuda")
+        metrics_file = (self.out / "metrics.jsonl").open("a") if dist.main else None
+        t0, seen_t = time.time(), 0.0
+        bar = _Progress(sc.steps, f"{stage}", start=step) if self.progress else None
+        it = iter(loader)
+        try:
+            while step < sc.steps:
+                samples = next(it)
+                batch, delta_gt = collate(samples, dist.device)
+                net.train()
+                opt.zero_grad(set_to_none=True)
+                with autocast:
+                    out = net(batch)
+                # CLIP pair subsets from a generator of (seed, stage, step): a resumed run draws the same pairs
+                gen = torch.Generator().manual_seed(hash((cfg.seed, stage, step)) & 0x7FFFFFFF)
+                losses = calibbev_losses(out, batch, delta_gt, stage, model.clip_logit_scale, cfg.model.image_size,
+                                         max_pairs=cfg.model.clip_max_pairs, weights=weights, generator=gen)
+                losses["total"].backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad],
+                                                           cfg.grad_clip)
+                opt.step()
+                sched.step()
+                step += 1
+                position += cfg.batch_size * dist.world
+                if bar:
+                    bar.update(step, float(losses["total"].detach()))
+                if metrics_file and (step % cfg.log_every == 0 or step == sc.steps):
+                    rec = {"stage": stage, "step": step, "lr": sched.get_last_lr()[0],
+                           "grad_norm": float(grad_norm), "time_s": round(time.time() - t0 + seen_t, 2),
+                           **{f"loss/{k}": float(v.detach()) for k, v in losses.items()},
+                           "temperature": float(1 / model.clip_logit_scale.detach().exp())}
+                    metrics_file.write(json.dumps(rec) + "\n")
+                    metrics_file.flush()
+                done = step == sc.steps
+                val = None
+                if done or step % cfg.val_every == 0:
+                    val = self.validate(stage, step, metrics_file)
+                if dist.main and (done or step % cfg.ckpt_every == 0):
+                    kw = dict(cfg=cfg, model=model, stage=stage, step=step, done=done, optimizer=opt,
+                              scheduler=sched, position=position, metrics=val)
+                    save_checkpoint(self.ckpt_dir / "last.pt", **kw)
+                    if done:
+                        save_checkpoint(self.out / f"{stage}.pt", **{**kw, "optimizer": None, "scheduler": None})
+                        save_checkpoint(self._final_path(), **{**kw, "optimizer": None, "scheduler": None})
+                    else:
+                        save_checkpoint(self.ckpt_dir / f"{stage}-step{step:07d}.pt", **kw)
+                if dist.world > 1 and (done or step % cfg.ckpt_every == 0):
+                    torch.distributed.barrier()
+        finally:
+            if bar:
+                bar.close()
+            if metrics_file:
+                metrics_file.close()
+
+    @torch.no_grad()
+    def validate(self, stage: str, step: int, metrics_file: Any) -> dict[str, Any] | None:
+        if not self.dist.main:
+            return None
+        from calibbev.evaluate import evaluate_samples
+
+        model = self.model
+        was = model.training
+        model.eval()
+        res = evaluate_samples(model, self.val_samples(), batch_size=self.cfg.batch_size, device=self.dist.device)
+        model.train(was)
+        rec = {"stage": stage, "step": step, "val": res["final"], "val_coarse": res["coarse"]}
+        if metrics_file:
+            metrics_file.write(json.dumps(rec) + "\n")
+            metrics_file.flush()
+        f = res["final"]
+        self.log(f"[{stage} {step}] val: RRE {f['rre_mean']:.3f}° RTE {f['rte_mean']:.3f} m "
+                 f"acc {f['accuracy']:.1f}% (n={f['n']})")
+        return rec
+
+
+class _Progress:
+    """A rich progress bar with the loss and an ETA (text lines when stdout is not a terminal)."""
+
+    def __init__(self, total: int, label: str, start: int = 0) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.p = Progress(TextColumn(f"[bold]{label}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                          TextColumn("loss {task.fields[loss]:.4f}"), TimeElapsedColumn(), TimeRemainingColumn())
+        self.task = self.p.add_task(label, total=total, completed=start, loss=float("nan"))
+        self.p.start()
+
+    def update(self, step: int, loss: float) -> None:
+        self.p.update(self.task, completed=step, loss=loss)
+
+    def close(self) -> None:
+        self.p.stop()
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, stage: str = "both", resume: bool = False,
+          device: str | None = None, progress: bool = True, init: str | Path | None = None) -> Path:
+    """Train ``stage`` (implicit, explicit or both). ``--stage explicit`` on a fresh run needs ``init`` (a stage-1
+    checkpoint); after ``--stage implicit`` the same run directory continues with ``--stage explicit --resume``."""
+    stages = STAGES if stage == "both" else (stage,)
+    if stage not in ("both", *STAGES):
+        raise BadInputError(f"--stage must be implicit, explicit or both, got {stage!r}")
+    if stages == ("explicit",) and not resume and init is None:
+        raise BadInputError("--stage explicit needs a stage-1 model: --init CHECKPOINT, or --resume in its run dir")
+    trainer = Trainer(cfg, out_dir, stages=stages, resume=resume, device=device, progress=progress, init=init)
+    try:
+        return trainer.run()
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+__all__ = ["StageConfig", "TrainConfig", "Trainer", "get_train_config", "train"]

@@ -1,0 +1,158 @@
+"""Training and evaluation: stage parameter groups, bit-identical resume, config mismatch, torchrun, evaluate CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from calibbev.cli import main
+from calibbev.errors import BadInputError, ConfigMismatchError
+from calibbev.rig import Rig
+from calibbev.train import Trainer, get_train_config, load_checkpoint, train
+
+REPO = Path(__file__).resolve().parents[2]
+
+TINY = {
+    "model.channels": 8, "model.image_size": [64, 128], "model.image.width": 8, "model.image.c_rgb": 16,
+    "model.points.num_points": 256, "model.points.centroids": [32, 8], "model.points.widths": [8, 16, 32],
+    "model.points.global_width": 32, "model.points.c_pts": 16, "model.points.k": 8,
+    "model.volume.size": [32, 2, 32], "model.bev.fusion_channels": 16, "model.bev.decoder_width": 8,
+    "model.bev.head_hidden": 32,
+    "batch_size": 2, "implicit.steps": 4, "implicit.lr_halve_every": 2, "explicit.steps": 2,
+    "ckpt_every": 2, "val_every": 100, "val_frames": 2, "log_every": 1,
+    "synthetic.train_frames": 6, "synthetic.val_frames": 2, "synthetic.frames_per_scene": 3,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_setup(tmp_path_factory):
+    """A 6-camera rig with 256x128 images and a shared cache of rendered frames."""
+    root = tmp_path_factory.mktemp("train")
+    d = json.loads((REPO / "rigs" / "synthetic_surround6.json").read_text())
+    for s in d["sensors"]:
+        if s["type"] == "camera":
+            i, f = s["intrinsics"], 256 / 640
+            i.update(width=256, height=128, fx=i["fx"] * f, fy=i["fy"] * f, cx=128.0, cy=64.0)
+    rig_path = root / "tiny_rig.json"
+    Rig.parse(d).save(rig_path)
+    cache = root / "cache"
+    return rig_path, cache
+
+
+def tiny_cfg(tiny_setup, **over):
+    rig_path, cache = tiny_setup
+    return get_train_config("lite", {**TINY, "data": f"synthetic:{rig_path}", "protocol": "sixdof",
+                                     "synthetic.cache_dir": str(cache), **over})
+
+
+def _params(model):
+    return {k: v.detach().clone() for k, v in model.named_parameters()}
+
+
+@pytest.mark.slow
+def test_one_step_changes_only_the_trained_stage(tiny_setup, tmp_path):
+    for stage, changed_prefixes in (("implicit", ("image_encoder", "point_encoder", "fusion", "implicit",
+                                                  "clip_logit_scale")), ("explicit", ("explicit",))):
+        cfg = tiny_cfg(tiny_setup, **{f"{stage}.steps": 1})
+        tr = Trainer(cfg, tmp_path / stage, stages=(stage,), progress=False, log=lambda m: None)
+        before = _params(tr.model)
+        tr.run()
+        after = _params(tr.model)
+        for name, v in before.items():
+            moved = not torch.equal(v, after[name])
+            if name.startswith(changed_prefixes):
+                continue
+            assert not moved, f"{stage}: {name} changed"
+        assert any(not torch.equal(before[n], after[n]) for n in before if n.startswith(changed_prefixes))
+        trained = [n for n in before if n.startswith(changed_prefixes) and not torch.equal(before[n], after[n])]
+        assert len(trained) > 0.5 * sum(1 for n in before if n.startswith(changed_prefixes)), stage
+
+
+@pytest.mark.slow
+def test_resume_continues_bit_identically(tiny_setup, tmp_path):
+    cfg = tiny_cfg(tiny_setup)
+    full = tmp_path / "full"
+    train(cfg, full, stage="implicit", progress=False)
+    # the same run stopped after its step-2 checkpoint and resumed
+    part = tmp_path / "part"
+    part.mkdir()
+    shutil.copytree(full / "checkpoints", part / "checkpoints")
+    shutil.copy(full / "checkpoints" / "implicit-step0000002.pt", part / "checkpoints" / "last.pt")
+    train(cfg, part, stage="implicit", resume=True, progress=False)
+    a, b = load_checkpoint(full / "implicit.pt"), load_checkpoint(part / "implicit.pt")
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    # and the logged losses of steps 3-4 agree exactly
+    def losses(run):
+        recs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        return {r["step"]: r["loss/total"] for r in recs if "loss/total" in r and r["step"] > 2}
+    assert losses(full) == losses(part)
+
+
+@pytest.mark.slow
+def test_resume_refuses_a_different_config(tiny_setup, tmp_path):
+    cfg = tiny_cfg(tiny_setup, **{"implicit.steps": 2})
+    train(cfg, tmp_path / "run", stage="implicit", progress=False)
+    other = tiny_cfg(tiny_setup, **{"implicit.steps": 2, "implicit.lr": 1e-2})
+    with pytest.raises(ConfigMismatchError, match=r"implicit\.lr"):
+        train(other, tmp_path / "run", stage="implicit", resume=True, progress=False)
+    with pytest.raises(ConfigMismatchError, match="--resume"):
+        train(cfg, tmp_path / "run", stage="implicit", progress=False)
+    # bookkeeping fields may change
+    ok = tiny_cfg(tiny_setup, **{"implicit.steps": 2, "log_every": 5})
+    train(ok, tmp_path / "run", stage="explicit", resume=True, progress=False)
+    assert load_checkpoint(tmp_path / "run" / "model.pt")["stage"] == "explicit"
+
+
+def test_bad_train_configs():
+    with pytest.raises(BadInputError, match="unknown protocol"):
+        get_train_config("lite", {"protocol": "spin"})
+    with pytest.raises(BadInputError, match="unknown config field"):
+        get_train_config("lite", {"model.points.nope": 3})
+    with pytest.raises(BadInputError, match="unknown data source"):
+        get_train_config("lite", {"data": "imagenet:/x"})
+
+
+@pytest.mark.slow
+def test_evaluate_cli_prints_table_and_json(tiny_setup, tmp_path, capsys):
+    cfg = tiny_cfg(tiny_setup, **{"implicit.steps": 2, "explicit.steps": 1})
+    model = train(cfg, tmp_path / "run", progress=False)
+    rig_path, cache = tiny_setup
+    args = ["evaluate", "--checkpoint", str(model), "--data", f"synthetic:{rig_path}", "--protocol", "drift",
+            "--frames", "3", "--cache-dir", str(cache), "--histogram", str(tmp_path / "h.png")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "| final |" in out and "RRE (°)" in out
+    assert main([*args, "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("rte_mean", "rte_std", "rre_mean", "rre_std", "accuracy", "n"):
+        assert key in res and key in res["coarse"]
+    assert res["n"] == 3 and 0 <= res["accuracy"] <= 100
+    assert (tmp_path / "h.png").stat().st_size > 1000
+    # drift perturbations are small: the initial error is bounded by the protocol (3° per axis, 0.2 m per axis)
+    assert res["initial"]["rte_mean"] < 0.2 * 3**0.5 + 1e-6
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_gloo(tiny_setup, tmp_path):
+    rig_path, cache = tiny_setup
+    cfg_file = tmp_path / "cfg.json"
+    over = {**TINY, "implicit.steps": 2, "explicit.steps": 1, "synthetic.cache_dir": str(cache)}
+    cfg_file.write_text(json.dumps(over))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone", "-m", "calibbev",
+           "train", "--data", f"synthetic:{rig_path}", "--protocol", "drift", "--config", str(cfg_file), "--out",
+           str(tmp_path / "ddp"), "--device", "cpu", "--no-progress"]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    blob = load_checkpoint(tmp_path / "ddp" / "model.pt")
+    assert blob["stage"] == "explicit" and blob["stage_done"]
+    assert blob["position"] == 1 * 2 * 2  # one explicit step x batch 2 x 2 processes
