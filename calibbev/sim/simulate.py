@@ -1,0 +1,123 @@
+"""Frames of a simulated drive: :func:`simulate` (a lazy generator) and :func:`render_frame` (one snapshot)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.errors import BadInputError
+from calibbev.geometry import se3_inverse
+from calibbev.rig import Rig
+from calibbev.sim.camera import check_renderable, render_camera
+from calibbev.sim.config import SimConfig
+from calibbev.sim.lidar import cast_lidar
+from calibbev.sim.scene import Scene, StreetScene
+
+
+def _sensor_rng(seed: int, index: int, k: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed) & 0xFFFFFFFFFFFFFFFF, 300, int(index), k])
+
+
+def render_frame(
+    scene: Scene, rig: Rig, world_T_rig: np.ndarray, *, time_s: float = 0.0, config: SimConfig | None = None,
+    index: int = 0, stamp_ns: int | None = None, camera_world_T_rig: np.ndarray | None = None,
+    camera_time_s: float | None = None, camera_stamp_ns: int | None = None,
+) -> Frame:
+    """Render every camera and LiDAR of ``rig`` at pose ``world_T_rig`` (4x4) in ``scene``.
+
+    The measurement noise is drawn from generators seeded by ``(scene.seed, index, sensor)``, so the same call
+    gives bit-identical output. Cameras may be captured at another instant than the LiDARs: pass
+    ``camera_world_T_rig`` / ``camera_time_s`` / ``camera_stamp_ns`` (default: the LiDAR's).
+
+    Returns:
+        A :class:`Frame` with ``gt_rig = rig`` and ``meta`` holding ``scene_seed``, ``world_T_rig`` (4x4 nested list),
+        ``time_s``, per-camera ``exposure`` and, with ``config.keep_depth``, ``depth`` (camera id -> H x W float32).
+    """
+    cfg = config or SimConfig()
+    world_T_rig = np.asarray(world_T_rig, dtype=np.float64)
+    if world_T_rig.shape != (4, 4):
+        raise BadInputError(f"world_T_rig must be 4x4, got {world_T_rig.shape}")
+    if stamp_ns is None:
+        stamp_ns = cfg.start_time_ns + round(time_s * 1e9)
+    cam_pose = world_T_rig if camera_world_T_rig is None else np.asarray(camera_world_T_rig, dtype=np.float64)
+    cam_time = time_s if camera_time_s is None else camera_time_s
+    cam_stamp = stamp_ns if camera_stamp_ns is None else camera_stamp_ns
+    images: dict[str, CameraImage] = {}
+    depth: dict[str, np.ndarray] = {}
+    exposure: dict[str, float] = {}
+    for k, cam in enumerate(rig.cameras):
+        assert cam.intrinsics is not None
+        rng = _sensor_rng(scene.seed, index, k)
+        gain = float(math.exp(rng.normal(0.0, cfg.exposure_jitter))) if cfg.exposure_jitter > 0 else 1.0
+        wb = tuple(np.clip(1.0 + rng.normal(0.0, cfg.white_balance_jitter, 3), 0.8, 1.25)) \
+            if cfg.white_balance_jitter > 0 else (1.0, 1.0, 1.0)
+        out = render_camera(scene, cam.intrinsics, cam_pose @ rig.base_T(cam.id), time_s=cam_time,
+                            far_m=cfg.camera_far_m, rng=rng, noise_std=cfg.image_noise_std, exposure=gain,
+                            white_balance=wb, cam_id=cam.id)  # type: ignore[arg-type]
+        images[cam.id] = CameraImage(out.image, int(cam_stamp))
+        exposure[cam.id] = gain
+        if cfg.keep_depth:
+            depth[cam.id] = out.depth
+    clouds: dict[str, LidarSweep] = {}
+    rig_T_world = se3_inverse(world_T_rig)
+    for j, lid in enumerate(rig.lidars):
+        rng = _sensor_rng(scene.seed, index, 1000 + j)
+        cast = cast_lidar(scene, world_T_rig @ rig.base_T(lid.id), cfg.pattern_for(lid.id), time_s=time_s, rng=rng,
+                          range_noise_m=cfg.range_noise_m, dropout=cfg.dropout, intensity_scale=cfg.intensity_scale,
+                          intensity_falloff_m=cfg.intensity_falloff_m, ego_box_m=cfg.ego_box_m,
+                          rig_T_world=rig_T_world)
+        clouds[lid.id] = LidarSweep(cast.points, int(stamp_ns))
+    meta: dict[str, Any] = {
+        "source": "calibbev.sim", "scene_seed": int(scene.seed), "time_s": float(time_s),
+        "world_T_rig": world_T_rig.tolist(), "exposure": exposure,
+    }
+    if camera_world_T_rig is not None:
+        meta["camera_world_T_rig"] = cam_pose.tolist()
+    if cfg.keep_depth:
+        meta["depth"] = depth
+    return Frame(timestamp_ns=int(stamp_ns), images=images, clouds=clouds, gt_rig=rig, index=index, meta=meta)
+
+
+def check_rig(rig: Rig) -> None:
+    """Raise if the simulator cannot render this rig (no sensors, distorted cameras)."""
+    if not isinstance(rig, Rig):
+        raise BadInputError(f"rig must be a calibbev.rig.Rig, got {type(rig).__name__}")
+    if not rig.cameras and not rig.lidars:
+        raise BadInputError(f"rig {rig.name!r} has no cameras and no LiDARs to simulate")
+    for cam in rig.cameras:
+        assert cam.intrinsics is not None
+        check_renderable(cam.intrinsics, cam.id)
+
+
+def simulate(rig: Rig, n_frames: int, seed: int, config: SimConfig | None = None) -> Iterator[Frame]:
+    """A drive of ``n_frames`` frames along the street of scene ``seed``, rendered lazily one frame at a time.
+
+    Frame ``i`` is at ``t = i / frame_rate_hz`` seconds with stamp ``start_time_ns + round(t * 1e9)``; cameras are
+    stamped (and rendered) ``camera_offset_ns`` later. The output depends only on (rig, seed, config): re-running
+    gives bit-identical frames, and the first k frames of a longer run equal a shorter run's.
+    """
+    cfg = config or SimConfig()
+    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or n_frames < 0:
+        raise BadInputError(f"n_frames must be an int >= 0, got {n_frames!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise BadInputError(f"seed must be an int >= 0, got {seed!r}")
+    check_rig(rig)
+    scene = StreetScene(int(seed), cfg.scene, cfg.speed_mps)
+    return _drive(scene, rig, int(n_frames), cfg)
+
+
+def _drive(scene: StreetScene, rig: Rig, n_frames: int, cfg: SimConfig) -> Iterator[Frame]:
+    traj = scene.trajectory
+    for i in range(n_frames):
+        t = i / cfg.frame_rate_hz
+        stamp = cfg.start_time_ns + round(i * 1e9 / cfg.frame_rate_hz)
+        kw: dict[str, Any] = {}
+        if cfg.camera_offset_ns:
+            tc = t + cfg.camera_offset_ns * 1e-9
+            kw = {"camera_world_T_rig": traj.pose(tc), "camera_time_s": tc,
+                  "camera_stamp_ns": stamp + cfg.camera_offset_ns}
+        yield render_frame(scene, rig, traj.pose(t), time_s=t, config=cfg, index=i, stamp_ns=stamp, **kw)
