@@ -30,7 +30,7 @@ from calibbev.data.specs import FrameDataset, SyntheticOptions, open_frames, par
 from calibbev.errors import BadInputError, ConfigMismatchError, NotFoundError
 from calibbev.model.calibbev import STAGES, CalibBEV
 from calibbev.model.config import ModelConfig, apply_overrides, config_to_dict, get_config
-from calibbev.model.inputs import ModelSample, collate, make_training_sample
+from calibbev.model.inputs import ModelSample, collate, make_training_sample, select_cameras
 from calibbev.model.losses import LossWeights, calibbev_losses
 
 CHECKPOINT_FORMAT = "calibbev-checkpoint"
@@ -56,6 +56,7 @@ class TrainConfig:
     implicit: StageConfig = field(default_factory=StageConfig)
     explicit: StageConfig = field(default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
     clip_weight: float = 0.5  # α of the CLIP loss (0 disables it: the ablation's "implicit only")
+    camera_dropout: float = 0.3  # share of training samples that keep only a random subset (1..NC-1) of cameras
     grad_clip: float = 10.0  # max gradient norm
     seed: int = 0
     crop: str | None = None  # crop preset (kitti, nuscenes, synthetic); default from the data kind
@@ -133,7 +134,14 @@ def build_sample(frame: Frame, cfg: TrainConfig, protocol: str, rng: np.random.G
     pf = preprocess_frame(frame, rig, crop_for(cfg, frame), cfg.model.points.num_points, mode=mode, rng=rng,
                           lidar_ids=[lid])
     P = sample_perturbations(protocol, 1, rng)[0]
-    return make_training_sample(pf, lid, P)
+    sample = make_training_sample(pf, lid, P)
+    nc = len(sample.camera_ids)
+    if mode == "random" and nc > 1 and rng.random() < cfg.camera_dropout:
+        # Camera dropout: the model also learns to work from fewer cameras (rigs with fewer cameras, the engine's
+        # per-camera estimates). The volume placement stays that of the whole rig.
+        k = int(rng.integers(1, nc))
+        sample = select_cameras(sample, sorted(rng.choice(nc, size=k, replace=False).tolist()))
+    return sample
 
 
 class TrainingSamples(torch.utils.data.Dataset):
