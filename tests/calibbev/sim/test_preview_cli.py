@@ -13,9 +13,10 @@ from calibbev.data.mcap_log import open_log
 from calibbev.geometry import project_points
 from calibbev.rig import Rig
 from calibbev.sim.config import BeamPattern, SimConfig
-from calibbev.sim.preview import camera_layout, make_preview, overlay_points, write_preview
+from calibbev.sim.preview import make_preview, write_preview
 from calibbev.sim.shards import ShardDataset
 from calibbev.sim.simulate import simulate
+from calibbev.viz import camera_layout, overlay_points
 from tests.calibbev.sim.test_simulate import small_rig
 
 
