@@ -229,16 +229,18 @@ class CalibBEV(nn.Module):
         )
 
     @torch.no_grad()
-    def refine(self, batch: CalibBatch, iterations: int, tol_deg: float = 0.01, tol_m: float = 0.001
-               ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Test-time iterative explicit refinement: Δ ← Δ_fine(Δ) @ Δ from the coarse estimate until the update is
-        below ``tol_deg`` / ``tol_m`` for every frame or ``iterations`` runs. Returns the final ``Δ_vol (B, 4, 4)``
-        and the estimate after each iteration (index 0 = coarse)."""
+    def refine(self, batch: CalibBatch, iterations: int, tol_deg: float = 0.01, tol_m: float = 0.001,
+               out: CalibOutput | None = None) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Test-time iterative explicit refinement: Δ ← Δ_fine(Δ) @ Δ, starting from the coarse estimate, until the
+        update is below ``tol_deg`` / ``tol_m`` for every frame or ``iterations`` explicit steps have run
+        (``iterations = 1`` is the plain two-stage network). Pass ``out`` (a forward pass of the same batch) to reuse
+        its encodings. Returns the final ``Δ_vol (B, 4, 4)`` and the estimate after each step (index 0 = coarse)."""
         from calibbev.geometry import rotation_geodesic_deg
 
-        enc, _ = self.encode(batch)
-        t_c, sc_c = self.implicit(self.fusion(enc.bev_rgb, volume_to_bev(enc.vol_pts)))
-        delta = pose_from_head(t_c, sc_c)
+        if out is None:
+            out = self.forward(batch, run_explicit=False)
+        enc = _Encoded(out.extras["encoded_bev_rgb"], out.extras["vol_pts"], batch.vol_T_rig)
+        delta = out.delta_coarse
         history = [delta]
         for _ in range(iterations):
             d_fine, _, _ = self.explicit_step(enc, delta)

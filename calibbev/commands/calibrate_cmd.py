@@ -1,0 +1,125 @@
+"""``calibbev calibrate`` (a log or a folder of frames -> result.json + overlays) and ``calibbev export``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from calibbev.cli import command
+
+
+def _configure(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--log", help="MCAP log")
+    src.add_argument("--frames", help="folder of <sensor_id>__<frame_index>.<ext> images and clouds")
+    p.add_argument("--rig", help="rig JSON (the prior); default for --log: the rig embedded in or drafted from it")
+    p.add_argument("--out", required=True, help="output folder: result.json and overlays/")
+    p.add_argument("--lidar", help="calibrate only this LiDAR (default: all)")
+    p.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
+    p.add_argument("--max-frames", type=int, default=50)
+    p.add_argument("--start-ns", type=int)
+    p.add_argument("--end-ns", type=int)
+    p.add_argument("--no-refine", action="store_true", help="coarse (implicit) estimate only")
+    p.add_argument("--refine-iterations", type=int, default=None, help="explicit refinement steps")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--tolerance-ms", type=float, default=50.0, help="image-to-sweep sync tolerance (--log)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+@command("calibrate", "estimate every LiDAR's extrinsic from a log or frames, with per-camera diagnostics",
+         _configure)
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.errors import BadInputError
+    from calibbev.rig import Rig
+
+    out = Path(args.out)
+    rig = Rig.load(args.rig) if args.rig else None
+    if args.log:
+        from calibbev.data.mcap_log import McapFrameSource, SyncOptions
+
+        source = McapFrameSource(args.log, rig, SyncOptions(tolerance_ns=int(args.tolerance_ms * 1e6)))
+        rig = source.rig
+    else:
+        from calibbev.data.files import FolderFrameSource
+
+        if rig is None:
+            raise BadInputError("--frames needs --rig")
+        source = FolderFrameSource(args.frames, rig)
+    opts = CalibrationOptions(max_frames=args.max_frames, start_ns=args.start_ns, end_ns=args.end_ns,
+                              refine=not args.no_refine, batch_size=args.batch_size, device=args.device)
+    if args.refine_iterations is not None:
+        opts.refine_iterations = args.refine_iterations
+    model = load_model(args.checkpoint, device=args.device)
+    console = Console(stderr=True)
+    if args.no_progress:
+        result = calibrate(rig, source, args.lidar, opts, model=model, artifacts_dir=out / "overlays")
+    else:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=console) as prog:
+            task = prog.add_task("reading", total=1.0)
+
+            def update(stage: str, fraction: float) -> None:
+                prog.update(task, description=stage, completed=fraction)
+
+            result = calibrate(rig, source, args.lidar, opts, model=model, progress=update,
+                               artifacts_dir=out / "overlays")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(result.model_dump_json(indent=2) + "\n")
+    con = Console(width=140)
+    for lr in result.lidars:
+        d_prior = lr.delta_from_prior
+        t = Table(title=f"{lr.lidar_id}: Δ prior {d_prior.rot_deg:.3f}° / {d_prior.trans_m:.3f} m"
+                        f"{'  DRIFT' if lr.drift else ''}; spread {lr.uncertainty.rot_deg:.3f}° / "
+                        f"{lr.uncertainty.trans_m:.3f} m; frames {lr.frames_used} used, {lr.frames_rejected} rejected")
+        for col in ("camera", "status", "pts in view", "coverage", "edge", "feature", "disagreement"):
+            t.add_column(col)
+        for c in lr.cameras:
+            d = f"{c.disagreement.rot_deg:.2f}° / {c.disagreement.trans_m:.3f} m" if c.disagreement else ""
+            t.add_row(c.camera_id, c.status, str(c.points_in_view), f"{c.coverage:.2f}",
+                      "" if c.edge_score is None else f"{c.edge_score:.2f}",
+                      "" if c.feature_score is None else f"{c.feature_score:.2f}", d)
+        con.print(t)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"result: {out / 'result.json'} ({len(result.artifacts)} overlays in {out / 'overlays'})")
+    return 0
+
+
+def _configure_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--result", required=True, help="result.json of calibbev calibrate (or a job)")
+    p.add_argument("--rig", required=True, help="the rig the calibration started from")
+    p.add_argument("--format", required=True, help="tf_static, urdf, autoware, nuscenes, kalibr, koide, calibbev")
+    p.add_argument("--out", help="output file (default: stdout)")
+
+
+@command("export", "write the calibrated rig (the rig with the result applied) in an external format",
+         _configure_export)
+def run_export(args: argparse.Namespace) -> int:
+    from calibbev.engine import apply_result
+    from calibbev.errors import BadInputError, NotFoundError
+    from calibbev.results import CalibrationResult
+    from calibbev.rig import Rig
+    from calibbev.rig_formats import export_rig
+
+    p = Path(args.result)
+    if not p.is_file():
+        raise NotFoundError(f"result file not found: {p}")
+    try:
+        result = CalibrationResult.model_validate_json(p.read_text())
+    except ValueError as exc:
+        raise BadInputError(f"{p}: not a calibration result: {exc}") from None
+    rig = apply_result(Rig.load(args.rig), result)
+    text = export_rig(rig, args.format)
+    text = text if text.endswith("\n") else text + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0

@@ -1,0 +1,101 @@
+"""Per-camera diagnostics: how many LiDAR points a camera sees and how well they line up with its image.
+
+- :func:`projection_stats`: points in view and the share of image grid cells they cover.
+- :func:`edge_score`: image edges against LiDAR depth discontinuities (Levinson & Thrun, RSS 2013, in spirit). The
+  image edge map is turned into a smooth "closeness to an edge" map ``E = exp(-d/σ)`` (d = distance in pixels to the
+  nearest Canny edge); the score is the mean of E at the projections of LiDAR points that sit on a depth
+  discontinuity, divided by the mean of E over all projected points. 1 means "discontinuities are no closer to image
+  edges than any point"; aligned calibrations score clearly above 1, a misaligned camera falls towards 1.
+- :func:`feature_score`: the mean cosine similarity between the learned pixel features (F_rgb) at the projected
+  points and the points' own features (F_pts) — what the CLIP loss trains to be high for true correspondences.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from calibbev.geometry import project_points
+
+
+def _visible(uv: np.ndarray, depth: np.ndarray, front: np.ndarray, W: int, H: int) -> np.ndarray:
+    return front & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+
+
+def projection_stats(xyz_lidar: np.ndarray, K: np.ndarray, cam_T_lidar: np.ndarray, width: int, height: int,
+                     cells: tuple[int, int] = (8, 16)) -> tuple[int, float]:
+    """``(points_in_view, coverage)``: points ``(P, 3)`` projecting inside the image, and the share of a
+    ``rows x cols`` grid of image cells holding at least one of them."""
+    uv, depth, front = project_points(K, cam_T_lidar, xyz_lidar.astype(np.float64))
+    ok = _visible(uv, depth, front, width, height)
+    if not ok.any():
+        return 0, 0.0
+    rows, cols = cells
+    r = np.clip((uv[ok, 1] / height * rows).astype(int), 0, rows - 1)
+    c = np.clip((uv[ok, 0] / width * cols).astype(int), 0, cols - 1)
+    return int(ok.sum()), float(len(np.unique(r * cols + c)) / (rows * cols))
+
+
+def edge_closeness(image: np.ndarray, sigma_px: float = 3.0) -> np.ndarray:
+    """``E (H, W)`` float32 in (0, 1]: exp(-distance to the nearest Canny edge / σ)."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    grey = cv2.GaussianBlur(grey, (3, 3), 0)
+    v = float(np.median(grey))
+    edges = cv2.Canny(grey, max(0.0, 0.66 * v), min(255.0, 1.33 * v) + 1)
+    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 3)
+    return np.exp(-dist / sigma_px).astype(np.float32)
+
+
+def depth_discontinuities(uv: np.ndarray, depth: np.ndarray, width: int, height: int, cell_px: int = 4,
+                          rel_jump: float = 0.1) -> np.ndarray:
+    """Mask of projected points ``(n,)`` that sit on a depth discontinuity: their depth exceeds the nearest depth in
+    the 3x3 neighbourhood of ``cell_px`` cells by more than ``rel_jump`` of their own depth, or is far below the
+    farthest (a foreground edge). Works on unordered clouds (no scan-line order needed)."""
+    rows, cols = height // cell_px + 1, width // cell_px + 1
+    r = (uv[:, 1] / cell_px).astype(int)
+    c = (uv[:, 0] / cell_px).astype(int)
+    near = np.full((rows, cols), np.inf, np.float32)
+    far = np.zeros((rows, cols), np.float32)
+    np.minimum.at(near, (r, c), depth.astype(np.float32))
+    np.maximum.at(far, (r, c), depth.astype(np.float32))
+    k = np.ones((3, 3), np.uint8)
+    near_n = -cv2.dilate(-np.where(np.isinf(near), 1e6, near).astype(np.float32), k)  # min filter
+    far_n = cv2.dilate(far, k)
+    d = depth.astype(np.float32)
+    return (d - near_n[r, c] > rel_jump * d) | (far_n[r, c] - d > rel_jump * far_n[r, c])
+
+
+def edge_score(image: np.ndarray, xyz_lidar: np.ndarray, K: np.ndarray, cam_T_lidar: np.ndarray,
+               closeness: np.ndarray | None = None) -> float | None:
+    """See the module docstring; None when fewer than 20 discontinuity points are in view."""
+    H, W = image.shape[:2]
+    uv, depth, front = project_points(K, cam_T_lidar, xyz_lidar.astype(np.float64))
+    ok = _visible(uv, depth, front, W, H)
+    if ok.sum() < 50:
+        return None
+    uv, depth = uv[ok], depth[ok]
+    E = edge_closeness(image) if closeness is None else closeness
+    e = E[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
+    disc = depth_discontinuities(uv, depth, W, H)
+    if disc.sum() < 20:
+        return None
+    return float(e[disc].mean() / max(float(e.mean()), 1e-6))
+
+
+def feature_score(f_rgb: torch.Tensor, f_pts: torch.Tensor, xyz_lidar: np.ndarray, K: np.ndarray,
+                  cam_T_lidar: np.ndarray, image_size: tuple[int, int], stride: int = 8) -> float | None:
+    """Mean cosine similarity of pixel features ``f_rgb (C, h, w)`` at the projections of points ``(P, 3)`` with the
+    points' features ``f_pts (P, C)`` (the model's preprocessed-image intrinsics ``K``)."""
+    H, W = image_size
+    uv, depth, front = project_points(K, cam_T_lidar, xyz_lidar.astype(np.float64))
+    ok = _visible(uv, depth, front, W, H)
+    if ok.sum() < 10:
+        return None
+    h, w = f_rgb.shape[-2:]
+    col = np.clip(np.round(uv[ok, 0] / stride).astype(int), 0, w - 1)
+    row = np.clip(np.round(uv[ok, 1] / stride).astype(int), 0, h - 1)
+    pix = f_rgb[:, torch.from_numpy(row), torch.from_numpy(col)].t()  # n, C
+    pts = f_pts[torch.from_numpy(np.flatnonzero(ok))]
+    return float(F.cosine_similarity(pix.float(), pts.float(), dim=-1).mean())

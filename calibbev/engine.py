@@ -1,0 +1,506 @@
+"""The calibration engine: per-LiDAR extrinsics from a log, with per-camera diagnostics, uncertainty and overlays.
+
+``calibrate(rig, frames, lidar_id=None, options)`` (DESIGN §7):
+
+1. **Frame selection** — frames outside the time window, frames that do not match the rig, and frames whose sweep
+   puts fewer than ``min_points_in_view`` points into the cameras (through the prior) are skipped and counted; the
+   rest are decimated to at most ``max_frames`` spread evenly over the log (a stride-doubling buffer, so a stream of
+   any length is read once in bounded memory).
+2. **Inference** — every frame against all cameras of the rig fused (the multi-camera model), batched; optionally
+   iterated explicit refinement from the current estimate.
+3. **Aggregation** — geodesic median rotation, geometric median translation, MAD outlier rejection, spread and a
+   bootstrap interval (:mod:`calibbev.aggregate`).
+4. **Per camera** — the same frames with each camera alone give that camera's own estimate and its disagreement with
+   the fused one; points in view, coverage, a learned feature-alignment score and an image-edge alignment score
+   (:mod:`calibbev.diagnostics`); a status ``ok`` / ``suspect`` / ``insufficient_data`` with a message.
+5. **Drift** — the change against the rig's prior extrinsic, flagged above thresholds.
+6. **Overlays** — per camera, LiDAR points coloured by depth before (prior) and after (estimate), and a contact sheet.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from calibbev import __version__
+from calibbev.aggregate import bootstrap_interval, median_pose, residuals, robust_aggregate
+from calibbev.data.frame import Frame
+from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess_frame, spec_for_size, undistort
+from calibbev.diagnostics import edge_score, feature_score, projection_stats
+from calibbev.errors import BadInputError, CalibBEVError, CancelledError, InsufficientDataError, NotFoundError
+from calibbev.geometry import project_points, se3_inverse, transform_points
+from calibbev.model.calibbev import CalibBEV
+from calibbev.model.inputs import ModelSample, collate, make_sample, select_cameras
+from calibbev.results import (
+    CalibrationResult,
+    CameraDiagnostics,
+    Interval,
+    LidarResult,
+    ModelInfo,
+    RotTrans,
+    Uncertainty,
+    pose_fields,
+)
+from calibbev.rig import Rig
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass
+class CalibrationOptions:
+    lidar_ids: list[str] | None = None  # default: every LiDAR of the rig
+    max_frames: int = 50  # frame budget (spread evenly over the log)
+    start_ns: int | None = None  # time window (frame timestamps)
+    end_ns: int | None = None
+    refine: bool = True  # run the explicit stage (and its iterations) after the coarse estimate
+    refine_iterations: int = 1  # explicit steps; 1 = the two-stage network (see docs/RESULTS.md for the measurement)
+    batch_size: int = 4
+    device: str = "cpu"
+    min_points_in_view: int = 300  # a frame needs this many sweep points inside the cameras (through the prior)
+    per_camera: bool = True  # estimate each camera alone (diagnostics)
+    per_camera_frames: int = 8  # frames used for the per-camera estimates and image scores
+    suspect_rot_deg: float = 1.5  # a camera whose own estimate differs more than this from the fused one is suspect
+    suspect_trans_m: float = 0.25
+    min_camera_points: int = 50  # fewer points in view than this: insufficient_data
+    drift_rot_deg: float = 0.5  # change against the prior that counts as drift
+    drift_trans_m: float = 0.05
+    bootstrap: int = 200  # bootstrap resamples for the uncertainty interval (0 = none)
+    overlays: bool = True
+    seed: int = 0  # point sampling and bootstrap
+
+
+@dataclass
+class LoadedModel:
+    """A network loaded once (the service's worker holds one) with what results report about it."""
+
+    model: CalibBEV
+    info: ModelInfo
+    card: dict[str, Any] = field(default_factory=dict)
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    crop: str | None = None  # crop preset the checkpoint was trained with (None: derived from the image size)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        H, W = self.model.cfg.image_size
+        return int(H), int(W)
+
+    @property
+    def num_points(self) -> int:
+        return int(self.model.cfg.points.num_points)
+
+    def crop_spec(self, width: int, height: int) -> Any:
+        H, W = self.image_size
+        preset = CROP_PRESETS.get(self.crop or "")
+        if preset is not None and (preset.out_h, preset.out_w) == (H, W):
+            if round(width * preset.scale) >= W and round((height - preset.top) * preset.scale) >= H:
+                return preset
+        return spec_for_size(width, height, out=(H, W))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> LoadedModel:
+    """Load a checkpoint (default: the shipped ``calibbev/weights`` one) for inference."""
+    import json
+
+    from calibbev.data.specs import parse_data_spec
+    from calibbev.train import config_from_checkpoint, load_checkpoint, model_from_checkpoint
+    from calibbev.weights import default_checkpoint
+
+    path = Path(checkpoint) if checkpoint else default_checkpoint()
+    blob = load_checkpoint(path)
+    dev = torch.device(device)
+    model = model_from_checkpoint(blob, dev)
+    cfg = config_from_checkpoint(blob)
+    sha = _sha256(path)
+    card_path = path.with_suffix(".json")
+    card = json.loads(card_path.read_text()) if card_path.is_file() else dict(blob.get("metrics") or {})
+    crop = cfg.crop or parse_data_spec(cfg.data).kind
+    info = ModelInfo(id=sha[:12], preset=cfg.preset, version=__version__, checkpoint_sha256=sha)
+    return LoadedModel(model=model, info=info, card=card, device=dev, crop=crop)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Frame selection
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Selection:
+    frames: list[Frame]
+    seen: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def skip(self, reason: str) -> None:
+        self.skipped[reason] = self.skipped.get(reason, 0) + 1
+
+
+def points_in_view(frame: Frame, rig: Rig, lidar_id: str, max_points: int = 20_000) -> int:
+    """Points of ``lidar_id``'s sweep that project into any camera of the frame through the rig (prior)."""
+    sweep = frame.clouds.get(lidar_id)
+    if sweep is None or len(sweep) == 0:
+        return 0
+    xyz = sweep.xyz
+    if len(xyz) > max_points:
+        xyz = xyz[:: math.ceil(len(xyz) / max_points)]
+    seen = np.zeros(len(xyz), dtype=bool)
+    for cid in frame.images:
+        cam = rig.sensor(cid)
+        assert cam.intrinsics is not None
+        uv, _, front = project_points(cam.intrinsics.K, rig.T(cid, lidar_id), xyz.astype(np.float64))
+        seen |= front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.intrinsics.width) & (uv[:, 1] >= 0) & (
+            uv[:, 1] < cam.intrinsics.height)
+    scale = len(sweep) / len(xyz)
+    return int(seen.sum() * scale)
+
+
+def select_frames(frames: Iterable[Frame], rig: Rig, lidar_ids: list[str], opts: CalibrationOptions,
+                  progress: Progress | None = None, should_cancel: Callable[[], bool] | None = None) -> Selection:
+    """Read ``frames`` once, skip unusable ones, keep at most ``max_frames`` spread evenly (see the module doc)."""
+    if opts.max_frames < 1:
+        raise BadInputError(f"max_frames must be >= 1, got {opts.max_frames}")
+    sel = Selection(frames=[])
+    kept: list[tuple[int, Frame]] = []
+    stride = 1
+    usable = 0
+    for frame in frames:
+        sel.seen += 1
+        if should_cancel is not None and sel.seen % 8 == 0 and should_cancel():
+            raise CancelledError("calibration cancelled while reading frames")
+        if opts.start_ns is not None and frame.timestamp_ns < opts.start_ns:
+            sel.skip("before_start")
+            continue
+        if opts.end_ns is not None and frame.timestamp_ns >= opts.end_ns:
+            sel.skip("after_end")
+            continue
+        try:
+            frame.check_against(rig)
+        except CalibBEVError as exc:
+            sel.skip("does_not_match_rig")
+            if len(sel.warnings) < 5:
+                sel.warnings.append(str(exc))
+            continue
+        if not frame.images:
+            sel.skip("no_images")
+            continue
+        if not any(lid in frame.clouds for lid in lidar_ids):
+            sel.skip("no_sweep")
+            continue
+        if max(points_in_view(frame, rig, lid) for lid in lidar_ids if lid in frame.clouds) < opts.min_points_in_view:
+            sel.skip("too_few_points_in_view")
+            continue
+        if usable % stride == 0:
+            kept.append((usable, frame))
+            if len(kept) > opts.max_frames:  # thin to every other kept frame and double the stride
+                kept = kept[::2]
+                stride *= 2
+        usable += 1
+        if progress is not None:
+            progress("reading", min(0.99, 1 - 1 / (1 + sel.seen / max(opts.max_frames, 1))))
+    if usable > len(kept):
+        sel.skipped["decimated"] = usable - len(kept)
+    sel.frames = [f for _, f in kept]
+    return sel
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Inference
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _FrameInput:
+    frame: Frame
+    pf: PreprocessedFrame
+    sample: ModelSample
+
+
+def _prepare(lm: LoadedModel, rig: Rig, frames: list[Frame], lidar_id: str, seed: int) -> list[_FrameInput]:
+    out = []
+    for f in frames:
+        if lidar_id not in f.clouds:
+            continue
+        specs = {}
+        for cid in f.images:
+            intr = rig.sensor(cid).intrinsics
+            assert intr is not None
+            specs[cid] = lm.crop_spec(intr.width, intr.height)
+        pf = preprocess_frame(f, rig, specs, lm.num_points, mode="center", rng=seed + f.index, lidar_ids=[lidar_id])
+        out.append(_FrameInput(f, pf, make_sample(pf, lidar_id)))
+    return out
+
+
+def _estimate(lm: LoadedModel, samples: list[ModelSample], opts: CalibrationOptions,
+              should_cancel: Callable[[], bool] | None, progress: Progress | None, stage: str,
+              keep_features: set[int] | None = None) -> tuple[np.ndarray, dict[int, tuple[torch.Tensor, torch.Tensor]]]:
+    """``rig_T_lidar`` estimates ``(N, 4, 4)`` for samples (initial guess = their prior), in batches.
+
+    ``keep_features``: sample indices whose (f_rgb, f_pts) are kept for the feature score.
+    """
+    model = lm.model
+    est: list[np.ndarray] = []
+    feats: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    bs = max(1, opts.batch_size)
+    with torch.inference_mode():
+        for k in range(0, len(samples), bs):
+            if should_cancel is not None and should_cancel():
+                raise CancelledError(f"calibration cancelled during {stage}")
+            chunk = samples[k:k + bs]
+            batch, _ = collate(chunk, lm.device)
+            out = model(batch, run_explicit=False)
+            if opts.refine:
+                delta, _ = model.refine(batch, max(1, opts.refine_iterations), out=out)
+            else:
+                delta = out.delta_coarse
+            v_T_r = batch.vol_T_rig.double()
+            d_rig = (se3_inverse(v_T_r) @ delta.double() @ v_T_r).cpu().numpy()
+            for j, s in enumerate(chunk):
+                est.append(d_rig[j] @ s.rig_T_lidar_init)
+                if keep_features is not None and k + j in keep_features:
+                    feats[k + j] = (out.f_rgb[j].cpu(), out.f_pts[j].cpu())
+            if progress is not None:
+                progress(stage, min(1.0, (k + len(chunk)) / len(samples)))
+    return np.stack(est), feats
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The engine
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _spread_indices(n: int, k: int) -> list[int]:
+    if n <= k:
+        return list(range(n))
+    return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [n // 2]
+
+
+def calibrate(
+    rig: Rig,
+    frames: Iterable[Frame],
+    lidar_id: str | None = None,
+    options: CalibrationOptions | None = None,
+    *,
+    model: LoadedModel | None = None,
+    progress: Progress | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    artifacts_dir: str | Path | None = None,
+) -> CalibrationResult:
+    """Estimate ``rig_T_lidar`` of every LiDAR (or ``lidar_id``) from ``frames`` (see the module docstring).
+
+    Raises :class:`NotFoundError` for a LiDAR id that is not a LiDAR of the rig, :class:`InsufficientDataError` when
+    no frame is usable, :class:`CancelledError` when ``should_cancel()`` turns true (checked between batches).
+    """
+    opts = options or CalibrationOptions()
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    if not isinstance(rig, Rig):
+        raise BadInputError(f"calibrate needs a Rig, got {type(rig).__name__}")
+    if not rig.cameras:
+        raise InsufficientDataError(f"rig {rig.name!r} has no cameras")
+    lidar_ids = [lidar_id] if lidar_id else (opts.lidar_ids or [s.id for s in rig.lidars])
+    for lid in lidar_ids:
+        if lid not in rig.sensor_ids or rig.sensor(lid).type != "lidar":
+            raise NotFoundError(f"{lid!r} is not a LiDAR of rig {rig.name!r} (LiDARs: "
+                                f"{', '.join(s.id for s in rig.lidars) or 'none'})")
+    lm = model or load_model(device=opts.device)
+    art_dir = Path(artifacts_dir) if artifacts_dir is not None else None
+
+    t = time.perf_counter()
+    sel = select_frames(frames, rig, lidar_ids, opts, progress, should_cancel)
+    timings["read_s"] = time.perf_counter() - t
+    if not sel.frames:
+        why = ", ".join(f"{k}: {v}" for k, v in sel.skipped.items()) or "the source yielded no frames"
+        raise InsufficientDataError(f"no usable frames ({sel.seen} read; skipped {why})")
+    warnings = list(sel.warnings)
+    if sel.skipped:
+        warnings.append("skipped frames: " + ", ".join(f"{k} {v}" for k, v in sorted(sel.skipped.items())))
+
+    results, artifacts = [], []
+    for lid in lidar_ids:
+        res, arts = _calibrate_lidar(lm, rig, sel.frames, lid, opts, progress, should_cancel, art_dir, timings)
+        results.append(res)
+        artifacts += arts
+    timings["total_s"] = time.perf_counter() - t_start
+    if progress is not None:
+        progress("done", 1.0)
+    return CalibrationResult(rig_name=rig.name, lidars=results, model=lm.info,
+                             timings_s={k: round(v, 3) for k, v in timings.items()}, frames_total=sel.seen,
+                             warnings=warnings, artifacts=artifacts)
+
+
+def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, opts: CalibrationOptions,
+                     progress: Progress | None, should_cancel: Callable[[], bool] | None, art_dir: Path | None,
+                     timings: dict[str, float]) -> tuple[LidarResult, list[str]]:
+    warnings: list[str] = []
+    t = time.perf_counter()
+    inputs = _prepare(lm, rig, frames, lid, opts.seed)
+    timings["preprocess_s"] = timings.get("preprocess_s", 0.0) + time.perf_counter() - t
+    if not inputs:
+        raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
+    prior = rig.base_T(lid)
+
+    t = time.perf_counter()
+    diag_idx = _spread_indices(len(inputs), opts.per_camera_frames)
+    est, feats = _estimate(lm, [x.sample for x in inputs], opts, should_cancel, progress, "inference",
+                           keep_features=set(diag_idx))
+    timings["inference_s"] = timings.get("inference_s", 0.0) + time.perf_counter() - t
+    agg = robust_aggregate(est)
+    pose = agg.pose
+    n_used = int(agg.inliers.sum())
+    boot = None
+    if opts.bootstrap > 0 and n_used >= 3:
+        r, tr = bootstrap_interval(est[agg.inliers], pose, opts.bootstrap, 0.95, seed=opts.seed)
+        boot = Interval(level=0.95, rot_deg=r, trans_m=tr)
+    if n_used < 5:
+        warnings.append(f"only {n_used} frames agree: the uncertainty estimate is weak")
+
+    # -- per camera --------------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    cam_ids = [c.id for c in rig.cameras]
+    own: dict[str, np.ndarray] = {}
+    if opts.per_camera:
+        singles, owners = [], []
+        for i in diag_idx:
+            s = inputs[i].sample
+            for j, cid in enumerate(s.camera_ids):
+                singles.append(select_cameras(s, [j]))
+                owners.append(cid)
+        if singles:
+            est_c, _ = _estimate(lm, singles, opts, should_cancel, progress, "per_camera")
+            for cid in cam_ids:
+                mine = est_c[[k for k, o in enumerate(owners) if o == cid]]
+                if len(mine):
+                    own[cid] = median_pose(mine)
+    timings["per_camera_s"] = timings.get("per_camera_s", 0.0) + time.perf_counter() - t
+
+    t = time.perf_counter()
+    cams = []
+    for cid in cam_ids:
+        cams.append(_camera_diagnostics(lm, rig, inputs, diag_idx, feats, cid, lid, pose, own.get(cid), opts))
+    timings["diagnostics_s"] = timings.get("diagnostics_s", 0.0) + time.perf_counter() - t
+    _flag_relative(cams, opts)
+
+    artifacts: list[str] = []
+    if opts.overlays and art_dir is not None:
+        t = time.perf_counter()
+        from calibbev.overlays import write_overlays
+
+        names = write_overlays(art_dir, rig, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior, pose)
+        for c in cams:
+            c.overlay = names.get(c.camera_id)
+        artifacts = sorted(names.values())
+        timings["overlays_s"] = timings.get("overlays_s", 0.0) + time.perf_counter() - t
+        if progress is not None:
+            progress("overlays", 1.0)
+
+    rot_prior, trans_prior = residuals(pose[None], prior)
+    m, tr, q = pose_fields(pose)
+    drift = bool(rot_prior[0] > opts.drift_rot_deg or trans_prior[0] > opts.drift_trans_m)
+    res = LidarResult(
+        lidar_id=lid, rig_T_lidar=m, translation=tr, rotation=q,
+        uncertainty=Uncertainty(rot_deg=agg.spread_rot_deg, trans_m=agg.spread_trans_m, bootstrap=boot),
+        prior_rig_T_lidar=prior.tolist(),
+        delta_from_prior=RotTrans(rot_deg=float(rot_prior[0]), trans_m=float(trans_prior[0])),
+        drift=drift, frames_used=n_used, frames_rejected=int(len(est) - n_used), cameras=cams, warnings=warnings,
+    )
+    return res, artifacts
+
+
+def _camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[_FrameInput], diag_idx: list[int],
+                        feats: dict[int, tuple[torch.Tensor, torch.Tensor]], cid: str, lid: str, pose: np.ndarray,
+                        own: np.ndarray | None, opts: CalibrationOptions) -> CameraDiagnostics:
+    cam = rig.sensor(cid)
+    intr = cam.intrinsics
+    assert intr is not None
+    cam_T_lidar = se3_inverse(rig.base_T(cid)) @ pose
+    n_pts, cov, edges, fscores, frames_with = [], [], [], [], 0
+    for i in diag_idx:
+        x = inputs[i]
+        if cid not in x.frame.images:
+            continue
+        frames_with += 1
+        xyz = x.frame.clouds[lid].xyz
+        if len(xyz) > 30_000:
+            xyz = xyz[:: math.ceil(len(xyz) / 30_000)]
+        n, c = projection_stats(xyz, intr.K, cam_T_lidar, intr.width, intr.height)
+        n_pts.append(n * len(x.frame.clouds[lid]) / max(len(xyz), 1))
+        cov.append(c)
+        img = x.frame.images[cid].image
+        if intr.is_distorted:
+            img = undistort(img, intr)
+        e = edge_score(img, xyz, intr.K, cam_T_lidar)
+        if e is not None:
+            edges.append(e)
+        if i in feats and cid in x.pf.camera_ids:
+            j = x.pf.camera_ids.index(cid)
+            f_rgb, f_pts = feats[i]
+            # points of the sample, in the LiDAR frame, and the preprocessed camera's K
+            xyz_s = transform_points(se3_inverse(x.sample.rig_T_lidar_init), x.sample.points[:, :3].astype(np.float64))
+            fs = feature_score(f_rgb[j], f_pts, xyz_s, x.pf.K[j], se3_inverse(x.pf.rig_T_cam[j]) @ pose,
+                               lm.image_size, lm.model.image_encoder.stride)
+            if fs is not None:
+                fscores.append(fs)
+    points = int(np.mean(n_pts)) if n_pts else 0
+    coverage = float(np.mean(cov)) if cov else 0.0
+    e_score = float(np.median(edges)) if edges else None
+    f_score = float(np.mean(fscores)) if fscores else None
+    disagreement = None
+    if own is not None:
+        r, tr = residuals(own[None], pose)
+        disagreement = RotTrans(rot_deg=float(r[0]), trans_m=float(tr[0]))
+    if frames_with == 0 or points < opts.min_camera_points:
+        status, msg = "insufficient_data", (
+            f"{points} LiDAR points in view per frame (need {opts.min_camera_points}); this camera cannot be checked"
+            if frames_with else "no frame has an image from this camera")
+    elif disagreement is None:
+        status, msg = "ok", "no per-camera estimate was computed"
+    elif disagreement.rot_deg > opts.suspect_rot_deg or disagreement.trans_m > opts.suspect_trans_m:
+        status, msg = "suspect", (
+            f"this camera alone puts the LiDAR {disagreement.rot_deg:.2f}° / {disagreement.trans_m:.3f} m away from "
+            f"the fused estimate (limits {opts.suspect_rot_deg}° / {opts.suspect_trans_m} m): check its extrinsic "
+            "and intrinsics")
+    else:
+        status, msg = "ok", (f"agrees with the fused estimate within {disagreement.rot_deg:.2f}° / "
+                             f"{disagreement.trans_m:.3f} m")
+    return CameraDiagnostics(
+        camera_id=cid, cam_T_lidar=cam_T_lidar.tolist(), status=status, message=msg, points_in_view=points,
+        coverage=coverage, feature_score=f_score, edge_score=e_score, disagreement=disagreement,
+        estimate_rig_T_lidar=own.tolist() if own is not None else None,
+    )
+
+
+def _flag_relative(cams: list[CameraDiagnostics], opts: CalibrationOptions) -> None:
+    """A camera whose image edges line up far worse than the others' under the same estimate is suspect too."""
+    scored = [c for c in cams if c.edge_score is not None and c.status == "ok"]
+    if len(scored) < 3:
+        return
+    for c in scored:
+        others = [o.edge_score for o in scored if o is not c]
+        ref = float(np.median(others))  # type: ignore[arg-type]
+        if ref > 1.2 and c.edge_score is not None and c.edge_score < 1.0 + 0.25 * (ref - 1.0):
+            c.status = "suspect"
+            c.message = (f"LiDAR depth edges do not line up with this camera's image edges (edge score "
+                         f"{c.edge_score:.2f} vs {ref:.2f} for the other cameras): check its extrinsic and intrinsics")
+
+
+def apply_result(rig: Rig, result: CalibrationResult) -> Rig:
+    """The rig with every calibrated LiDAR moved to its estimate (``source = "calibrated"``)."""
+    out = rig
+    for r in result.lidars:
+        out = out.with_sensor_pose(r.lidar_id, np.array(r.rig_T_lidar), source="calibrated")
+    return out
