@@ -22,3 +22,51 @@ def real_data() -> Path:
 @pytest.fixture(scope="session")
 def rigs_dir() -> Path:
     return RIGS
+
+
+def small_rig_dict(width: int = 256, height: int = 128) -> dict:
+    """rigs/synthetic_surround6.json with its images shrunk to ``width x height`` (fast simulation in tests)."""
+    import json
+
+    d = json.loads((RIGS / "synthetic_surround6.json").read_text())
+    for s in d["sensors"]:
+        if s["type"] == "camera":
+            i = s["intrinsics"]
+            f = width / i["width"]
+            i.update(width=width, height=height, fx=i["fx"] * f, fy=i["fy"] * f, cx=width / 2, cy=height / 2)
+    return d
+
+
+@pytest.fixture(scope="session")
+def tiny_rig_path(tmp_path_factory) -> Path:
+    from calibbev.rig import Rig
+
+    p = tmp_path_factory.mktemp("rigs") / "tiny_rig.json"
+    Rig.parse(small_rig_dict()).save(p)
+    return p
+
+
+TINY_MODEL = {
+    "model.channels": 8, "model.image_size": [64, 128], "model.image.width": 8, "model.image.c_rgb": 16,
+    "model.points.num_points": 256, "model.points.centroids": [32, 8], "model.points.widths": [8, 16, 32],
+    "model.points.global_width": 32, "model.points.c_pts": 16, "model.points.k": 8,
+    "model.volume.size": [32, 2, 32], "model.bev.fusion_channels": 16, "model.bev.decoder_width": 8,
+    "model.bev.head_hidden": 32,
+}
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory, tiny_rig_path) -> Path:
+    """An untrained tiny model saved as a checkpoint (exercises code paths, not accuracy)."""
+    import torch
+
+    from calibbev.model.calibbev import CalibBEV
+    from calibbev.train import get_train_config, save_checkpoint
+
+    cfg = get_train_config("lite", {**TINY_MODEL, "data": f"synthetic:{tiny_rig_path}"})
+    torch.manual_seed(0)
+    model = CalibBEV(cfg.model)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, cfg=cfg, model=model, stage="explicit", step=0, done=True, optimizer=None,
+                    scheduler=None, position=0)
+    return path

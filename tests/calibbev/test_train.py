@@ -14,17 +14,13 @@ import torch
 
 from calibbev.cli import main
 from calibbev.errors import BadInputError, ConfigMismatchError
-from calibbev.rig import Rig
 from calibbev.train import Trainer, get_train_config, load_checkpoint, train
+from tests.conftest import TINY_MODEL
 
 REPO = Path(__file__).resolve().parents[2]
 
 TINY = {
-    "model.channels": 8, "model.image_size": [64, 128], "model.image.width": 8, "model.image.c_rgb": 16,
-    "model.points.num_points": 256, "model.points.centroids": [32, 8], "model.points.widths": [8, 16, 32],
-    "model.points.global_width": 32, "model.points.c_pts": 16, "model.points.k": 8,
-    "model.volume.size": [32, 2, 32], "model.bev.fusion_channels": 16, "model.bev.decoder_width": 8,
-    "model.bev.head_hidden": 32,
+    **TINY_MODEL,
     "batch_size": 2, "implicit.steps": 4, "implicit.lr_halve_every": 2, "explicit.steps": 2,
     "ckpt_every": 2, "val_every": 100, "val_frames": 2, "log_every": 1,
     "synthetic.train_frames": 6, "synthetic.val_frames": 2, "synthetic.frames_per_scene": 3,
@@ -32,18 +28,9 @@ TINY = {
 
 
 @pytest.fixture(scope="module")
-def tiny_setup(tmp_path_factory):
-    """A 6-camera rig with 256x128 images and a shared cache of rendered frames."""
-    root = tmp_path_factory.mktemp("train")
-    d = json.loads((REPO / "rigs" / "synthetic_surround6.json").read_text())
-    for s in d["sensors"]:
-        if s["type"] == "camera":
-            i, f = s["intrinsics"], 256 / 640
-            i.update(width=256, height=128, fx=i["fx"] * f, fy=i["fy"] * f, cx=128.0, cy=64.0)
-    rig_path = root / "tiny_rig.json"
-    Rig.parse(d).save(rig_path)
-    cache = root / "cache"
-    return rig_path, cache
+def tiny_setup(tmp_path_factory, tiny_rig_path):
+    """The tiny 6-camera rig (256x128 images) and a shared cache of rendered frames."""
+    return tiny_rig_path, tmp_path_factory.mktemp("train") / "cache"
 
 
 def tiny_cfg(tiny_setup, **over):
