@@ -1,0 +1,65 @@
+"""End-to-end calibration throughput: simulate a log, then time ``calibbev.engine.calibrate`` reading it from the
+MCAP file (decode, sync, selection, preprocessing, fused inference, per-camera estimates, diagnostics, overlays).
+
+    python bench/engine.py [--frames 50] [--checkpoint CKPT] [--no-per-camera] [--threads N]
+
+Prints frames/s and the per-stage timings as a markdown table (docs/BENCHMARKS.md records the results).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=50)
+    ap.add_argument("--rig", default=str(REPO / "rigs" / "synthetic_surround6.json"))
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--no-per-camera", action="store_true")
+    ap.add_argument("--no-overlays", action="store_true")
+    ap.add_argument("--refine-iterations", type=int)
+    ap.add_argument("--threads", type=int)
+    args = ap.parse_args()
+
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from calibbev.data.mcap_log import McapFrameSource
+    from calibbev.data.mcap_write import write_log
+    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.rig import Rig
+    from calibbev.sim.simulate import simulate
+
+    rig = Rig.load(args.rig)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "drive.mcap"
+        t = time.perf_counter()
+        write_log(log, rig, simulate(rig, args.frames, args.seed))
+        mb = log.stat().st_size / 1e6
+        print(f"simulated {args.frames} frames into {mb:.0f} MB in {time.perf_counter() - t:.0f} s")
+        model = load_model(args.checkpoint)
+        opts = CalibrationOptions(max_frames=args.frames, per_camera=not args.no_per_camera,
+                                  overlays=not args.no_overlays)
+        if args.refine_iterations is not None:
+            opts.refine_iterations = args.refine_iterations
+        t = time.perf_counter()
+        res = calibrate(rig, McapFrameSource(log, rig), options=opts, model=model,
+                        artifacts_dir=Path(tmp) / "overlays")
+        wall = time.perf_counter() - t
+    used = res.lidars[0].frames_used + res.lidars[0].frames_rejected
+    print("\n| frames | wall s | frames/s | threads | per-camera | " + " | ".join(res.timings_s) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(res.timings_s))
+    print(f"| {used} | {wall:.1f} | {used / wall:.2f} | {torch.get_num_threads()} | {not args.no_per_camera} | "
+          + " | ".join(f"{v:.2f}" for v in res.timings_s.values()) + " |")
+
+
+if __name__ == "__main__":
+    main()
