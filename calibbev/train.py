@@ -24,7 +24,7 @@ import torch
 
 from calibbev import __version__
 from calibbev.data.frame import Frame
-from calibbev.data.perturb import PROTOCOL_NAMES, sample_perturbations
+from calibbev.data.perturb import PROTOCOL_NAMES, PROTOCOLS, sample_perturbations
 from calibbev.data.preprocess import CROP_PRESETS, preprocess_frame, spec_for_size
 from calibbev.data.specs import FrameDataset, SyntheticOptions, open_frames, parse_data_spec
 from calibbev.errors import BadInputError, ConfigMismatchError, NotFoundError
@@ -374,9 +374,14 @@ class Trainer:
             frames = open_frames(spec, "val", synthetic=self.cfg.synthetic, cache_dir=self.out / "cache",
                                  progress=self.log)
             n = min(self.cfg.val_frames, len(frames))
-            protocol = self.cfg.protocol
-            self._val = [build_sample(frames[i], self.cfg, protocol, sample_rng(self.cfg.seed, 0, i, salt=99),
-                                      mode="center") for i in range(n)]
+            # a mixed protocol is validated on each of its protocols in turn (reported separately)
+            protos = list(PROTOCOLS) if self.cfg.protocol == "mix" else [self.cfg.protocol]
+            self._val = []
+            for i in range(n):
+                s = build_sample(frames[i], self.cfg, protos[i % len(protos)], sample_rng(self.cfg.seed, 0, i,
+                                                                                          salt=99), mode="center")
+                s.meta["protocol"] = protos[i % len(protos)]
+                self._val.append(s)
         return self._val
 
     # -- loop ----------------------------------------------------------------------------------------------------------
@@ -499,15 +504,20 @@ class Trainer:
         model = self.model
         was = model.training
         model.eval()
-        res = evaluate_samples(model, self.val_samples(), batch_size=self.cfg.batch_size, device=self.dist.device)
+        samples = self.val_samples()
+        rec: dict[str, Any] = {"stage": stage, "step": step}
+        for proto in sorted({s.meta["protocol"] for s in samples}):
+            group = [s for s in samples if s.meta["protocol"] == proto]
+            res = evaluate_samples(model, group, batch_size=self.cfg.batch_size, device=self.dist.device)
+            rec[f"val/{proto}"] = res["final"]
+            rec[f"val_coarse/{proto}"] = res["coarse"]
+            f, c = res["final"], res["coarse"]
+            self.log(f"[{stage} {step}] val {proto}: RRE {f['rre_mean']:.3f}° RTE {f['rte_mean']:.3f} m "
+                     f"acc {f['accuracy']:.1f}% (coarse {c['rre_mean']:.3f}° {c['rte_mean']:.3f} m; n={f['n']})")
         model.train(was)
-        rec = {"stage": stage, "step": step, "val": res["final"], "val_coarse": res["coarse"]}
         if metrics_file:
             metrics_file.write(json.dumps(rec) + "\n")
             metrics_file.flush()
-        f = res["final"]
-        self.log(f"[{stage} {step}] val: RRE {f['rre_mean']:.3f}° RTE {f['rte_mean']:.3f} m "
-                 f"acc {f['accuracy']:.1f}% (n={f['n']})")
         return rec
 
 
