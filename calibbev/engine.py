@@ -19,7 +19,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -50,6 +49,7 @@ from calibbev.results import (
     pose_fields,
 )
 from calibbev.rig import Rig
+from calibbev.util import sha256_file
 
 Progress = Callable[[str, float], None]
 
@@ -105,13 +105,6 @@ class LoadedModel:
         return spec_for_size(width, height, out=(H, W))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
 
 def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> LoadedModel:
     """Load a checkpoint (default: the shipped ``calibbev/weights`` one) for inference."""
@@ -126,7 +119,7 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> Loa
     dev = torch.device(device)
     model = model_from_checkpoint(blob, dev)
     cfg = config_from_checkpoint(blob)
-    sha = _sha256(path)
+    sha = sha256_file(path)
     card_path = path.with_suffix(".json")
     card = json.loads(card_path.read_text()) if card_path.is_file() else dict(blob.get("metrics") or {})
     crop = cfg.crop or parse_data_spec(cfg.data).kind

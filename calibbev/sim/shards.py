@@ -26,7 +26,6 @@ by ``(seed, q)``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -47,6 +46,7 @@ from calibbev.rig import Rig
 from calibbev.sim.config import SimConfig
 from calibbev.sim.jitter import jitter_rig
 from calibbev.sim.simulate import simulate
+from calibbev.util import sha256_file
 
 SEQUENCE_SPACING_NS = 3600 * 10**9  # drive q starts q hours after config.start_time_ns, so stamps never repeat
 FORMAT = "calibbev-sim-shards"
@@ -85,13 +85,6 @@ def encode_image(rgb: np.ndarray, codec: ImageCodec, jpeg_quality: int = 95) -> 
         raise BadInputError(f"could not encode a {rgb.shape} image as {codec}")
     return buf.reshape(-1)
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -145,7 +138,7 @@ def write_shards(
         np.savez(bio, **buf)
         _atomic_write_bytes(out / name, bio.getvalue())
         shards.append({"file": name, "frames": slot, "bytes": (out / name).stat().st_size,
-                       "sha256": _sha256(out / name)})
+                       "sha256": sha256_file(out / name)})
         buf, slot = {}, 0
 
     done = 0
@@ -289,7 +282,7 @@ class ShardDataset:
         size = path.stat().st_size
         if size != info["bytes"]:
             raise CorruptFileError(f"{path}: {size} bytes, the manifest says {info['bytes']} (truncated or replaced)")
-        if self.verify and _sha256(path) != info["sha256"]:
+        if self.verify and sha256_file(path) != info["sha256"]:
             raise CorruptFileError(f"{path}: SHA-256 does not match the manifest (the file is corrupted)")
         try:
             with np.load(path, allow_pickle=False) as z:
