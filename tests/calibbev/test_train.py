@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -143,3 +144,27 @@ def test_torchrun_two_processes_gloo(tiny_setup, tmp_path):
     blob = load_checkpoint(tmp_path / "ddp" / "model.pt")
     assert blob["stage"] == "explicit" and blob["stage_done"]
     assert blob["position"] == 1 * 2 * 2  # one explicit step x batch 2 x 2 processes
+
+
+def test_training_sample_target_moves_points_back_to_the_truth(tiny_setup):
+    from calibbev import geometry as g
+    from calibbev.rig import Rig
+    from calibbev.sim.simulate import simulate
+    from calibbev.train import build_sample, sample_rng
+
+    rig_path, _ = tiny_setup
+    rig = Rig.load(rig_path)
+    frame = next(iter(simulate(rig, 1, seed=3)))
+    cfg = tiny_cfg(tiny_setup, camera_dropout=0.0)
+    for protocol in ("drift", "sixdof", "planar360"):
+        s = build_sample(frame, cfg, protocol, sample_rng(0, 0, 1), mode="random")
+        # the network's input points, corrected by the target, are the sweep's points where the rig puts them
+        xyz_vol = g.transform_points(s.vol_T_rig, s.points[:, :3].astype(np.float64))
+        corrected_rig = g.transform_points(g.se3_inverse(s.vol_T_rig), g.transform_points(s.delta_gt_vol, xyz_vol))
+        sweep = frame.clouds["lidar_top"].points
+        truth = g.transform_points(rig.base_T("lidar_top"), sweep[:, :3].astype(np.float64))
+        # every corrected point is one of the true points (the sample draws a subset), to float32 precision
+        d2 = ((corrected_rig ** 2).sum(1)[:, None] - 2 * corrected_rig @ truth.T + (truth ** 2).sum(1)[None])
+        assert np.sqrt(np.clip(d2.min(axis=1), 0, None)).max() < 2e-3, protocol
+        # and the uncorrected input is displaced by the protocol's perturbation
+        assert np.abs(s.points[:, :3] - corrected_rig).max() > 0.01
