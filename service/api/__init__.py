@@ -1,0 +1,17 @@
+"""HTTP routes, one module per resource; each route is a thin call into the service layer."""
+
+from __future__ import annotations
+
+from fastapi import FastAPI
+
+from service.api import health, jobs, models, rigs, uploads
+from service.schemas.common import PROBLEM_RESPONSES
+
+
+def include_routes(app: FastAPI) -> None:
+    """Mount every resource's router on ``app``, each directly (FastAPI matches nested routers level by level, so a
+    flat tree is faster), the status poll first since it is the hottest path."""
+    app.include_router(jobs.router, prefix="/v1", responses=PROBLEM_RESPONSES)
+    app.include_router(health.router)
+    for module in (uploads, rigs, models):
+        app.include_router(module.router, prefix="/v1", responses=PROBLEM_RESPONSES)

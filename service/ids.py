@@ -1,0 +1,52 @@
+"""Generated identifiers and opaque pagination cursors.
+
+Ids are ``<prefix>_<26 chars>``: a ULID-like value (48-bit millisecond time + 80 random bits, Crockford base32), so
+that they sort by creation time, which makes ``ORDER BY id`` a stable, index-friendly list order. Files on disk are
+named by these ids only.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import secrets
+import time
+from typing import Any
+
+from calibbev.errors import BadInputError
+
+_ALPHABET = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
+ID_PATTERN = r"^[a-z]{2,6}_[0-9A-HJKMNP-TV-Z]{26}$"
+_ID_RE = re.compile(ID_PATTERN)
+
+
+def new_id(prefix: str) -> str:
+    """A new time-ordered id, e.g. ``job_01JF3Q1M8T0ZC6Y2V4N7R9K5PB``."""
+    value = (int(time.time() * 1000) << 80) | secrets.randbits(80)
+    chars = []
+    for _ in range(26):
+        chars.append(_ALPHABET[value & 31])
+        value >>= 5
+    return f"{prefix}_{''.join(reversed(chars))}"
+
+
+def is_id(value: str, prefix: str) -> bool:
+    return bool(_ID_RE.match(value)) and value.startswith(prefix + "_")
+
+
+def encode_cursor(data: dict[str, Any]) -> str:
+    """An opaque cursor (base64url JSON); clients pass it back unchanged."""
+    raw = json.dumps(data, separators=(",", ":"), sort_keys=True).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> dict[str, Any]:
+    try:
+        pad = "=" * (-len(cursor) % 4)
+        data = json.loads(base64.urlsafe_b64decode(cursor + pad))
+    except (ValueError, TypeError):
+        raise BadInputError("cursor: not a cursor returned by this API") from None
+    if not isinstance(data, dict):
+        raise BadInputError("cursor: not a cursor returned by this API")
+    return data

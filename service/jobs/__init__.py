@@ -1,0 +1,1 @@
+"""Job execution: the store/queue, submission, the job function, the embedded worker and dispatching."""

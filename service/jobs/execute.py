@@ -1,0 +1,308 @@
+"""Running one calibration job: the only place the service calls the calibration engine.
+
+:func:`run_job` is called by the embedded worker (:mod:`service.jobs.local_worker`) and the Celery task
+(:mod:`service.worker`) alike, for a job that the caller has claimed (it holds the lease). It builds the frame
+source (the uploaded MCAP log or the stored frame files), calls ``calibrate`` with a progress callback that writes
+stage/progress to the database and a ``should_cancel`` that reads the cancel flag (and notices a lost lease or the
+job timeout), stores the result and the overlay artifacts, and maps failures:
+
+* :class:`CancelledError` -> ``cancelled`` (or ``failed`` with code ``timeout``);
+* any other :class:`calibbev.errors.CalibBEVError` (bad input, insufficient data, unknown LiDAR) -> ``failed`` at once
+  with that problem: retrying would fail the same way;
+* any other exception -> the attempt fails and the job is retried while attempts remain (it may be transient:
+  out of memory, a lost device), then ``failed``.
+
+A heartbeat thread renews the lease every ``heartbeat_interval`` while the engine runs.
+
+The engine is imported lazily from ``settings.engine_module`` (``calibbev.engine``). :class:`JobRunner` takes
+``calibrate_fn`` / ``load_model_fn`` to substitute it explicitly (tests, benchmarks).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from calibbev.errors import CalibBEVError, CancelledError, NotFoundError
+from service.db.database import Database
+from service.errors import error_to_dict, problem_body
+from service.jobs.store import ClaimedJob, JobStore
+from service.settings import Settings
+
+log = logging.getLogger("calibbev.service.worker")
+
+CalibrateFn = Callable[..., Any]
+LoadModelFn = Callable[..., Any]
+
+
+class EngineUnavailable(RuntimeError):
+    """The engine module cannot be imported or its model cannot be loaded."""
+
+
+def job_dir(settings: Settings, job_id: str) -> Path:
+    return settings.data_dir / "jobs" / job_id
+
+
+def artifacts_dir(settings: Settings, job_id: str) -> Path:
+    return job_dir(settings, job_id) / "artifacts"
+
+
+@dataclass
+class _Lease:
+    """Shared between the engine thread and the heartbeat thread."""
+
+    lost: threading.Event = field(default_factory=threading.Event)
+    stop: threading.Event = field(default_factory=threading.Event)
+    cancel_seen: bool = False
+
+
+class JobRunner:
+    """Holds the engine functions and the loaded model of one worker process.
+
+    ``calibrate_fn`` / ``load_model_fn`` replace ``<engine_module>.calibrate`` / ``.load_model`` (the explicit
+    injection point for tests); ``stop_requested`` (a callable) lets a shutting-down worker give its job back.
+    """
+
+    def __init__(self, settings: Settings, db: Database | None = None, *, calibrate_fn: CalibrateFn | None = None,
+                 load_model_fn: LoadModelFn | None = None, worker_id: str = "worker",
+                 stop_requested: Callable[[], bool] | None = None) -> None:
+        self.settings = settings
+        self.db = db or Database(settings.db_url)
+        self.store = JobStore(self.db, settings.lease_seconds, settings.max_attempts)
+        self.worker_id = worker_id
+        self._calibrate = calibrate_fn
+        self._load_model = load_model_fn
+        self.model: Any = None
+        self.load_error: str | None = None
+        self.stop_requested = stop_requested or (lambda: False)
+        self.current_job: str | None = None
+
+    # -- engine --------------------------------------------------------------------------------------------------------
+
+    def _engine(self) -> tuple[CalibrateFn, LoadModelFn]:
+        if self._calibrate is not None and self._load_model is not None:
+            return self._calibrate, self._load_model
+        try:
+            mod = importlib.import_module(self.settings.engine_module)
+        except ImportError as exc:
+            raise EngineUnavailable(f"the calibration engine ({self.settings.engine_module}) cannot be imported: "
+                                    f"{exc}") from exc
+        return self._calibrate or mod.calibrate, self._load_model or mod.load_model
+
+    def load(self) -> Any:
+        """Load the model once (the shipped checkpoint unless ``settings.checkpoint``). Raises EngineUnavailable."""
+        if self.model is not None:
+            return self.model
+        try:
+            _, load_model = self._engine()
+            t0 = time.perf_counter()
+            self.model = load_model(self.settings.checkpoint, device=self.settings.device)
+            log.info("model %s loaded on %s in %.1f s", getattr(self.model.info, "id", "?"), self.settings.device,
+                     time.perf_counter() - t0)
+        except EngineUnavailable as exc:
+            self.load_error = str(exc)
+            raise
+        except Exception as exc:
+            self.load_error = f"the model could not be loaded: {type(exc).__name__}: {exc}"
+            raise EngineUnavailable(self.load_error) from exc
+        self.load_error = None
+        return self.model
+
+    @property
+    def ready(self) -> bool:
+        return self.model is not None
+
+    def model_report(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+        if self.model is None:
+            return None, None
+        info = self.model.info
+        info_d = info.model_dump(mode="json") if hasattr(info, "model_dump") else dict(info)
+        card = getattr(self.model, "card", None) or {}
+        return info_d, dict(card)
+
+    # -- one job -------------------------------------------------------------------------------------------------------
+
+    def claim_and_run(self, job_id: str) -> str | None:
+        """Claim ``job_id`` (if still queued) and run it; the new state, or None when it was not claimable."""
+        job = self.store.claim(job_id, self.worker_id)
+        if job is None:
+            return None
+        return run_job(job.id, runner=self, job=job)
+
+    def run_next(self) -> str | None:
+        job = self.store.claim_next(self.worker_id)
+        if job is None:
+            return None
+        return run_job(job.id, runner=self, job=job)
+
+
+def _frames_for(runner: JobRunner, job: ClaimedJob, rig: Any) -> Any:
+    s = runner.settings
+    opts = job.options
+    if job.source == "upload":
+        from calibbev.data.mcap_decode import McapLimits
+        from calibbev.data.mcap_log import McapFrameSource, SyncOptions
+        from service.core.uploads import UploadStore
+
+        if job.upload_id is None:
+            raise NotFoundError("the job's upload was deleted before the job ran")
+        path = UploadStore(runner.db, s).require_ready(job.upload_id)
+        if not path.exists():
+            raise NotFoundError(f"upload {job.upload_id}'s file was deleted before the job ran")
+        sync_kw: dict[str, Any] = {"start_ns": opts.get("start_ns"), "end_ns": opts.get("end_ns")}
+        if opts.get("tolerance_ns") is not None:
+            sync_kw["tolerance_ns"] = int(opts["tolerance_ns"])
+        limits = McapLimits(max_image_width=s.max_image_side, max_image_height=s.max_image_side,
+                            max_points=s.max_points)
+        return McapFrameSource(path, rig, options=SyncOptions(**sync_kw), limits=limits)
+    from calibbev.data.files import DecodeLimits
+    from service.jobs.frames import StoredFrameSource
+
+    limits = DecodeLimits(max_bytes=s.max_file_bytes, max_image_side=s.max_image_side, max_points=s.max_points)
+    return StoredFrameSource(job_dir(s, job.id) / "frames", rig, limits)
+
+
+class _Progress:
+    """Writes stage/progress to the database, at most every 0.25 s unless the stage changes."""
+
+    def __init__(self, store: JobStore, job_id: str, owner: str) -> None:
+        self.store, self.job_id, self.owner = store, job_id, owner
+        self.stage: str | None = None
+        self.last = 0.0
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.monotonic()
+        if stage == self.stage and now - self.last < 0.25 and fraction < 1.0:
+            return
+        self.stage, self.last = stage, now
+        try:
+            self.store.set_progress(self.job_id, self.owner, str(stage), float(fraction))
+        except Exception as exc:  # progress is advisory; the heartbeat will notice a real database problem
+            log.warning("job %s: progress not recorded: %s", self.job_id, exc)
+
+
+def _heartbeat_loop(store: JobStore, job_id: str, owner: str, interval: float, lease: _Lease) -> None:
+    while not lease.stop.wait(interval):
+        try:
+            hb = store.heartbeat(job_id, owner)
+        except Exception as exc:  # a transient database error: try again next period (the lease has slack)
+            log.warning("job %s: heartbeat failed: %s", job_id, exc)
+            continue
+        if not hb.lease_ok:
+            log.warning("job %s: lease lost (taken over or cancelled)", job_id)
+            lease.lost.set()
+            return
+        lease.cancel_seen = lease.cancel_seen or hb.cancel_requested
+
+
+def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) -> str:
+    """Run a job the runner's worker has claimed; returns its new state (``lost`` if the lease was lost).
+
+    This is the one function that calls the calibration engine (lazily imported).
+    """
+    store, settings, owner = runner.store, runner.settings, runner.worker_id
+    if job is None or job.id != job_id:
+        raise ValueError(f"run_job needs the ClaimedJob of {job_id}")
+    lease = _Lease()
+    hb = threading.Thread(target=_heartbeat_loop, name=f"heartbeat-{job_id}",
+                          args=(store, job_id, owner, settings.heartbeat_interval, lease), daemon=True)
+    hb.start()
+    runner.current_job = job_id
+    deadline = time.monotonic() + settings.job_timeout_seconds
+    why_stop: list[str] = []
+
+    def should_cancel() -> bool:
+        if lease.lost.is_set():
+            why_stop.append("lost")
+        elif runner.stop_requested():
+            why_stop.append("shutdown")
+        elif time.monotonic() > deadline:
+            why_stop.append("timeout")
+        elif lease.cancel_seen or store.should_stop(job_id, owner):
+            why_stop.append("cancel")
+        return bool(why_stop)
+
+    t0 = time.perf_counter()
+    try:
+        calibrate, _ = runner._engine()
+        model = runner.load()
+        from calibbev.rig import Rig
+
+        progress = _Progress(store, job_id, owner)
+        progress("reading", 0.0)
+        rig = Rig.parse(job.rig_json)
+        frames = _frames_for(runner, job, rig)
+        out = artifacts_dir(settings, job_id)
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True, exist_ok=True)
+        engine_mod = importlib.import_module(settings.engine_module) if runner._calibrate is None else None
+        options = _engine_options(engine_mod, job.options, settings)
+        if should_cancel():
+            raise CancelledError("cancelled before the engine started")
+        result = calibrate(rig, frames, None, options, model=model, progress=progress, should_cancel=should_cancel,
+                           artifacts_dir=out)
+        result_d, artifacts = _check_result(result, out)
+        ok = store.succeed(job_id, owner, result_d, artifacts)
+        state = "succeeded" if ok else "lost"
+        log.info("job %s %s in %.2f s (attempt %d)", job_id, state, time.perf_counter() - t0, job.attempts)
+        return state
+    except CancelledError as exc:
+        reason = why_stop[0] if why_stop else "cancel"
+        if reason == "lost":
+            return "lost"
+        if reason == "shutdown":
+            store.release(job_id, owner, "the worker shut down")
+            return "queued"
+        if reason == "timeout":
+            err = problem_body(500, "timeout", f"the job ran longer than {settings.job_timeout_seconds:g} s "
+                                               "(CALIBBEV_JOB_TIMEOUT_SECONDS)")
+            return store.fail(job_id, owner, err, retry=False) or "lost"
+        log.info("job %s cancelled: %s", job_id, exc.message)
+        return "cancelled" if store.mark_cancelled(job_id, owner) else "lost"
+    except EngineUnavailable as exc:
+        err = problem_body(503, "engine-unavailable", str(exc))
+        return store.fail(job_id, owner, err, retry=True) or "lost"
+    except CalibBEVError as exc:
+        log.info("job %s failed: %s", job_id, exc.message)
+        return store.fail(job_id, owner, error_to_dict(exc), retry=False) or "lost"
+    except Exception as exc:
+        log.exception("job %s: attempt %d failed unexpectedly", job_id, job.attempts)
+        err = problem_body(500, "internal-error", f"{type(exc).__name__}: {exc}"[:2000])
+        return store.fail(job_id, owner, err, retry=True) or "lost"
+    finally:
+        lease.stop.set()
+        hb.join(timeout=5)
+        runner.current_job = None
+
+
+def _engine_options(engine_mod: Any, opts: dict[str, Any], settings: Settings) -> Any:
+    """``CalibrationOptions`` of the engine (or a plain namespace for an injected engine without one)."""
+    kw = {"lidar_ids": opts.get("lidar_ids"), "max_frames": int(opts.get("max_frames", 50)),
+          "start_ns": opts.get("start_ns"), "end_ns": opts.get("end_ns"), "refine": bool(opts.get("refine", True)),
+          "batch_size": settings.batch_size, "device": settings.device}
+    cls = getattr(engine_mod, "CalibrationOptions", None) if engine_mod is not None else None
+    if cls is None:
+        from service.testing.engine_double import CalibrationOptions as cls  # the same fields
+    return cls(**kw)
+
+
+def _check_result(result: Any, out: Path) -> tuple[dict[str, Any], list[str]]:
+    """The result as JSON and the artifact names that really are plain files in ``out``."""
+    from calibbev.results import CalibrationResult
+
+    res = result if isinstance(result, CalibrationResult) else CalibrationResult.model_validate(result)
+    artifacts = []
+    for name in res.artifacts:
+        p = out / name
+        if Path(name).name == name and not name.startswith(".") and p.is_file():
+            artifacts.append(name)
+        else:
+            log.warning("artifact %r listed by the engine is not a file in the artifacts folder; dropped", name)
+    return res.model_dump(mode="json"), artifacts

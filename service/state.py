@@ -1,0 +1,33 @@
+"""Everything the routes use, built once per app by :func:`service.app.create_app` (``app.state.services``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from service.core.rigs import RigRegistry
+from service.core.uploads import UploadStore
+from service.core.workers import WorkerRegistry
+from service.db.database import Database
+from service.jobs.dispatch import Dispatcher
+from service.jobs.local_worker import LocalWorkerSupervisor, Maintenance
+from service.jobs.store import JobStore
+from service.jobs.submit import JobService
+from service.metrics import Metrics
+from service.security import ApiKeyAuth
+from service.settings import Settings
+
+
+@dataclass
+class Services:
+    settings: Settings
+    db: Database
+    auth: ApiKeyAuth
+    metrics: Metrics
+    rigs: RigRegistry
+    uploads: UploadStore
+    store: JobStore
+    jobs: JobService
+    workers: WorkerRegistry
+    dispatcher: Dispatcher
+    supervisor: LocalWorkerSupervisor | None = None
+    maintenance: Maintenance | None = None

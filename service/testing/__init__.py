@@ -1,0 +1,1 @@
+"""Test support shipped with the service: an engine double with the engine's contract."""

@@ -1,0 +1,90 @@
+"""End to end with the REAL calibration engine (``calibbev.engine`` and its shipped checkpoint): a simulated drive
+with a wrong prior goes in through the API; the LiDAR estimate that comes out must be near the simulated ground truth
+and nearer than the prior. Skips, saying why, until the engine and its checkpoint exist. (The rest of the service
+suite runs against the real engine too with CALIBBEV_TEST_REAL_ENGINE=1.)
+
+Thresholds: CALIBBEV_TEST_MAX_ROT_DEG / CALIBBEV_TEST_MAX_TRANS_M (defaults in helpers.real_tolerance()).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from tests.service import helpers as h
+
+REASON = h.real_engine_unavailable_reason()
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(REASON is not None, reason=f"real engine: {REASON}")]
+
+FRAMES = int(os.environ.get("CALIBBEV_TEST_E2E_FRAMES", "8"))
+PRIOR_ROT_DEG, PRIOR_TRANS_M = 3.0, 0.15
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory):
+    """The full-size synthetic surround rig (its poses are the truth), a drive of it, and a wrong prior."""
+    from calibbev.rig import Rig
+
+    gt = Rig.load(h.RIGS / "synthetic_surround6.json")
+    frames = h.simulate_frames(gt, FRAMES, seed=11, config=h.sim_config(beams=32, azimuth_res_deg=0.2))
+    from calibbev.data.mcap_write import write_log
+
+    log = write_log(tmp_path_factory.mktemp("e2e") / "drive.mcap", gt, frames, image_format="jpeg")
+    return gt, frames, log, h.perturbed(gt, "lidar_top", PRIOR_ROT_DEG, PRIOR_TRANS_M)
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory: pytest.TempPathFactory):
+    s = h.settings(tmp_path_factory.mktemp("e2e-data"), engine_module="calibbev.engine", lease_seconds=60.0,
+                   max_frames_per_job=FRAMES, checkpoint=os.environ.get("CALIBBEV_CHECKPOINT"))
+    with h.app_client(s) as c:
+        h.wait_ready(c, timeout=300)
+        yield c
+
+
+def _check(client, job_id: str, gt, prior) -> None:
+    done = h.wait_job(client, job_id, timeout=1800)
+    assert done["state"] == "succeeded", done
+    res = client.get(f"/v1/calibration-jobs/{job_id}/result").json()
+    lid = res["lidars"][0]
+    rot, trans = h.pose_error(lid["rig_T_lidar"], gt.base_T("lidar_top"))
+    prior_rot, prior_trans = h.pose_error(prior.base_T("lidar_top"), gt.base_T("lidar_top"))
+    max_rot, max_trans = h.real_tolerance()
+    assert rot < prior_rot and trans < prior_trans, (rot, trans, prior_rot, prior_trans)
+    assert rot <= max_rot and trans <= max_trans, f"error {rot:.3f} deg / {trans:.3f} m vs the ground truth"
+    assert lid["frames_used"] >= 1 and len(lid["cameras"]) == len(gt.cameras)
+    for url in done["links"]["artifacts"]:
+        assert client.get(url).headers["content-type"] == "image/png"
+    models = client.get("/v1/models").json()
+    assert models["loaded"] and models["models"][0]["checkpoint_sha256"] == res["model"]["checkpoint_sha256"]
+
+
+def test_real_engine_from_an_upload(client, drive):
+    gt, _, log, prior = drive
+    upload_id = h.upload(client, log)
+    job = client.post("/v1/calibration-jobs", json={"upload_id": upload_id, "rig": prior.to_dict(),
+                                                     "max_frames": FRAMES})
+    assert job.status_code == 202, job.text
+    _check(client, job.json()["id"], gt, prior)
+
+
+def test_real_engine_from_frames(client, drive):
+    gt, frames, _, prior = drive
+    parts = [("files", (n, x, "application/octet-stream")) for n, x in h.frame_files(frames)]
+    job = client.post("/v1/calibration-jobs:frames", data={"rig": prior.to_json()}, files=parts)
+    assert job.status_code == 202, job.text
+    _check(client, job.json()["id"], gt, prior)
+
+
+def test_real_engine_cancellation(client, drive):
+    _, _, log, prior = drive
+    upload_id = h.upload(client, log)
+    job = client.post("/v1/calibration-jobs", json={"upload_id": upload_id, "rig": prior.to_dict(),
+                                                     "max_frames": FRAMES}).json()
+    h.wait_job(client, job["id"], until=("running", "succeeded"), timeout=300)
+    client.post(f"/v1/calibration-jobs/{job['id']}:cancel")
+    done = h.wait_job(client, job["id"], timeout=900)
+    assert done["state"] in ("cancelled", "succeeded")  # a fast engine may finish before the next batch
+    if done["state"] == "cancelled":
+        assert done["progress"] < 1.0
