@@ -42,6 +42,7 @@ class StageConfig:
     steps: int = 2000  # optimiser steps of this stage
     lr: float = 5e-4  # Adam learning rate
     lr_halve_every: int = 1000  # the learning rate halves every this many steps
+    warmup_steps: int = 200  # linear learning-rate warm-up from lr / warmup_steps
     weight_decay: float = 0.0
 
 
@@ -391,7 +392,8 @@ class Trainer:
         groups = self.model.param_groups()
         param_groups = [{"params": groups[name], "name": name} for name in self.model.trainable_groups(stage)]
         opt = torch.optim.Adam(param_groups, lr=sc.lr, weight_decay=sc.weight_decay)
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, sc.lr_halve_every), gamma=0.5)
+        warm, halve = max(1, sc.warmup_steps), max(1, sc.lr_halve_every)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 ** (s // halve))
         return opt, sched
 
     def run(self) -> Path:

@@ -37,17 +37,21 @@ class Fusion(nn.Module):
 class PoseHead(nn.Module):
     """Two 2-layer MLPs with ReLU: translation ``(B, 3)`` and interleaved sin/cos of three angles ``(B, 6)``.
 
-    The output layers start at zero weight with biases at the identity transform, so an untrained decoder predicts
-    "no correction" and early training is stable.
+    Each starts with a LayerNorm of the pooled feature (keeps the hidden pre-activations centred, so the ReLUs do not
+    all die; without it the first CPU run collapsed to a constant output within 500 steps). The output layers start
+    at 1/50 of the default initialisation with biases at the identity transform, so an untrained decoder predicts
+    "almost no correction" while every layer still receives a gradient.
     """
 
     def __init__(self, c_in: int, hidden: int) -> None:
         super().__init__()
-        self.trans = nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
-        self.rot = nn.Sequential(nn.Linear(c_in, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 6))
+        self.trans = nn.Sequential(nn.LayerNorm(c_in), nn.Linear(c_in, hidden), nn.ReLU(inplace=True),
+                                   nn.Linear(hidden, 3))
+        self.rot = nn.Sequential(nn.LayerNorm(c_in), nn.Linear(c_in, hidden), nn.ReLU(inplace=True),
+                                 nn.Linear(hidden, 6))
         for head, bias in ((self.trans, (0.0, 0.0, 0.0)), (self.rot, IDENTITY_SINCOS)):
-            nn.init.normal_(head[-1].weight, std=1e-3)
             with torch.no_grad():
+                head[-1].weight.mul_(0.02)
                 head[-1].bias.copy_(torch.tensor(bias))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

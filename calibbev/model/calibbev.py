@@ -113,7 +113,7 @@ class CalibBEV(nn.Module):
         if cfg.image.pretrained:
             load_torchvision_resnet(self.image_encoder.backbone, cfg.image.pretrained)
         self.point_encoder = PointEncoder(cfg.points, C)
-        self.fusion = Fusion(2 * C * Y, cfg.bev.fusion_channels)
+        self.fusion = Fusion((2 * C + int(cfg.volume.occupancy_channel)) * Y, cfg.bev.fusion_channels)
         dec = (cfg.bev.fusion_channels, cfg.bev.decoder_depth, cfg.bev.decoder_width, cfg.bev.head_hidden,
                cfg.bev.translation_scale, cfg.bev.decoder_norm)
         self.implicit = AlignmentDecoder(*dec)
@@ -186,6 +186,8 @@ class CalibBEV(nn.Module):
         f_pts, f_pts_c = self.point_encoder(pts_vol)  # B, P, C_pts / B, P, C
         with _fp32(batch.images):
             vol_pts, occupancy = scatter_points(f_pts_c.float(), xyz_vol, self.grid, batch.point_mask)
+            if self.cfg.volume.occupancy_channel:
+                vol_pts = torch.cat([vol_pts, torch.log1p(occupancy).unsqueeze(1)], dim=1)  # B, C+1, Z, Y, X
         enc = _Encoded(volume_to_bev(vol_rgb), vol_pts, batch.vol_T_rig)
         extras = {"f_rgb": f_rgb, "f_pts": f_pts, "coverage": valid.flatten(2).mean(-1), "occupancy": occupancy,
                   "xyz_vol": xyz_vol}

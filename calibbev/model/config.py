@@ -42,6 +42,7 @@ class PointEncoderConfig:
 class VolumeConfig:
     size: tuple[int, int, int] = (100, 4, 100)  # voxels along volume x (right), y (down), z (forward)
     half_extent_m: tuple[float, float, float] = (25.0, 5.0, 25.0)  # volume spans ±this around its origin
+    occupancy_channel: bool = True  # add log(1 + points per voxel) to the LiDAR volume (a geometric channel)
 
 
 @dataclass
