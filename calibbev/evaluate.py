@@ -50,14 +50,15 @@ def errors(P_pred: np.ndarray, P_gt: np.ndarray) -> dict[str, np.ndarray]:
 
 @torch.no_grad()
 def predict(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4,
-            device: str | torch.device = "cpu") -> dict[str, np.ndarray]:
-    """``rig_T_lidar`` estimates ``(N, 4, 4)`` float64, coarse and final, for samples with initial guesses."""
+            device: str | torch.device = "cpu", explicit: bool = True) -> dict[str, np.ndarray]:
+    """``rig_T_lidar`` estimates ``(N, 4, 4)`` float64, coarse and final, for samples with initial guesses.
+    ``explicit=False`` (a stage-1 model) makes the final estimate the coarse one."""
     coarse, final = [], []
     model.eval()
     for k in range(0, len(samples), batch_size):
         chunk = samples[k:k + batch_size]
         batch, _ = collate(chunk, device)
-        out = model(batch, run_explicit=True)
+        out = model(batch, run_explicit=explicit)
         r_T_v = se3_inverse(batch.vol_T_rig.double())
         for name, delta in (("coarse", out.delta_coarse), ("final", out.delta)):
             d_rig = (r_T_v @ delta.double() @ batch.vol_T_rig.double()).cpu().numpy()
@@ -67,12 +68,13 @@ def predict(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4
 
 
 def evaluate_samples(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4,
-                     device: str | torch.device = "cpu") -> dict[str, Any]:
-    """Summaries for the coarse and final estimates, and the per-sample errors."""
+                     device: str | torch.device = "cpu", explicit: bool = True) -> dict[str, Any]:
+    """Summaries for the coarse and final estimates, and the per-sample errors (``explicit=False``: a stage-1
+    model, whose final estimate is its coarse one)."""
     if not samples:
         raise BadInputError("no samples to evaluate")
     gt = np.stack([_gt(s) for s in samples])
-    pred = predict(model, samples, batch_size, device)
+    pred = predict(model, samples, batch_size, device, explicit)
     out: dict[str, Any] = {"per_sample": {}}
     for name in ("coarse", "final"):
         e = errors(pred[name], gt)
@@ -161,7 +163,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str, protocol: str, frames
 
             s = select_cameras(s, range(min(max_cameras, len(s.camera_ids))))
         samples.append(s)
-    res = evaluate_samples(model, samples, batch_size=batch_size, device=device)
+    res = evaluate_samples(model, samples, batch_size=batch_size, device=device,
+                           explicit=blob["stage"] == "explicit")
     res["meta"] = {"checkpoint": str(checkpoint), "data": data, "protocol": protocol, "seed": seed,
                    "stage": blob["stage"], "step": blob["step"], "cameras": max_cameras or "all"}
     return res

@@ -510,7 +510,8 @@ class Trainer:
         rec: dict[str, Any] = {"stage": stage, "step": step}
         for proto in sorted({s.meta["protocol"] for s in samples}):
             group = [s for s in samples if s.meta["protocol"] == proto]
-            res = evaluate_samples(model, group, batch_size=self.cfg.batch_size, device=self.dist.device)
+            res = evaluate_samples(model, group, batch_size=self.cfg.batch_size, device=self.dist.device,
+                                   explicit=stage == "explicit")
             rec[f"val/{proto}"] = res["final"]
             rec[f"val_coarse/{proto}"] = res["coarse"]
             f, c = res["final"], res["coarse"]
