@@ -86,6 +86,7 @@ class LoadedModel:
     card: dict[str, Any] = field(default_factory=dict)
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     crop: str | None = None  # crop preset the checkpoint was trained with (None: derived from the image size)
+    explicit_trained: bool = True  # False for a stage-1 checkpoint: its explicit branch is not used
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -124,7 +125,8 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> Loa
     card = json.loads(card_path.read_text()) if card_path.is_file() else dict(blob.get("metrics") or {})
     crop = cfg.crop or parse_data_spec(cfg.data).kind
     info = ModelInfo(id=sha[:12], preset=cfg.preset, version=__version__, checkpoint_sha256=sha)
-    return LoadedModel(model=model, info=info, card=card, device=dev, crop=crop)
+    return LoadedModel(model=model, info=info, card=card, device=dev, crop=crop,
+                       explicit_trained=blob["stage"] == "explicit")
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -256,7 +258,7 @@ def _estimate(lm: LoadedModel, samples: list[ModelSample], opts: CalibrationOpti
             chunk = samples[k:k + bs]
             batch, _ = collate(chunk, lm.device)
             out = model(batch, run_explicit=False)
-            if opts.refine:
+            if opts.refine and lm.explicit_trained:
                 delta, _ = model.refine(batch, max(1, opts.refine_iterations), out=out)
             else:
                 delta = out.delta_coarse
