@@ -58,6 +58,7 @@ class TrainConfig:
     explicit: StageConfig = field(default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
     clip_weight: float = 0.5  # α of the CLIP loss (0 disables it: the ablation's "implicit only")
     camera_dropout: float = 0.3  # share of training samples that keep only a random subset (1..NC-1) of cameras
+    curriculum_steps: int = 0  # with protocol "mix": the first N steps of stage 1 draw only sixdof and drift
     grad_clip: float = 10.0  # max gradient norm
     seed: int = 0
     crop: str | None = None  # crop preset (kitti, nuscenes, synthetic); default from the data kind
@@ -79,7 +80,8 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
               "explicit": {"steps": 120_000, "lr": 1e-5, "lr_halve_every": 51_000}, "ckpt_every": 5000,
               "val_every": 5000, "val_frames": 500},
     # Sized for two CPU cores (a few hours); see docs/MODEL_CARD.md for the run that made the shipped weights.
-    "lite": {"batch_size": 4, "implicit": {"steps": 6000, "lr": 5e-4, "lr_halve_every": 2000},
+    "lite": {"batch_size": 4, "curriculum_steps": 1500,
+             "implicit": {"steps": 6000, "lr": 5e-4, "lr_halve_every": 2000},
              "explicit": {"steps": 2000, "lr": 1e-4, "lr_halve_every": 1000}},
 }
 
@@ -123,7 +125,7 @@ def sample_rng(seed: int, epoch: int, index: int, salt: int = 0) -> np.random.Ge
 
 
 def build_sample(frame: Frame, cfg: TrainConfig, protocol: str, rng: np.random.Generator, mode: str,
-                 lidar_id: str | None = None) -> ModelSample:
+                 lidar_id: str | None = None, mix_weights: dict[str, float] | None = None) -> ModelSample:
     """Preprocess a frame (random or centre crop), sample points, perturb the LiDAR by the protocol."""
     rig = frame.gt_rig
     if rig is None:
@@ -134,7 +136,7 @@ def build_sample(frame: Frame, cfg: TrainConfig, protocol: str, rng: np.random.G
     lid = lidar_id or lidars[int(rng.integers(len(lidars)))]
     pf = preprocess_frame(frame, rig, crop_for(cfg, frame), cfg.model.points.num_points, mode=mode, rng=rng,
                           lidar_ids=[lid])
-    P = sample_perturbations(protocol, 1, rng)[0]
+    P = sample_perturbations(protocol, 1, rng, mix_weights)[0]
     sample = make_training_sample(pf, lid, P)
     nc = len(sample.camera_ids)
     if mode == "random" and nc > 1 and rng.random() < cfg.camera_dropout:
@@ -148,24 +150,31 @@ def build_sample(frame: Frame, cfg: TrainConfig, protocol: str, rng: np.random.G
 class TrainingSamples(torch.utils.data.Dataset):
     """Map-style dataset over ``(epoch, index)`` keys: a random crop and a fresh perturbation every draw."""
 
-    def __init__(self, frames: FrameDataset, cfg: TrainConfig) -> None:
+    def __init__(self, frames: FrameDataset, cfg: TrainConfig, stage: str = "implicit", world: int = 1) -> None:
         self.frames = frames
         self.cfg = cfg
+        self.stage = stage
+        self.world = world
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, key: tuple[int, int]) -> ModelSample:
-        epoch, i = key
+    def __getitem__(self, key: tuple[int, int, int]) -> ModelSample:
+        epoch, i, position = key
         rng = sample_rng(self.cfg.seed, epoch, i)
-        return build_sample(self.frames[i], self.cfg, self.cfg.protocol, rng, mode="random")
+        cfg = self.cfg
+        weights = None
+        step = position // max(1, cfg.batch_size * self.world)  # the optimiser step this sample belongs to
+        if cfg.protocol == "mix" and self.stage == "implicit" and step < cfg.curriculum_steps:
+            weights = {"sixdof": 1.0, "drift": 1.0}
+        return build_sample(self.frames[i], cfg, cfg.protocol, rng, mode="random", mix_weights=weights)
 
 
 class EpochSampler(torch.utils.data.Sampler):
     """A seeded permutation per epoch, sharded over ranks, that can start at any global position.
 
-    Yields ``(epoch, index)``. The global position counts samples consumed by all ranks together; rank r takes every
-    ``world``-th element of the global order starting at ``r``.
+    Yields ``(epoch, index, global position)``. The global position counts samples consumed by all ranks together;
+    rank r takes every ``world``-th element of the global order starting at ``r``.
     """
 
     def __init__(self, n: int, seed: int, rank: int = 0, world: int = 1, start: int = 0) -> None:
@@ -176,14 +185,14 @@ class EpochSampler(torch.utils.data.Sampler):
     def order(self, epoch: int) -> np.ndarray:
         return np.random.default_rng([self.seed, 7, epoch]).permutation(self.n)
 
-    def __iter__(self) -> Iterator[tuple[int, int]]:
+    def __iter__(self) -> Iterator[tuple[int, int, int]]:
         pos = self.start
         while True:
             epoch, offset = divmod(pos, self.n)
             order = self.order(epoch)
             for j in range(offset, self.n):
                 if (j - self.rank) % self.world == 0:
-                    yield epoch, int(order[j])
+                    yield epoch, int(order[j]), epoch * self.n + j
             pos = (epoch + 1) * self.n
 
     def __len__(self) -> int:  # infinite stream; len is one epoch per rank, for progress estimates only
@@ -437,7 +446,7 @@ class Trainer:
             sched.load_state_dict(blob["scheduler"])
             torch.set_rng_state(blob["rng"]["torch"])
         frames = self.train_frames()
-        data = TrainingSamples(frames, cfg)
+        data = TrainingSamples(frames, cfg, stage, dist.world)
         sampler = EpochSampler(len(data), cfg.seed, dist.rank, dist.world, start=position)
         loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler,
                                              num_workers=cfg.num_workers, collate_fn=_collate_list,

@@ -68,17 +68,25 @@ def _draw(protocol: Protocol, n: int, rng: np.random.Generator) -> np.ndarray:
     return P
 
 
-def sample_perturbations(protocol: str, n: int, seed: int | np.random.Generator | None = None) -> np.ndarray:
+def sample_perturbations(protocol: str, n: int, seed: int | np.random.Generator | None = None,
+                         mix_weights: dict[str, float] | None = None) -> np.ndarray:
     """Draw ``n`` perturbations ``P (n, 4, 4)`` float64 of the named protocol (see the module docstring).
 
     ``seed`` is an int (reproducible), a ``numpy.random.Generator`` (advanced in place) or None (fresh entropy).
+    ``mix_weights`` (protocol name -> weight) changes the shares of ``mix`` (default: equal).
     """
     if n < 0:
         raise BadInputError(f"n must be >= 0, got {n}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     if protocol != "mix":
         return _draw(get_protocol(protocol), n, rng)
-    which = rng.integers(0, len(PROTOCOLS), size=n)
+    w = np.ones(len(PROTOCOLS)) if mix_weights is None else np.array(
+        [float(mix_weights.get(name, 0.0)) for name in PROTOCOLS])
+    for name in mix_weights or {}:
+        get_protocol(name)
+    if not np.all(w >= 0) or w.sum() <= 0:
+        raise BadInputError(f"mix weights must be >= 0 and not all zero, got {mix_weights}")
+    which = rng.choice(len(PROTOCOLS), size=n, p=w / w.sum())
     out = np.empty((n, 4, 4))
     for i, proto in enumerate(PROTOCOLS.values()):
         idx = np.flatnonzero(which == i)

@@ -35,19 +35,20 @@ class Fusion(nn.Module):
 
 
 class PoseHead(nn.Module):
-    """Two 2-layer MLPs with ReLU: translation ``(B, 3)`` and interleaved sin/cos of three angles ``(B, 6)``.
+    """Two 2-layer MLPs: translation ``(B, 3)`` and interleaved sin/cos of three angles ``(B, 6)``.
 
-    Each starts with a LayerNorm of the pooled feature (keeps the hidden pre-activations centred, so the ReLUs do not
-    all die; without it the first CPU run collapsed to a constant output within 500 steps). The output layers start
-    at 1/50 of the default initialisation with biases at the identity transform, so an untrained decoder predicts
-    "almost no correction" while every layer still receives a gradient.
+    Each starts with a LayerNorm of the pooled feature and uses a leaky ReLU (slope 0.1) where the paper has a ReLU:
+    on CPU-sized training the heads' ReLUs all died within 500 steps (twice, with and without the LayerNorm), after
+    which the decoder got no gradient from the pose losses at all and the network predicted one constant transform.
+    A leaky unit cannot die. The output layers start at 1/50 of the default initialisation with biases at the
+    identity transform, so an untrained decoder predicts almost no correction.
     """
 
     def __init__(self, c_in: int, hidden: int) -> None:
         super().__init__()
-        self.trans = nn.Sequential(nn.LayerNorm(c_in), nn.Linear(c_in, hidden), nn.ReLU(inplace=True),
+        self.trans = nn.Sequential(nn.LayerNorm(c_in), nn.Linear(c_in, hidden), nn.LeakyReLU(0.1, inplace=True),
                                    nn.Linear(hidden, 3))
-        self.rot = nn.Sequential(nn.LayerNorm(c_in), nn.Linear(c_in, hidden), nn.ReLU(inplace=True),
+        self.rot = nn.Sequential(nn.LayerNorm(c_in), nn.Linear(c_in, hidden), nn.LeakyReLU(0.1, inplace=True),
                                  nn.Linear(hidden, 6))
         for head, bias in ((self.trans, (0.0, 0.0, 0.0)), (self.rot, IDENTITY_SINCOS)):
             with torch.no_grad():

@@ -52,7 +52,7 @@ class BEVConfig:
     decoder_width: int = 32  # stem width of the decoders (torchvision ResNet-18: 64)
     head_hidden: int = 128  # hidden width of the 2-layer translation / rotation MLPs
     translation_scale: float = 1.0  # metres per unit of translation-head output
-    decoder_norm: str = "group"  # "group" (batch-size independent) or "batch" (torchvision's)
+    decoder_norm: str = "batch"  # "batch" (the paper's ResNet-18) or "group" (batch-size independent)
 
 
 @dataclass

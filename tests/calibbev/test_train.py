@@ -168,3 +168,32 @@ def test_training_sample_target_moves_points_back_to_the_truth(tiny_setup):
         assert np.sqrt(np.clip(d2.min(axis=1), 0, None)).max() < 2e-3, protocol
         # and the uncorrected input is displaced by the protocol's perturbation
         assert np.abs(s.points[:, :3] - corrected_rig).max() > 0.01
+
+
+def test_curriculum_keeps_planar360_out_of_the_first_steps(tiny_setup):
+    from calibbev.train import TrainingSamples
+
+    cfg = tiny_cfg(tiny_setup, protocol="mix", curriculum_steps=3, camera_dropout=0.0)
+
+    class Frames:  # the perturbation is what matters: reuse one frame
+        def __init__(self):
+            from calibbev.rig import Rig
+            from calibbev.sim.simulate import simulate
+
+            rig = Rig.load(tiny_setup[0])
+            self.frame = next(iter(simulate(rig, 1, seed=3)))
+            self.rig = rig
+
+        def __len__(self):
+            return 40
+
+        def __getitem__(self, i):
+            return self.frame
+
+    data = TrainingSamples(Frames(), cfg)
+    early = [data[(0, i, i)] for i in range(12)]  # positions 0..11 = steps 0..5 at batch 2
+    # sixdof/drift translations are at most 1.5·√3 ≈ 2.6 m long; planar360 ones reach 14 m
+    big = [np.linalg.norm(s.delta_gt_vol[:3, 3]) > 2.6 for s in early]
+    assert not any(big[: 3 * cfg.batch_size])  # no planar360 during the curriculum
+    later = [data[(0, i, 100 + i)] for i in range(30)]
+    assert any(np.linalg.norm(s.delta_gt_vol[:3, 3]) > 2.6 for s in later)

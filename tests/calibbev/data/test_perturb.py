@@ -62,3 +62,14 @@ def test_perturb_and_correction_invert_each_other():
 def test_unknown_protocol_is_a_clear_error():
     with pytest.raises(BadInputError, match="unknown perturbation protocol 'wobble'"):
         sample_perturbations("wobble", 3)
+
+
+def test_mix_weights_select_protocols():
+    P = sample_perturbations("mix", 2000, seed=0, mix_weights={"drift": 1.0, "sixdof": 0.0})
+    assert np.abs(P[:, :3, 3]).max() <= 0.2  # drift only
+    P = sample_perturbations("mix", 2000, seed=0, mix_weights={"sixdof": 1.0, "drift": 1.0})
+    assert np.abs(P[:, :3, 3]).max() <= 1.5 and (np.abs(P[:, :3, 3]).max(axis=1) > 0.2).mean() > 0.3
+    with pytest.raises(BadInputError):
+        sample_perturbations("mix", 3, seed=0, mix_weights={"drift": 0.0})
+    with pytest.raises(BadInputError, match="unknown perturbation protocol"):
+        sample_perturbations("mix", 3, seed=0, mix_weights={"wobble": 1.0})

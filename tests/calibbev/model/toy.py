@@ -19,6 +19,9 @@ def tiny_config(**over) -> ModelConfig:
         "points.global_width": 32, "points.c_pts": 16, "points.k": 8,
         "volume.size": [32, 2, 32], "volume.half_extent_m": [16.0, 3.0, 16.0],
         "bev.fusion_channels": 16, "bev.decoder_width": 8, "bev.head_hidden": 32,
+        # 2x2 C5 maps at batch 4 make BatchNorm's running statistics differ from its batch statistics; the overfit
+        # test measures in eval mode, so the tiny config uses batch-independent GroupNorm
+        "bev.decoder_norm": "group",
     }
     overrides.update(over)
     return get_config("lite", overrides)
