@@ -14,8 +14,10 @@ import pytest
 from calibbev import geometry as g
 from calibbev.cli import main
 from calibbev.rig import Rig
+from calibbev.weights import DEFAULT_CHECKPOINT
 
-pytestmark = [pytest.mark.realdata, pytest.mark.slow]
+pytestmark = [pytest.mark.realdata, pytest.mark.slow, pytest.mark.skipif(
+    not DEFAULT_CHECKPOINT.is_file(), reason=f"the shipped checkpoint {DEFAULT_CHECKPOINT} is not in this checkout")]
 
 
 def test_kitti_frames_calibrate_end_to_end(real_data, rigs_dir, tmp_path):

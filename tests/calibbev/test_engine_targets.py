@@ -14,6 +14,10 @@ from calibbev.engine import CalibrationOptions, _estimate, _prepare, calibrate, 
 from calibbev.model.inputs import volume_placement
 from calibbev.rig import Rig
 from calibbev.sim.simulate import simulate
+from calibbev.weights import DEFAULT_CHECKPOINT
+
+pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(),
+                                reason=f"the shipped checkpoint {DEFAULT_CHECKPOINT} is not in this checkout")
 
 HELD_OUT_SEED = 424_242  # not a training or validation scene seed (those are derived hashes of 0..N)
 
