@@ -70,9 +70,10 @@ class TrainConfig:
     synthetic: SyntheticOptions = field(default_factory=SyntheticOptions)
 
 
-# Fields that may change between a run and its resume (bookkeeping, not the experiment).
+# Fields that may change between a run and its resume: bookkeeping, plus the stage lengths (the learning-rate
+# schedule is a function of the step alone, so lengthening or cutting a stage leaves the steps already run valid).
 RESUME_SAFE = {"num_workers", "ckpt_every", "val_every", "log_every", "val_frames", "synthetic.workers",
-               "synthetic.cache_dir"}
+               "synthetic.cache_dir", "implicit.steps", "explicit.steps"}
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # The paper's schedule: batch 8, Adam 1e-4 halved every 51k, 260k stage-1 and 120k stage-2 iterations.
@@ -226,11 +227,9 @@ def config_differences(a: dict[str, Any], b: dict[str, Any], ignore: set[str] = 
 
 def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str, step: int, done: bool,
                     optimizer: torch.optim.Optimizer | None, scheduler: Any, position: int,
-                    metrics: dict[str, Any] | None = None, half: bool = False) -> None:
-    """Write atomically. ``half`` stores float tensors as float16 (the shipped weights; inference only)."""
+                    metrics: dict[str, Any] | None = None) -> None:
+    """Write atomically (a resumable checkpoint; :func:`export_weights` makes the shipped inference form)."""
     state = model.state_dict()
-    if half:
-        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     blob = {
         "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "calibbev_version": __version__,
         "config": config_to_dict(cfg), "stage": stage, "step": step, "stage_done": done, "model": state,
@@ -239,10 +238,30 @@ def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str
         "position": position, "metrics": metrics or {},
         "rng": {"torch": torch.get_rng_state()},
     }
+    _atomic_save(blob, Path(path))
+
+
+def _atomic_save(blob: dict[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(blob, tmp)
     os.replace(tmp, path)
+
+
+def export_weights(src: str | Path, dst: str | Path, half: bool = True) -> dict[str, Any]:
+    """Write the inference-only form of a training checkpoint: no optimiser, scheduler or RNG state, float tensors
+    as float16 when ``half`` (about a quarter of a resumable checkpoint). The model config, stage, step and the
+    last validation metrics stay, so the engine knows what it loads. Returns a summary of what was written."""
+    blob = load_checkpoint(src)
+    state = blob["model"]
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    out = {**blob, "model": state, "optimizer": None, "scheduler": None, "rng": None, "position": 0}
+    dst = Path(dst)
+    _atomic_save(out, dst)
+    return {"path": str(dst), "bytes": dst.stat().st_size, "stage": blob["stage"], "step": blob["step"],
+            "stage_done": blob["stage_done"], "half": half,
+            "parameters": sum(v.numel() for v in state.values() if v.is_floating_point())}
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -440,6 +459,9 @@ class Trainer:
         if dist.world > 1:
             net = torch.nn.parallel.DistributedDataParallel(
                 model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+        if step >= sc.steps:
+            raise ConfigMismatchError(f"cannot resume {stage} at step {step} with {stage}.steps={sc.steps}: "
+                                      f"the stage can be lengthened or cut, but not below the steps already run")
         opt, sched = self._optimizer(stage, net)
         if blob is not None:
             opt.load_state_dict(blob["optimizer"])

@@ -1,4 +1,4 @@
-"""``calibbev model-info``: parameters, sizes and MACs of a model preset."""
+"""``calibbev model-info`` (parameters, sizes and MACs of a preset) and ``calibbev model-export`` (shipped weights)."""
 
 from __future__ import annotations
 
@@ -41,4 +41,21 @@ def run(args: argparse.Namespace) -> int:
     Console(width=120).print(t)
     print(f"volume X x Y x Z = {info['volume']['shape_xyz']} voxels of {info['volume']['voxel_m']} m; "
           f"BEV per modality {info['bev']['per_modality']}; F_rgb {info['feature_map']['F_rgb']}")
+    return 0
+
+
+def _configure_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="a training checkpoint (RUN/model.pt, RUN/implicit.pt, RUN/checkpoints/...)")
+    p.add_argument("--out", required=True, help="where to write the inference weights")
+    p.add_argument("--fp32", action="store_true", help="keep float32 (default: float16, half the size)")
+
+
+@command("model-export", "write the inference-only weights of a training checkpoint (no optimiser state, fp16)",
+         _configure_export)
+def run_export(args: argparse.Namespace) -> int:
+    from calibbev.train import export_weights
+
+    info = export_weights(args.checkpoint, args.out, half=not args.fp32)
+    print(f"wrote {info['path']}: {info['bytes'] / 2**20:.1f} MiB, {info['parameters']:,} parameters, "
+          f"stage {info['stage']} step {info['step']}{' (stage done)' if info['stage_done'] else ''}")
     return 0

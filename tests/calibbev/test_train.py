@@ -100,6 +100,56 @@ def test_resume_refuses_a_different_config(tiny_setup, tmp_path):
     assert load_checkpoint(tmp_path / "run" / "model.pt")["stage"] == "explicit"
 
 
+@pytest.mark.slow
+def test_resume_may_cut_a_stage_but_not_below_the_steps_run(tiny_setup, tmp_path):
+    long = tiny_cfg(tiny_setup, **{"implicit.steps": 6})
+    full = tmp_path / "full"
+    train(long, full, stage="implicit", progress=False)
+    part = tmp_path / "part"
+    (part / "checkpoints").mkdir(parents=True)
+    shutil.copy(full / "checkpoints" / "implicit-step0000002.pt", part / "checkpoints" / "last.pt")
+    with pytest.raises(ConfigMismatchError, match="not below the steps already run"):
+        train(tiny_cfg(tiny_setup, **{"implicit.steps": 2}), part, stage="implicit", resume=True, progress=False)
+    # the learning-rate schedule depends on the step alone: cut to 4, the result is step 4 of the 6-step run
+    train(tiny_cfg(tiny_setup, **{"implicit.steps": 4}), part, stage="implicit", resume=True, progress=False)
+    a = load_checkpoint(full / "checkpoints" / "implicit-step0000004.pt")
+    b = load_checkpoint(part / "implicit.pt")
+    assert b["step"] == 4 and b["stage_done"]
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+@pytest.mark.slow
+def test_model_export_writes_half_weights_that_load(tiny_setup, tmp_path, capsys):
+    cfg = tiny_cfg(tiny_setup, **{"implicit.steps": 2, "explicit.steps": 1})
+    model_path = train(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "shipped.pt"
+    assert main(["model-export", str(model_path), "--out", str(out)]) == 0
+    assert "stage explicit step 1" in capsys.readouterr().out
+    src, dst = load_checkpoint(model_path), load_checkpoint(out)
+    assert dst["optimizer"] is None and dst["rng"] is None and dst["config"] == src["config"]
+    for k, v in src["model"].items():
+        w = dst["model"][k]
+        if v.is_floating_point():
+            assert w.dtype == torch.float16, k
+            torch.testing.assert_close(w.float(), v, rtol=1e-3, atol=1e-4)  # fp16 rounding, nothing else
+        else:
+            assert torch.equal(w, v), k
+    # a model built from the exported file has the trained weights (to fp16 precision)
+    from calibbev.train import model_from_checkpoint
+
+    m = model_from_checkpoint(dst)
+    for k, v in m.state_dict().items():
+        torch.testing.assert_close(v, src["model"][k].to(v.dtype), rtol=1e-3, atol=1e-4)
+    # broken inputs: a truncated checkpoint and a missing one
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(out.read_bytes()[:1000])
+    assert main(["model-export", str(broken), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
+    assert main(["model-export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x.pt")]) == 2
+
+
 def test_bad_train_configs():
     with pytest.raises(BadInputError, match="unknown protocol"):
         get_train_config("lite", {"protocol": "spin"})
