@@ -30,8 +30,13 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     recs = [json.loads(line) for line in Path(args.metrics).read_text().splitlines() if line.strip()]
-    train = [r for r in recs if "loss/total" in r]
-    vals = [r for r in recs if any(k.startswith("val/") for k in r)]
+    # A resumed run logs again the steps after its last checkpoint: the later record of a (stage, step) wins.
+    def latest(rs: list[dict]) -> list[dict]:
+        return sorted({(r["stage"], r["step"]): r for r in rs}.values(),
+                      key=lambda r: (r["stage"] != "implicit", r["step"]))
+
+    train = latest([r for r in recs if "loss/total" in r])
+    vals = latest([r for r in recs if any(k.startswith("val/") for k in r)])
     offset = {"implicit": 0}
     last = max((r["step"] for r in train if r["stage"] == "implicit"), default=0)
     offset["explicit"] = last

@@ -227,7 +227,7 @@ def config_differences(a: dict[str, Any], b: dict[str, Any], ignore: set[str] = 
 
 def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str, step: int, done: bool,
                     optimizer: torch.optim.Optimizer | None, scheduler: Any, position: int,
-                    metrics: dict[str, Any] | None = None) -> None:
+                    metrics: dict[str, Any] | None = None, elapsed_s: float = 0.0) -> None:
     """Write atomically (a resumable checkpoint; :func:`export_weights` makes the shipped inference form)."""
     state = model.state_dict()
     blob = {
@@ -235,7 +235,7 @@ def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str
         "config": config_to_dict(cfg), "stage": stage, "step": step, "stage_done": done, "model": state,
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
-        "position": position, "metrics": metrics or {},
+        "position": position, "metrics": metrics or {}, "elapsed_s": elapsed_s,
         "rng": {"torch": torch.get_rng_state()},
     }
     _atomic_save(blob, Path(path))
@@ -476,7 +476,8 @@ class Trainer:
         weights = LossWeights(clip=cfg.clip_weight)
         autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=dist.device.type == "cuda")
         metrics_file = (self.out / "metrics.jsonl").open("a") if dist.main else None
-        t0, seen_t = time.time(), 0.0
+        # wall time of the stage so far, carried over a resume (checkpoints before this field count from 0)
+        t0, seen_t = time.time(), float(blob.get("elapsed_s", 0.0)) if blob is not None else 0.0
         bar = _Progress(sc.steps, f"{stage}", start=step) if self.progress else None
         it = iter(loader)
         try:
@@ -513,7 +514,8 @@ class Trainer:
                     val = self.validate(stage, step, metrics_file)
                 if dist.main and (done or step % cfg.ckpt_every == 0):
                     kw = dict(cfg=cfg, model=model, stage=stage, step=step, done=done, optimizer=opt,
-                              scheduler=sched, position=position, metrics=val)
+                              scheduler=sched, position=position, metrics=val,
+                              elapsed_s=round(time.time() - t0 + seen_t, 2))
                     save_checkpoint(self.ckpt_dir / "last.pt", **kw)
                     if done:
                         save_checkpoint(self.out / f"{stage}.pt", **{**kw, "optimizer": None, "scheduler": None})

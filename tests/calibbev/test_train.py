@@ -83,6 +83,10 @@ def test_resume_continues_bit_identically(tiny_setup, tmp_path):
         recs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
         return {r["step"]: r["loss/total"] for r in recs if "loss/total" in r and r["step"] > 2}
     assert losses(full) == losses(part)
+    # the wall time carries over the resume: the first step after it is logged later than the checkpoint was taken
+    ckpt_elapsed = load_checkpoint(full / "checkpoints" / "implicit-step0000002.pt")["elapsed_s"]
+    recs = [json.loads(line) for line in (part / "metrics.jsonl").read_text().splitlines()]
+    assert ckpt_elapsed > 0 and min(r["time_s"] for r in recs if "time_s" in r) >= ckpt_elapsed
 
 
 @pytest.mark.slow
