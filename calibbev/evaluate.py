@@ -48,6 +48,13 @@ def errors(P_pred: np.ndarray, P_gt: np.ndarray) -> dict[str, np.ndarray]:
             "geo": rotation_geodesic_deg(P_pred, P_gt), "tdiff": translation_error_m(P_pred, P_gt)}
 
 
+def _delta_to_rig(delta: torch.Tensor, batch: Any, chunk: Sequence[ModelSample]) -> np.ndarray:
+    """A volume-frame correction ``Δ_vol (B, 4, 4)`` applied to the chunk's initial guesses: ``rig_T_lidar`` float64."""
+    r_T_v = se3_inverse(batch.vol_T_rig.double())
+    d_rig = (r_T_v @ delta.double() @ batch.vol_T_rig.double()).cpu().numpy()
+    return d_rig @ np.stack([s.rig_T_lidar_init for s in chunk])
+
+
 @torch.no_grad()
 def predict(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4,
             device: str | torch.device = "cpu", explicit: bool = True) -> dict[str, np.ndarray]:
@@ -59,12 +66,28 @@ def predict(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4
         chunk = samples[k:k + batch_size]
         batch, _ = collate(chunk, device)
         out = model(batch, run_explicit=explicit)
-        r_T_v = se3_inverse(batch.vol_T_rig.double())
-        for name, delta in (("coarse", out.delta_coarse), ("final", out.delta)):
-            d_rig = (r_T_v @ delta.double() @ batch.vol_T_rig.double()).cpu().numpy()
-            init = np.stack([s.rig_T_lidar_init for s in chunk])
-            (coarse if name == "coarse" else final).append(d_rig @ init)
+        coarse.append(_delta_to_rig(out.delta_coarse, batch, chunk))
+        final.append(_delta_to_rig(out.delta, batch, chunk))
     return {"coarse": np.concatenate(coarse), "final": np.concatenate(final)}
+
+
+@torch.no_grad()
+def predict_iterations(model: CalibBEV, samples: Sequence[ModelSample], iterations: int, batch_size: int = 4,
+                       device: str | torch.device = "cpu", tol_deg: float = 0.01,
+                       tol_m: float = 0.001) -> np.ndarray:
+    """Estimates after 0 (coarse) .. ``iterations`` explicit refinement steps, ``(iterations + 1, N, 4, 4)``; a batch
+    whose updates fell below the tolerance keeps its last estimate for the remaining steps."""
+    steps: list[list[np.ndarray]] = [[] for _ in range(iterations + 1)]
+    model.eval()
+    for k in range(0, len(samples), batch_size):
+        chunk = samples[k:k + batch_size]
+        batch, _ = collate(chunk, device)
+        out = model(batch, run_explicit=False)
+        _, history = model.refine(batch, iterations, tol_deg=tol_deg, tol_m=tol_m, out=out)
+        history = history + [history[-1]] * (iterations + 1 - len(history))
+        for i, delta in enumerate(history):
+            steps[i].append(_delta_to_rig(delta, batch, chunk))
+    return np.stack([np.concatenate(x) for x in steps])
 
 
 def evaluate_samples(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4,
@@ -135,14 +158,10 @@ def write_histogram(res: dict[str, Any], path: str | Path, title: str = "") -> P
     return p
 
 
-def evaluate_checkpoint(checkpoint: str | Path, data: str, protocol: str, frames: int = 200, seed: int = 0,
-                        batch_size: int = 4, device: str = "cpu", cache_dir: str | Path | None = None,
-                        progress: Any = None, max_cameras: int | None = None) -> dict[str, Any]:
-    """Evaluate a checkpoint on the held-out (``test``) split of ``data`` under ``protocol``.
-
-    Perturbations and (for synthetic data) the test scenes are drawn from ``seed``. ``max_cameras`` keeps only the
-    first N cameras of each frame (the 1-camera vs 6-camera comparison).
-    """
+def evaluation_samples(checkpoint: str | Path, data: str, protocol: str, frames: int = 200, seed: int = 0,
+                       device: str = "cpu", cache_dir: str | Path | None = None, progress: Any = None,
+                       max_cameras: int | None = None) -> tuple[dict[str, Any], CalibBEV, list[ModelSample]]:
+    """The checkpoint blob, its model, and the held-out samples that :func:`evaluate_checkpoint` scores."""
     from calibbev.data.specs import open_frames
     from calibbev.train import build_sample, config_from_checkpoint, load_checkpoint, model_from_checkpoint, sample_rng
 
@@ -163,6 +182,19 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str, protocol: str, frames
 
             s = select_cameras(s, range(min(max_cameras, len(s.camera_ids))))
         samples.append(s)
+    return blob, model, samples
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data: str, protocol: str, frames: int = 200, seed: int = 0,
+                        batch_size: int = 4, device: str = "cpu", cache_dir: str | Path | None = None,
+                        progress: Any = None, max_cameras: int | None = None) -> dict[str, Any]:
+    """Evaluate a checkpoint on the held-out (``test``) split of ``data`` under ``protocol``.
+
+    Perturbations and (for synthetic data) the test scenes are drawn from ``seed``. ``max_cameras`` keeps only the
+    first N cameras of each frame (the 1-camera vs 6-camera comparison).
+    """
+    blob, model, samples = evaluation_samples(checkpoint, data, protocol, frames, seed, device, cache_dir, progress,
+                                              max_cameras)
     res = evaluate_samples(model, samples, batch_size=batch_size, device=device,
                            explicit=blob["stage"] == "explicit")
     res["meta"] = {"checkpoint": str(checkpoint), "data": data, "protocol": protocol, "seed": seed,

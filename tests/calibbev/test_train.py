@@ -145,6 +145,17 @@ def test_model_export_writes_half_weights_that_load(tiny_setup, tmp_path, capsys
     m = model_from_checkpoint(dst)
     for k, v in m.state_dict().items():
         torch.testing.assert_close(v, src["model"][k].to(v.dtype), rtol=1e-3, atol=1e-4)
+    # refinement iterations: step 0 is the coarse estimate and step 1 the two-stage network's final one
+    from calibbev.evaluate import evaluation_samples, predict, predict_iterations
+
+    rig_path, cache = tiny_setup
+    _, m2, samples = evaluation_samples(out, f"synthetic:{rig_path}", "drift", 3, cache_dir=cache)
+    steps = predict_iterations(m2, samples, 2, batch_size=2, tol_deg=0.0, tol_m=0.0)
+    ref = predict(m2, samples, batch_size=2)
+    assert steps.shape == (3, 3, 4, 4)
+    np.testing.assert_allclose(steps[0], ref["coarse"], atol=1e-5)
+    np.testing.assert_allclose(steps[1], ref["final"], atol=1e-5)
+    assert not np.allclose(steps[2], steps[1], atol=1e-9)  # a second step moves the estimate again
     # broken inputs: a truncated checkpoint and a missing one
     broken = tmp_path / "broken.pt"
     broken.write_bytes(out.read_bytes()[:1000])
