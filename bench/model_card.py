@@ -27,6 +27,20 @@ def row(name: str, r: dict) -> str:
 HEADER = ("| | RTE (m) | RRE (°) | Acc. (%) | geodesic (°) | ‖Δt‖ (m) | n |\n|---|---|---|---|---|---|---|")
 
 
+def compact_card(checkpoint: str, out: dict) -> dict:
+    """Final-estimate means per protocol (6 and 1 cameras) and the checkpoint's provenance."""
+    from calibbev.train import load_checkpoint
+
+    blob = load_checkpoint(checkpoint)
+    keys = ("rre_mean", "rte_mean", "accuracy", "n")
+    return {"preset": blob["config"]["preset"], "data": blob["config"]["data"], "stage": blob["stage"],
+            "steps": {"implicit": blob["config"]["implicit"]["steps"], "explicit": blob["config"]["explicit"]["steps"]},
+            "evaluation": {"frames": out["frames"], "seed": out["seed"], "split": "synthetic test (held-out seeds)",
+                           **{k: {m: r[m] for m in keys} for k, r in out["results"].items() if "/" in k and
+                              not k.startswith("ablation/")}},
+            "doc": "docs/MODEL_CARD.md"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True)
@@ -36,6 +50,8 @@ def main() -> None:
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT")
     ap.add_argument("--out", default="model_card_eval.json")
+    ap.add_argument("--card-json", help="also write the compact card the service reports at /v1/models "
+                                        "(calibbev/weights/<name>.json beside the checkpoint)")
     args = ap.parse_args()
     out: dict = {"checkpoint": args.checkpoint, "frames": args.frames, "seed": args.seed, "results": {}}
 
@@ -55,6 +71,8 @@ def main() -> None:
         for proto in PROTOCOLS:
             out["results"][f"ablation/{name}/{proto}"] = ev(ckpt, proto, None)
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    if args.card_json:
+        Path(args.card_json).write_text(json.dumps(compact_card(args.checkpoint, out), indent=2) + "\n")
 
     for proto in PROTOCOLS:
         print(f"\n**{proto}**\n\n{HEADER}")
