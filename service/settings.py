@@ -89,6 +89,9 @@ class Settings(BaseSettings):
     heartbeat_seconds: float | None = Field(None, gt=0, description="lease renewal period (default lease/3)")
     max_attempts: int = Field(3, ge=1, le=20, description="attempts per job before it fails")
     poll_seconds: float = Field(0.25, gt=0, description="how often an idle embedded worker looks for jobs")
+    worker_nice: int = Field(10, ge=0, le=19, description="niceness the embedded worker adds to its own: model "
+                                                          "inference yields the CPU to the API, so status polls stay "
+                                                          "fast while a job runs on the same machine (0 = none)")
     job_timeout_seconds: float = Field(3600.0, gt=0, description="a job running longer is stopped and failed")
     celery_visibility_timeout_seconds: int = Field(
         7200, gt=0, description="Redis visibility timeout; must exceed job_timeout_seconds (else double delivery)")

@@ -46,6 +46,10 @@ def worker_main(settings: Settings, worker_id: str) -> None:
     """Entry point of the spawned worker process. SIGTERM asks it to stop: a running job is given back to the queue
     at its next batch boundary (no multiprocessing primitives: nothing to leak if the parent dies)."""
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if settings.worker_nice:
+        # The worker shares the CPUs with the API process: inference at full priority makes poll latency follow
+        # the model's batches (p99 in the hundreds of ms on 2 cores); niced, the scheduler serves the API first.
+        os.nice(settings.worker_nice)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the whole group; the app stops us in order

@@ -18,6 +18,15 @@ def _supervisor(client):
 
 
 @h.needs_double
+def test_the_embedded_worker_runs_niced(tmp_path: Path):
+    for nice in (7, 0):
+        with h.app_client(h.settings(tmp_path / f"data{nice}", worker_nice=nice)) as c:
+            h.wait_ready(c)
+            pid = _supervisor(c).pid
+            assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + nice)
+
+
+@h.needs_double
 def test_killing_the_worker_mid_job_retries_it(tmp_path: Path, sim_log: Path, rig):
     s = h.settings(tmp_path / "data", batch_size=1)
     with h.app_client(s) as c:
