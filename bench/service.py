@@ -12,6 +12,10 @@
    latency and the time until the last one finished.
 
     .venv/bin/python bench/service.py [--clients 50] [--seconds 30] [--interval 0.1] [--jobs 20] [--markdown]
+    .venv/bin/python bench/service.py --floor-ms 0.5   # the same polling against bench/floor_app.py instead
+
+``--floor-ms X`` runs only the polling phase, against a bare ASGI app that spins X ms per request: the latency this
+host gives any server doing that much work, which is the floor under the service's own numbers.
 """
 
 from __future__ import annotations
@@ -178,6 +182,32 @@ async def _burst(url: str, upload_id: str, rig: dict, n: int, timeout: float) ->
             "submit_p50_ms": 1e3 * _pct(sub_lat, 50), "submit_max_ms": 1e3 * max(sub_lat), "all_done_s": total}
 
 
+def _floor(args: argparse.Namespace) -> int:
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "FLOOR_COST_MS": str(args.floor_ms), "PYTHONPATH": str(REPO / "bench")}
+    server = subprocess.Popen([sys.executable, "-m", "uvicorn", "floor_app:app", "--host", "127.0.0.1", "--port",
+                               str(port), "--log-level", "warning", "--no-access-log"], cwd=REPO, env=env)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                httpx.get(f"{url}/", timeout=2)
+                break
+            except httpx.TransportError:
+                if time.monotonic() > deadline or server.poll() is not None:
+                    return 1
+                time.sleep(0.1)
+        r = asyncio.run(_poll_phase(url, "/v1/calibration-jobs/job_floor", args.clients, args.seconds, args.interval))
+    finally:
+        server.terminate()
+        server.wait(20)
+    print(f"floor app ({args.floor_ms:g} ms of CPU per request), {args.clients} clients, pause {args.interval:g} s: "
+          f"{r['requests']} requests, {r['rps']:.0f} req/s, p50 {r['p50_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
+          f"p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms, errors {r['errors']}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, default=50)
@@ -190,7 +220,11 @@ def main() -> int:
     ap.add_argument("--server-nice", type=int, default=0,
                     help="run the server and the load generator at this nice value (negative needs root): on a "
                          "shared machine, a stand-in for hosts of their own")
+    ap.add_argument("--floor-ms", type=float, default=None,
+                    help="poll bench/floor_app.py (a bare ASGI app spinning this many ms per request) instead")
     args = ap.parse_args()
+    if args.floor_ms is not None:
+        return _floor(args)
 
     real = args.engine == "real" or (args.engine == "auto" and _real_engine_usable())
     engine = "calibbev.engine" if real else "service.testing.engine_double"

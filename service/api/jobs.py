@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Header, Path, Query, Response, UploadFile, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from calibbev.results import CalibrationResult
@@ -82,8 +83,14 @@ def cancel_job(job_id: JobIdPath, jobs: JobsDep, _: SubmitAccess, response: Resp
 
 
 @router.get("/{job_id}", operation_id="getCalibrationJob", response_model=JobPublic)
-def get_job(job_id: JobIdPath, jobs: JobsDep, _: ReadAccess) -> Response:
-    return _fast_json(jobs.get(job_id))
+async def get_job(job_id: JobIdPath, jobs: JobsDep, services: ServicesDep, _: ReadAccess) -> Response:
+    # The status poll is the hot path. On SQLite the read is a local file read of ~0.1 ms, cheaper than the thread
+    # pool hop FastAPI makes for a plain ``def`` route: under 50 pollers, the GIL hand-offs between the event loop and
+    # the pool threads cost 2-3x the request's own work and queued requests behind them (docs/BENCHMARKS.md). A
+    # network database keeps the thread pool, so a slow server cannot stall the event loop.
+    if services.db.is_sqlite:
+        return _fast_json(jobs.get(job_id))
+    return _fast_json(await run_in_threadpool(jobs.get, job_id))
 
 
 @router.get("/{job_id}/result", operation_id="getCalibrationResult", response_model=CalibrationResult)
