@@ -26,8 +26,10 @@ def main() -> None:
     late.sort()
     n = len(late)
     counts = {ms: sum(x > ms / 1e3 for x in late) for ms in (10, 30, 50, 100)}
-    print(f"{n} wake-ups in {args.seconds:g} s: p50 late {1e3 * late[n // 2]:.2f} ms, p99 {1e3 * late[int(0.99 * n)]:.2f} "
-          f"ms, max {1e3 * late[-1]:.1f} ms; late by more than " + ", ".join(f"{k} ms: {v}" for k, v in counts.items()))
+    p50, p99, worst = 1e3 * late[n // 2], 1e3 * late[int(0.99 * n)], 1e3 * late[-1]
+    over = ", ".join(f"{k} ms: {v}" for k, v in counts.items())
+    print(f"{n} wake-ups in {args.seconds:g} s: p50 late {p50:.2f} ms, p99 {p99:.2f} ms, max {worst:.1f} ms; "
+          f"late by more than {over}")
 
 
 if __name__ == "__main__":
