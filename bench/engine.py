@@ -1,7 +1,8 @@
 """End-to-end calibration throughput: simulate a log, then time ``calibbev.engine.calibrate`` reading it from the
 MCAP file (decode, sync, selection, preprocessing, fused inference, per-camera estimates, diagnostics, overlays).
 
-    python bench/engine.py [--frames 50] [--checkpoint CKPT] [--no-per-camera] [--threads N]
+    python bench/engine.py [--frames 50] [--checkpoint CKPT] [--no-per-camera] [--threads N] [--batch-size B]
+        [--precision auto|fp32|bf16] [--per-camera-frames K]
 
 Prints frames/s and the per-stage timings as a markdown table (docs/BENCHMARKS.md records the results).
 """
@@ -26,6 +27,9 @@ def main() -> None:
     ap.add_argument("--no-overlays", action="store_true")
     ap.add_argument("--refine-iterations", type=int)
     ap.add_argument("--threads", type=int)
+    ap.add_argument("--batch-size", type=int)
+    ap.add_argument("--precision", choices=("auto", "fp32", "bf16"))
+    ap.add_argument("--per-camera-frames", type=int)
     args = ap.parse_args()
 
     import torch
@@ -48,13 +52,15 @@ def main() -> None:
         model = load_model(args.checkpoint)
         opts = CalibrationOptions(max_frames=args.frames, per_camera=not args.no_per_camera,
                                   overlays=not args.no_overlays)
-        if args.refine_iterations is not None:
-            opts.refine_iterations = args.refine_iterations
+        for name in ("refine_iterations", "batch_size", "precision", "per_camera_frames"):
+            if getattr(args, name) is not None:
+                setattr(opts, name, getattr(args, name))
         t = time.perf_counter()
         res = calibrate(rig, McapFrameSource(log, rig), options=opts, model=model,
                         artifacts_dir=Path(tmp) / "overlays")
         wall = time.perf_counter() - t
     used = res.lidars[0].frames_used + res.lidars[0].frames_rejected
+    print(f"precision {res.model.precision}, batch size {opts.batch_size}, per-camera frames {opts.per_camera_frames}")
     print("\n| frames | wall s | frames/s | threads | per-camera | " + " | ".join(res.timings_s) + " |")
     print("|---|---|---|---|---|" + "---|" * len(res.timings_s))
     print(f"| {used} | {wall:.1f} | {used / wall:.2f} | {torch.get_num_threads()} | {not args.no_per_camera} | "

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -37,7 +37,8 @@ from calibbev.diagnostics import edge_score, feature_score, projection_stats
 from calibbev.errors import BadInputError, CalibBEVError, CancelledError, InsufficientDataError, NotFoundError
 from calibbev.geometry import project_points, se3_inverse, transform_points
 from calibbev.model.calibbev import CalibBEV
-from calibbev.model.inputs import ModelSample, collate, make_sample, select_cameras
+from calibbev.model.inputs import ModelSample, collate, make_sample
+from calibbev.model.optimize import fast_bf16, optimize_for_inference
 from calibbev.results import (
     CalibrationResult,
     CameraDiagnostics,
@@ -64,6 +65,8 @@ class CalibrationOptions:
     refine_iterations: int = 1  # explicit steps; 1 = the two-stage network (see docs/RESULTS.md for the measurement)
     batch_size: int = 4
     device: str = "cpu"
+    # "auto": bf16 autocast where the device has native bf16 units (calibbev.model.optimize.fast_bf16), else fp32
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
     min_points_in_view: int = 300  # a frame needs this many sweep points inside the cameras (through the prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     per_camera_frames: int = 8  # frames used for the per-camera estimates and image scores
@@ -118,7 +121,8 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> Loa
     path = Path(checkpoint) if checkpoint else default_checkpoint()
     blob = load_checkpoint(path)
     dev = torch.device(device)
-    model = model_from_checkpoint(blob, dev)
+    # BatchNorm folded into the convolutions and channels-last weights: the same function, less work per frame
+    model = optimize_for_inference(model_from_checkpoint(blob, dev))
     cfg = config_from_checkpoint(blob)
     sha = sha256_file(path)
     card_path = path.with_suffix(".json")
@@ -240,37 +244,83 @@ def _prepare(lm: LoadedModel, rig: Rig, frames: list[Frame], lidar_id: str, seed
     return out
 
 
+def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "bf16"]:
+    """``auto`` -> ``bf16`` on devices with native bf16 units, ``fp32`` elsewhere; ``bf16`` is refused where the
+    device has no bf16 support at all."""
+    if precision == "auto":
+        return "bf16" if fast_bf16(device) else "fp32"
+    if precision == "fp32":
+        return "fp32"
+    if precision == "bf16":
+        if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+            raise BadInputError(f"precision bf16: {device} has no bfloat16 support; use fp32")
+        return "bf16"
+    raise BadInputError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+
+
+@dataclass
+class _Estimates:
+    fused: np.ndarray  # N, 4, 4 rig_T_lidar per sample (all cameras fused)
+    features: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # sample -> (f_rgb, f_pts)
+    per_camera: dict[int, np.ndarray] = field(default_factory=dict)  # sample -> NC, 4, 4 rig_T_lidar per camera
+    per_camera_s: float = 0.0
+
+
+def _to_rig(delta_vol: torch.Tensor, vol_T_rig: torch.Tensor) -> np.ndarray:
+    """Volume-frame corrections ``(B, ..., 4, 4)`` as rig-frame ones (float64), ``vol_T_rig (B, 4, 4)``."""
+    v_T_r = vol_T_rig.double().reshape(vol_T_rig.shape[0], *([1] * (delta_vol.dim() - 3)), 4, 4)
+    return (se3_inverse(v_T_r) @ delta_vol.double() @ v_T_r).cpu().numpy()
+
+
 def _estimate(lm: LoadedModel, samples: list[ModelSample], opts: CalibrationOptions,
               should_cancel: Callable[[], bool] | None, progress: Progress | None, stage: str,
-              keep_features: set[int] | None = None) -> tuple[np.ndarray, dict[int, tuple[torch.Tensor, torch.Tensor]]]:
-    """``rig_T_lidar`` estimates ``(N, 4, 4)`` for samples (initial guess = their prior), in batches.
+              diagnose: set[int] | None = None) -> _Estimates:
+    """``rig_T_lidar`` estimates for samples (initial guess = their prior), in batches.
 
-    ``keep_features``: sample indices whose (f_rgb, f_pts) are kept for the feature score.
+    For sample indices in ``diagnose``, also each camera's own estimate (:meth:`CalibBEV.per_camera`, reusing the
+    fused pass's encodings) and the (f_rgb, f_pts) features for the feature score.
     """
     model = lm.model
-    est: list[np.ndarray] = []
-    feats: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    res = _Estimates(fused=np.zeros((0, 4, 4)))
     bs = max(1, opts.batch_size)
-    with torch.inference_mode():
-        for k in range(0, len(samples), bs):
+    explicit = opts.refine and lm.explicit_trained
+    iterations = max(1, opts.refine_iterations) if explicit else 0
+    diag = diagnose or set()
+    bf16 = resolve_precision(opts.precision, lm.device) == "bf16"
+    autocast = torch.autocast(device_type=lm.device.type, dtype=torch.bfloat16, enabled=bf16)
+    # The diagnostic frames go first, in batches of their own: their per-camera passes then run at the full batch
+    # size (a batch of 1 costs almost twice as much per frame on a CPU as a batch of 4).
+    order = sorted(diag & set(range(len(samples)))) + [i for i in range(len(samples)) if i not in diag]
+    est: dict[int, np.ndarray] = {}
+    done = 0
+    with torch.inference_mode(), autocast:
+        for k in range(0, len(order), bs):
             if should_cancel is not None and should_cancel():
                 raise CancelledError(f"calibration cancelled during {stage}")
-            chunk = samples[k:k + bs]
+            idx = order[k:k + bs]
+            chunk = [samples[i] for i in idx]
             batch, _ = collate(chunk, lm.device)
             out = model(batch, run_explicit=False)
-            if opts.refine and lm.explicit_trained:
-                delta, _ = model.refine(batch, max(1, opts.refine_iterations), out=out)
-            else:
-                delta = out.delta_coarse
-            v_T_r = batch.vol_T_rig.double()
-            d_rig = (se3_inverse(v_T_r) @ delta.double() @ v_T_r).cpu().numpy()
-            for j, s in enumerate(chunk):
-                est.append(d_rig[j] @ s.rig_T_lidar_init)
-                if keep_features is not None and k + j in keep_features:
-                    feats[k + j] = (out.f_rgb[j].cpu(), out.f_pts[j].cpu())
+            delta = model.refine(batch, iterations, out=out)[0] if explicit else out.delta_coarse
+            d_rig = _to_rig(delta, batch.vol_T_rig)
+            for j, i in enumerate(idx):
+                est[i] = d_rig[j] @ chunk[j].rig_T_lidar_init
+            rows = [j for j, i in enumerate(idx) if i in diag]
+            for j in rows:
+                res.features[idx[j]] = (out.f_rgb[j].cpu(), out.f_pts[j].cpu())
+            if rows and opts.per_camera:
+                t = time.perf_counter()
+                d_cam = _to_rig(model.per_camera(batch, out, iterations, rows=rows), batch.vol_T_rig[rows])
+                for r, j in enumerate(rows):
+                    res.per_camera[idx[j]] = d_cam[r] @ chunk[j].rig_T_lidar_init
+                res.per_camera_s += time.perf_counter() - t
+                if progress is not None:
+                    progress("per_camera", len(res.per_camera) / max(len(diag), 1))
+            done += len(idx)
             if progress is not None:
-                progress(stage, min(1.0, (k + len(chunk)) / len(samples)))
-    return np.stack(est), feats
+                progress(stage, min(1.0, done / len(samples)))
+    res.fused = np.stack([est[i] for i in range(len(samples))])
+    return res
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -313,6 +363,7 @@ def calibrate(
             raise NotFoundError(f"{lid!r} is not a LiDAR of rig {rig.name!r} (LiDARs: "
                                 f"{', '.join(s.id for s in rig.lidars) or 'none'})")
     lm = model or load_model(device=opts.device)
+    precision = resolve_precision(opts.precision, lm.device)
     art_dir = Path(artifacts_dir) if artifacts_dir is not None else None
 
     t = time.perf_counter()
@@ -333,7 +384,8 @@ def calibrate(
     timings["total_s"] = time.perf_counter() - t_start
     if progress is not None:
         progress("done", 1.0)
-    return CalibrationResult(rig_name=rig.name, lidars=results, model=lm.info,
+    info = lm.info.model_copy(update={"precision": precision})
+    return CalibrationResult(rig_name=rig.name, lidars=results, model=info,
                              timings_s={k: round(v, 3) for k, v in timings.items()}, frames_total=sel.seen,
                              warnings=warnings, artifacts=artifacts)
 
@@ -351,9 +403,11 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
 
     t = time.perf_counter()
     diag_idx = _spread_indices(len(inputs), opts.per_camera_frames)
-    est, feats = _estimate(lm, [x.sample for x in inputs], opts, should_cancel, progress, "inference",
-                           keep_features=set(diag_idx))
-    timings["inference_s"] = timings.get("inference_s", 0.0) + time.perf_counter() - t
+    estimates = _estimate(lm, [x.sample for x in inputs], opts, should_cancel, progress, "inference",
+                          diagnose=set(diag_idx))
+    est, feats = estimates.fused, estimates.features
+    timings["inference_s"] = timings.get("inference_s", 0.0) + time.perf_counter() - t - estimates.per_camera_s
+    timings["per_camera_s"] = timings.get("per_camera_s", 0.0) + estimates.per_camera_s
     agg = robust_aggregate(est)
     pose = agg.pose
     n_used = int(agg.inliers.sum())
@@ -364,24 +418,14 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     if n_used < 5:
         warnings.append(f"only {n_used} frames agree: the uncertainty estimate is weak")
 
-    # -- per camera --------------------------------------------------------------------------------------------------
-    t = time.perf_counter()
+    # -- per camera: each camera's own estimate over the diagnostic frames, as a median pose --------------------------
     cam_ids = [c.id for c in rig.cameras]
     own: dict[str, np.ndarray] = {}
-    if opts.per_camera:
-        singles, owners = [], []
-        for i in diag_idx:
-            s = inputs[i].sample
-            for j, cid in enumerate(s.camera_ids):
-                singles.append(select_cameras(s, [j]))
-                owners.append(cid)
-        if singles:
-            est_c, _ = _estimate(lm, singles, opts, should_cancel, progress, "per_camera")
-            for cid in cam_ids:
-                mine = est_c[[k for k, o in enumerate(owners) if o == cid]]
-                if len(mine):
-                    own[cid] = median_pose(mine)
-    timings["per_camera_s"] = timings.get("per_camera_s", 0.0) + time.perf_counter() - t
+    for cid in cam_ids:
+        mine = [estimates.per_camera[i][inputs[i].sample.camera_ids.index(cid)] for i in estimates.per_camera
+                if cid in inputs[i].sample.camera_ids]
+        if mine:
+            own[cid] = median_pose(np.stack(mine))
 
     t = time.perf_counter()
     cams = []

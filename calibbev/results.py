@@ -90,6 +90,8 @@ class ModelInfo(_Model):
     preset: str
     version: str = Field(description="calibbev version that produced the result")
     checkpoint_sha256: str
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="arithmetic of the network's layers for this run "
+                                                                    "(geometry is float32 either way)")
 
 
 class CalibrationResult(_Model):

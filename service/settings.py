@@ -80,6 +80,8 @@ class Settings(BaseSettings):
     celery_queue: str = Field("calibbev", description="Celery queue name the API sends to and workers consume")
     checkpoint: str | None = Field(None, description="model checkpoint; default: the one shipped in calibbev/weights")
     device: str = Field("cpu", description="torch device of the worker: cpu, cuda, cuda:1...")
+    precision: Literal["auto", "fp32", "bf16"] = Field("auto", description="network arithmetic of the engine: auto "
+                                                        "= bf16 where the device has native bf16 units, else fp32")
     batch_size: int = Field(4, ge=1, le=256, description="frames per engine batch (GPU memory vs speed); "
                                                          "cancellation is checked between batches")
     engine_module: str = Field("calibbev.engine", description="module providing calibrate() and load_model(); "

@@ -24,6 +24,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine-iterations", type=int, default=None, help="explicit refinement steps")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="network arithmetic: auto = bf16 where the device has native bf16 units (docs/RESULTS.md)")
     p.add_argument("--tolerance-ms", type=float, default=50.0, help="image-to-sweep sync tolerance (--log)")
     p.add_argument("--no-progress", action="store_true")
 
@@ -52,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
             raise BadInputError("--frames needs --rig")
         source = FolderFrameSource(args.frames, rig)
     opts = CalibrationOptions(max_frames=args.max_frames, start_ns=args.start_ns, end_ns=args.end_ns,
-                              refine=not args.no_refine, batch_size=args.batch_size, device=args.device)
+                              refine=not args.no_refine, batch_size=args.batch_size, device=args.device,
+                              precision=args.precision)
     if args.refine_iterations is not None:
         opts.refine_iterations = args.refine_iterations
     model = load_model(args.checkpoint, device=args.device)

@@ -190,7 +190,7 @@ class CalibBEV(nn.Module):
                 vol_pts = torch.cat([vol_pts, torch.log1p(occupancy).unsqueeze(1)], dim=1)  # B, C+1, Z, Y, X
         enc = _Encoded(volume_to_bev(vol_rgb), vol_pts, batch.vol_T_rig)
         extras = {"f_rgb": f_rgb, "f_pts": f_pts, "coverage": valid.flatten(2).mean(-1), "occupancy": occupancy,
-                  "xyz_vol": xyz_vol}
+                  "xyz_vol": xyz_vol, "f_cam": f_c}
         return enc, extras
 
     def explicit_step(self, enc: _Encoded, delta_vol: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -237,12 +237,15 @@ class CalibBEV(nn.Module):
         update is below ``tol_deg`` / ``tol_m`` for every frame or ``iterations`` explicit steps have run
         (``iterations = 1`` is the plain two-stage network). Pass ``out`` (a forward pass of the same batch) to reuse
         its encodings. Returns the final ``Δ_vol (B, 4, 4)`` and the estimate after each step (index 0 = coarse)."""
-        from calibbev.geometry import rotation_geodesic_deg
-
         if out is None:
             out = self.forward(batch, run_explicit=False)
         enc = _Encoded(out.extras["encoded_bev_rgb"], out.extras["vol_pts"], batch.vol_T_rig)
-        delta = out.delta_coarse
+        return self._refine_from(enc, out.delta_coarse, iterations, tol_deg, tol_m)
+
+    def _refine_from(self, enc: _Encoded, delta: torch.Tensor, iterations: int, tol_deg: float, tol_m: float
+                     ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        from calibbev.geometry import rotation_geodesic_deg
+
         history = [delta]
         for _ in range(iterations):
             d_fine, _, _ = self.explicit_step(enc, delta)
@@ -254,6 +257,43 @@ class CalibBEV(nn.Module):
             if bool((rot < tol_deg).all() and (trans < tol_m).all()):
                 break
         return delta, history
+
+    @torch.no_grad()
+    def per_camera(self, batch: CalibBatch, out: CalibOutput, iterations: int = 1, rows: list[int] | None = None,
+                   tol_deg: float = 0.01, tol_m: float = 0.001) -> torch.Tensor:
+        """Each camera alone: ``Δ_vol (R, NC, 4, 4)`` for the batch ``rows`` (default all), from the fused pass ``out``
+        of the same batch. ``iterations = 0`` stops at the coarse stage; otherwise as :meth:`refine`.
+
+        The same as running the network on a copy of each frame holding only that camera
+        (:func:`calibbev.model.inputs.select_cameras`), without running the encoders again: image features are per
+        image, the point features do not depend on the cameras, and the volume placement is the fused one; only the
+        lifting (the masked mean over one camera), the fusion and the decoders run per camera. Padding camera slots
+        (``cam_mask`` False) get the identity.
+        """
+        r = list(range(batch.images.shape[0])) if rows is None else list(rows)
+        f_cam = out.extras["f_cam"][r]  # R, NC, C, h, w
+        vol_pts = out.extras["vol_pts"][r]
+        bev_pts = volume_to_bev(vol_pts)
+        K, rig_T_cam, cam_mask, vol_T_rig = batch.K[r], batch.rig_T_cam[r], batch.cam_mask[r], batch.vol_T_rig[r]
+        H, W = batch.images.shape[-2:]
+        R, NC = cam_mask.shape
+        result = torch.eye(4, dtype=torch.float32, device=f_cam.device).repeat(R, NC, 1, 1)
+        for c in range(NC):
+            have = cam_mask[:, c].nonzero().flatten()
+            if have.numel() == 0:
+                continue
+            with _fp32(f_cam):
+                cam_T_vol = se3_inverse(rig_T_cam[have, c:c + 1]) @ se3_inverse(vol_T_rig[have]).unsqueeze(1)
+                vol_rgb, _ = lift_images(f_cam[have, c:c + 1].float(), K[have, c:c + 1], cam_T_vol, (H, W), self.grid,
+                                         cam_mask[have, c:c + 1], stride=self.image_encoder.stride)
+            enc = _Encoded(volume_to_bev(vol_rgb), vol_pts[have], vol_T_rig[have])
+            t_c, sc_c = self.implicit(self.fusion(enc.bev_rgb, bev_pts[have]))
+            with _fp32(t_c):
+                delta = pose_from_head(t_c.float(), sc_c.float())
+            if iterations > 0:
+                delta, _ = self._refine_from(enc, delta, iterations, tol_deg, tol_m)
+            result[have, c] = delta.float()
+        return result
 
 
 def parameter_counts(model: CalibBEV) -> dict[str, int]:

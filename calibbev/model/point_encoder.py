@@ -50,14 +50,19 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 2048) -> tu
         raise ShapeError(f"knn expects (B, M, 3) and (B, N, 3), got {tuple(query.shape)} and {tuple(ref.shape)}")
     k = min(k, ref.shape[1])
     idx_out, d_out = [], []
-    ref_sq = (ref * ref).sum(-1).unsqueeze(1)  # B, 1, N
-    for start in range(0, query.shape[1], chunk):
-        q = query[:, start:start + chunk]
-        # |q - r|² = |q|² - 2 q·r + |r|²; clamp the round-off below zero.
-        d2 = ((q * q).sum(-1, keepdim=True) - 2 * q @ ref.transpose(1, 2) + ref_sq).clamp_min(0)
-        d, i = d2.topk(k, dim=-1, largest=False)
-        idx_out.append(i)
-        d_out.append(d)
+    # Float32 even under bf16 autocast: |q|² - 2 q·r + |r|² cancels, and a bf16 q·r (8 bits of mantissa) would be off
+    # by about a square metre at 20 m range, which picks the wrong neighbours.
+    with torch.autocast(device_type=query.device.type, enabled=False):
+        dt = torch.promote_types(torch.promote_types(query.dtype, ref.dtype), torch.float32)
+        query, ref = query.to(dt), ref.to(dt)
+        ref_sq = (ref * ref).sum(-1).unsqueeze(1)  # B, 1, N
+        for start in range(0, query.shape[1], chunk):
+            q = query[:, start:start + chunk]
+            # |q - r|² = |q|² - 2 q·r + |r|²; clamp the round-off below zero.
+            d2 = ((q * q).sum(-1, keepdim=True) - 2 * q @ ref.transpose(1, 2) + ref_sq).clamp_min(0)
+            d, i = d2.topk(k, dim=-1, largest=False)
+            idx_out.append(i)
+            d_out.append(d)
     return torch.cat(idx_out, 1), torch.cat(d_out, 1)
 
 

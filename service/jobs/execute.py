@@ -290,6 +290,8 @@ def _engine_options(engine_mod: Any, opts: dict[str, Any], settings: Settings) -
     cls = getattr(engine_mod, "CalibrationOptions", None) if engine_mod is not None else None
     if cls is None:
         from service.testing.engine_double import CalibrationOptions as cls  # the same fields
+    if "precision" in getattr(cls, "__dataclass_fields__", {}):
+        kw["precision"] = settings.precision
     return cls(**kw)
 
 

@@ -142,3 +142,25 @@ def test_calibrate_and_export_cli(rig, frames, tiny_rig_path, tiny_checkpoint, t
                                atol=1e-9)
     assert main([*args[:-1], "--lidar", "nope", "--no-progress"]) == 2
     assert "not a LiDAR" in capsys.readouterr().err
+
+
+def test_precision_bf16_stays_close_to_fp32_and_is_reported(rig, frames, model):
+    opts = dict(max_frames=3, per_camera_frames=2, bootstrap=0, overlays=False)
+    a = calibrate(rig, frames[:3], options=CalibrationOptions(**opts, precision="fp32"), model=model)
+    b = calibrate(rig, frames[:3], options=CalibrationOptions(**opts, precision="bf16"), model=model)
+    assert (a.model.precision, b.model.precision) == ("fp32", "bf16")
+    Ta, Tb = np.array(a.lidars[0].rig_T_lidar), np.array(b.lidars[0].rig_T_lidar)
+    # bf16 layers move the estimate a little (measured on the shipped model: 0.02° / 2 mm per frame on drift), not
+    # a lot: geometry and the neighbour search stay float32
+    assert g.rotation_geodesic_deg(Ta, Tb) < 0.5 and np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) < 0.05
+    for ca, cb in zip(a.lidars[0].cameras, b.lidars[0].cameras, strict=True):
+        assert ca.disagreement is not None and cb.disagreement is not None
+        assert abs(ca.disagreement.rot_deg - cb.disagreement.rot_deg) < 0.5
+
+
+def test_unknown_precision_is_refused(rig, frames, model):
+    from calibbev.errors import BadInputError
+
+    with pytest.raises(BadInputError, match="precision must be auto, fp32 or bf16"):
+        calibrate(rig, frames[:2], options=CalibrationOptions(max_frames=2, precision="fp16"),  # type: ignore[arg-type]
+                  model=model)

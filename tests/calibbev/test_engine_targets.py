@@ -59,7 +59,7 @@ def _drift_run(model, truth, frames):
     # the per-frame estimates the aggregate is made of
     opts = CalibrationOptions()
     inputs = _prepare(model, prior, frames, "lidar_top", opts.seed)
-    per_frame, _ = _estimate(model, [x.sample for x in inputs], opts, None, None, "inference")
+    per_frame = _estimate(model, [x.sample for x in inputs], opts, None, None, "inference").fused
     gts = np.broadcast_to(gt, per_frame.shape).copy()
     median = float(np.median(g.rre_i2p(per_frame, gts))), float(np.median(g.rte_i2p(per_frame, gts)))
     print(f"aggregated: RRE {err[0]:.3f}° RTE {err[1]:.4f} m; prior {prior_err[0]:.3f}° {prior_err[1]:.4f} m; "

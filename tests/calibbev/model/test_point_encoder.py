@@ -43,6 +43,22 @@ def test_knn_matches_bruteforce_and_is_chunk_independent():
     torch.testing.assert_close(d2_c, d2)
 
 
+def test_knn_stays_float32_under_bf16_autocast():
+    # LiDAR-like ranges (20-40 m) with neighbours ~0.1 m apart: a bf16 q·r would be off by far more than that.
+    g = torch.Generator().manual_seed(2)
+    centre = torch.tensor([25.0, -1.0, 30.0])
+    r = centre + 0.5 * torch.randn(1, 400, 3, generator=g)
+    q = r[:, :50] + 0.01 * torch.randn(1, 50, 3, generator=g)
+    want_i, want_d = knn(q, r, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        idx, d2 = knn(q, r, 8)
+    assert d2.dtype == torch.float32
+    assert torch.equal(idx, want_i)
+    torch.testing.assert_close(d2, want_d)
+    ref_i = (torch.cdist(q.double(), r.double()) ** 2).topk(8, dim=-1, largest=False).indices
+    assert (idx == ref_i).float().mean() > 0.99  # float32 round-off may swap a near-tie
+
+
 def test_gather():
     x = torch.arange(12.0).view(1, 4, 3)
     idx = torch.tensor([[[3, 0], [1, 1]]])
