@@ -121,23 +121,31 @@ def lift_images(
     xyz = grid.centres(features.dtype, features.device).reshape(1, -1, 3)  # 1, V, 3
     mask = torch.ones(B, NC, dtype=features.dtype, device=features.device) if cam_mask is None else cam_mask.to(
         features.dtype)
-    acc = features.new_zeros(B, C, xyz.shape[1])
-    count = features.new_zeros(B, 1, xyz.shape[1])
+    V = xyz.shape[1]
+    acc = [features.new_zeros(C, V) for _ in range(B)]
+    count = features.new_zeros(B, 1, V)
     valid_all = []
-    # One camera at a time keeps the peak memory at one (B, C, V) sample instead of NC of them.
+    # One camera at a time keeps the peak memory at one camera's samples. Each camera samples only the voxels it
+    # sees (about 1/NC of the volume on a surround rig): the others would be multiplied by 0 anyway, so the result
+    # is the same as sampling every voxel, at a fraction of the bilinear lookups.
     for c in range(NC):
         uv, _, front = project_points(K[:, c], cam_T_vol[:, c], xyz.expand(B, -1, -1))  # B, V, 2 / B, V
         inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
         valid = (front & inside).to(features.dtype) * mask[:, c:c + 1]  # B, V
         gx = (uv[..., 0] / stride) / max(w - 1, 1) * 2 - 1
         gy = (uv[..., 1] / stride) / max(h - 1, 1) * 2 - 1
-        g = torch.stack([gx, gy], dim=-1).unsqueeze(1)  # B, 1, V, 2
-        g = torch.where(valid.bool()[:, None, :, None], g, torch.zeros_like(g))
-        sample = F.grid_sample(features[:, c], g, mode="bilinear", padding_mode="border", align_corners=True)
-        acc = acc + sample[:, :, 0] * valid.unsqueeze(1)  # B, C, V
+        g = torch.stack([gx, gy], dim=-1)  # B, V, 2
+        for b in range(B):
+            sel = valid[b].nonzero().squeeze(1)  # voxels camera c sees in frame b
+            if sel.numel() == 0:
+                continue
+            sample = F.grid_sample(features[b:b + 1, c], g[b, sel].view(1, 1, -1, 2), mode="bilinear",
+                                   padding_mode="border", align_corners=True)  # 1, C, 1, n
+            acc[b] = acc[b].index_add(1, sel, sample[0, :, 0] * valid[b, sel])
         count = count + valid.unsqueeze(1)
         valid_all.append(valid)
-    volume = acc / count.clamp_min(eps)
+    acc_t = torch.stack(acc)  # B, C, V
+    volume = acc_t / count.clamp_min(eps)
     valid = torch.stack(valid_all, dim=1)  # B, NC, V
     return volume.reshape(B, C, Z, Y, X), valid.reshape(B, NC, Z, Y, X)
 
