@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int)
     ap.add_argument("--precision", choices=("auto", "fp32", "bf16"))
     ap.add_argument("--per-camera-frames", type=int)
+    ap.add_argument("--repeat", type=int, default=1, help="time the calibration this many times on the same log "
+                                                          "and report each run (a shared host is noisy)")
     args = ap.parse_args()
 
     import torch
@@ -55,17 +57,24 @@ def main() -> None:
         for name in ("refine_iterations", "batch_size", "precision", "per_camera_frames"):
             if getattr(args, name) is not None:
                 setattr(opts, name, getattr(args, name))
-        t = time.perf_counter()
-        res = calibrate(rig, McapFrameSource(log, rig), options=opts, model=model,
-                        artifacts_dir=Path(tmp) / "overlays")
-        wall = time.perf_counter() - t
+        runs = []
+        for _ in range(max(1, args.repeat)):
+            t = time.perf_counter()
+            res = calibrate(rig, McapFrameSource(log, rig), options=opts, model=model,
+                            artifacts_dir=Path(tmp) / "overlays")
+            runs.append((time.perf_counter() - t, res))
+    res = runs[0][1]
     used = res.lidars[0].frames_used + res.lidars[0].frames_rejected
     print(f"precision {res.model.precision}, batch size {opts.batch_size}, per-camera frames {opts.per_camera_frames}")
     print("\n| frames | wall s | frames/s | threads | per-camera | " + " | ".join(res.timings_s) + " |")
     print("|---|---|---|---|---|" + "---|" * len(res.timings_s))
-    print(f"| {used} | {wall:.1f} | {used / wall:.2f} | {torch.get_num_threads()} | {not args.no_per_camera} | "
-          + " | ".join(f"{v:.2f}" for v in res.timings_s.values()) + " |")
-
+    for wall, r in runs:
+        print(f"| {used} | {wall:.1f} | {used / wall:.2f} | {torch.get_num_threads()} | {not args.no_per_camera} | "
+              + " | ".join(f"{v:.2f}" for v in r.timings_s.values()) + " |")
+    walls = sorted(w for w, _ in runs)
+    if len(walls) > 1:
+        print(f"\nbest {used / walls[0]:.2f} frames/s, median {used / walls[len(walls) // 2]:.2f} frames/s "
+              f"over {len(walls)} runs")
 
 if __name__ == "__main__":
     main()

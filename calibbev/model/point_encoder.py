@@ -29,16 +29,26 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
     if m >= N:
         idx = torch.arange(N, device=xyz.device).expand(B, N)
         return torch.cat([idx, idx[:, -1:].expand(B, m - N)], dim=1) if m > N else idx
-    idx = torch.zeros(B, m, dtype=torch.long, device=xyz.device)
-    dist = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=xyz.device)
-    far = torch.zeros(B, dtype=torch.long, device=xyz.device)
-    batch = torch.arange(B, device=xyz.device)
-    for i in range(m):
-        idx[:, i] = far
-        centre = xyz[batch, far].unsqueeze(1)  # B, 1, 3
-        dist = torch.minimum(dist, ((xyz - centre) ** 2).sum(-1))
-        far = dist.argmax(dim=1)
-    return idx
+    # The loop is sequential and each step is a handful of small ops, so per-op overhead dominates on a CPU: the
+    # buffers are reused (out=) and the centres gathered from a flat view, which is the same arithmetic in fewer ops.
+    with torch.no_grad():
+        pts = xyz.detach()
+        flat = pts.reshape(B * N, 3)
+        offsets = torch.arange(B, device=xyz.device) * N
+        dist = torch.full((B, N), float("inf"), dtype=xyz.dtype, device=xyz.device)
+        diff = torch.empty_like(pts)
+        d2 = torch.empty_like(dist)
+        far = torch.zeros(B, dtype=torch.long, device=xyz.device)
+        picks = []
+        for _ in range(m):
+            picks.append(far)
+            centre = flat.index_select(0, far + offsets).unsqueeze(1)  # B, 1, 3
+            torch.sub(pts, centre, out=diff)
+            diff.mul_(diff)
+            torch.sum(diff, -1, out=d2)
+            torch.minimum(dist, d2, out=dist)
+            far = dist.argmax(dim=1)
+    return torch.stack(picks, dim=1)
 
 
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
