@@ -123,6 +123,10 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> Loa
     dev = torch.device(device)
     # BatchNorm folded into the convolutions and channels-last weights: the same function, less work per frame
     model = optimize_for_inference(model_from_checkpoint(blob, dev))
+    if dev.type == "cpu":  # compile the CPU farthest-point-sampling loop now, not inside the first job (about 1 s)
+        from calibbev.model.point_encoder import farthest_point_sample
+
+        farthest_point_sample(torch.zeros(1, 4, 3), 2)
     cfg = config_from_checkpoint(blob)
     sha = sha256_file(path)
     card_path = path.with_suffix(".json")
@@ -149,23 +153,37 @@ class Selection:
         self.skipped[reason] = self.skipped.get(reason, 0) + 1
 
 
-def points_in_view(frame: Frame, rig: Rig, lidar_id: str, max_points: int = 20_000) -> int:
-    """Points of ``lidar_id``'s sweep that project into any camera of the frame through the rig (prior)."""
+def points_in_view(frame: Frame, rig: Rig, lidar_id: str, max_points: int = 8192,
+                   views: dict[str, tuple[np.ndarray, np.ndarray, int, int]] | None = None) -> int:
+    """Points of ``lidar_id``'s sweep that project into any camera of the frame through the rig (prior).
+
+    The count is estimated from at most ``max_points`` evenly strided points (it only gates frame selection).
+    ``views``: per camera id ``(K, cam_T_lidar, width, height)``, precomputed (:func:`camera_views`) when many frames
+    are checked against one rig.
+    """
     sweep = frame.clouds.get(lidar_id)
     if sweep is None or len(sweep) == 0:
         return 0
     xyz = sweep.xyz
     if len(xyz) > max_points:
         xyz = xyz[:: math.ceil(len(xyz) / max_points)]
+    views = views if views is not None else camera_views(rig, lidar_id)
     seen = np.zeros(len(xyz), dtype=bool)
     for cid in frame.images:
-        cam = rig.sensor(cid)
-        assert cam.intrinsics is not None
-        uv, _, front = project_points(cam.intrinsics.K, rig.T(cid, lidar_id), xyz.astype(np.float64))
-        seen |= front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.intrinsics.width) & (uv[:, 1] >= 0) & (
-            uv[:, 1] < cam.intrinsics.height)
+        K, cam_T_lidar, width, height = views[cid]
+        uv, _, front = project_points(K, cam_T_lidar, xyz.astype(np.float64))
+        seen |= front & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
     scale = len(sweep) / len(xyz)
     return int(seen.sum() * scale)
+
+
+def camera_views(rig: Rig, lidar_id: str) -> dict[str, tuple[np.ndarray, np.ndarray, int, int]]:
+    """``camera id -> (K, cam_T_lidar, width, height)`` of every camera of ``rig`` for :func:`points_in_view`."""
+    out = {}
+    for cam in rig.cameras:
+        assert cam.intrinsics is not None
+        out[cam.id] = (cam.intrinsics.K, rig.T(cam.id, lidar_id), cam.intrinsics.width, cam.intrinsics.height)
+    return out
 
 
 def select_frames(frames: Iterable[Frame], rig: Rig, lidar_ids: list[str], opts: CalibrationOptions,
@@ -174,6 +192,7 @@ def select_frames(frames: Iterable[Frame], rig: Rig, lidar_ids: list[str], opts:
     if opts.max_frames < 1:
         raise BadInputError(f"max_frames must be >= 1, got {opts.max_frames}")
     sel = Selection(frames=[])
+    views = {lid: camera_views(rig, lid) for lid in lidar_ids}
     kept: list[tuple[int, Frame]] = []
     stride = 1
     usable = 0
@@ -200,7 +219,8 @@ def select_frames(frames: Iterable[Frame], rig: Rig, lidar_ids: list[str], opts:
         if not any(lid in frame.clouds for lid in lidar_ids):
             sel.skip("no_sweep")
             continue
-        if max(points_in_view(frame, rig, lid) for lid in lidar_ids if lid in frame.clouds) < opts.min_points_in_view:
+        if max(points_in_view(frame, rig, lid, views=views[lid]) for lid in lidar_ids
+               if lid in frame.clouds) < opts.min_points_in_view:
             sel.skip("too_few_points_in_view")
             continue
         if usable % stride == 0:

@@ -9,8 +9,11 @@ at any point density (LiDAR density falls with range), and it needs no radius pe
 
 from __future__ import annotations
 
+import functools
 import itertools
+from collections.abc import Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -23,14 +26,25 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
     """Indices ``(B, m)`` of ``m`` farthest-point-sampled points of ``xyz (B, N, 3)``, starting from point 0.
 
     Deterministic (the callers sample the cloud randomly beforehand). ``m >= N`` returns ``arange(N)`` padded by
-    repeating the last index.
+    repeating the last index. On the CPU the loop runs compiled (:func:`_fps_kernel`, numba); elsewhere as torch
+    ops. Both give the same indices (tested).
     """
     B, N, _ = xyz.shape
     if m >= N:
         idx = torch.arange(N, device=xyz.device).expand(B, N)
         return torch.cat([idx, idx[:, -1:].expand(B, m - N)], dim=1) if m > N else idx
-    # The loop is sequential and each step is a handful of small ops, so per-op overhead dominates on a CPU: the
-    # buffers are reused (out=) and the centres gathered from a flat view, which is the same arithmetic in fewer ops.
+    if xyz.device.type == "cpu":
+        pts = xyz.detach()
+        if pts.dtype not in (torch.float32, torch.float64):
+            pts = pts.float()
+        return torch.from_numpy(_fps_kernel()(pts.contiguous().numpy(), m))
+    return _fps_torch(xyz, m)
+
+
+def _fps_torch(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    B, N, _ = xyz.shape
+    # The loop is sequential and each step is a handful of small ops, so per-op overhead dominates: the buffers are
+    # reused (out=) and the centres gathered from a flat view, which is the same arithmetic in fewer ops.
     with torch.no_grad():
         pts = xyz.detach()
         flat = pts.reshape(B * N, 3)
@@ -49,6 +63,45 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
             torch.minimum(dist, d2, out=dist)
             far = dist.argmax(dim=1)
     return torch.stack(picks, dim=1)
+
+
+@functools.cache
+def _fps_kernel() -> Callable[[np.ndarray, int], np.ndarray]:
+    """The farthest point sampling loop compiled with numba (compiled on first use, about 1 s per dtype).
+
+    On a CPU the torch loop costs ~20 µs of dispatch per op and step, 20 ms per 4096-point frame; the compiled loop
+    does the same arithmetic (squared distance as ``dx² + dy² + dz²``, running minimum, first index of the maximum)
+    in ~3 ms. ``parallel=False``: torch's own threads already use the cores, and a second thread pool would contend
+    with them. No on-disk cache, which would need a writable package directory.
+    """
+    import numba
+
+    @numba.njit(cache=False, parallel=False, fastmath=False)
+    def fps(xyz: np.ndarray, m: int) -> np.ndarray:  # pragma: no cover - compiled
+        B, N, _ = xyz.shape
+        out = np.empty((B, m), np.int64)
+        for b in range(B):
+            dist = np.full(N, np.inf, xyz.dtype)
+            far = 0
+            for i in range(m):
+                out[b, i] = far
+                cx, cy, cz = xyz[b, far, 0], xyz[b, far, 1], xyz[b, far, 2]
+                best = -1.0
+                arg = 0
+                for j in range(N):
+                    dx = xyz[b, j, 0] - cx
+                    dy = xyz[b, j, 1] - cy
+                    dz = xyz[b, j, 2] - cz
+                    d = dx * dx + dy * dy + dz * dz
+                    if d < dist[j]:
+                        dist[j] = d
+                    if dist[j] > best:
+                        best = dist[j]
+                        arg = j
+                far = arg
+        return out
+
+    return fps  # type: ignore[no-any-return]
 
 
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:

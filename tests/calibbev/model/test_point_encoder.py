@@ -4,7 +4,14 @@ import numpy as np
 import torch
 
 from calibbev.model.config import PointEncoderConfig
-from calibbev.model.point_encoder import PointEncoder, PointTransformerLayer, farthest_point_sample, gather, knn
+from calibbev.model.point_encoder import (
+    PointEncoder,
+    PointTransformerLayer,
+    _fps_torch,
+    farthest_point_sample,
+    gather,
+    knn,
+)
 
 
 def naive_fps(xyz: np.ndarray, m: int) -> list[int]:
@@ -27,6 +34,16 @@ def test_fps_matches_naive_and_spreads_points():
     two = torch.cat([torch.zeros(1, 10, 3), torch.full((1, 10, 3), 5.0)], dim=1) + 0.01 * torch.rand(1, 20, 3)
     first_two = farthest_point_sample(two, 2)[0]
     assert (first_two < 10).sum() == 1
+
+
+def test_compiled_fps_equals_the_torch_loop():
+    # the CPU path (numba) and the device path (torch ops) pick the same points, in float32 and float64
+    g = torch.Generator().manual_seed(3)
+    for dtype in (torch.float32, torch.float64):
+        xyz = 20 * torch.randn(3, 2000, 3, generator=g, dtype=dtype)
+        assert torch.equal(farthest_point_sample(xyz, 256), _fps_torch(xyz, 256))
+    grid = torch.stack(torch.meshgrid(*[torch.arange(6.0)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
+    assert torch.equal(farthest_point_sample(grid, 40), _fps_torch(grid, 40))  # many exact ties: first index wins
 
 
 def test_knn_matches_bruteforce_and_is_chunk_independent():
