@@ -123,10 +123,11 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> Loa
     dev = torch.device(device)
     # BatchNorm folded into the convolutions and channels-last weights: the same function, less work per frame
     model = optimize_for_inference(model_from_checkpoint(blob, dev))
-    if dev.type == "cpu":  # compile the CPU farthest-point-sampling loop now, not inside the first job (about 1 s)
-        from calibbev.model.point_encoder import farthest_point_sample
+    if dev.type == "cpu":  # compile the CPU point-sampling and neighbour-search loops now, not in the first job (~2 s)
+        from calibbev.model.point_encoder import farthest_point_sample, knn
 
         farthest_point_sample(torch.zeros(1, 4, 3), 2)
+        knn(torch.zeros(1, 2, 3), torch.zeros(1, 4, 3), 2)
     cfg = config_from_checkpoint(blob)
     sha = sha256_file(path)
     card_path = path.with_suffix(".json")

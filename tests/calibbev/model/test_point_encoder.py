@@ -8,6 +8,7 @@ from calibbev.model.point_encoder import (
     PointEncoder,
     PointTransformerLayer,
     _fps_torch,
+    _knn_torch,
     farthest_point_sample,
     gather,
     knn,
@@ -58,6 +59,33 @@ def test_knn_matches_bruteforce_and_is_chunk_independent():
     idx_c, d2_c = knn(q, r, 5, chunk=7)
     assert torch.equal(idx_c, idx)
     torch.testing.assert_close(d2_c, d2)
+
+
+def test_compiled_knn_equals_the_torch_search():
+    g = torch.Generator().manual_seed(4)
+    q = 20 * torch.randn(2, 300, 3, generator=g, dtype=torch.float64)
+    r = 20 * torch.randn(2, 700, 3, generator=g, dtype=torch.float64)
+    for k in (1, 3, 16):
+        i_c, d_c = knn(q, r, k)
+        i_t, d_t = _knn_torch(q, r, k)
+        assert torch.equal(i_c, i_t)
+        torch.testing.assert_close(d_c, d_t)
+    # float32: the compiled search computes |q - r|² directly, the torch one |q|² - 2 q·r + |r|², which differs in
+    # round-off (the direct form is the more exact one); neighbour sets agree but for near-ties
+    i_c, d_c = knn(q.float(), r.float(), 16)
+    i_t, d_t = _knn_torch(q.float(), r.float(), 16)
+    assert (i_c == i_t).float().mean() > 0.98
+    torch.testing.assert_close(d_c, d_t, atol=2e-3, rtol=1e-4)
+    ref = (torch.cdist(q, r) ** 2)[:, :, :].topk(16, dim=-1, largest=False).values.float()
+    assert float((d_c - ref).abs().max()) <= float((d_t - ref).abs().max()) + 1e-6
+
+
+def test_knn_with_gradients_takes_the_differentiable_path():
+    q = torch.randn(1, 20, 3, requires_grad=True)
+    r = torch.randn(1, 30, 3)
+    _, d2 = knn(q, r, 4)
+    d2.sum().backward()
+    assert q.grad is not None and float(q.grad.abs().sum()) > 0
 
 
 def test_knn_stays_float32_under_bf16_autocast():
