@@ -53,7 +53,8 @@ def test_per_camera_equals_single_camera_runs(iterations: int) -> None:
         # the two cameras see different things, so their estimates differ (the comparison above is not vacuous)
         assert float((got[:, 0] - got[:, 1]).abs().max()) > 1e-3
         # rows: a subset of the batch gives the same rows
-        torch.testing.assert_close(model.per_camera(batch, out, iterations, rows=[2, 0]), got[[2, 0]])
+        torch.testing.assert_close(model.per_camera(batch, out, iterations, rows=[2, 0]), got[[2, 0]], atol=1e-4,
+                                   rtol=1e-4)  # another batch size: other kernels, other round-off
 
 
 def test_per_camera_padding_slot_is_identity() -> None:
