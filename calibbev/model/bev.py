@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from calibbev.errors import ShapeError
@@ -31,7 +32,24 @@ class Fusion(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, bev_rgb: torch.Tensor, bev_pts: torch.Tensor) -> torch.Tensor:
-        return self.act(self.norm(self.conv(torch.cat([bev_rgb, bev_pts], dim=1))))  # B, c_out, Z, X
+        return self.combine(self.rgb_term(bev_rgb), self.pts_term(bev_pts))  # B, c_out, Z, X
+
+    # The convolution is linear, so over the concatenation it is the sum of one convolution per modality (the first
+    # C_rgb input channels and the rest). The camera term then serves both stages (the explicit stage changes only
+    # the LiDAR BEV) and the LiDAR term serves every camera of a per-camera pass.
+
+    def rgb_term(self, bev_rgb: torch.Tensor) -> torch.Tensor:
+        """The convolution's camera part ``(B, c_out, Z, X)``; ``bev_rgb`` holds its first input channels."""
+        return F.conv2d(bev_rgb, self.conv.weight[:, :bev_rgb.shape[1]], padding=1)
+
+    def pts_term(self, bev_pts: torch.Tensor) -> torch.Tensor:
+        """The convolution's LiDAR part ``(B, c_out, Z, X)``; ``bev_pts`` holds its last input channels."""
+        return F.conv2d(bev_pts, self.conv.weight[:, self.conv.in_channels - bev_pts.shape[1]:], padding=1)
+
+    def combine(self, rgb_term: torch.Tensor, pts_term: torch.Tensor) -> torch.Tensor:
+        if rgb_term.shape[1:] != pts_term.shape[1:]:
+            raise ShapeError(f"fusion terms differ: {tuple(rgb_term.shape)} vs {tuple(pts_term.shape)}")
+        return self.act(self.norm(rgb_term + pts_term))
 
 
 class PoseHead(nn.Module):

@@ -97,6 +97,7 @@ class _Encoded:
     bev_rgb: torch.Tensor  # B, C·Y, Z, X
     vol_pts: torch.Tensor  # B, C, Z, Y, X
     vol_T_rig: torch.Tensor  # B, 4, 4
+    rgb_term: torch.Tensor | None = None  # B, C_fused, Z, X: the fusion convolution's camera part, once computed
 
 
 class CalibBEV(nn.Module):
@@ -200,7 +201,9 @@ class CalibBEV(nn.Module):
         """
         with _fp32(enc.vol_pts):
             warped = warp_volume(enc.vol_pts.float(), delta_vol.float(), self.grid)
-        t, sc = self.explicit(self.fusion(enc.bev_rgb, volume_to_bev(warped)))
+        if enc.rgb_term is None:
+            enc.rgb_term = self.fusion.rgb_term(enc.bev_rgb)
+        t, sc = self.explicit(self.fusion.combine(enc.rgb_term, self.fusion.pts_term(volume_to_bev(warped))))
         with _fp32(t):
             t, sc = t.float(), sc.float()
             return pose_from_head(t, sc), t, sc
@@ -211,7 +214,9 @@ class CalibBEV(nn.Module):
         frozen_front = self.stage == "explicit"
         with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen_front):
             enc, extras = self.encode(batch)
-            t_c, sc_c = self.implicit(self.fusion(enc.bev_rgb, volume_to_bev(enc.vol_pts)))
+            enc.rgb_term = self.fusion.rgb_term(enc.bev_rgb)
+            pts_term = self.fusion.pts_term(volume_to_bev(enc.vol_pts))
+            t_c, sc_c = self.implicit(self.fusion.combine(enc.rgb_term, pts_term))
             with _fp32(t_c):
                 t_c, sc_c = t_c.float(), sc_c.float()
                 delta_coarse = pose_from_head(t_c, sc_c)
@@ -224,6 +229,7 @@ class CalibBEV(nn.Module):
         delta = delta_fine @ delta_coarse
         delta_rig = se3_inverse(batch.vol_T_rig) @ delta @ batch.vol_T_rig
         extras["encoded_bev_rgb"] = enc.bev_rgb
+        extras["fusion_rgb_term"] = enc.rgb_term
         return CalibOutput(
             delta_coarse=delta_coarse, delta_fine=delta_fine, delta=delta, delta_rig=delta_rig, t_coarse=t_c,
             sc_coarse=sc_c, t_fine=t_f, sc_fine=sc_f, coverage=extras.pop("coverage"), f_rgb=extras.pop("f_rgb"),
@@ -239,7 +245,8 @@ class CalibBEV(nn.Module):
         its encodings. Returns the final ``Δ_vol (B, 4, 4)`` and the estimate after each step (index 0 = coarse)."""
         if out is None:
             out = self.forward(batch, run_explicit=False)
-        enc = _Encoded(out.extras["encoded_bev_rgb"], out.extras["vol_pts"], batch.vol_T_rig)
+        enc = _Encoded(out.extras["encoded_bev_rgb"], out.extras["vol_pts"], batch.vol_T_rig,
+                       out.extras.get("fusion_rgb_term"))
         return self._refine_from(enc, out.delta_coarse, iterations, tol_deg, tol_m)
 
     def _refine_from(self, enc: _Encoded, delta: torch.Tensor, iterations: int, tol_deg: float, tol_m: float
@@ -273,11 +280,12 @@ class CalibBEV(nn.Module):
         r = list(range(batch.images.shape[0])) if rows is None else list(rows)
         f_cam = out.extras["f_cam"][r]  # R, NC, C, h, w
         vol_pts = out.extras["vol_pts"][r]
-        bev_pts = volume_to_bev(vol_pts)
         K, rig_T_cam, cam_mask, vol_T_rig = batch.K[r], batch.rig_T_cam[r], batch.cam_mask[r], batch.vol_T_rig[r]
         H, W = batch.images.shape[-2:]
         R, NC = cam_mask.shape
-        result = torch.eye(4, dtype=torch.float32, device=f_cam.device).repeat(R, NC, 1, 1)
+        # the LiDAR term of the coarse fusion is the same for every camera of a frame: once per frame
+        pts_term = self.fusion.pts_term(volume_to_bev(vol_pts))
+        bevs, slots = [], []  # every (frame, camera) pair in one batch, for the fusion and the decoders
         for c in range(NC):
             have = cam_mask[:, c].nonzero().flatten()
             if have.numel() == 0:
@@ -286,13 +294,21 @@ class CalibBEV(nn.Module):
                 cam_T_vol = se3_inverse(rig_T_cam[have, c:c + 1]) @ se3_inverse(vol_T_rig[have]).unsqueeze(1)
                 vol_rgb, _ = lift_images(f_cam[have, c:c + 1].float(), K[have, c:c + 1], cam_T_vol, (H, W), self.grid,
                                          cam_mask[have, c:c + 1], stride=self.image_encoder.stride)
-            enc = _Encoded(volume_to_bev(vol_rgb), vol_pts[have], vol_T_rig[have])
-            t_c, sc_c = self.implicit(self.fusion(enc.bev_rgb, bev_pts[have]))
-            with _fp32(t_c):
-                delta = pose_from_head(t_c.float(), sc_c.float())
-            if iterations > 0:
-                delta, _ = self._refine_from(enc, delta, iterations, tol_deg, tol_m)
-            result[have, c] = delta.float()
+            bevs.append(volume_to_bev(vol_rgb))
+            slots += [(int(i), c) for i in have]
+        result = torch.eye(4, dtype=torch.float32, device=f_cam.device).repeat(R, NC, 1, 1)
+        if not slots:
+            return result
+        frame_of = torch.tensor([i for i, _ in slots], device=f_cam.device)
+        enc = _Encoded(torch.cat(bevs), vol_pts[frame_of], vol_T_rig[frame_of])
+        enc.rgb_term = self.fusion.rgb_term(enc.bev_rgb)
+        t_c, sc_c = self.implicit(self.fusion.combine(enc.rgb_term, pts_term[frame_of]))
+        with _fp32(t_c):
+            delta = pose_from_head(t_c.float(), sc_c.float())
+        if iterations > 0:
+            delta, _ = self._refine_from(enc, delta, iterations, tol_deg, tol_m)
+        for k, (i, c) in enumerate(slots):
+            result[i, c] = delta[k].float()
         return result
 
 

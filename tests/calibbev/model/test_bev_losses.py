@@ -3,9 +3,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from calibbev import geometry as g
+from calibbev.errors import ShapeError
 from calibbev.model.bev import PoseHead, pose_from_head, volume_to_bev
 from calibbev.model.losses import clip_loss, correspondences, pose_targets
 
@@ -110,3 +112,16 @@ def test_clip_loss_has_gradient_for_features_and_temperature():
     loss = clip_loss(f_rgb, f_pts, [(0, 0, torch.tensor([0, 3]), torch.tensor([1, 4]))], gamma)
     loss.backward()
     assert f_rgb.grad.abs().sum() > 0 and f_pts.grad.abs().sum() > 0 and gamma.grad != 0
+
+
+def test_fusion_terms_sum_to_the_convolution_over_the_concatenation():
+    from calibbev.model.bev import Fusion
+
+    torch.manual_seed(0)
+    fusion = Fusion(12, 8).eval()
+    rgb, pts = torch.randn(2, 5, 9, 11), torch.randn(2, 7, 9, 11)
+    want = fusion.act(fusion.norm(fusion.conv(torch.cat([rgb, pts], dim=1))))
+    torch.testing.assert_close(fusion(rgb, pts), want, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(fusion.combine(fusion.rgb_term(rgb), fusion.pts_term(pts)), want, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ShapeError, match="fusion terms differ"):
+        fusion.combine(fusion.rgb_term(rgb), fusion.pts_term(pts)[:, :4])
