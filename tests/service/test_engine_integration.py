@@ -22,7 +22,8 @@ def tiny(tmp_path_factory: pytest.TempPathFactory, tiny_rig_path: Path, tiny_che
     log = h.write_sim_log(tmp_path_factory.mktemp("tiny") / "drive.mcap", rig, 4, seed=3,
                           config=h.sim_config(beams=32, azimuth_res_deg=0.5))
     s = h.settings(tmp_path_factory.mktemp("tiny-data"), engine_module="calibbev.engine",
-                   checkpoint=str(tiny_checkpoint), lease_seconds=30.0, batch_size=1)
+                   checkpoint=str(tiny_checkpoint), lease_seconds=30.0, batch_size=1,
+                   precision="fp32")  # "auto" would pick bf16 on a CPU with AMX: the setting must reach the engine
     with h.app_client(s) as c:
         h.wait_ready(c, timeout=120)
         yield c, rig, h.upload(c, log)
@@ -40,6 +41,7 @@ def test_a_job_runs_through_the_real_engine(tiny):
     assert done["state"] == "succeeded", done
     res = client.get(f"/v1/calibration-jobs/{job.json()['id']}/result").json()
     assert res["model"]["checkpoint_sha256"] == models["models"][0]["checkpoint_sha256"]
+    assert res["model"]["precision"] == "fp32"
     (lid,) = res["lidars"]
     assert lid["frames_used"] <= 2 and [c["camera_id"] for c in lid["cameras"]] == [c.id for c in rig.cameras]
     assert sorted(done["artifacts"]) == sorted(res["artifacts"]) and done["artifacts"]
