@@ -22,47 +22,60 @@ from calibbev.geometry import axis_angle_to_matrix, make_se3, matrix_to_axis_ang
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:
-    """The rotation nearest to a 3x3 matrix in the Frobenius norm (SVD, determinant fixed to +1)."""
+    """The rotation nearest to a 3x3 matrix ``(..., 3, 3)`` in the Frobenius norm (SVD, determinant fixed to +1)."""
     U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    sign = np.sign(np.linalg.det(U @ Vt))
+    D = np.zeros(M.shape)
+    D[..., 0, 0] = D[..., 1, 1] = 1.0
+    D[..., 2, 2] = np.where(sign == 0, 1.0, sign)
     return U @ D @ Vt
 
 
 def chordal_mean(R: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """``R (N, 3, 3)`` -> the chordal L2 mean rotation."""
-    w = np.ones(len(R)) if weights is None else np.asarray(weights, dtype=np.float64)
-    return project_to_so3((w[:, None, None] * R).sum(0))
+    """``R (..., N, 3, 3)`` -> the chordal L2 mean rotation ``(..., 3, 3)``."""
+    R = np.asarray(R, dtype=np.float64)
+    w = np.ones(R.shape[:-2]) if weights is None else np.broadcast_to(np.asarray(weights, np.float64), R.shape[:-2])
+    return project_to_so3((w[..., None, None] * R).sum(-3))
+
+
+# The medians take any leading batch shape, so that a bootstrap runs its resamples as one array computation: a
+# Weiszfeld step on 200 x 50 rotations costs about what one on 50 does, where a Python loop over resamples spent
+# about 2 s per calibration in call overhead. Every batch element iterates until all have converged.
 
 
 def geodesic_median(R: np.ndarray, iters: int = 50, tol: float = 1e-10) -> np.ndarray:
-    """``R (N, 3, 3)`` -> the rotation minimising the sum of geodesic distances (Weiszfeld on SO(3))."""
+    """``R (..., N, 3, 3)`` -> the rotation ``(..., 3, 3)`` minimising the sum of geodesic distances (Weiszfeld on
+    SO(3))."""
+    R = np.asarray(R, dtype=np.float64)
     cur = chordal_mean(R)
     for _ in range(iters):
-        v = matrix_to_axis_angle(cur.T[None] @ R)  # N, 3 tangent vectors at cur
-        w = 1.0 / np.maximum(np.linalg.norm(v, axis=1), 1e-9)  # a sample at the median gets a large, finite weight
-        step = (w[:, None] * v).sum(0) / w.sum()
+        v = matrix_to_axis_angle(np.swapaxes(cur, -1, -2)[..., None, :, :] @ R)  # ..., N, 3 tangent vectors at cur
+        w = 1.0 / np.maximum(np.linalg.norm(v, axis=-1), 1e-9)  # a sample at the median gets a large, finite weight
+        step = (w[..., None] * v).sum(-2) / w.sum(-1)[..., None]
         cur = cur @ axis_angle_to_matrix(step)
-        if np.linalg.norm(step) < tol:
+        if float(np.max(np.linalg.norm(step, axis=-1))) < tol:
             break
     return cur
 
 
 def geometric_median(t: np.ndarray, iters: int = 100, tol: float = 1e-10) -> np.ndarray:
-    """``t (N, 3)`` -> the point minimising the sum of Euclidean distances (Weiszfeld)."""
-    cur = np.median(t, axis=0)
+    """``t (..., N, 3)`` -> the point ``(..., 3)`` minimising the sum of Euclidean distances (Weiszfeld)."""
+    t = np.asarray(t, dtype=np.float64)
+    cur = np.median(t, axis=-2)
     for _ in range(iters):
-        d = np.linalg.norm(t - cur, axis=1)
+        d = np.linalg.norm(t - cur[..., None, :], axis=-1)
         w = 1.0 / np.maximum(d, 1e-12)
-        nxt = (w[:, None] * t).sum(0) / w.sum()
-        if np.linalg.norm(nxt - cur) < tol:
+        nxt = (w[..., None] * t).sum(-2) / w.sum(-1)[..., None]
+        if float(np.max(np.linalg.norm(nxt - cur, axis=-1))) < tol:
             return nxt
         cur = nxt
     return cur
 
 
 def median_pose(T: np.ndarray) -> np.ndarray:
-    """``T (N, 4, 4)`` -> geodesic-median rotation and geometric-median translation as a 4x4."""
-    return make_se3(geodesic_median(T[:, :3, :3]), geometric_median(T[:, :3, 3]))
+    """``T (..., N, 4, 4)`` -> geodesic-median rotation and geometric-median translation as ``(..., 4, 4)``."""
+    T = np.asarray(T, dtype=np.float64)
+    return make_se3(geodesic_median(T[..., :3, :3]), geometric_median(T[..., :3, 3]))
 
 
 def residuals(T: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -112,11 +125,6 @@ def bootstrap_interval(T: np.ndarray, pose: np.ndarray, n_boot: int = 200, level
     if len(T) < 2:
         return float("nan"), float("nan")
     rng = np.random.default_rng(seed)
-    rots, transs = [], []
-    for _ in range(n_boot):
-        idx = rng.integers(0, len(T), size=len(T))
-        p = median_pose(T[idx])
-        r, t = residuals(p[None], pose)
-        rots.append(r[0])
-        transs.append(t[0])
+    idx = rng.integers(0, len(T), size=(n_boot, len(T)))  # the same draws as one resample at a time
+    rots, transs = residuals(median_pose(T[idx]), pose)
     return float(np.quantile(rots, level)), float(np.quantile(transs, level))

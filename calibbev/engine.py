@@ -429,6 +429,7 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     est, feats = estimates.fused, estimates.features
     timings["inference_s"] = timings.get("inference_s", 0.0) + time.perf_counter() - t - estimates.per_camera_s
     timings["per_camera_s"] = timings.get("per_camera_s", 0.0) + estimates.per_camera_s
+    t = time.perf_counter()
     agg = robust_aggregate(est)
     pose = agg.pose
     n_used = int(agg.inliers.sum())
@@ -436,6 +437,7 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     if opts.bootstrap > 0 and n_used >= 3:
         r, tr = bootstrap_interval(est[agg.inliers], pose, opts.bootstrap, 0.95, seed=opts.seed)
         boot = Interval(level=0.95, rot_deg=r, trans_m=tr)
+    timings["aggregate_s"] = timings.get("aggregate_s", 0.0) + time.perf_counter() - t
     if n_used < 5:
         warnings.append(f"only {n_used} frames agree: the uncertainty estimate is weak")
 

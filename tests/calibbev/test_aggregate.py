@@ -10,7 +10,9 @@ from calibbev.aggregate import (
     chordal_mean,
     geodesic_median,
     geometric_median,
+    median_pose,
     project_to_so3,
+    residuals,
     robust_aggregate,
 )
 from calibbev.errors import InsufficientDataError
@@ -77,3 +79,31 @@ def test_robust_aggregate_rejects_outliers_and_reports_spread():
     assert same.spread_rot_deg < 1e-6 and same.spread_trans_m < 1e-9
     with pytest.raises(InsufficientDataError):
         robust_aggregate(np.zeros((0, 4, 4)))
+
+
+def test_batched_medians_equal_one_at_a_time():
+    rng = np.random.default_rng(11)
+    T = np.stack([g.make_se3(SciRot.from_rotvec(rng.normal(0, 0.05, 3)).as_matrix(), rng.normal(0, 0.1, 3))
+                  for _ in range(3 * 7)]).reshape(3, 7, 4, 4)
+    T[1, 2, :3, :3] = SciRot.from_rotvec([0.0, 0.0, 2.5]).as_matrix()  # an outlier in one batch element
+    batched = median_pose(T)
+    assert batched.shape == (3, 4, 4)
+    for b in range(3):
+        np.testing.assert_allclose(batched[b], median_pose(T[b]), atol=1e-8)
+    assert np.allclose(project_to_so3(T[..., :3, :3] * 1.1), T[..., :3, :3], atol=1e-9)  # batched projection
+
+
+def test_bootstrap_matches_resampling_one_at_a_time():
+    rng = np.random.default_rng(12)
+    T = np.stack([g.make_se3(SciRot.from_rotvec(rng.normal(0, 0.02, 3)).as_matrix(), rng.normal(0, 0.05, 3))
+                  for _ in range(15)])
+    pose = median_pose(T)
+    got = bootstrap_interval(T, pose, n_boot=40, level=0.9, seed=3)
+    draw = np.random.default_rng(3)
+    rots, trans = [], []
+    for _ in range(40):
+        r, t = residuals(median_pose(T[draw.integers(0, 15, size=15)])[None], pose)
+        rots.append(r[0])
+        trans.append(t[0])
+    np.testing.assert_allclose(got, (np.quantile(rots, 0.9), np.quantile(trans, 0.9)), rtol=1e-6, atol=1e-9)
+    assert got[0] > 0 and got[1] > 0
