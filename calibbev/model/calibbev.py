@@ -101,6 +101,8 @@ class _Encoded:
 
 
 class CalibBEV(nn.Module):
+    per_camera_chunk_bytes = 512 * 2**20  # memory for the LiDAR volumes of one per-camera chunk (see per_camera)
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -299,16 +301,23 @@ class CalibBEV(nn.Module):
         result = torch.eye(4, dtype=torch.float32, device=f_cam.device).repeat(R, NC, 1, 1)
         if not slots:
             return result
-        frame_of = torch.tensor([i for i, _ in slots], device=f_cam.device)
-        enc = _Encoded(torch.cat(bevs), vol_pts[frame_of], vol_T_rig[frame_of])
-        enc.rgb_term = self.fusion.rgb_term(enc.bev_rgb)
-        t_c, sc_c = self.implicit(self.fusion.combine(enc.rgb_term, pts_term[frame_of]))
-        with _fp32(t_c):
-            delta = pose_from_head(t_c.float(), sc_c.float())
-        if iterations > 0:
-            delta, _ = self._refine_from(enc, delta, iterations, tol_deg, tol_m)
-        for k, (i, c) in enumerate(slots):
-            result[i, c] = delta[k].float()
+        bev_rgb = torch.cat(bevs)
+        # Each slot holds a copy of its frame's LiDAR volume (and a warped one): chunk the slots so that this stays
+        # near 512 MB whatever the preset's volume size.
+        per_slot = 3 * vol_pts[0].numel() * vol_pts.element_size()
+        chunk = max(1, int(self.per_camera_chunk_bytes // per_slot))
+        for s0 in range(0, len(slots), chunk):
+            part = slots[s0:s0 + chunk]
+            frame_of = torch.tensor([i for i, _ in part], device=f_cam.device)
+            enc = _Encoded(bev_rgb[s0:s0 + len(part)], vol_pts[frame_of], vol_T_rig[frame_of])
+            enc.rgb_term = self.fusion.rgb_term(enc.bev_rgb)
+            t_c, sc_c = self.implicit(self.fusion.combine(enc.rgb_term, pts_term[frame_of]))
+            with _fp32(t_c):
+                delta = pose_from_head(t_c.float(), sc_c.float())
+            if iterations > 0:
+                delta, _ = self._refine_from(enc, delta, iterations, tol_deg, tol_m)
+            for k, (i, c) in enumerate(part):
+                result[i, c] = delta[k].float()
         return result
 
 

@@ -96,6 +96,7 @@ def lift_images(
     cam_mask: torch.Tensor | None = None,
     stride: int = 8,
     eps: float = 1e-6,
+    sparse: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Lift per-camera feature maps into the volume by projecting every voxel centre and sampling bilinearly.
 
@@ -105,6 +106,8 @@ def lift_images(
         cam_T_vol: ``(B, NC, 4, 4)``.
         image_size: ``(H, W)`` of the input image.
         cam_mask: ``(B, NC)`` bool/float, 0 for padding cameras of rigs with fewer cameras.
+        sparse: sample only the voxels each camera sees (default on the CPU, where it saves most of the bilinear
+            lookups; on a GPU the dense call is cheap and the per-frame index lists would each cost a sync).
 
     Returns:
         ``volume (B, C, Z, Y, X)``, the masked mean over cameras (zero where no camera sees the voxel), and
@@ -122,12 +125,14 @@ def lift_images(
     mask = torch.ones(B, NC, dtype=features.dtype, device=features.device) if cam_mask is None else cam_mask.to(
         features.dtype)
     V = xyz.shape[1]
+    sparse = features.device.type == "cpu" if sparse is None else sparse
     acc = [features.new_zeros(C, V) for _ in range(B)]
+    dense_acc = features.new_zeros(B, C, V)
     count = features.new_zeros(B, 1, V)
     valid_all = []
-    # One camera at a time keeps the peak memory at one camera's samples. Each camera samples only the voxels it
-    # sees (about 1/NC of the volume on a surround rig): the others would be multiplied by 0 anyway, so the result
-    # is the same as sampling every voxel, at a fraction of the bilinear lookups.
+    # One camera at a time keeps the peak memory at one camera's samples. Sparse: each camera samples only the voxels
+    # it sees (about 1/NC of the volume on a surround rig); the others would be multiplied by 0 anyway, so the result
+    # is the same as sampling every voxel.
     for c in range(NC):
         uv, _, front = project_points(K[:, c], cam_T_vol[:, c], xyz.expand(B, -1, -1))  # B, V, 2 / B, V
         inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
@@ -135,16 +140,21 @@ def lift_images(
         gx = (uv[..., 0] / stride) / max(w - 1, 1) * 2 - 1
         gy = (uv[..., 1] / stride) / max(h - 1, 1) * 2 - 1
         g = torch.stack([gx, gy], dim=-1)  # B, V, 2
-        for b in range(B):
-            sel = valid[b].nonzero().squeeze(1)  # voxels camera c sees in frame b
-            if sel.numel() == 0:
-                continue
-            sample = F.grid_sample(features[b:b + 1, c], g[b, sel].view(1, 1, -1, 2), mode="bilinear",
-                                   padding_mode="border", align_corners=True)  # 1, C, 1, n
-            acc[b] = acc[b].index_add(1, sel, sample[0, :, 0] * valid[b, sel])
+        if sparse:
+            for b in range(B):
+                sel = valid[b].nonzero().squeeze(1)  # voxels camera c sees in frame b
+                if sel.numel() == 0:
+                    continue
+                sample = F.grid_sample(features[b:b + 1, c], g[b, sel].view(1, 1, -1, 2), mode="bilinear",
+                                       padding_mode="border", align_corners=True)  # 1, C, 1, n
+                acc[b] = acc[b].index_add(1, sel, sample[0, :, 0] * valid[b, sel])
+        else:
+            g = torch.where(valid.bool()[..., None], g, torch.zeros_like(g)).unsqueeze(1)  # B, 1, V, 2
+            sample = F.grid_sample(features[:, c], g, mode="bilinear", padding_mode="border", align_corners=True)
+            dense_acc = dense_acc + sample[:, :, 0] * valid.unsqueeze(1)  # B, C, V
         count = count + valid.unsqueeze(1)
         valid_all.append(valid)
-    acc_t = torch.stack(acc)  # B, C, V
+    acc_t = torch.stack(acc) if sparse else dense_acc  # B, C, V
     volume = acc_t / count.clamp_min(eps)
     valid = torch.stack(valid_all, dim=1)  # B, NC, V
     return volume.reshape(B, C, Z, Y, X), valid.reshape(B, NC, Z, Y, X)

@@ -57,6 +57,17 @@ def test_per_camera_equals_single_camera_runs(iterations: int) -> None:
                                    rtol=1e-4)  # another batch size: other kernels, other round-off
 
 
+def test_per_camera_in_chunks_equals_one_batch() -> None:
+    model = _model()
+    batch, _ = make_batch(model.cfg, 2, seed=4, n_cams=2)
+    with torch.inference_mode():
+        out = model(batch, run_explicit=False)
+        whole = model.per_camera(batch, out, 1)
+        model.per_camera_chunk_bytes = 1  # one (frame, camera) slot per chunk
+        chunked = model.per_camera(batch, out, 1)
+    torch.testing.assert_close(chunked, whole, atol=1e-4, rtol=1e-4)  # other batch sizes: other round-off
+
+
 def test_per_camera_padding_slot_is_identity() -> None:
     model = _model()
     batch, _ = make_batch(model.cfg, 2, seed=2, n_cams=2)

@@ -149,28 +149,6 @@ def test_volume_origin_is_camera_centroid():
     np.testing.assert_allclose(volume_origin_for_rig(Ts), [0, 0, 1.5])
 
 
-def _dense_lift(features, K, cam_T_vol, image_size, grid, cam_mask, stride):
-    """The reference: sample every voxel in every camera and mask (what lift_images computes sparsely)."""
-    from calibbev.geometry import project_points
-
-    B, NC, C, h, w = features.shape
-    H, W = image_size
-    xyz = grid.centres(features.dtype, features.device).reshape(1, -1, 3)
-    acc = features.new_zeros(B, C, xyz.shape[1])
-    count = features.new_zeros(B, 1, xyz.shape[1])
-    for c in range(NC):
-        uv, _, front = project_points(K[:, c], cam_T_vol[:, c], xyz.expand(B, -1, -1))
-        inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
-        valid = (front & inside).to(features.dtype) * cam_mask[:, c:c + 1].to(features.dtype)
-        g = torch.stack([(uv[..., 0] / stride) / (w - 1) * 2 - 1, (uv[..., 1] / stride) / (h - 1) * 2 - 1], -1)
-        s = torch.nn.functional.grid_sample(features[:, c], g.unsqueeze(1), mode="bilinear", padding_mode="border",
-                                            align_corners=True)
-        acc = acc + s[:, :, 0] * valid.unsqueeze(1)
-        count = count + valid.unsqueeze(1)
-    X, Y, Z = grid.size
-    return (acc / count.clamp_min(1e-6)).reshape(B, C, Z, Y, X)
-
-
 def test_sparse_lift_equals_dense_sampling_and_its_gradient():
     gen = torch.Generator().manual_seed(5)
     B, NC, C, h, w, stride = 2, 3, 4, 6, 10, 8
@@ -187,7 +165,8 @@ def test_sparse_lift_equals_dense_sampling_and_its_gradient():
     mask = torch.tensor([[True, True, True], [True, False, True]])
     feats = torch.randn(B, NC, C, h, w, generator=gen, requires_grad=True)
     vol, valid = lift_images(feats, K, cam_T_vol, (H, W), GRID, mask, stride=stride)
-    ref = _dense_lift(feats, K, cam_T_vol, (H, W), GRID, mask, stride)
+    ref, ref_valid = lift_images(feats, K, cam_T_vol, (H, W), GRID, mask, stride=stride, sparse=False)
+    assert torch.equal(valid, ref_valid)
     assert float(valid.sum()) > 0 and float((vol != 0).float().mean()) > 0.05
     torch.testing.assert_close(vol, ref, atol=1e-6, rtol=1e-5)
     w_out = torch.randn(vol.shape, generator=gen)
