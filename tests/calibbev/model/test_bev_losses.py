@@ -36,10 +36,13 @@ def test_head_outputs_from_known_angles_decode_to_the_same_transform():
 
 
 def test_untrained_head_predicts_identity():
+    # Seeded: the bound is on a random initialisation. Over 300 seeds the largest rotation was 0.62° median and
+    # 1.38° worst (unseeded, a 1° bound failed 3.7 % of runs); a default-scale output layer gave 110°.
+    torch.manual_seed(0)
     head = PoseHead(32, 16)
     t, sc = head(torch.randn(4, 32))
     T = pose_from_head(t, sc)
-    assert g.rotation_geodesic_deg(T, torch.eye(4).expand(4, 4, 4)).max() < 1.0
+    assert g.rotation_geodesic_deg(T, torch.eye(4).expand(4, 4, 4)).max() < 2.0
     assert t.abs().max() < 0.05
 
 
