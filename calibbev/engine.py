@@ -37,7 +37,7 @@ from calibbev.diagnostics import edge_score, feature_score, projection_stats
 from calibbev.errors import BadInputError, CalibBEVError, CancelledError, InsufficientDataError, NotFoundError
 from calibbev.geometry import project_points, se3_inverse, transform_points
 from calibbev.model.calibbev import CalibBEV
-from calibbev.model.inputs import ModelSample, collate, make_sample
+from calibbev.model.inputs import ModelSample, collate, delta_to_rig, make_sample
 from calibbev.model.optimize import fast_bf16, optimize_for_inference
 from calibbev.results import (
     CalibrationResult,
@@ -287,12 +287,6 @@ class _Estimates:
     per_camera_s: float = 0.0
 
 
-def _to_rig(delta_vol: torch.Tensor, vol_T_rig: torch.Tensor) -> np.ndarray:
-    """Volume-frame corrections ``(B, ..., 4, 4)`` as rig-frame ones (float64), ``vol_T_rig (B, 4, 4)``."""
-    v_T_r = vol_T_rig.double().reshape(vol_T_rig.shape[0], *([1] * (delta_vol.dim() - 3)), 4, 4)
-    return (se3_inverse(v_T_r) @ delta_vol.double() @ v_T_r).cpu().numpy()
-
-
 def _estimate(lm: LoadedModel, samples: list[ModelSample], opts: CalibrationOptions,
               should_cancel: Callable[[], bool] | None, progress: Progress | None, stage: str,
               diagnose: set[int] | None = None) -> _Estimates:
@@ -323,7 +317,7 @@ def _estimate(lm: LoadedModel, samples: list[ModelSample], opts: CalibrationOpti
             batch, _ = collate(chunk, lm.device)
             out = model(batch, run_explicit=False)
             delta = model.refine(batch, iterations, out=out)[0] if explicit else out.delta_coarse
-            d_rig = _to_rig(delta, batch.vol_T_rig)
+            d_rig = delta_to_rig(delta, batch.vol_T_rig)
             for j, i in enumerate(idx):
                 est[i] = d_rig[j] @ chunk[j].rig_T_lidar_init
             rows = [j for j, i in enumerate(idx) if i in diag]
@@ -331,7 +325,7 @@ def _estimate(lm: LoadedModel, samples: list[ModelSample], opts: CalibrationOpti
                 res.features[idx[j]] = (out.f_rgb[j].cpu(), out.f_pts[j].cpu())
             if rows and opts.per_camera:
                 t = time.perf_counter()
-                d_cam = _to_rig(model.per_camera(batch, out, iterations, rows=rows), batch.vol_T_rig[rows])
+                d_cam = delta_to_rig(model.per_camera(batch, out, iterations, rows=rows), batch.vol_T_rig[rows])
                 for r, j in enumerate(rows):
                     res.per_camera[idx[j]] = d_cam[r] @ chunk[j].rig_T_lidar_init
                 res.per_camera_s += time.perf_counter() - t

@@ -25,7 +25,7 @@ from calibbev.geometry import (
     translation_error_m,
 )
 from calibbev.model.calibbev import CalibBEV
-from calibbev.model.inputs import ModelSample, collate
+from calibbev.model.inputs import ModelSample, collate, delta_to_rig
 
 
 def summarise(rre: np.ndarray, rte: np.ndarray, geo: np.ndarray, tdiff: np.ndarray) -> dict[str, Any]:
@@ -50,9 +50,7 @@ def errors(P_pred: np.ndarray, P_gt: np.ndarray) -> dict[str, np.ndarray]:
 
 def _delta_to_rig(delta: torch.Tensor, batch: Any, chunk: Sequence[ModelSample]) -> np.ndarray:
     """A volume-frame correction ``Δ_vol (B, 4, 4)`` applied to the chunk's initial guesses: ``rig_T_lidar`` float64."""
-    r_T_v = se3_inverse(batch.vol_T_rig.double())
-    d_rig = (r_T_v @ delta.double() @ batch.vol_T_rig.double()).cpu().numpy()
-    return d_rig @ np.stack([s.rig_T_lidar_init for s in chunk])
+    return delta_to_rig(delta, batch.vol_T_rig) @ np.stack([s.rig_T_lidar_init for s in chunk])
 
 
 @torch.no_grad()

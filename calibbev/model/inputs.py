@@ -40,6 +40,13 @@ def volume_placement(rig_T_cam: np.ndarray) -> np.ndarray:
     return vol_T_rig(tuple(volume_origin_for_rig(rig_T_cam)))
 
 
+def delta_to_rig(delta_vol: torch.Tensor, vol_T_rig: torch.Tensor) -> np.ndarray:
+    """Volume-frame corrections ``Δ_vol (B, ..., 4, 4)`` as rig-frame ones ``inv(vol_T_rig) @ Δ @ vol_T_rig``
+    (float64 numpy), ``vol_T_rig (B, 4, 4)``; ``rig_T_lidar = Δ_rig @ rig_T_lidar_init``."""
+    v_T_r = vol_T_rig.double().reshape(vol_T_rig.shape[0], *([1] * (delta_vol.dim() - 3)), 4, 4)
+    return (se3_inverse(v_T_r) @ delta_vol.double() @ v_T_r).cpu().numpy()
+
+
 def make_sample(
     pf: PreprocessedFrame,
     lidar_id: str,

@@ -126,8 +126,8 @@ def lift_images(
         features.dtype)
     V = xyz.shape[1]
     sparse = features.device.type == "cpu" if sparse is None else sparse
-    acc = [features.new_zeros(C, V) for _ in range(B)]
-    dense_acc = features.new_zeros(B, C, V)
+    acc = [features.new_zeros(C, V) for _ in range(B)] if sparse else []
+    dense_acc = features.new_zeros(0) if sparse else features.new_zeros(B, C, V)
     count = features.new_zeros(B, 1, V)
     valid_all = []
     # One camera at a time keeps the peak memory at one camera's samples. Sparse: each camera samples only the voxels
