@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -34,14 +35,16 @@ from calibbev.aggregate import bootstrap_interval, median_pose, residuals, robus
 from calibbev.data.frame import Frame
 from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess_frame, spec_for_size, undistort
 from calibbev.diagnostics import edge_score, feature_score, projection_stats
+from calibbev.edge_align import AlignConfig, AlignResult, EdgeMap, LidarEdges, View, align, edge_map, lidar_edges
 from calibbev.errors import BadInputError, CalibBEVError, CancelledError, InsufficientDataError, NotFoundError
-from calibbev.geometry import project_points, se3_inverse, transform_points
+from calibbev.geometry import matrix_to_axis_angle, project_points, se3_inverse, transform_points
 from calibbev.model.calibbev import CalibBEV
 from calibbev.model.inputs import ModelSample, collate, delta_to_rig, make_sample
 from calibbev.model.optimize import fast_bf16, optimize_for_inference
 from calibbev.results import (
     CalibrationResult,
     CameraDiagnostics,
+    EdgeAlignment,
     Interval,
     LidarResult,
     ModelInfo,
@@ -70,6 +73,13 @@ class CalibrationOptions:
     min_points_in_view: int = 300  # a frame needs this many sweep points inside the cameras (through the prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     per_camera_frames: int = 8  # frames used for the per-camera estimates and image scores
+    # Edge alignment (calibbev.edge_align): polish the network's aggregate so LiDAR edges land on image edges, and
+    # estimate each camera's own pose the same way (instead of the network's per-camera passes)
+    edge_align: bool = True
+    edge_frames: int = 10  # frames spread over the selection that the edge alignment uses
+    edge_min_samples: int = 500  # fewer LiDAR edge samples in view than this: the network's estimate stands
+    edge_max_change_deg: float = 8.0  # a solution farther than this from the network's is not a polish: not applied
+    edge_max_change_m: float = 0.75
     suspect_rot_deg: float = 1.5  # a camera whose own estimate differs more than this from the fused one is suspect
     suspect_trans_m: float = 0.25
     min_camera_points: int = 50  # fewer points in view than this: insufficient_data
@@ -405,6 +415,143 @@ def calibrate(
                              warnings=warnings, artifacts=artifacts)
 
 
+# ----------------------------------------------------------------------------------------------------------------------
+# Edge alignment (calibbev.edge_align)
+# ----------------------------------------------------------------------------------------------------------------------
+
+# The fused solve: coarse to fine, rotation first at the coarse scales (its basin reaches ~6° / 0.3 m on the simulator,
+# docs/RESULTS.md). A camera alone: rotation only (one camera pins the translation down weakly), a shorter schedule,
+# and, when its local solution moved, six more starts ±5° (a wrong camera is usually farther off than the basin).
+_FUSED = AlignConfig(taus_px=(48.0, 24.0, 12.0, 6.0, 3.0, 1.5), rotation_first_px=24.0)
+_REFIT = AlignConfig(taus_px=(6.0, 3.0, 1.5))
+_JACKKNIFE = AlignConfig(taus_px=(3.0, 1.5), iterations=8)
+_CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True)
+_CAMERA_SEARCH = dataclasses.replace(_CAMERA, starts_deg=5.0)
+_SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
+
+
+@dataclass
+class _EdgeFrame:
+    samples: LidarEdges
+    maps: dict[str, EdgeMap]  # camera id -> its image's edge map (undistorted image, so the rig's K applies)
+
+
+@dataclass
+class _EdgeOutcome:
+    pose: np.ndarray  # the rig_T_lidar the result reports
+    report: EdgeAlignment
+    own: dict[str, np.ndarray]  # camera id -> rig_T_lidar from that camera alone
+    uncertainty: Uncertainty | None  # jackknife, when applied
+
+
+def _edge_frames(rig: Rig, inputs: list[_FrameInput], idx: list[int], lid: str) -> list[_EdgeFrame]:
+    out = []
+    for i in idx:
+        f = inputs[i].frame
+        maps = {}
+        for cid, im in f.images.items():
+            intr = rig.sensor(cid).intrinsics
+            assert intr is not None
+            maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image)
+        out.append(_EdgeFrame(lidar_edges(f.clouds[lid].points), maps))
+    return out
+
+
+def _views(rig: Rig, frames: list[_EdgeFrame], cams: list[str], alone: bool = False) -> list[View]:
+    """Fused views (``c_T_a = cam_T_rig``; the rig pose of the LiDAR is solved for) or, with ``alone``, one camera's
+    views with ``c_T_a = I`` (its cam_T_lidar is solved for)."""
+    out = []
+    for ef in frames:
+        for cid in cams:
+            if cid in ef.maps and len(ef.samples):
+                intr = rig.sensor(cid).intrinsics
+                assert intr is not None
+                c_T_a = np.eye(4) if alone else se3_inverse(rig.base_T(cid))
+                out.append(View(c_T_a, intr.K, ef.maps[cid], ef.samples, cid))
+    return out
+
+
+def _jackknife(rig: Rig, frames: list[_EdgeFrame], cams: list[str], pose: np.ndarray, groups: int = 5
+               ) -> Uncertainty | None:
+    """Standard error of the fused solution by the delete-a-group jackknife over frames (rotation deg, m)."""
+    g = min(groups, len(frames))
+    if g < 3:
+        return None
+    dev = []
+    for k in range(g):
+        keep = [ef for j, ef in enumerate(frames) if j % g != k]
+        r = align(_views(rig, keep, cams), pose, _JACKKNIFE)
+        rel = se3_inverse(pose) @ r.a_T_lidar
+        dev.append(np.r_[np.degrees(matrix_to_axis_angle(rel[:3, :3])), r.a_T_lidar[:3, 3] - pose[:3, 3]])
+    d = np.array(dev)
+    var = (g - 1) / g * ((d - d.mean(0)) ** 2).sum(0)
+    return Uncertainty(rot_deg=float(np.sqrt(var[:3].sum())), trans_m=float(np.sqrt(var[3:].sum())),
+                       bootstrap=None, method="jackknife")
+
+
+def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior: np.ndarray,
+                opts: CalibrationOptions) -> _EdgeOutcome | None:
+    """Fused edge alignment from the network's aggregate (and from the prior when they differ), each camera alone,
+    suspects left out of a final solve, and the jackknife. None when there are too few edge samples in view."""
+    cams = [c.id for c in rig.cameras]
+    views = _views(rig, frames, cams)
+    if not views:
+        return None
+    best: AlignResult = align(views, pose_net, _FUSED)
+    start: Literal["network", "prior"] = "network"
+    d_rot, d_trans = residuals(prior[None], pose_net)
+    if d_rot[0] > 0.5 or d_trans[0] > 0.05:
+        alt = align(views, prior, _FUSED)
+        if alt.cost < best.cost:
+            best, start = alt, "prior"
+    if best.samples < opts.edge_min_samples:
+        return None
+    cost_at_network = best.cost_start if start == "network" else align(views, pose_net, _JACKKNIFE).cost_start
+    pose = best.a_T_lidar
+
+    own: dict[str, np.ndarray] = {}
+    for cid in cams:
+        mine = _views(rig, frames, [cid], alone=True)
+        if sum(len(v.samples) for v in mine) == 0:
+            continue
+        rig_T_cam = rig.base_T(cid)
+        s = se3_inverse(rig_T_cam) @ pose
+        r = align(mine, s, _CAMERA)
+        if r.samples < 50:
+            continue
+        if residuals((rig_T_cam @ r.a_T_lidar)[None], pose)[0][0] > _SEARCH_GATE_DEG:
+            r2 = align(mine, s, _CAMERA_SEARCH)
+            r = r2 if r2.cost < r.cost else r
+        own[cid] = rig_T_cam @ r.a_T_lidar
+
+    suspects = []
+    for cid, T in own.items():
+        rr, tt = residuals(T[None], pose)
+        if rr[0] > opts.suspect_rot_deg or tt[0] > opts.suspect_trans_m:
+            suspects.append(cid)
+    good = [c for c in cams if c not in suspects]
+    final = best
+    if suspects and len(good) >= 2:
+        final = align(_views(rig, frames, good), pose, _REFIT)
+        pose = final.a_T_lidar
+    rot_c, trans_c = residuals(pose[None], pose_net)
+    applied = rot_c[0] <= opts.edge_max_change_deg and trans_c[0] <= opts.edge_max_change_m
+    reason = (f"LiDAR edges on image edges: mean robust cost {cost_at_network:.3f} at the network's estimate, "
+              f"{final.cost:.3f} after ({final.inliers} of {final.samples} samples within 1.5 px of an edge)")
+    if not applied:
+        reason = (f"not applied: the edge solution is {rot_c[0]:.2f}° / {trans_c[0]:.3f} m from the network's "
+                  f"estimate (limits {opts.edge_max_change_deg}° / {opts.edge_max_change_m} m): too far for a polish")
+    report = EdgeAlignment(
+        applied=bool(applied), reason=reason, start=start, network_rig_T_lidar=pose_net.tolist(),
+        change_from_network=RotTrans(rot_deg=float(rot_c[0]), trans_m=float(trans_c[0])), frames=len(frames),
+        samples=final.samples, inliers=final.inliers, cost_start=float(cost_at_network), cost=float(final.cost),
+        excluded_cameras=suspects if len(good) >= 2 else [],
+    )
+    if not applied:
+        return _EdgeOutcome(pose_net, report, {}, None)
+    return _EdgeOutcome(pose, report, own, _jackknife(rig, frames, good if len(good) >= 2 else cams, pose))
+
+
 def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, opts: CalibrationOptions,
                      progress: Progress | None, should_cancel: Callable[[], bool] | None, art_dir: Path | None,
                      timings: dict[str, float]) -> tuple[LidarResult, list[str]]:
@@ -416,9 +563,22 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
         raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
     prior = rig.base_T(lid)
 
+    edge_frames: list[_EdgeFrame] = []
+    if opts.edge_align:
+        t = time.perf_counter()
+        edge_frames = _edge_frames(rig, inputs, _spread_indices(len(inputs), max(1, opts.edge_frames)), lid)
+        if sum(len(ef.samples) for ef in edge_frames) < opts.edge_min_samples:
+            warnings.append(f"edge alignment skipped: {sum(len(ef.samples) for ef in edge_frames)} LiDAR edge "
+                            f"samples in {len(edge_frames)} frames (need {opts.edge_min_samples}; a ring-scanning "
+                            "LiDAR is needed)")
+            edge_frames = []
+        timings["edge_align_s"] = timings.get("edge_align_s", 0.0) + time.perf_counter() - t
+
     t = time.perf_counter()
     diag_idx = _spread_indices(len(inputs), opts.per_camera_frames)
-    estimates = _estimate(lm, [x.sample for x in inputs], opts, should_cancel, progress, "inference",
+    # with edge alignment, each camera's own estimate comes from the edges, not from per-camera network passes
+    net_opts = dataclasses.replace(opts, per_camera=opts.per_camera and not edge_frames)
+    estimates = _estimate(lm, [x.sample for x in inputs], net_opts, should_cancel, progress, "inference",
                           diagnose=set(diag_idx))
     est, feats = estimates.fused, estimates.features
     timings["inference_s"] = timings.get("inference_s", 0.0) + time.perf_counter() - t - estimates.per_camera_s
@@ -435,10 +595,31 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     if n_used < 5:
         warnings.append(f"only {n_used} frames agree: the uncertainty estimate is weak")
 
-    # -- per camera: each camera's own estimate over the diagnostic frames, as a median pose --------------------------
+    uncertainty = Uncertainty(rot_deg=agg.spread_rot_deg, trans_m=agg.spread_trans_m, bootstrap=boot)
+    edge_report = None
     cam_ids = [c.id for c in rig.cameras]
     own: dict[str, np.ndarray] = {}
-    for cid in cam_ids:
+    if edge_frames:
+        t = time.perf_counter()
+        if should_cancel is not None and should_cancel():
+            raise CancelledError("calibration cancelled before edge alignment")
+        outcome = _edge_stage(rig, edge_frames, pose, prior, opts)
+        if outcome is None:
+            warnings.append("edge alignment skipped: too few LiDAR edge samples project into the images")
+        else:
+            edge_report = outcome.report
+            if outcome.report.applied:
+                pose = outcome.pose
+                uncertainty = outcome.uncertainty or uncertainty
+                own = outcome.own if opts.per_camera else {}
+            else:
+                warnings.append("edge alignment " + outcome.report.reason)
+        timings["edge_align_s"] = timings.get("edge_align_s", 0.0) + time.perf_counter() - t
+        if progress is not None:
+            progress("edge_align", 1.0)
+
+    # -- per camera: each camera's own estimate over the diagnostic frames, as a median pose --------------------------
+    for cid in cam_ids if estimates.per_camera else []:
         mine = [estimates.per_camera[i][inputs[i].sample.camera_ids.index(cid)] for i in estimates.per_camera
                 if cid in inputs[i].sample.camera_ids]
         if mine:
@@ -469,10 +650,10 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     drift = bool(rot_prior[0] > opts.drift_rot_deg or trans_prior[0] > opts.drift_trans_m)
     res = LidarResult(
         lidar_id=lid, rig_T_lidar=m, translation=tr, rotation=q,
-        uncertainty=Uncertainty(rot_deg=agg.spread_rot_deg, trans_m=agg.spread_trans_m, bootstrap=boot),
-        prior_rig_T_lidar=prior.tolist(),
+        uncertainty=uncertainty, prior_rig_T_lidar=prior.tolist(),
         delta_from_prior=RotTrans(rot_deg=float(rot_prior[0]), trans_m=float(trans_prior[0])),
-        drift=drift, frames_used=n_used, frames_rejected=int(len(est) - n_used), cameras=cams, warnings=warnings,
+        drift=drift, frames_used=n_used, frames_rejected=int(len(est) - n_used), cameras=cams,
+        edge_alignment=edge_report, warnings=warnings,
     )
     return res, artifacts
 

@@ -51,9 +51,29 @@ class Interval(_Model):
 
 
 class Uncertainty(_Model):
-    rot_deg: float = Field(description="spread of the per-frame rotations around the aggregate (median geodesic, deg)")
-    trans_m: float = Field(description="spread of the per-frame translations around the aggregate (median distance, m)")
-    bootstrap: Interval | None = None
+    rot_deg: float = Field(description="network estimate: spread of the per-frame rotations around the aggregate "
+                                       "(median geodesic, deg); edge-aligned estimate: its jackknife standard error "
+                                       "over groups of frames")
+    trans_m: float = Field(description="the same for the translation (m)")
+    bootstrap: Interval | None = Field(None, description="bootstrap interval of the network aggregate (None when the "
+                                                         "result is the edge-aligned pose)")
+    method: Literal["frame_spread", "jackknife"] = "frame_spread"
+
+
+class EdgeAlignment(_Model):
+    """The edge-alignment stage (docs/RESULTS.md): LiDAR edges against image edges, started from the network."""
+
+    applied: bool = Field(description="the result's rig_T_lidar is the edge-aligned pose")
+    reason: str = Field(description="why it was or was not applied")
+    start: Literal["network", "prior"] = Field("network", description="the start whose solution had the lower cost")
+    network_rig_T_lidar: Matrix4 = Field(description="the network's aggregate, before edge alignment")
+    change_from_network: RotTrans
+    frames: int
+    samples: int = Field(description="LiDAR edge samples in view at the solution")
+    inliers: int = Field(description="... of which within the finest scale (1.5 px) of an image edge")
+    cost_start: float = Field(description="mean robust cost at the network estimate (0 = all on edges, 1 = none)")
+    cost: float = Field(description="the same at the solution")
+    excluded_cameras: list[str] = Field(default_factory=list, description="suspect cameras left out of the final solve")
 
 
 class CameraDiagnostics(_Model):
@@ -82,6 +102,7 @@ class LidarResult(_Model):
     frames_used: int
     frames_rejected: int
     cameras: list[CameraDiagnostics]
+    edge_alignment: EdgeAlignment | None = None
     warnings: list[str] = Field(default_factory=list)
 
 

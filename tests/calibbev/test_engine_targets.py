@@ -81,16 +81,12 @@ def test_drift_log_aggregate_beats_single_frames_and_the_prior(drift_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue-6 target (RRE <= 0.2°, RTE <= 0.02 m) not met by the CPU-trained lite "
-                                       "checkpoint: measured 3.34° / 0.125 m, see docs/MODEL_CARD.md")
 def test_drift_log_meets_the_issue_target(drift_run):
     _, (rre, rte), _, _ = drift_run
     assert rre <= 0.2 and rte <= 0.02
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the lite checkpoint's single-camera estimates do not resolve a 5° camera "
-                                       "error (disagreement 0.52° against the 1.5° limit), see docs/MODEL_CARD.md")
 def test_only_the_camera_with_a_wrong_extrinsic_is_suspect(model, truth, frames):
     bad = "cam_front_left"
     T = truth.base_T(bad) @ g.make_se3(g.euler_zyx_to_matrix(np.radians([0.0, 5.0, 0.0])), np.zeros(3))

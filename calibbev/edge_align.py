@@ -1,0 +1,388 @@
+"""Edge alignment: refine a LiDAR-camera extrinsic so LiDAR edges land on image edges (the engine's last stage).
+
+The network's estimate is coarse (docs/MODEL_CARD.md); this stage polishes it with a classical, targetless objective
+in the spirit of Levinson & Thrun (RSS 2013), solved as a robust least-squares problem:
+
+- **LiDAR edges** (:func:`lidar_edges`): the sweep is split into rings (clusters of elevation angle) and each ring is
+  sorted by azimuth. Between azimuth neighbours, a range jump marks an occluding contour: the sample is put halfway
+  between the two rays, at the near range, which is where the silhouette lies (unbiased to half a step). An intensity
+  jump on a continuous surface (lane paint on asphalt) marks a texture edge: the sample is the midpoint of the two
+  returns. Only neighbours within a ring are compared: rings are far apart in elevation, so vertical neighbours on
+  the ground would give false "jumps" at every grazing return.
+- **Image edges** (:func:`edge_map`): Canny edges, and their Euclidean distance transform ``D`` (pixels) with its
+  gradient.
+- **Objective** (:func:`align`): over frames f, cameras c and samples p, minimise
+  ``Σ ρ(D_fc(π(K_c · c_T_a · a_T_lidar · p)))`` with the Geman-McClure ``ρ(d) = d² / (d² + τ²)``, for the pose
+  ``a_T_lidar``, with ``τ`` going coarse to fine (16 → 2 px). Samples outside an image cost 1, like a far outlier.
+  Levenberg-Marquardt on iteratively reweighted Gauss-Newton steps, a left-invariant update
+  ``a_T_lidar · exp(ξ)``, analytic Jacobians. ``a`` is the rig (one pose shared by every camera: the fused estimate)
+  or a camera (``c_T_a = I``: that camera alone).
+
+Hand-written rather than scipy.optimize: the problem has six unknowns and a few 10^5 residuals whose Jacobian is one
+closed-form expression; a dense solver over them costs more than the solve, and a dependency for it is not needed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibbev.errors import BadInputError
+from calibbev.geometry import axis_angle_to_matrix, make_se3
+
+# ----------------------------------------------------------------------------------------------------------------------
+# LiDAR edges
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    ring_bin_deg: float = 0.02  # elevation histogram bin for ring clustering
+    max_ring_width_deg: float = 0.6  # a cluster wider than this is not a ring: the sweep is not a ring scan
+    neighbour_steps: float = 3.0  # azimuth neighbours: at most this many median azimuth steps apart
+    jump_rel: float = 0.1  # a range jump: the far return is this share of the near range farther ...
+    jump_abs_m: float = 0.3  # ... and at least this much
+    intensity_ratio: float = 2.0  # a texture edge: intensities differ by this factor ...
+    same_surface_rel: float = 0.05  # ... between returns whose ranges agree to this share
+    min_range_m: float = 1.0
+
+
+@dataclass
+class LidarEdges:
+    """Edge samples of one sweep in the LiDAR frame: ``xyz (N, 3)`` float64 and ``kind (N,)`` (0 = range jump,
+    1 = intensity jump)."""
+
+    xyz: np.ndarray
+    kind: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(order, ring)``: indices of the points sorted by ring then azimuth, and each sorted point's ring label.
+
+    Rings are runs of occupied bins in the histogram of elevation angles, so the stored point order does not matter.
+    Returns None when the elevations do not form separate rings (a non-scanning or heavily distorted sweep).
+    """
+    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    bins = np.floor((el - el.min()) / cfg.ring_bin_deg).astype(np.int64)
+    counts = np.bincount(bins)
+    occupied = counts >= max(3, int(2e-4 * len(el)))
+    label = np.cumsum(~occupied)  # constant along a run of occupied bins
+    run_width = np.bincount(label[occupied], minlength=label.max() + 1) * cfg.ring_bin_deg
+    if run_width.max(initial=0.0) > cfg.max_ring_width_deg:
+        return None
+    keep = occupied[bins]
+    ring = label[bins]
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
+    idx = np.flatnonzero(keep)
+    order = idx[np.lexsort((az[idx], ring[idx]))]
+    return order, ring[order]
+
+
+def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdges:
+    """Edge samples (see the module doc) of a sweep ``points (P, >=3)`` (x, y, z[, intensity]) in the LiDAR frame."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise BadInputError(f"lidar_edges needs points of shape (P, >=3), got {points.shape}")
+    xyz = points[:, :3].astype(np.float64)
+    r = np.linalg.norm(xyz, axis=1)
+    ok = np.isfinite(r) & (r > cfg.min_range_m)
+    xyz, r = xyz[ok], r[ok]
+    inten = points[ok, 3].astype(np.float64) if points.shape[1] > 3 else None
+    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8))
+    if len(xyz) < 10:
+        return empty
+    ro = ring_order(xyz, cfg)
+    if ro is None:
+        return empty
+    order, ring = ro
+    xyz, r = xyz[order], r[order]
+    d = xyz / r[:, None]
+    cos = np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)
+    step = np.arccos(cos)
+    same_ring = ring[:-1] == ring[1:]
+    if not same_ring.any():
+        return empty
+    max_step = cfg.neighbour_steps * float(np.median(step[same_ring]))
+    nb = same_ring & (step <= max_step)
+    a, b = np.flatnonzero(nb), np.flatnonzero(nb) + 1
+    ra, rb = r[a], r[b]
+    out, kinds = [], []
+    # range jumps: the near return is on the contour; the sample goes halfway to the far ray, at the near range
+    a_near = rb - ra > np.maximum(cfg.jump_abs_m, cfg.jump_rel * ra)
+    b_near = ra - rb > np.maximum(cfg.jump_abs_m, cfg.jump_rel * rb)
+    for near, i, j, rn in ((a_near, a, b, ra), (b_near, b, a, rb)):
+        m = d[i[near]] + d[j[near]]
+        m /= np.linalg.norm(m, axis=1, keepdims=True)
+        out.append(m * rn[near, None])
+        kinds.append(np.zeros(int(near.sum()), np.uint8))
+    if inten is not None:
+        inten = inten[order]
+        li = np.log(np.maximum(inten, 0.0) + 1e-2 * max(float(np.percentile(inten, 99)), 1e-6))
+        surface = np.abs(ra - rb) < cfg.same_surface_rel * np.minimum(ra, rb)
+        tex = surface & (np.abs(li[a] - li[b]) > math.log(cfg.intensity_ratio))
+        out.append(0.5 * (xyz[a[tex]] + xyz[b[tex]]))
+        kinds.append(np.ones(int(tex.sum()), np.uint8))
+    return LidarEdges(np.concatenate(out), np.concatenate(kinds))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Image edges
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def canny_edges(image: np.ndarray) -> np.ndarray:
+    """Canny edges ``(H, W)`` uint8 of an RGB (or grey) uint8 image, thresholds from the median grey level."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    grey = cv2.GaussianBlur(grey, (3, 3), 0)
+    v = float(np.median(grey))
+    return cv2.Canny(grey, max(0.0, 0.66 * v), min(255.0, 1.33 * v) + 1)
+
+
+@dataclass
+class EdgeMap:
+    """Distance to the nearest image edge, ``dist (H, W)`` float32 in pixels (Euclidean distance transform of the
+    Canny edges)."""
+
+    dist: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.dist.shape  # type: ignore[return-value]
+
+
+def edge_map(image: np.ndarray) -> EdgeMap:
+    edges = canny_edges(image)
+    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return EdgeMap(dist.astype(np.float32))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The solver
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class View:
+    """One camera in one frame: ``c_T_a`` (4x4; the camera from the frame ``a`` whose pose is solved for), pinhole
+    ``K`` (3x3) of the (undistorted) image, its edge map, and the frame's LiDAR edge samples."""
+
+    c_T_a: np.ndarray
+    K: np.ndarray
+    edges: EdgeMap
+    samples: LidarEdges
+    camera_id: str = ""
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    taus_px: tuple[float, ...] = (16.0, 8.0, 4.0, 2.0)  # Geman-McClure scale, coarse to fine
+    iterations: int = 12  # LM iterations per scale (at most)
+    rotation_only: bool = False  # solve the rotation alone (a single camera constrains translation poorly)
+    rotation_first_px: float = 0.0  # scales at or above this solve the rotation alone (widens the basin)
+    starts_deg: float = 0.0  # > 0: also start from the rotations ±this about each axis; keep the lowest final cost
+    min_depth_m: float = 0.5
+    step_tol: float = 1e-6  # stop a scale when the step is below this (rad / m)
+
+
+@dataclass
+class AlignResult:
+    a_T_lidar: np.ndarray  # 4x4
+    cost_start: float  # mean robust cost at the start, at the finest scale (0 = every sample on an edge, 1 = none)
+    cost: float  # the same at the solution
+    samples: int  # samples in view at the solution
+    inliers: int  # ... of which within the finest scale of an edge
+    iterations: int
+    hessian: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))  # Gauss-Newton normal matrix at the end
+
+
+class _Stack:
+    """All views' samples concatenated for vectorised evaluation, sorted by rig pose ``c_T_a`` (views of one camera
+    in different frames share it, so a frame set costs one transform per camera, not one per view)."""
+
+    def __init__(self, views: Sequence[View]) -> None:
+        if not views:
+            raise BadInputError("edge alignment needs at least one view")
+        self.views = list(views)
+        poses: list[np.ndarray] = []
+        group = []
+        for v in views:
+            for k, P in enumerate(poses):
+                if np.array_equal(P, v.c_T_a):
+                    group.append(k)
+                    break
+            else:
+                poses.append(np.asarray(v.c_T_a, np.float64))
+                group.append(len(poses) - 1)
+        self.c_T_a = np.stack(poses)  # G, 4, 4
+        view_group = np.array(group)
+        p = np.concatenate([v.samples.xyz for v in views])
+        view = np.concatenate([np.full(len(v.samples), k) for k, v in enumerate(views)]).astype(np.int64)
+        order = np.argsort(view_group[view], kind="stable")
+        self.all_p, self.all_view = p[order], view[order]
+        self.view_group = view_group
+        shapes = {v.edges.shape for v in views}
+        self.size = np.array([[v.edges.shape[1], v.edges.shape[0]] for v in views], np.float64)  # W, H per view
+        if len(shapes) == 1:
+            self.dist = np.stack([v.edges.dist for v in views])
+        else:  # maps of different sizes in one padded stack (a lookup never leaves a map's own size)
+            H, W = max(s[0] for s in shapes), max(s[1] for s in shapes)
+            self.dist = np.full((len(views), H, W), 1e3, np.float32)
+            for k, v in enumerate(views):
+                h, w = v.edges.shape
+                self.dist[k, :h, :w] = v.edges.dist
+        self.K = np.stack([v.K for v in views]).astype(np.float64)
+        self._set(np.ones(len(self.all_p), bool))
+
+    def _set(self, keep: np.ndarray) -> None:
+        self.p, self.view = self.all_p[keep], self.all_view[keep]
+        self.n_out = int((~keep).sum())
+        g = self.view_group[self.view]
+        self.bounds = np.searchsorted(g, np.arange(len(self.c_T_a) + 1))  # group k = [bounds[k], bounds[k+1])
+        self.fx, self.fy = self.K[self.view, 0, 0], self.K[self.view, 1, 1]
+        self.cx, self.cy = self.K[self.view, 0, 2], self.K[self.view, 1, 2]
+        self.wh = self.size[self.view]
+
+    def restrict(self, a_T_lidar: np.ndarray, margin_px: float, min_depth: float) -> None:
+        """Keep only the (sample, view) pairs that project within ``margin_px`` of their image at ``a_T_lidar``: the
+        others cost 1 whatever a small step does (far fewer pairs to evaluate; each sample is in one or two views)."""
+        self._set(np.ones(len(self.all_p), bool))
+        u, v, z = self._project(a_T_lidar)[:3]
+        self._set((z > min_depth) & (u >= -margin_px) & (v >= -margin_px) & (u <= self.wh[:, 0] + margin_px)
+                  & (v <= self.wh[:, 1] + margin_px))
+
+    def _project(self, a_T_lidar: np.ndarray) -> tuple[np.ndarray, ...]:
+        c_T_l = self.c_T_a @ a_T_lidar  # G, 4, 4
+        pc = np.empty_like(self.p)
+        for k in range(len(c_T_l)):
+            s = slice(self.bounds[k], self.bounds[k + 1])
+            pc[s] = self.p[s] @ c_T_l[k, :3, :3].T + c_T_l[k, :3, 3]
+        z = pc[:, 2]
+        zs = np.maximum(z, 1e-3)
+        u = self.fx * pc[:, 0] / zs + self.cx
+        v = self.fy * pc[:, 1] / zs + self.cy
+        return u, v, z, pc, c_T_l
+
+    def evaluate(self, a_T_lidar: np.ndarray, tau: float, min_depth: float, jac: bool
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Per sample: robust cost ρ (N,), distance d (N,), in-view mask (N,), and with ``jac`` the (N, 6) Jacobian of
+        d with respect to ξ in ``a_T_lidar · exp(ξ)`` (ξ = rotation vector, translation)."""
+        u, v, z, pc, c_T_l = self._project(a_T_lidar)
+        inside = (z > min_depth) & (u >= 0) & (v >= 0) & (u <= self.wh[:, 0] - 1.001) & (v <= self.wh[:, 1] - 1.001)
+        d = np.full(len(z), np.inf)
+        rho = np.ones(len(z))
+        J = np.zeros((len(z), 6)) if jac else None
+        idx = np.flatnonzero(inside)
+        if not len(idx):
+            return rho, d, inside, J
+        uu, vv, kk = u[idx], v[idx], self.view[idx]
+        u0 = np.floor(uu).astype(np.int64)
+        v0 = np.floor(vv).astype(np.int64)
+        fu, fv = uu - u0, vv - v0
+        # bilinear interpolation of the distance; its gradient is the exact one of the interpolant
+        D = self.dist
+        a00 = D[kk, v0, u0].astype(np.float64)
+        a01 = D[kk, v0, u0 + 1].astype(np.float64)
+        a10 = D[kk, v0 + 1, u0].astype(np.float64)
+        a11 = D[kk, v0 + 1, u0 + 1].astype(np.float64)
+        top = a00 + (a01 - a00) * fu
+        bot = a10 + (a11 - a10) * fu
+        di = top + (bot - top) * fv
+        d[idx] = di
+        rho[idx] = di * di / (di * di + tau * tau)
+        if J is not None:
+            gu = (a01 - a00) * (1 - fv) + (a11 - a10) * fv
+            gv = bot - top
+            X, Y, Z = pc[idx, 0], pc[idx, 1], z[idx]
+            fx, fy = self.fx[idx], self.fy[idx]
+            # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
+            gp = np.stack([gu * fx / Z, gv * fy / Z, -(gu * fx * X + gv * fy * Y) / (Z * Z)], -1)  # n, 3
+            # d(pc)/dξ = R [-[p]x | I]: translation rows gp R, rotation rows p x (gp R)
+            gl = np.empty_like(gp)
+            for k in range(len(c_T_l)):
+                lo, hi = np.searchsorted(idx, self.bounds[k:k + 2])
+                gl[lo:hi] = gp[lo:hi] @ c_T_l[k, :3, :3]
+            J[idx, :3] = np.cross(self.p[idx], gl)
+            J[idx, 3:] = gl
+        return rho, d, inside, J
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    return make_se3(axis_angle_to_matrix(xi[:3]), xi[3:])
+
+
+def align(views: Sequence[View], a_T_lidar: np.ndarray, cfg: AlignConfig = AlignConfig()) -> AlignResult:
+    """Refine ``a_T_lidar`` (4x4) against ``views`` (see the module doc). At each scale a step is kept only when it
+    lowers the robust cost. With ``cfg.starts_deg``, six more starts rotated about each axis of ``a``; the result is
+    the one with the lowest cost at the finest scale."""
+    st = _Stack(views)
+    best = _align_from(st, np.asarray(a_T_lidar, np.float64), cfg)
+    if cfg.starts_deg > 0:
+        cost_start = best.cost_start
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                w = np.zeros(6)
+                w[axis] = sign * math.radians(cfg.starts_deg)
+                r = _align_from(st, np.asarray(a_T_lidar, np.float64) @ _exp(w), cfg)
+                best = r if r.cost < best.cost else best
+        best.cost_start = cost_start
+    return best
+
+
+def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
+    if len(st.p) == 0:
+        raise BadInputError("edge alignment: no LiDAR edge samples in any view")
+    T = np.asarray(a_T_lidar, np.float64).copy()
+    fine = cfg.taus_px[-1]
+    cost_start = float(st.evaluate(T, fine, cfg.min_depth_m, False)[0].mean())
+    iters = 0
+    H = np.zeros((6, 6))
+    for tau in cfg.taus_px:
+        lam = 1e-3
+        st.restrict(T, margin_px=4 * tau + 16, min_depth=cfg.min_depth_m)
+        rot_only = cfg.rotation_only or (cfg.rotation_first_px > 0 and tau >= cfg.rotation_first_px)
+        dof = slice(0, 3) if rot_only else slice(0, 6)
+        rho, d, inside, J = st.evaluate(T, tau, cfg.min_depth_m, True)
+        cost = float(rho.sum())
+        for _ in range(cfg.iterations):
+            iters += 1
+            assert J is not None
+            di = np.where(inside, d, 0.0)
+            w = np.where(inside, 2 * tau * tau / (di * di + tau * tau) ** 2, 0.0)  # IRLS weight ρ'(d)/d
+            Jd = J[:, dof]
+            H = np.zeros((6, 6))
+            H[dof, dof] = (Jd * w[:, None]).T @ Jd
+            g = (Jd * (w * di)[:, None]).sum(0)
+            Hd = H[dof, dof]
+            improved = False
+            for _try in range(6):
+                A = Hd + lam * np.diag(np.diag(Hd) + 1e-9)
+                try:
+                    step = -np.linalg.solve(A, g)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                xi = np.zeros(6)
+                xi[dof] = step
+                T_new = T @ _exp(xi)
+                rho_n, d_n, inside_n, J_n = st.evaluate(T_new, tau, cfg.min_depth_m, True)
+                if rho_n.sum() < cost:
+                    T, rho, d, inside, J, cost = T_new, rho_n, d_n, inside_n, J_n, float(rho_n.sum())
+                    lam = max(lam / 3, 1e-7)
+                    improved = True
+                    break
+                lam *= 4
+            if not improved or np.abs(step).max() < cfg.step_tol:
+                break
+    st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m)
+    rho, d, inside, _ = st.evaluate(T, fine, cfg.min_depth_m, False)
+    n_all = len(rho) + st.n_out
+    cost_end = (float(rho.sum()) + st.n_out) / n_all
+    return AlignResult(a_T_lidar=T, cost_start=cost_start, cost=cost_end, samples=int(inside.sum()),
+                       inliers=int((inside & (d < fine)).sum()), iterations=iters, hessian=H)
