@@ -2,7 +2,7 @@
 MCAP file (decode, sync, selection, preprocessing, fused inference, per-camera estimates, diagnostics, overlays).
 
     python bench/engine.py [--frames 50] [--checkpoint CKPT] [--no-per-camera] [--threads N] [--batch-size B]
-        [--precision auto|fp32|bf16] [--per-camera-frames K]
+        [--precision auto|fp32|bf16] [--per-camera-frames K] [--no-edge-align] [--edge-frames K]
 
 Prints frames/s and the per-stage timings as a markdown table (docs/BENCHMARKS.md records the results).
 """
@@ -25,6 +25,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=123)
     ap.add_argument("--no-per-camera", action="store_true")
     ap.add_argument("--no-overlays", action="store_true")
+    ap.add_argument("--no-edge-align", action="store_true", help="the network alone (per-camera network passes)")
+    ap.add_argument("--edge-frames", type=int)
     ap.add_argument("--refine-iterations", type=int)
     ap.add_argument("--threads", type=int)
     ap.add_argument("--batch-size", type=int)
@@ -53,8 +55,8 @@ def main() -> None:
         print(f"simulated {args.frames} frames into {mb:.0f} MB in {time.perf_counter() - t:.0f} s")
         model = load_model(args.checkpoint)
         opts = CalibrationOptions(max_frames=args.frames, per_camera=not args.no_per_camera,
-                                  overlays=not args.no_overlays)
-        for name in ("refine_iterations", "batch_size", "precision", "per_camera_frames"):
+                                  overlays=not args.no_overlays, edge_align=not args.no_edge_align)
+        for name in ("refine_iterations", "batch_size", "precision", "per_camera_frames", "edge_frames"):
             if getattr(args, name) is not None:
                 setattr(opts, name, getattr(args, name))
         runs = []
@@ -65,7 +67,8 @@ def main() -> None:
             runs.append((time.perf_counter() - t, res))
     res = runs[0][1]
     used = res.lidars[0].frames_used + res.lidars[0].frames_rejected
-    print(f"precision {res.model.precision}, batch size {opts.batch_size}, per-camera frames {opts.per_camera_frames}")
+    print(f"precision {res.model.precision}, batch size {opts.batch_size}, per-camera frames {opts.per_camera_frames}, "
+          f"edge alignment {opts.edge_align} ({opts.edge_frames} frames)")
     print("\n| frames | wall s | frames/s | threads | per-camera | " + " | ".join(res.timings_s) + " |")
     print("|---|---|---|---|---|" + "---|" * len(res.timings_s))
     for wall, r in runs:

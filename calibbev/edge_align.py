@@ -32,7 +32,6 @@ import cv2
 import numpy as np
 
 from calibbev.errors import BadInputError
-from calibbev.geometry import axis_angle_to_matrix, make_se3
 
 # ----------------------------------------------------------------------------------------------------------------------
 # LiDAR edges
@@ -42,13 +41,16 @@ from calibbev.geometry import axis_angle_to_matrix, make_se3
 @dataclass(frozen=True)
 class EdgeConfig:
     ring_bin_deg: float = 0.02  # elevation histogram bin for ring clustering
-    max_ring_width_deg: float = 0.6  # a cluster wider than this is not a ring: the sweep is not a ring scan
+    max_ring_width_deg: float = 0.6  # a cluster wider than this is not a ring: the sweep is not a ring scan ...
+    max_rings: int = 256  # ... nor is one with more clusters than this ...
+    min_ring_share: float = 0.8  # ... or with fewer of its points in rings than this
     neighbour_steps: float = 3.0  # azimuth neighbours: at most this many median azimuth steps apart
     jump_rel: float = 0.1  # a range jump: the far return is this share of the near range farther ...
     jump_abs_m: float = 0.3  # ... and at least this much
     intensity_ratio: float = 2.0  # a texture edge: intensities differ by this factor ...
     same_surface_rel: float = 0.05  # ... between returns whose ranges agree to this share
     min_range_m: float = 1.0
+    max_intensity_samples: int = 800  # keep at most this many intensity-edge samples per sweep (evenly strided)
 
 
 @dataclass
@@ -75,9 +77,11 @@ def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> tuple[np.ndar
     occupied = counts >= max(3, int(2e-4 * len(el)))
     label = np.cumsum(~occupied)  # constant along a run of occupied bins
     run_width = np.bincount(label[occupied], minlength=label.max() + 1) * cfg.ring_bin_deg
-    if run_width.max(initial=0.0) > cfg.max_ring_width_deg:
-        return None
     keep = occupied[bins]
+    n_rings = int((run_width > 0).sum())
+    if run_width.max(initial=0.0) > cfg.max_ring_width_deg or n_rings > cfg.max_rings or \
+            keep.mean() < cfg.min_ring_share:
+        return None
     ring = label[bins]
     az = np.arctan2(xyz[:, 1], xyz[:, 0])
     idx = np.flatnonzero(keep)
@@ -126,9 +130,11 @@ def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdge
         inten = inten[order]
         li = np.log(np.maximum(inten, 0.0) + 1e-2 * max(float(np.percentile(inten, 99)), 1e-6))
         surface = np.abs(ra - rb) < cfg.same_surface_rel * np.minimum(ra, rb)
-        tex = surface & (np.abs(li[a] - li[b]) > math.log(cfg.intensity_ratio))
+        tex = np.flatnonzero(surface & (np.abs(li[a] - li[b]) > math.log(cfg.intensity_ratio)))
+        if len(tex) > cfg.max_intensity_samples:  # lane paint gives many; a strided subset keeps their spread
+            tex = tex[np.linspace(0, len(tex) - 1, cfg.max_intensity_samples).round().astype(np.int64)]
         out.append(0.5 * (xyz[a[tex]] + xyz[b[tex]]))
-        kinds.append(np.ones(int(tex.sum()), np.uint8))
+        kinds.append(np.ones(len(tex), np.uint8))
     return LidarEdges(np.concatenate(out), np.concatenate(kinds))
 
 
@@ -188,7 +194,7 @@ class AlignConfig:
     rotation_first_px: float = 0.0  # scales at or above this solve the rotation alone (widens the basin)
     starts_deg: float = 0.0  # > 0: also start from the rotations ±this about each axis; keep the lowest final cost
     min_depth_m: float = 0.5
-    step_tol: float = 1e-6  # stop a scale when the step is below this (rad / m)
+    step_tol: float = 1e-5  # stop a scale when the step is below this (rad / m)
 
 
 @dataclass
@@ -238,6 +244,7 @@ class _Stack:
                 h, w = v.edges.shape
                 self.dist[k, :h, :w] = v.edges.dist
         self.K = np.stack([v.K for v in views]).astype(np.float64)
+        self.use: np.ndarray | None = None  # per view: take part in the solve (None: all)
         self._set(np.ones(len(self.all_p), bool))
 
     def _set(self, keep: np.ndarray) -> None:
@@ -252,10 +259,14 @@ class _Stack:
     def restrict(self, a_T_lidar: np.ndarray, margin_px: float, min_depth: float) -> None:
         """Keep only the (sample, view) pairs that project within ``margin_px`` of their image at ``a_T_lidar``: the
         others cost 1 whatever a small step does (far fewer pairs to evaluate; each sample is in one or two views)."""
-        self._set(np.ones(len(self.all_p), bool))
+        used = np.ones(len(self.all_p), bool) if self.use is None else self.use[self.all_view]
+        self._set(used)
         u, v, z = self._project(a_T_lidar)[:3]
-        self._set((z > min_depth) & (u >= -margin_px) & (v >= -margin_px) & (u <= self.wh[:, 0] + margin_px)
-                  & (v <= self.wh[:, 1] + margin_px))
+        near = np.zeros(len(self.all_p), bool)
+        near[used] = (z > min_depth) & (u >= -margin_px) & (v >= -margin_px) & (u <= self.wh[:, 0] + margin_px) & \
+            (v <= self.wh[:, 1] + margin_px)
+        self._set(near)
+        self.n_out = int(used.sum()) - len(self.p)  # samples of the used views left out (each costs 1)
 
     def _project(self, a_T_lidar: np.ndarray) -> tuple[np.ndarray, ...]:
         c_T_l = self.c_T_a @ a_T_lidar  # G, 4, 4
@@ -314,14 +325,47 @@ class _Stack:
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
-    return make_se3(axis_angle_to_matrix(xi[:3]), xi[3:])
+    """4x4 of ξ = (rotation vector, translation); Rodrigues in numpy (the solver calls it hundreds of times, and the
+    torch-backed geometry helpers cost a millisecond per call at this size)."""
+    w = np.asarray(xi[:3], np.float64)
+    th = float(np.linalg.norm(w))
+    Kx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        R = np.eye(3) + Kx
+    else:
+        R = np.eye(3) + math.sin(th) / th * Kx + (1 - math.cos(th)) / (th * th) * (Kx @ Kx)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = xi[3:]
+    return T
+
+
+class EdgeProblem:
+    """Views gathered once (their maps stacked), to be solved many times: from several starts, or over subsets of
+    the views (:meth:`solve` with ``use``)."""
+
+    def __init__(self, views: Sequence[View]) -> None:
+        self._stack = _Stack(views)
+        self.views = self._stack.views
+
+    def solve(self, a_T_lidar: np.ndarray, cfg: AlignConfig = AlignConfig(),
+              use: Sequence[bool] | np.ndarray | None = None) -> AlignResult:
+        """:func:`align` over all views, or only those where ``use`` (one flag per view) is true."""
+        st = self._stack
+        st.use = None if use is None else np.asarray(use, bool)
+        if st.use is not None and st.use.shape != (len(st.views),):
+            raise BadInputError(f"use needs one flag per view ({len(st.views)}), got shape {st.use.shape}")
+        return _solve(st, a_T_lidar, cfg)
 
 
 def align(views: Sequence[View], a_T_lidar: np.ndarray, cfg: AlignConfig = AlignConfig()) -> AlignResult:
     """Refine ``a_T_lidar`` (4x4) against ``views`` (see the module doc). At each scale a step is kept only when it
     lowers the robust cost. With ``cfg.starts_deg``, six more starts rotated about each axis of ``a``; the result is
     the one with the lowest cost at the finest scale."""
-    st = _Stack(views)
+    return EdgeProblem(views).solve(a_T_lidar, cfg)
+
+
+def _solve(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
     best = _align_from(st, np.asarray(a_T_lidar, np.float64), cfg)
     if cfg.starts_deg > 0:
         cost_start = best.cost_start
@@ -335,12 +379,20 @@ def align(views: Sequence[View], a_T_lidar: np.ndarray, cfg: AlignConfig = Align
     return best
 
 
+def _mean_cost(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> tuple[float, np.ndarray, np.ndarray]:
+    """Mean robust cost over every sample of the used views (those out of view cost 1), with d and the in-view mask
+    of the samples in view."""
+    st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m)
+    rho, d, inside, _ = st.evaluate(T, tau, cfg.min_depth_m, False)
+    return (float(rho.sum()) + st.n_out) / max(len(rho) + st.n_out, 1), d, inside
+
+
 def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
-    if len(st.p) == 0:
+    if len(st.all_p) == 0:
         raise BadInputError("edge alignment: no LiDAR edge samples in any view")
     T = np.asarray(a_T_lidar, np.float64).copy()
     fine = cfg.taus_px[-1]
-    cost_start = float(st.evaluate(T, fine, cfg.min_depth_m, False)[0].mean())
+    cost_start = _mean_cost(st, T, fine, cfg)[0]
     iters = 0
     H = np.zeros((6, 6))
     for tau in cfg.taus_px:
@@ -380,9 +432,6 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
                 lam *= 4
             if not improved or np.abs(step).max() < cfg.step_tol:
                 break
-    st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m)
-    rho, d, inside, _ = st.evaluate(T, fine, cfg.min_depth_m, False)
-    n_all = len(rho) + st.n_out
-    cost_end = (float(rho.sum()) + st.n_out) / n_all
+    cost_end, d, inside = _mean_cost(st, T, fine, cfg)
     return AlignResult(a_T_lidar=T, cost_start=cost_start, cost=cost_end, samples=int(inside.sum()),
                        inliers=int((inside & (d < fine)).sum()), iterations=iters, hessian=H)

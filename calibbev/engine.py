@@ -35,7 +35,16 @@ from calibbev.aggregate import bootstrap_interval, median_pose, residuals, robus
 from calibbev.data.frame import Frame
 from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess_frame, spec_for_size, undistort
 from calibbev.diagnostics import edge_score, feature_score, projection_stats
-from calibbev.edge_align import AlignConfig, AlignResult, EdgeMap, LidarEdges, View, align, edge_map, lidar_edges
+from calibbev.edge_align import (
+    AlignConfig,
+    AlignResult,
+    EdgeMap,
+    EdgeProblem,
+    LidarEdges,
+    View,
+    edge_map,
+    lidar_edges,
+)
 from calibbev.errors import BadInputError, CalibBEVError, CancelledError, InsufficientDataError, NotFoundError
 from calibbev.geometry import matrix_to_axis_angle, project_points, se3_inverse, transform_points
 from calibbev.model.calibbev import CalibBEV
@@ -424,7 +433,7 @@ def calibrate(
 # and, when its local solution moved, six more starts ±5° (a wrong camera is usually farther off than the basin).
 _FUSED = AlignConfig(taus_px=(48.0, 24.0, 12.0, 6.0, 3.0, 1.5), rotation_first_px=24.0)
 _REFIT = AlignConfig(taus_px=(6.0, 3.0, 1.5))
-_JACKKNIFE = AlignConfig(taus_px=(3.0, 1.5), iterations=8)
+_JACKKNIFE = AlignConfig(taus_px=(1.5,), iterations=6)
 _CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True)
 _CAMERA_SEARCH = dataclasses.replace(_CAMERA, starts_deg=5.0)
 _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
@@ -457,30 +466,32 @@ def _edge_frames(rig: Rig, inputs: list[_FrameInput], idx: list[int], lid: str) 
     return out
 
 
-def _views(rig: Rig, frames: list[_EdgeFrame], cams: list[str], alone: bool = False) -> list[View]:
+def _views(rig: Rig, frames: list[_EdgeFrame], cams: list[str], alone: bool = False) -> tuple[list[View], list[int]]:
     """Fused views (``c_T_a = cam_T_rig``; the rig pose of the LiDAR is solved for) or, with ``alone``, one camera's
-    views with ``c_T_a = I`` (its cam_T_lidar is solved for)."""
-    out = []
-    for ef in frames:
+    views with ``c_T_a = I`` (its cam_T_lidar is solved for); with each view's frame index."""
+    out, frame_of = [], []
+    for k, ef in enumerate(frames):
         for cid in cams:
             if cid in ef.maps and len(ef.samples):
                 intr = rig.sensor(cid).intrinsics
                 assert intr is not None
                 c_T_a = np.eye(4) if alone else se3_inverse(rig.base_T(cid))
                 out.append(View(c_T_a, intr.K, ef.maps[cid], ef.samples, cid))
-    return out
+                frame_of.append(k)
+    return out, frame_of
 
 
-def _jackknife(rig: Rig, frames: list[_EdgeFrame], cams: list[str], pose: np.ndarray, groups: int = 5
+def _jackknife(problem: EdgeProblem, frame_of: list[int], use: np.ndarray, pose: np.ndarray, groups: int = 5
                ) -> Uncertainty | None:
     """Standard error of the fused solution by the delete-a-group jackknife over frames (rotation deg, m)."""
-    g = min(groups, len(frames))
+    n_frames = len(set(frame_of))
+    g = min(groups, n_frames)
     if g < 3:
         return None
+    fr = np.asarray(frame_of)
     dev = []
     for k in range(g):
-        keep = [ef for j, ef in enumerate(frames) if j % g != k]
-        r = align(_views(rig, keep, cams), pose, _JACKKNIFE)
+        r = problem.solve(pose, _JACKKNIFE, use=use & (fr % g != k))
         rel = se3_inverse(pose) @ r.a_T_lidar
         dev.append(np.r_[np.degrees(matrix_to_axis_angle(rel[:3, :3])), r.a_T_lidar[:3, 3] - pose[:3, 3]])
     d = np.array(dev)
@@ -494,33 +505,35 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
     """Fused edge alignment from the network's aggregate (and from the prior when they differ), each camera alone,
     suspects left out of a final solve, and the jackknife. None when there are too few edge samples in view."""
     cams = [c.id for c in rig.cameras]
-    views = _views(rig, frames, cams)
+    views, frame_of = _views(rig, frames, cams)
     if not views:
         return None
-    best: AlignResult = align(views, pose_net, _FUSED)
+    problem = EdgeProblem(views)
+    best: AlignResult = problem.solve(pose_net, _FUSED)
     start: Literal["network", "prior"] = "network"
+    cost_at_network = best.cost_start
     d_rot, d_trans = residuals(prior[None], pose_net)
     if d_rot[0] > 0.5 or d_trans[0] > 0.05:
-        alt = align(views, prior, _FUSED)
+        alt = problem.solve(prior, _FUSED)
         if alt.cost < best.cost:
             best, start = alt, "prior"
     if best.samples < opts.edge_min_samples:
         return None
-    cost_at_network = best.cost_start if start == "network" else align(views, pose_net, _JACKKNIFE).cost_start
     pose = best.a_T_lidar
 
     own: dict[str, np.ndarray] = {}
     for cid in cams:
-        mine = _views(rig, frames, [cid], alone=True)
-        if sum(len(v.samples) for v in mine) == 0:
+        mine = _views(rig, frames, [cid], alone=True)[0]
+        if not mine:
             continue
         rig_T_cam = rig.base_T(cid)
         s = se3_inverse(rig_T_cam) @ pose
-        r = align(mine, s, _CAMERA)
+        cam_problem = EdgeProblem(mine)
+        r = cam_problem.solve(s, _CAMERA)
         if r.samples < 50:
             continue
         if residuals((rig_T_cam @ r.a_T_lidar)[None], pose)[0][0] > _SEARCH_GATE_DEG:
-            r2 = align(mine, s, _CAMERA_SEARCH)
+            r2 = cam_problem.solve(s, _CAMERA_SEARCH)
             r = r2 if r2.cost < r.cost else r
         own[cid] = rig_T_cam @ r.a_T_lidar
 
@@ -530,9 +543,11 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
         if rr[0] > opts.suspect_rot_deg or tt[0] > opts.suspect_trans_m:
             suspects.append(cid)
     good = [c for c in cams if c not in suspects]
+    use = np.ones(len(views), bool)
     final = best
     if suspects and len(good) >= 2:
-        final = align(_views(rig, frames, good), pose, _REFIT)
+        use = np.array([v.camera_id in good for v in views])
+        final = problem.solve(pose, _REFIT, use=use)
         pose = final.a_T_lidar
     rot_c, trans_c = residuals(pose[None], pose_net)
     applied = rot_c[0] <= opts.edge_max_change_deg and trans_c[0] <= opts.edge_max_change_m
@@ -549,7 +564,7 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
     )
     if not applied:
         return _EdgeOutcome(pose_net, report, {}, None)
-    return _EdgeOutcome(pose, report, own, _jackknife(rig, frames, good if len(good) >= 2 else cams, pose))
+    return _EdgeOutcome(pose, report, own, _jackknife(problem, frame_of, use, pose))
 
 
 def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, opts: CalibrationOptions,

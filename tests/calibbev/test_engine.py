@@ -56,7 +56,7 @@ def test_result_is_consistent_and_complete(rig, frames, model, tmp_path):
     assert lr.delta_from_prior.trans_m == pytest.approx(trans, abs=1e-9)
     assert lr.frames_used + lr.frames_rejected == 4
     assert set(res.artifacts) == {c.overlay for c in lr.cameras} | {"overlays_lidar_top.png"}
-    assert stages[-1] == ("done", 1.0) and {"inference", "per_camera"} <= {s for s, _ in stages}
+    assert stages[-1] == ("done", 1.0) and {"inference", "edge_align"} <= {s for s, _ in stages}
     assert {"read_s", "inference_s", "total_s"} <= set(res.timings_s)
     json.loads(res.model_dump_json())  # serialisable
     # applying the result moves only the LiDAR
@@ -164,3 +164,52 @@ def test_unknown_precision_is_refused(rig, frames, model):
     with pytest.raises(BadInputError, match="precision must be auto, fp32 or bf16"):
         calibrate(rig, frames[:2], options=CalibrationOptions(max_frames=2, precision="fp16"),  # type: ignore[arg-type]
                   model=model)
+
+
+def test_edge_alignment_is_reported_and_consistent(rig, frames, model):
+    res = calibrate(rig, frames[:4], options=FAST, model=model)
+    (lr,) = res.lidars
+    ea = lr.edge_alignment
+    assert ea is not None and ea.frames == 4 and ea.samples > 0 and 0 <= ea.inliers <= ea.samples
+    assert res.timings_s["edge_align_s"] > 0 and res.timings_s["per_camera_s"] == 0  # no network per-camera passes
+    T, net = np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar)
+    if ea.applied:
+        assert ea.cost <= ea.cost_start
+        assert lr.uncertainty.method == "jackknife" and lr.uncertainty.bootstrap is None
+        rot = g.rotation_geodesic_deg(T, net)
+        assert ea.change_from_network.rot_deg == pytest.approx(rot, abs=1e-6)
+        assert ea.change_from_network.trans_m == pytest.approx(np.linalg.norm(T[:3, 3] - net[:3, 3]), abs=1e-9)
+        for c in lr.cameras:  # each camera's own estimate is a rotation about that camera (rotation-only solve)
+            own = np.array(c.estimate_rig_T_lidar)
+            cam = rig.base_T(c.camera_id)
+            assert np.allclose(np.linalg.inv(cam) @ own, np.linalg.inv(cam) @ T, atol=0.2) or c.status == "suspect"
+            np.testing.assert_allclose((np.linalg.inv(cam) @ own)[:3, 3], (np.linalg.inv(cam) @ T)[:3, 3],
+                                       atol=1e-9)
+    else:
+        np.testing.assert_allclose(T, net, atol=1e-12)
+
+
+def test_without_edge_alignment_the_network_estimates_each_camera(rig, frames, model):
+    opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, edge_align=False)
+    res = calibrate(rig, frames[:4], options=opts, model=model)
+    (lr,) = res.lidars
+    assert lr.edge_alignment is None and lr.uncertainty.method == "frame_spread"
+    assert lr.uncertainty.bootstrap is not None
+    assert res.timings_s["per_camera_s"] > 0 and "edge_align_s" not in res.timings_s
+    assert all(c.estimate_rig_T_lidar is not None for c in lr.cameras)
+
+
+def test_a_sweep_without_rings_skips_edge_alignment_with_a_warning(rig, frames, model):
+    rng = np.random.default_rng(3)
+    odd = []
+    for f in frames[:3]:
+        d = rng.normal(size=(30000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts = np.c_[d * rng.uniform(4, 30, (len(d), 1)), np.full(len(d), 0.3)].astype(np.float32)
+        odd.append(type(f)(timestamp_ns=f.timestamp_ns, images=f.images, gt_rig=f.gt_rig, index=f.index,
+                           clouds={"lidar_top": LidarSweep(pts, f.timestamp_ns)}))
+    res = calibrate(rig, odd, options=FAST, model=model)
+    (lr,) = res.lidars
+    assert lr.edge_alignment is None
+    assert any("edge alignment skipped" in w and "ring-scanning" in w for w in lr.warnings)
+    assert lr.uncertainty.method == "frame_spread"

@@ -1,9 +1,8 @@
 """Issue-6 targets with the shipped checkpoint on simulated logs with held-out scene seeds (slow: 640x320 frames).
 
-Two kinds of test. Properties any usable checkpoint must have (the aggregate beats the median single frame and the
-prior) are plain tests. The issue's numeric targets, which the CPU-trained ``lite`` checkpoint does not reach
-(docs/MODEL_CARD.md, "Targets"), are strict xfails: they run, record the shortfall, and turn into failures the day a
-better checkpoint meets them, so the marker has to be removed then. Measured values are printed with -s.
+The engine as shipped (network, then edge alignment) must meet the issue's targets. The network alone must still
+have the properties any usable checkpoint has (its aggregate beats the median single frame and the prior); its own
+accuracy is far from the targets (docs/MODEL_CARD.md, "Targets"). Measured values are printed with -s.
 """
 
 from __future__ import annotations
@@ -47,10 +46,10 @@ def drifted(rig: Rig, seed: int) -> Rig:
                                                                volume_placement(cams)), "prior")
 
 
-def _drift_run(model, truth, frames):
+def _drift_run(model, truth, frames, edge_align=True):
     prior = drifted(truth, seed=5)
-    res = calibrate(prior, frames, options=CalibrationOptions(max_frames=50, per_camera=False, overlays=False),
-                    model=model)
+    res = calibrate(prior, frames, options=CalibrationOptions(max_frames=50, per_camera=False, overlays=False,
+                                                              edge_align=edge_align), model=model)
     lr = res.lidars[0]
     gt = truth.base_T("lidar_top")
     est = np.array(lr.rig_T_lidar)
@@ -62,8 +61,8 @@ def _drift_run(model, truth, frames):
     per_frame = _estimate(model, [x.sample for x in inputs], opts, None, None, "inference").fused
     gts = np.broadcast_to(gt, per_frame.shape).copy()
     median = float(np.median(g.rre_i2p(per_frame, gts))), float(np.median(g.rte_i2p(per_frame, gts)))
-    print(f"aggregated: RRE {err[0]:.3f}° RTE {err[1]:.4f} m; prior {prior_err[0]:.3f}° {prior_err[1]:.4f} m; "
-          f"median single frame {median[0]:.3f}° {median[1]:.4f} m")
+    print(f"aggregated (edge_align={edge_align}): RRE {err[0]:.3f}° RTE {err[1]:.4f} m; prior {prior_err[0]:.3f}° "
+          f"{prior_err[1]:.4f} m; median single frame {median[0]:.3f}° {median[1]:.4f} m")
     return lr, err, prior_err, median
 
 
@@ -73,11 +72,14 @@ def drift_run(model, truth, frames):
 
 
 @pytest.mark.slow
-def test_drift_log_aggregate_beats_single_frames_and_the_prior(drift_run):
-    lr, (rre, rte), (prior_rre, prior_rte), (med_rre, med_rte) = drift_run
+@pytest.mark.parametrize("edge_align", [False, True], ids=["network_alone", "engine"])
+def test_drift_log_aggregate_beats_single_frames_and_the_prior(model, truth, frames, drift_run, edge_align):
+    lr, (rre, rte), (prior_rre, prior_rte), (med_rre, med_rte) = (
+        drift_run if edge_align else _drift_run(model, truth, frames, edge_align=False))
     assert rre < med_rre and rte < med_rte
     assert rre < prior_rre and rte < prior_rte
     assert lr.drift  # the prior was moved by a drift perturbation (3.7° / 0.2 m here)
+    assert (lr.edge_alignment is not None and lr.edge_alignment.applied) == edge_align
 
 
 @pytest.mark.slow
@@ -87,9 +89,10 @@ def test_drift_log_meets_the_issue_target(drift_run):
 
 
 @pytest.mark.slow
-def test_only_the_camera_with_a_wrong_extrinsic_is_suspect(model, truth, frames):
-    bad = "cam_front_left"
-    T = truth.base_T(bad) @ g.make_se3(g.euler_zyx_to_matrix(np.radians([0.0, 5.0, 0.0])), np.zeros(3))
+@pytest.mark.parametrize("bad, euler_zyx_deg", [("cam_front_left", [0.0, 5.0, 0.0]),  # about its image's vertical
+                                                ("cam_back", [5.0, 0.0, 0.0])])  # about its optical axis
+def test_only_the_camera_with_a_wrong_extrinsic_is_suspect(model, truth, frames, bad, euler_zyx_deg):
+    T = truth.base_T(bad) @ g.make_se3(g.euler_zyx_to_matrix(np.radians(euler_zyx_deg)), np.zeros(3))
     rig = truth.with_sensor_pose(bad, T, "cad")
     res = calibrate(rig, frames[:20], options=CalibrationOptions(max_frames=20, overlays=False), model=model)
     status = {c.camera_id: c.status for c in res.lidars[0].cameras}
@@ -97,3 +100,9 @@ def test_only_the_camera_with_a_wrong_extrinsic_is_suspect(model, truth, frames)
            res.lidars[0].cameras})
     assert status[bad] == "suspect"
     assert all(s == "ok" for c, s in status.items() if c != bad)
+    # the fused estimate is not pulled off by the wrong camera, which is left out of the final solve
+    lr = res.lidars[0]
+    assert lr.edge_alignment is not None and lr.edge_alignment.excluded_cameras == [bad]
+    rot, trans = g.rre_i2p(np.array(lr.rig_T_lidar), truth.base_T("lidar_top")), \
+        g.rte_i2p(np.array(lr.rig_T_lidar), truth.base_T("lidar_top"))
+    assert rot < 0.2 and trans < 0.02

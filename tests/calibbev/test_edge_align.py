@@ -1,0 +1,195 @@
+"""Edge alignment (calibbev.edge_align): edge extraction against analytic scenes, the Jacobian against finite
+differences, and pose recovery on simulated frames with known ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calibbev import geometry as g
+from calibbev.aggregate import residuals
+from calibbev.edge_align import (
+    AlignConfig,
+    EdgeMap,
+    LidarEdges,
+    View,
+    _exp,
+    _Stack,
+    align,
+    edge_map,
+    lidar_edges,
+    ring_order,
+)
+from calibbev.errors import BadInputError
+from calibbev.rig import Rig
+from calibbev.sim.simulate import simulate
+
+AZ_STEP_DEG = 0.2
+ELEVATIONS_DEG = np.linspace(-20.0, 5.0, 16)
+
+
+def ring_scan(range_fn, intensity_fn=None) -> np.ndarray:
+    """A ring-scanning sweep (P, 4): rays on ELEVATIONS_DEG x a 0.2° azimuth grid, ranges from ``range_fn(dirs)``
+    (inf = no return)."""
+    az = np.radians(np.arange(-60.0, 60.0, AZ_STEP_DEG))
+    el = np.radians(ELEVATIONS_DEG)
+    A, E = np.meshgrid(az, el)
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    r = range_fn(d)
+    ok = np.isfinite(r)
+    xyz = d[ok] * r[ok, None]
+    inten = intensity_fn(xyz) if intensity_fn is not None else np.full(len(xyz), 0.3)
+    return np.c_[xyz, inten].astype(np.float32)
+
+
+def wall_and_box(d: np.ndarray) -> np.ndarray:
+    """A wall at x = 20 m and, in front of it, the face of a box at x = 10 m spanning y in [-1, 1], z in [-1, 1]."""
+    t_box = 10.0 / d[:, 0]
+    y, z = d[:, 1] * t_box, d[:, 2] * t_box
+    on_box = (np.abs(y) <= 1.0) & (np.abs(z) <= 1.0)
+    return np.where(on_box, t_box, 20.0 / d[:, 0])
+
+
+def test_range_edges_sit_on_the_box_silhouette():
+    e = lidar_edges(ring_scan(wall_and_box))
+    geo = e.xyz[e.kind == 0]
+    assert len(geo) > 0
+    # every range-edge sample is on the near surface, within half an azimuth step of the box's side edges
+    assert np.allclose(geo[:, 0], 10.0, atol=0.05)
+    az = np.degrees(np.arctan2(geo[:, 1], geo[:, 0]))
+    edge_az = np.degrees(np.arctan2(1.0, 10.0))
+    assert np.all(np.abs(np.abs(az) - edge_az) <= AZ_STEP_DEG / 2 + 1e-6)
+    # both sides, every ring that crosses the box
+    rings_on_box = int(np.sum(np.abs(10.0 * np.tan(np.radians(ELEVATIONS_DEG))) <= 1.0))
+    assert (az > 0).sum() == rings_on_box and (az < 0).sum() == rings_on_box
+
+
+def test_a_ground_plane_gives_no_range_edges():
+    """Vertical neighbours on the ground differ in range at every grazing ring; only ring neighbours are compared."""
+    def ground(d):
+        return np.where(d[:, 2] < -1e-3, -1.8 / np.minimum(d[:, 2], -1e-3), np.inf)
+
+    e = lidar_edges(ring_scan(ground))
+    assert (e.kind == 0).sum() == 0
+
+
+def test_intensity_edges_outline_a_painted_stripe():
+    def ground(d):
+        return np.where(d[:, 2] < -1e-3, -1.8 / np.minimum(d[:, 2], -1e-3), np.inf)
+
+    def paint(xyz):  # a 0.15 m lane line at y in [1.0, 1.15]
+        return np.where((xyz[:, 1] >= 1.0) & (xyz[:, 1] <= 1.15), 0.65, 0.12)
+
+    e = lidar_edges(ring_scan(ground, paint))
+    tex = e.xyz[e.kind == 1]
+    assert len(tex) > 20
+    # each sample is the midpoint of two neighbours straddling a boundary: within half a step's arc of y = 1 or 1.15
+    half_arc = np.linalg.norm(tex[:, :2], axis=1) * math.radians(AZ_STEP_DEG) / 2
+    near = np.minimum(np.abs(tex[:, 1] - 1.0), np.abs(tex[:, 1] - 1.15))
+    assert np.all(near <= half_arc + 1e-6)
+    assert np.allclose(tex[:, 2], -1.8, atol=1e-4)
+
+
+def test_storage_order_does_not_matter():
+    pts = ring_scan(wall_and_box)
+    a = lidar_edges(pts)
+    b = lidar_edges(pts[np.random.default_rng(0).permutation(len(pts))])
+    key = lambda e: e.xyz[np.lexsort(e.xyz.T)]  # noqa: E731
+    assert len(a) == len(b)
+    np.testing.assert_allclose(key(a), key(b), atol=1e-9)
+
+
+def test_a_sweep_without_rings_gives_no_samples():
+    d = np.random.default_rng(1).normal(size=(20000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = np.c_[d * 10.0, np.full(len(d), 0.3)].astype(np.float32)
+    assert ring_order(pts[:, :3].astype(np.float64)) is None
+    assert len(lidar_edges(pts)) == 0
+
+
+def test_bad_inputs_are_refused():
+    with pytest.raises(BadInputError, match="shape"):
+        lidar_edges(np.zeros((10, 2), np.float32))
+    with pytest.raises(BadInputError, match="at least one view"):
+        align([], np.eye(4))
+    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8))
+    view = View(np.eye(4), np.eye(3), EdgeMap(np.zeros((10, 10), np.float32)), empty)
+    with pytest.raises(BadInputError, match="no LiDAR edge samples"):
+        align([view], np.eye(4))
+
+
+def test_edge_map_is_the_distance_to_the_nearest_edge():
+    img = np.zeros((64, 96, 3), np.uint8)
+    img[:, 48:] = 200  # one vertical step edge between columns 47 and 48
+    D = edge_map(img).dist
+    cols = np.flatnonzero(D[32] == 0)
+    assert len(cols) and np.all(np.abs(cols - 47.5) <= 1.5)
+    edge_col = cols.mean()
+    # away from the edge the distance grows by one pixel per column
+    np.testing.assert_allclose(D[32, 10:30], np.abs(np.arange(10, 30) - edge_col), atol=1.0)
+
+
+def test_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    img = np.zeros((120, 160, 3), np.uint8)
+    for _ in range(6):
+        x, y = rng.integers(0, 140), rng.integers(0, 100)
+        img[y:y + 20, x:x + 30] = rng.integers(60, 255)
+    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    pts = np.c_[rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)]
+    view = View(g.make_se3(g.euler_zyx_to_matrix(np.radians([2.0, -1.0, 0.5])), np.array([0.1, 0.0, -0.2])), K,
+                edge_map(img), LidarEdges(pts, np.zeros(len(pts), np.uint8)))
+    st = _Stack([view])
+    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([1.0, 0.5, -0.5])), np.array([0.05, -0.02, 0.1]))
+    _, d, inside, J = st.evaluate(T, 4.0, 0.5, True)
+    assert J is not None and inside.sum() > 300
+    h = 1e-7
+    fd = np.zeros((len(d), 6))
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = h
+        dp = st.evaluate(T @ _exp(e), 4.0, 0.5, False)[1]
+        dm = st.evaluate(T @ _exp(-e), 4.0, 0.5, False)[1]
+        with np.errstate(invalid="ignore"):  # samples out of view have d = inf
+            fd[:, k] = (dp - dm) / (2 * h)
+    ok = inside & np.all(np.isfinite(fd), axis=1)
+    # the interpolant is smooth inside a pixel cell: agreement everywhere but at the rare cell-boundary crossings
+    close = np.all(np.abs(fd[ok] - J[ok]) <= 1e-4 * (1 + np.abs(J[ok])), axis=1)
+    assert close.mean() > 0.97
+
+
+@pytest.fixture(scope="module")
+def sim(rigs_dir):
+    truth = Rig.load(rigs_dir / "synthetic_surround6.json")
+    frames = list(simulate(truth, 4, 777))
+    data = [(lidar_edges(f.clouds["lidar_top"].points), {c.id: edge_map(f.images[c.id].image) for c in truth.cameras})
+            for f in frames]
+    return truth, data
+
+
+def test_align_recovers_a_drifted_lidar_pose(sim):
+    truth, data = sim
+    gt = truth.base_T("lidar_top")
+    views = [View(g.se3_inverse(truth.base_T(c.id)), c.intrinsics.K, maps[c.id], s, c.id)
+             for s, maps in data for c in truth.cameras]
+    start = gt @ g.make_se3(g.euler_zyx_to_matrix(np.radians([2.5, -2.0, 1.5])), np.array([0.15, -0.1, 0.12]))
+    r = align(views, start, AlignConfig(taus_px=(48.0, 24.0, 12.0, 6.0, 3.0, 1.5), rotation_first_px=24.0))
+    rot, trans = residuals(r.a_T_lidar[None], gt)
+    assert rot[0] < 0.2 and trans[0] < 0.02, (rot, trans)
+    assert r.cost < r.cost_start
+
+
+def test_one_camera_alone_finds_its_own_rotation(sim):
+    """A camera whose rig extrinsic is 5° off: its own (rotation-only, multi-start) solution is the true one."""
+    truth, data = sim
+    cam = truth.sensor("cam_front")
+    true_c_T_l = truth.T("cam_front", "lidar_top")
+    views = [View(np.eye(4), cam.intrinsics.K, maps[cam.id], s, cam.id) for s, maps in data]
+    start = g.make_se3(g.euler_zyx_to_matrix(np.radians([0.0, 5.0, 0.0])), np.zeros(3)) @ true_c_T_l
+    r = align(views, start, AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True, starts_deg=5.0))
+    rot, _ = residuals(r.a_T_lidar[None], true_c_T_l)
+    assert rot[0] < 0.5, rot
+    # rotation-only: the translation is untouched
+    np.testing.assert_allclose(r.a_T_lidar[:3, 3], start[:3, 3], atol=1e-12)
