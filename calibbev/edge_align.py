@@ -69,8 +69,28 @@ def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> tuple[np.ndar
     """``(order, ring)``: indices of the points sorted by ring then azimuth, and each sorted point's ring label.
 
     Rings are runs of occupied bins in the histogram of elevation angles, so the stored point order does not matter.
-    Returns None when the elevations do not form separate rings (a non-scanning or heavily distorted sweep).
+    Where the elevations do not form clean rings (KITTI's HDL-64: its per-laser corrections smear them), the stored
+    order is used when it is a scan order: almost every point then follows an azimuth neighbour of its own ring
+    (:func:`_scan_rows`). None when neither holds (a non-scanning sweep, or a shuffled unclean one).
     """
+    rings = _elevation_rings(xyz, cfg)
+    return rings if rings is not None else _scan_rows(xyz, cfg)
+
+
+def _scan_rows(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """The stored order as rows: consecutive points are neighbours when they are less than 0.5° apart and the step
+    is mostly in azimuth; a row breaks elsewhere. Accepted when at least ``min_ring_share`` of the steps are
+    neighbour steps."""
+    d = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+    step = np.degrees(np.arccos(np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)))
+    d_el = np.abs(np.diff(np.degrees(np.arcsin(d[:, 2].clip(-1.0, 1.0)))))
+    neighbour = (step < 0.5) & (d_el <= 0.5 * step + 0.02)
+    if neighbour.mean() < cfg.min_ring_share:
+        return None
+    return np.arange(len(xyz)), np.r_[0, np.cumsum(~neighbour)]
+
+
+def _elevation_rings(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
     el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
     bins = np.floor((el - el.min()) / cfg.ring_bin_deg).astype(np.int64)
     counts = np.bincount(bins)

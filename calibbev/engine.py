@@ -37,7 +37,6 @@ from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess
 from calibbev.diagnostics import edge_score, feature_score, projection_stats
 from calibbev.edge_align import (
     AlignConfig,
-    AlignResult,
     EdgeMap,
     EdgeProblem,
     LidarEdges,
@@ -46,7 +45,14 @@ from calibbev.edge_align import (
     lidar_edges,
 )
 from calibbev.errors import BadInputError, CalibBEVError, CancelledError, InsufficientDataError, NotFoundError
-from calibbev.geometry import matrix_to_axis_angle, project_points, se3_inverse, transform_points
+from calibbev.geometry import (
+    euler_zyx_to_matrix,
+    make_se3,
+    matrix_to_axis_angle,
+    project_points,
+    se3_inverse,
+    transform_points,
+)
 from calibbev.model.calibbev import CalibBEV
 from calibbev.model.inputs import ModelSample, collate, delta_to_rig, make_sample
 from calibbev.model.optimize import fast_bf16, optimize_for_inference
@@ -89,6 +95,8 @@ class CalibrationOptions:
     edge_min_samples: int = 500  # fewer LiDAR edge samples in view than this: the network's estimate stands
     edge_max_change_deg: float = 8.0  # a solution farther than this from the network's is not a polish: not applied
     edge_max_change_m: float = 0.75
+    edge_agree_deg: float = 0.25  # the solutions from two starts must agree to this, or the stage is not applied
+    edge_agree_m: float = 0.03
     suspect_rot_deg: float = 1.5  # a camera whose own estimate differs more than this from the fused one is suspect
     suspect_trans_m: float = 0.25
     min_camera_points: int = 50  # fewer points in view than this: insufficient_data
@@ -509,14 +517,21 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
     if not views:
         return None
     problem = EdgeProblem(views)
-    best: AlignResult = problem.solve(pose_net, _FUSED)
-    start: Literal["network", "prior"] = "network"
-    cost_at_network = best.cost_start
+    # Two starts: the network's estimate, and the prior (or, when the two are close, the network's estimate moved by
+    # 3° / 0.15 m). The objective is trusted only when both land on the same solution: on the simulator they do from
+    # anywhere inside the basin, while on an ambiguous scene (one camera, texture-rich images, motion) they do not.
     d_rot, d_trans = residuals(prior[None], pose_net)
-    if d_rot[0] > 0.5 or d_trans[0] > 0.05:
-        alt = problem.solve(prior, _FUSED)
-        if alt.cost < best.cost:
-            best, start = alt, "prior"
+    second: Literal["network", "prior"] = "prior"
+    start_b = prior
+    if d_rot[0] <= 0.5 and d_trans[0] <= 0.05:
+        second, start_b = "network", pose_net @ make_se3(euler_zyx_to_matrix(np.radians([3.0, 0.0, 0.0])),
+                                                         np.array([0.15, 0.0, 0.0]))
+    sol_a = problem.solve(pose_net, _FUSED)
+    sol_b = problem.solve(start_b, _FUSED)
+    cost_at_network = sol_a.cost_start
+    best, start = (sol_a, "network") if sol_a.cost <= sol_b.cost else (sol_b, second)
+    gap_rot, gap_trans = residuals(sol_a.a_T_lidar[None], sol_b.a_T_lidar)
+    agree = gap_rot[0] <= opts.edge_agree_deg and gap_trans[0] <= opts.edge_agree_m
     if best.samples < opts.edge_min_samples:
         return None
     pose = best.a_T_lidar
@@ -550,10 +565,16 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
         final = problem.solve(pose, _REFIT, use=use)
         pose = final.a_T_lidar
     rot_c, trans_c = residuals(pose[None], pose_net)
-    applied = rot_c[0] <= opts.edge_max_change_deg and trans_c[0] <= opts.edge_max_change_m
+    near = rot_c[0] <= opts.edge_max_change_deg and trans_c[0] <= opts.edge_max_change_m
+    applied = agree and near
     reason = (f"LiDAR edges on image edges: mean robust cost {cost_at_network:.3f} at the network's estimate, "
-              f"{final.cost:.3f} after ({final.inliers} of {final.samples} samples within 1.5 px of an edge)")
-    if not applied:
+              f"{final.cost:.3f} after ({final.inliers} of {final.samples} samples within 1.5 px of an edge); "
+              f"the two starts agree to {gap_rot[0]:.3f}° / {gap_trans[0]:.4f} m")
+    if not agree:
+        reason = (f"not applied: the solutions from two starts are {gap_rot[0]:.2f}° / {gap_trans[0]:.3f} m apart "
+                  f"(limits {opts.edge_agree_deg}° / {opts.edge_agree_m} m): the edge objective has no single "
+                  "optimum here (too few cameras or frames, images whose edges are mostly texture, or motion)")
+    elif not near:
         reason = (f"not applied: the edge solution is {rot_c[0]:.2f}° / {trans_c[0]:.3f} m from the network's "
                   f"estimate (limits {opts.edge_max_change_deg}° / {opts.edge_max_change_m} m): too far for a polish")
     report = EdgeAlignment(
@@ -632,6 +653,13 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
         timings["edge_align_s"] = timings.get("edge_align_s", 0.0) + time.perf_counter() - t
         if progress is not None:
             progress("edge_align", 1.0)
+        if opts.per_camera and not (edge_report is not None and edge_report.applied):
+            # the edges did not give a trusted solution: each camera's own estimate comes from the network after all
+            t = time.perf_counter()
+            sub = [inputs[i].sample for i in diag_idx]
+            pc = _estimate(lm, sub, opts, should_cancel, progress, "per_camera", diagnose=set(range(len(sub))))
+            estimates.per_camera = {diag_idx[k]: v for k, v in pc.per_camera.items()}
+            timings["per_camera_s"] = timings.get("per_camera_s", 0.0) + time.perf_counter() - t
 
     # -- per camera: each camera's own estimate over the diagnostic frames, as a median pose --------------------------
     for cid in cam_ids if estimates.per_camera else []:

@@ -30,12 +30,14 @@ AZ_STEP_DEG = 0.2
 ELEVATIONS_DEG = np.linspace(-20.0, 5.0, 16)
 
 
-def ring_scan(range_fn, intensity_fn=None) -> np.ndarray:
-    """A ring-scanning sweep (P, 4): rays on ELEVATIONS_DEG x a 0.2° azimuth grid, ranges from ``range_fn(dirs)``
-    (inf = no return)."""
+def ring_scan(range_fn, intensity_fn=None, wobble_deg: float = 0.0) -> np.ndarray:
+    """A ring-scanning sweep (P, 4) in scan order: rays on ELEVATIONS_DEG x a 0.2° azimuth grid, ranges from
+    ``range_fn(dirs)`` (inf = no return). ``wobble_deg``: each ring's elevation drifts smoothly along its azimuth by
+    up to this much (like KITTI's corrected HDL-64 rings, which no elevation histogram separates)."""
     az = np.radians(np.arange(-60.0, 60.0, AZ_STEP_DEG))
     el = np.radians(ELEVATIONS_DEG)
     A, E = np.meshgrid(az, el)
+    E = E + np.radians(wobble_deg) * np.sin(3 * A + np.arange(len(el))[:, None])
     d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
     r = range_fn(d)
     ok = np.isfinite(r)
@@ -99,6 +101,17 @@ def test_storage_order_does_not_matter():
     key = lambda e: e.xyz[np.lexsort(e.xyz.T)]  # noqa: E731
     assert len(a) == len(b)
     np.testing.assert_allclose(key(a), key(b), atol=1e-9)
+
+
+def test_a_scan_ordered_sweep_with_smeared_rings_uses_its_stored_order():
+    pts = ring_scan(wall_and_box, wobble_deg=0.45)
+    el = np.degrees(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])))
+    assert np.ptp(el[:600]) > 0.6  # the first ring alone is wider than a ring may be: no clean elevation rings
+    e = lidar_edges(pts)
+    geo = e.xyz[e.kind == 0]
+    assert len(geo) > 0 and np.allclose(geo[:, 0], 10.0, atol=0.05)
+    # shuffled, the order is no scan order and the rings are not clean: nothing to work with
+    assert len(lidar_edges(pts[np.random.default_rng(0).permutation(len(pts))])) == 0
 
 
 def test_a_sweep_without_rings_gives_no_samples():

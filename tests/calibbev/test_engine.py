@@ -171,7 +171,10 @@ def test_edge_alignment_is_reported_and_consistent(rig, frames, model):
     (lr,) = res.lidars
     ea = lr.edge_alignment
     assert ea is not None and ea.frames == 4 and ea.samples > 0 and 0 <= ea.inliers <= ea.samples
-    assert res.timings_s["edge_align_s"] > 0 and res.timings_s["per_camera_s"] == 0  # no network per-camera passes
+    # simulated frames: both starts land on one solution, so the stage is applied and replaces the network's
+    # per-camera passes
+    assert ea.applied, ea.reason
+    assert res.timings_s["edge_align_s"] > 0 and res.timings_s["per_camera_s"] == 0
     T, net = np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar)
     if ea.applied:
         assert ea.cost <= ea.cost_start
@@ -185,8 +188,20 @@ def test_edge_alignment_is_reported_and_consistent(rig, frames, model):
             assert np.allclose(np.linalg.inv(cam) @ own, np.linalg.inv(cam) @ T, atol=0.2) or c.status == "suspect"
             np.testing.assert_allclose((np.linalg.inv(cam) @ own)[:3, 3], (np.linalg.inv(cam) @ T)[:3, 3],
                                        atol=1e-9)
-    else:
-        np.testing.assert_allclose(T, net, atol=1e-12)
+
+
+def test_edge_alignment_declines_when_its_starts_disagree(rig, frames, model):
+    """No two solves agree to 0: the stage must decline, keep the network's pose and estimate each camera with the
+    network instead."""
+    opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, edge_agree_deg=0.0, edge_agree_m=0.0)
+    res = calibrate(rig, frames[:4], options=opts, model=model)
+    (lr,) = res.lidars
+    ea = lr.edge_alignment
+    assert ea is not None and not ea.applied and "two starts" in ea.reason
+    np.testing.assert_allclose(np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar), atol=1e-12)
+    assert lr.uncertainty.method == "frame_spread" and any("not applied" in w for w in lr.warnings)
+    assert res.timings_s["per_camera_s"] > 0
+    assert all(c.estimate_rig_T_lidar is not None for c in lr.cameras)
 
 
 def test_without_edge_alignment_the_network_estimates_each_camera(rig, frames, model):
