@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from calibbev.edge_align import canny_edges
 from calibbev.geometry import project_points
 
 
@@ -40,11 +41,7 @@ def projection_stats(xyz_lidar: np.ndarray, K: np.ndarray, cam_T_lidar: np.ndarr
 
 def edge_closeness(image: np.ndarray, sigma_px: float = 3.0) -> np.ndarray:
     """``E (H, W)`` float32 in (0, 1]: exp(-distance to the nearest Canny edge / σ)."""
-    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    grey = cv2.GaussianBlur(grey, (3, 3), 0)
-    v = float(np.median(grey))
-    edges = cv2.Canny(grey, max(0.0, 0.66 * v), min(255.0, 1.33 * v) + 1)
-    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 3)
+    dist = cv2.distanceTransform((canny_edges(image) == 0).astype(np.uint8), cv2.DIST_L2, 3)
     return np.exp(-dist / sigma_px).astype(np.float32)
 
 

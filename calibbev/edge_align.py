@@ -212,6 +212,7 @@ class AlignConfig:
     iterations: int = 12  # LM iterations per scale (at most)
     rotation_only: bool = False  # solve the rotation alone (a single camera constrains translation poorly)
     rotation_first_px: float = 0.0  # scales at or above this solve the rotation alone (widens the basin)
+    focal: bool = False  # also solve for a common scale of the views' focal lengths (a camera alone: wrong intrinsics)
     starts_deg: float = 0.0  # > 0: also start from the rotations ±this about each axis; keep the lowest final cost
     min_depth_m: float = 0.5
     step_tol: float = 1e-5  # stop a scale when the step is below this (rad / m)
@@ -225,7 +226,8 @@ class AlignResult:
     samples: int  # samples in view at the solution
     inliers: int  # ... of which within the finest scale of an edge
     iterations: int
-    hessian: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))  # Gauss-Newton normal matrix at the end
+    focal_scale: float = 1.0  # the focal-length scale the solution needs (1 unless AlignConfig.focal)
+    hessian: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))  # Gauss-Newton normal matrix at the end
 
 
 class _Stack:
@@ -265,6 +267,7 @@ class _Stack:
                 self.dist[k, :h, :w] = v.edges.dist
         self.K = np.stack([v.K for v in views]).astype(np.float64)
         self.use: np.ndarray | None = None  # per view: take part in the solve (None: all)
+        self.scale = 1.0  # common scale of the focal lengths (the solver's 7th unknown when it solves for it)
         self._set(np.ones(len(self.all_p), bool))
 
     def _set(self, keep: np.ndarray) -> None:
@@ -296,19 +299,20 @@ class _Stack:
             pc[s] = self.p[s] @ c_T_l[k, :3, :3].T + c_T_l[k, :3, 3]
         z = pc[:, 2]
         zs = np.maximum(z, 1e-3)
-        u = self.fx * pc[:, 0] / zs + self.cx
-        v = self.fy * pc[:, 1] / zs + self.cy
+        u = self.scale * self.fx * pc[:, 0] / zs + self.cx
+        v = self.scale * self.fy * pc[:, 1] / zs + self.cy
         return u, v, z, pc, c_T_l
 
     def evaluate(self, a_T_lidar: np.ndarray, tau: float, min_depth: float, jac: bool
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """Per sample: robust cost ρ (N,), distance d (N,), in-view mask (N,), and with ``jac`` the (N, 6) Jacobian of
-        d with respect to ξ in ``a_T_lidar · exp(ξ)`` (ξ = rotation vector, translation)."""
+        """Per sample: robust cost ρ (N,), distance d (N,), in-view mask (N,), and with ``jac`` the (N, 7) Jacobian of
+        d with respect to ξ in ``a_T_lidar · exp(ξ)`` (ξ = rotation vector, translation) and to the log of the focal
+        scale."""
         u, v, z, pc, c_T_l = self._project(a_T_lidar)
         inside = (z > min_depth) & (u >= 0) & (v >= 0) & (u <= self.wh[:, 0] - 1.001) & (v <= self.wh[:, 1] - 1.001)
         d = np.full(len(z), np.inf)
         rho = np.ones(len(z))
-        J = np.zeros((len(z), 6)) if jac else None
+        J = np.zeros((len(z), 7)) if jac else None
         idx = np.flatnonzero(inside)
         if not len(idx):
             return rho, d, inside, J
@@ -331,7 +335,7 @@ class _Stack:
             gu = (a01 - a00) * (1 - fv) + (a11 - a10) * fv
             gv = bot - top
             X, Y, Z = pc[idx, 0], pc[idx, 1], z[idx]
-            fx, fy = self.fx[idx], self.fy[idx]
+            fx, fy = self.scale * self.fx[idx], self.scale * self.fy[idx]
             # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
             gp = np.stack([gu * fx / Z, gv * fy / Z, -(gu * fx * X + gv * fy * Y) / (Z * Z)], -1)  # n, 3
             # d(pc)/dξ = R [-[p]x | I]: translation rows gp R, rotation rows p x (gp R)
@@ -340,7 +344,8 @@ class _Stack:
                 lo, hi = np.searchsorted(idx, self.bounds[k:k + 2])
                 gl[lo:hi] = gp[lo:hi] @ c_T_l[k, :3, :3]
             J[idx, :3] = np.cross(self.p[idx], gl)
-            J[idx, 3:] = gl
+            J[idx, 3:6] = gl
+            J[idx, 6] = gu * (uu - self.cx[idx]) + gv * (vv - self.cy[idx])  # d(u, v)/d log s = (u - cx, v - cy)
         return rho, d, inside, J
 
 
@@ -411,15 +416,18 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
     if len(st.all_p) == 0:
         raise BadInputError("edge alignment: no LiDAR edge samples in any view")
     T = np.asarray(a_T_lidar, np.float64).copy()
+    st.scale = 1.0
     fine = cfg.taus_px[-1]
     cost_start = _mean_cost(st, T, fine, cfg)[0]
     iters = 0
-    H = np.zeros((6, 6))
+    H = np.zeros((7, 7))
     for tau in cfg.taus_px:
         lam = 1e-3
         st.restrict(T, margin_px=4 * tau + 16, min_depth=cfg.min_depth_m)
         rot_only = cfg.rotation_only or (cfg.rotation_first_px > 0 and tau >= cfg.rotation_first_px)
-        dof = slice(0, 3) if rot_only else slice(0, 6)
+        dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
+        if cfg.focal:
+            dof.append(6)
         rho, d, inside, J = st.evaluate(T, tau, cfg.min_depth_m, True)
         cost = float(rho.sum())
         for _ in range(cfg.iterations):
@@ -428,11 +436,12 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
             di = np.where(inside, d, 0.0)
             w = np.where(inside, 2 * tau * tau / (di * di + tau * tau) ** 2, 0.0)  # IRLS weight ρ'(d)/d
             Jd = J[:, dof]
-            H = np.zeros((6, 6))
-            H[dof, dof] = (Jd * w[:, None]).T @ Jd
+            Hd = (Jd * w[:, None]).T @ Jd
+            H = np.zeros((7, 7))
+            H[np.ix_(dof, dof)] = Hd
             g = (Jd * (w * di)[:, None]).sum(0)
-            Hd = H[dof, dof]
             improved = False
+            scale = st.scale
             for _try in range(6):
                 A = Hd + lam * np.diag(np.diag(Hd) + 1e-9)
                 try:
@@ -440,18 +449,23 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                xi = np.zeros(6)
+                xi = np.zeros(7)
                 xi[dof] = step
-                T_new = T @ _exp(xi)
+                T_new = T @ _exp(xi[:6])
+                st.scale = scale * math.exp(xi[6])
                 rho_n, d_n, inside_n, J_n = st.evaluate(T_new, tau, cfg.min_depth_m, True)
                 if rho_n.sum() < cost:
                     T, rho, d, inside, J, cost = T_new, rho_n, d_n, inside_n, J_n, float(rho_n.sum())
                     lam = max(lam / 3, 1e-7)
                     improved = True
                     break
+                st.scale = scale
                 lam *= 4
             if not improved or np.abs(step).max() < cfg.step_tol:
                 break
     cost_end, d, inside = _mean_cost(st, T, fine, cfg)
+    focal_scale = st.scale
+    st.scale = 1.0
     return AlignResult(a_T_lidar=T, cost_start=cost_start, cost=cost_end, samples=int(inside.sum()),
-                       inliers=int((inside & (d < fine)).sum()), iterations=iters, hessian=H)
+                       inliers=int((inside & (d < fine)).sum()), iterations=iters, focal_scale=focal_scale,
+                       hessian=H)

@@ -99,6 +99,7 @@ class CalibrationOptions:
     edge_agree_m: float = 0.03
     suspect_rot_deg: float = 1.5  # a camera whose own estimate differs more than this from the fused one is suspect
     suspect_trans_m: float = 0.25
+    suspect_focal_frac: float = 0.02  # ... or whose own edge alignment needs its focal length scaled by more than this
     min_camera_points: int = 50  # fewer points in view than this: insufficient_data
     drift_rot_deg: float = 0.5  # change against the prior that counts as drift
     drift_trans_m: float = 0.05
@@ -437,12 +438,13 @@ def calibrate(
 # ----------------------------------------------------------------------------------------------------------------------
 
 # The fused solve: coarse to fine, rotation first at the coarse scales (its basin reaches ~6° / 0.3 m on the simulator,
-# docs/RESULTS.md). A camera alone: rotation only (one camera pins the translation down weakly), a shorter schedule,
-# and, when its local solution moved, six more starts ±5° (a wrong camera is usually farther off than the basin).
+# docs/RESULTS.md). A camera alone: rotation only (one camera pins the translation down weakly) and a common scale of
+# its focal lengths (wrong intrinsics), a shorter schedule, and, when its local solution moved, six more starts ±5°
+# (a wrong camera is usually farther off than the basin).
 _FUSED = AlignConfig(taus_px=(48.0, 24.0, 12.0, 6.0, 3.0, 1.5), rotation_first_px=24.0)
 _REFIT = AlignConfig(taus_px=(6.0, 3.0, 1.5))
 _JACKKNIFE = AlignConfig(taus_px=(1.5,), iterations=6)
-_CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True)
+_CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True, focal=True)
 _CAMERA_SEARCH = dataclasses.replace(_CAMERA, starts_deg=5.0)
 _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
 
@@ -459,6 +461,7 @@ class _EdgeOutcome:
     report: EdgeAlignment
     own: dict[str, np.ndarray]  # camera id -> rig_T_lidar from that camera alone
     uncertainty: Uncertainty | None  # jackknife, when applied
+    focal: dict[str, float] = field(default_factory=dict)  # camera id -> focal-length scale its own solution needs
 
 
 def _edge_frames(rig: Rig, inputs: list[_FrameInput], idx: list[int], lid: str) -> list[_EdgeFrame]:
@@ -537,6 +540,7 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
     pose = best.a_T_lidar
 
     own: dict[str, np.ndarray] = {}
+    focal: dict[str, float] = {}
     for cid in cams:
         mine = _views(rig, frames, [cid], alone=True)[0]
         if not mine:
@@ -551,11 +555,13 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
             r2 = cam_problem.solve(s, _CAMERA_SEARCH)
             r = r2 if r2.cost < r.cost else r
         own[cid] = rig_T_cam @ r.a_T_lidar
+        focal[cid] = r.focal_scale
 
     suspects = []
     for cid, T in own.items():
         rr, tt = residuals(T[None], pose)
-        if rr[0] > opts.suspect_rot_deg or tt[0] > opts.suspect_trans_m:
+        if rr[0] > opts.suspect_rot_deg or tt[0] > opts.suspect_trans_m or \
+                abs(focal[cid] - 1.0) > opts.suspect_focal_frac:
             suspects.append(cid)
     good = [c for c in cams if c not in suspects]
     use = np.ones(len(views), bool)
@@ -585,7 +591,7 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
     )
     if not applied:
         return _EdgeOutcome(pose_net, report, {}, None)
-    return _EdgeOutcome(pose, report, own, _jackknife(problem, frame_of, use, pose))
+    return _EdgeOutcome(pose, report, own, _jackknife(problem, frame_of, use, pose), focal)
 
 
 def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, opts: CalibrationOptions,
@@ -635,6 +641,7 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     edge_report = None
     cam_ids = [c.id for c in rig.cameras]
     own: dict[str, np.ndarray] = {}
+    focal: dict[str, float] = {}
     if edge_frames:
         t = time.perf_counter()
         if should_cancel is not None and should_cancel():
@@ -648,6 +655,7 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
                 pose = outcome.pose
                 uncertainty = outcome.uncertainty or uncertainty
                 own = outcome.own if opts.per_camera else {}
+                focal = outcome.focal if opts.per_camera else {}
             else:
                 warnings.append("edge alignment " + outcome.report.reason)
         timings["edge_align_s"] = timings.get("edge_align_s", 0.0) + time.perf_counter() - t
@@ -671,7 +679,8 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     t = time.perf_counter()
     cams = []
     for cid in cam_ids:
-        cams.append(_camera_diagnostics(lm, rig, inputs, diag_idx, feats, cid, lid, pose, own.get(cid), opts))
+        cams.append(_camera_diagnostics(lm, rig, inputs, diag_idx, feats, cid, lid, pose, own.get(cid), opts,
+                                        focal.get(cid)))
     timings["diagnostics_s"] = timings.get("diagnostics_s", 0.0) + time.perf_counter() - t
     _flag_relative(cams, opts)
 
@@ -703,7 +712,8 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
 
 def _camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[_FrameInput], diag_idx: list[int],
                         feats: dict[int, tuple[torch.Tensor, torch.Tensor]], cid: str, lid: str, pose: np.ndarray,
-                        own: np.ndarray | None, opts: CalibrationOptions) -> CameraDiagnostics:
+                        own: np.ndarray | None, opts: CalibrationOptions, focal: float | None = None
+                        ) -> CameraDiagnostics:
     cam = rig.sensor(cid)
     intr = cam.intrinsics
     assert intr is not None
@@ -749,6 +759,11 @@ def _camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[_FrameInput], di
             if frames_with else "no frame has an image from this camera")
     elif disagreement is None:
         status, msg = "ok", "no per-camera estimate was computed"
+    elif focal is not None and abs(focal - 1.0) > opts.suspect_focal_frac:
+        status, msg = "suspect", (
+            f"this camera's image edges line up with the LiDAR only with its focal length scaled by {focal:.3f} "
+            f"(limit ±{opts.suspect_focal_frac:.0%}; its own estimate is {disagreement.rot_deg:.2f}° from the fused "
+            "one): check its intrinsics")
     elif disagreement.rot_deg > opts.suspect_rot_deg or disagreement.trans_m > opts.suspect_trans_m:
         status, msg = "suspect", (
             f"this camera alone puts the LiDAR {disagreement.rot_deg:.2f}° / {disagreement.trans_m:.3f} m away from "
@@ -760,7 +775,7 @@ def _camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[_FrameInput], di
     return CameraDiagnostics(
         camera_id=cid, cam_T_lidar=cam_T_lidar.tolist(), status=status, message=msg, points_in_view=points,
         coverage=coverage, feature_score=f_score, edge_score=e_score, disagreement=disagreement,
-        estimate_rig_T_lidar=own.tolist() if own is not None else None,
+        estimate_rig_T_lidar=own.tolist() if own is not None else None, focal_scale=focal,
     )
 
 

@@ -87,6 +87,8 @@ class CameraDiagnostics(_Model):
     edge_score: float | None = Field(None, description="image edges vs LiDAR depth discontinuities (0..1)")
     disagreement: RotTrans | None = Field(None, description="this camera's own estimate vs the fused one")
     estimate_rig_T_lidar: Matrix4 | None = Field(None, description="the LiDAR pose estimated from this camera alone")
+    focal_scale: float | None = Field(None, description="the focal-length scale this camera's own edge alignment "
+                                                        "needs (1 = its intrinsics fit; None without edge alignment)")
     overlay: str | None = Field(None, description="artifact name of the before/after overlay PNG")
 
 

@@ -159,12 +159,19 @@ def test_jacobian_matches_finite_differences():
     _, d, inside, J = st.evaluate(T, 4.0, 0.5, True)
     assert J is not None and inside.sum() > 300
     h = 1e-7
-    fd = np.zeros((len(d), 6))
-    for k in range(6):
+    fd = np.zeros((len(d), 7))
+    for k in range(7):
         e = np.zeros(6)
-        e[k] = h
-        dp = st.evaluate(T @ _exp(e), 4.0, 0.5, False)[1]
-        dm = st.evaluate(T @ _exp(-e), 4.0, 0.5, False)[1]
+        if k < 6:  # the pose
+            e[k] = h
+            dp = st.evaluate(T @ _exp(e), 4.0, 0.5, False)[1]
+            dm = st.evaluate(T @ _exp(-e), 4.0, 0.5, False)[1]
+        else:  # the log of the focal scale
+            st.scale = math.exp(h)
+            dp = st.evaluate(T, 4.0, 0.5, False)[1]
+            st.scale = math.exp(-h)
+            dm = st.evaluate(T, 4.0, 0.5, False)[1]
+            st.scale = 1.0
         with np.errstate(invalid="ignore"):  # samples out of view have d = inf
             fd[:, k] = (dp - dm) / (2 * h)
     ok = inside & np.all(np.isfinite(fd), axis=1)
@@ -206,3 +213,19 @@ def test_one_camera_alone_finds_its_own_rotation(sim):
     assert rot[0] < 0.5, rot
     # rotation-only: the translation is untouched
     np.testing.assert_allclose(r.a_T_lidar[:3, 3], start[:3, 3], atol=1e-12)
+
+
+def test_one_camera_alone_finds_a_wrong_focal_length(sim):
+    """Intrinsics 4 % too long: solving for the focal scale recovers it (the rotation stays put)."""
+    truth, data = sim
+    cam = truth.sensor("cam_back")
+    K = cam.intrinsics.K.copy()
+    K[0, 0] *= 1.04
+    K[1, 1] *= 1.04
+    c_T_l = truth.T("cam_back", "lidar_top")
+    views = [View(np.eye(4), K, maps[cam.id], s, cam.id) for s, maps in data]
+    r = align(views, c_T_l, AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True, focal=True))
+    assert abs(r.focal_scale * 1.04 - 1.0) < 0.01, r.focal_scale
+    assert residuals(r.a_T_lidar[None], c_T_l)[0][0] < 0.3
+    plain = align(views, c_T_l, AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True))
+    assert plain.focal_scale == 1.0 and r.cost < plain.cost

@@ -106,3 +106,18 @@ def test_only_the_camera_with_a_wrong_extrinsic_is_suspect(model, truth, frames,
     rot, trans = g.rre_i2p(np.array(lr.rig_T_lidar), truth.base_T("lidar_top")), \
         g.rte_i2p(np.array(lr.rig_T_lidar), truth.base_T("lidar_top"))
     assert rot < 0.2 and trans < 0.02
+
+
+@pytest.mark.slow
+def test_only_the_camera_with_wrong_intrinsics_is_suspect(model, truth, frames):
+    """Its focal length 4 % too long: its own edge alignment needs the focal lengths scaled back, the others' not."""
+    bad = "cam_front_right"
+    s = truth.sensor(bad)
+    intr = s.intrinsics.model_copy(update={"fx": s.intrinsics.fx * 1.04, "fy": s.intrinsics.fy * 1.04})
+    rig = truth.replace_sensor(s.model_copy(update={"intrinsics": intr}))
+    res = calibrate(rig, frames[:20], options=CalibrationOptions(max_frames=20, overlays=False), model=model)
+    cams = {c.camera_id: c for c in res.lidars[0].cameras}
+    print({c: (d.status, d.focal_scale) for c, d in cams.items()})
+    assert cams[bad].status == "suspect" and "intrinsics" in cams[bad].message
+    assert cams[bad].focal_scale == pytest.approx(1 / 1.04, abs=0.01)
+    assert all(d.status == "ok" and abs(d.focal_scale - 1) < 0.01 for c, d in cams.items() if c != bad)

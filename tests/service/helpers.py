@@ -228,11 +228,12 @@ def with_knobs(rig: Rig, **knobs: Any) -> Rig:
 
 
 def real_tolerance() -> tuple[float, float]:
-    """How far (deg, m) the shipped model's estimate may be from the simulated ground truth (test_e2e_engine.py).
-    The defaults are what the CPU-trained lite checkpoint reaches from the tests' 3° / 0.15 m prior (it leaves the
-    rotation, it halves the translation: 3.09° / 0.086 m measured; docs/MODEL_CARD.md)."""
-    return float(os.environ.get("CALIBBEV_TEST_MAX_ROT_DEG", "3.5")), \
-        float(os.environ.get("CALIBBEV_TEST_MAX_TRANS_M", "0.12"))
+    """How far (deg, m) the engine's estimate may be from the simulated ground truth (test_e2e_engine.py). The
+    defaults hold what the engine reaches from the tests' 3° / 0.15 m prior, with margin: the network alone leaves
+    3.09° / 0.086 m (docs/MODEL_CARD.md), its edge-alignment stage brings that to 0.006-0.007° / 2 mm
+    (docs/RESULTS.md, "Edge alignment")."""
+    return float(os.environ.get("CALIBBEV_TEST_MAX_ROT_DEG", "0.2")), \
+        float(os.environ.get("CALIBBEV_TEST_MAX_TRANS_M", "0.02"))
 
 
 def assert_ground_truth_reached(result_rig_T_lidar: Any, gt: Rig, lidar_id: str = "lidar_top") -> None:

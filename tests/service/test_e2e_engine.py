@@ -5,7 +5,7 @@ ground truth. Skips, saying why, when the engine or its checkpoint is missing. (
 against the real engine too with CALIBBEV_TEST_REAL_ENGINE=1.)
 
 Tolerances: CALIBBEV_TEST_MAX_ROT_DEG / CALIBBEV_TEST_MAX_TRANS_M (defaults in helpers.real_tolerance(), set from
-what the shipped checkpoint reaches: docs/MODEL_CARD.md; tighten them for a better checkpoint).
+what the engine reaches: docs/RESULTS.md, "Edge alignment").
 """
 
 from __future__ import annotations
