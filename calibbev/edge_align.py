@@ -16,7 +16,9 @@ in the spirit of Levinson & Thrun (RSS 2013), solved as a robust least-squares p
   ``a_T_lidar``, with ``τ`` going coarse to fine (16 → 2 px). Samples outside an image cost 1, like a far outlier.
   Levenberg-Marquardt on iteratively reweighted Gauss-Newton steps, a left-invariant update
   ``a_T_lidar · exp(ξ)``, analytic Jacobians. ``a`` is the rig (one pose shared by every camera: the fused estimate)
-  or a camera (``c_T_a = I``: that camera alone).
+  or a camera (``c_T_a = I``: that camera alone, optionally with a common scale of its focal lengths as a seventh
+  unknown, which exposes wrong intrinsics). :class:`EdgeProblem` stacks the views once for many solves (several
+  starts, subsets of the views); :func:`align` is one solve.
 
 Hand-written rather than scipy.optimize: the problem has six unknowns and a few 10^5 residuals whose Jacobian is one
 closed-form expression; a dense solver over them costs more than the solve, and a dependency for it is not needed.
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -227,7 +229,6 @@ class AlignResult:
     inliers: int  # ... of which within the finest scale of an edge
     iterations: int
     focal_scale: float = 1.0  # the focal-length scale the solution needs (1 unless AlignConfig.focal)
-    hessian: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))  # Gauss-Newton normal matrix at the end
 
 
 class _Stack:
@@ -420,7 +421,6 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
     fine = cfg.taus_px[-1]
     cost_start = _mean_cost(st, T, fine, cfg)[0]
     iters = 0
-    H = np.zeros((7, 7))
     for tau in cfg.taus_px:
         lam = 1e-3
         st.restrict(T, margin_px=4 * tau + 16, min_depth=cfg.min_depth_m)
@@ -437,8 +437,6 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
             w = np.where(inside, 2 * tau * tau / (di * di + tau * tau) ** 2, 0.0)  # IRLS weight ρ'(d)/d
             Jd = J[:, dof]
             Hd = (Jd * w[:, None]).T @ Jd
-            H = np.zeros((7, 7))
-            H[np.ix_(dof, dof)] = Hd
             g = (Jd * (w * di)[:, None]).sum(0)
             improved = False
             scale = st.scale
@@ -467,5 +465,4 @@ def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignRes
     focal_scale = st.scale
     st.scale = 1.0
     return AlignResult(a_T_lidar=T, cost_start=cost_start, cost=cost_end, samples=int(inside.sum()),
-                       inliers=int((inside & (d < fine)).sum()), iterations=iters, focal_scale=focal_scale,
-                       hessian=H)
+                       inliers=int((inside & (d < fine)).sum()), iterations=iters, focal_scale=focal_scale)

@@ -10,11 +10,15 @@
    iterated explicit refinement from the current estimate.
 3. **Aggregation** — geodesic median rotation, geometric median translation, MAD outlier rejection, spread and a
    bootstrap interval (:mod:`calibbev.aggregate`).
-4. **Per camera** — the same frames with each camera alone give that camera's own estimate and its disagreement with
-   the fused one; points in view, coverage, a learned feature-alignment score and an image-edge alignment score
-   (:mod:`calibbev.diagnostics`); a status ``ok`` / ``suspect`` / ``insufficient_data`` with a message.
-5. **Drift** — the change against the rig's prior extrinsic, flagged above thresholds.
-6. **Overlays** — per camera, LiDAR points coloured by depth before (prior) and after (estimate), and a contact sheet.
+4. **Edge alignment** (:mod:`calibbev.edge_align`, docs/RESULTS.md) — the aggregate is polished so LiDAR edges land
+   on image edges, all cameras and ``edge_frames`` frames at once, from two starts; applied only when both starts
+   agree. Each camera alone then gives its own estimate (rotation and focal-length scale) and suspects are left out
+   of a final solve. When it is off, skipped or declined, the network's per-camera passes give the own estimates.
+5. **Per camera** — that camera's own estimate and its disagreement with the fused one; points in view, coverage, a
+   learned feature-alignment score and an image-edge alignment score (:mod:`calibbev.diagnostics`); a status
+   ``ok`` / ``suspect`` / ``insufficient_data`` with a message.
+6. **Drift** — the change against the rig's prior extrinsic, flagged above thresholds.
+7. **Overlays** — per camera, LiDAR points coloured by depth before (prior) and after (estimate), and a contact sheet.
 """
 
 from __future__ import annotations

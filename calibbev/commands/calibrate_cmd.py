@@ -78,18 +78,26 @@ def run(args: argparse.Namespace) -> int:
     con = Console(width=140)
     for lr in result.lidars:
         d_prior = lr.delta_from_prior
+        unc = "jackknife s.e." if lr.uncertainty.method == "jackknife" else "spread"
+        ea = lr.edge_alignment
+        edges = "network only" if ea is None else ("edge-aligned" if ea.applied else "edge alignment declined")
         t = Table(title=f"{lr.lidar_id}: Δ prior {d_prior.rot_deg:.3f}° / {d_prior.trans_m:.3f} m"
-                        f"{'  DRIFT' if lr.drift else ''}; spread {lr.uncertainty.rot_deg:.3f}° / "
-                        f"{lr.uncertainty.trans_m:.3f} m; frames {lr.frames_used} used, {lr.frames_rejected} rejected")
-        for col in ("camera", "status", "pts in view", "coverage", "edge", "feature", "disagreement"):
+                        f"{'  DRIFT' if lr.drift else ''}; {unc} {lr.uncertainty.rot_deg:.3f}° / "
+                        f"{lr.uncertainty.trans_m:.3f} m; frames {lr.frames_used} used, {lr.frames_rejected} "
+                        f"rejected; {edges}")
+        for col in ("camera", "status", "pts in view", "coverage", "edge", "feature", "focal", "disagreement"):
             t.add_column(col)
         for c in lr.cameras:
             d = f"{c.disagreement.rot_deg:.2f}° / {c.disagreement.trans_m:.3f} m" if c.disagreement else ""
             t.add_row(c.camera_id, c.status, str(c.points_in_view), f"{c.coverage:.2f}",
                       "" if c.edge_score is None else f"{c.edge_score:.2f}",
-                      "" if c.feature_score is None else f"{c.feature_score:.2f}", d)
+                      "" if c.feature_score is None else f"{c.feature_score:.2f}",
+                      "" if c.focal_scale is None else f"{c.focal_scale:.3f}", d)
         con.print(t)
-    for w in result.warnings:
+        for c in lr.cameras:
+            if c.status == "suspect":
+                print(f"suspect {c.camera_id}: {c.message}", file=sys.stderr)
+    for w in result.warnings + [f"{lr.lidar_id}: {w}" for lr in result.lidars for w in lr.warnings]:
         print(f"warning: {w}", file=sys.stderr)
     print(f"result: {out / 'result.json'} ({len(result.artifacts)} overlays in {out / 'overlays'})")
     return 0
