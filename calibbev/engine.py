@@ -41,6 +41,7 @@ from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess
 from calibbev.diagnostics import edge_score, feature_score, projection_stats
 from calibbev.edge_align import (
     AlignConfig,
+    AlignResult,
     EdgeMap,
     EdgeProblem,
     LidarEdges,
@@ -517,8 +518,8 @@ def _jackknife(problem: EdgeProblem, frame_of: list[int], use: np.ndarray, pose:
 
 def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior: np.ndarray,
                 opts: CalibrationOptions) -> _EdgeOutcome | None:
-    """Fused edge alignment from the network's aggregate (and from the prior when they differ), each camera alone,
-    suspects left out of a final solve, and the jackknife. None when there are too few edge samples in view."""
+    """Fused edge alignment from two starts (trusted only when they agree), each camera alone, suspects left out of
+    a final solve, and the jackknife. None when there are too few edge samples in view."""
     cams = [c.id for c in rig.cameras]
     views, frame_of = _views(rig, frames, cams)
     if not views:
@@ -541,8 +542,24 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
     agree = gap_rot[0] <= opts.edge_agree_deg and gap_trans[0] <= opts.edge_agree_m
     if best.samples < opts.edge_min_samples:
         return None
+
+    def report(final_pose: np.ndarray, final: AlignResult, applied: bool, reason: str,
+               excluded: list[str]) -> EdgeAlignment:
+        rot_c, trans_c = residuals(final_pose[None], pose_net)
+        return EdgeAlignment(
+            applied=applied, reason=reason, start=start, network_rig_T_lidar=pose_net.tolist(),
+            change_from_network=RotTrans(rot_deg=float(rot_c[0]), trans_m=float(trans_c[0])), frames=len(frames),
+            samples=final.samples, inliers=final.inliers, cost_start=float(cost_at_network), cost=float(final.cost),
+            excluded_cameras=excluded)
+
+    if not agree:
+        why = (f"not applied: the solutions from two starts are {gap_rot[0]:.2f}° / {gap_trans[0]:.3f} m apart "
+               f"(limits {opts.edge_agree_deg}° / {opts.edge_agree_m} m): the edge objective has no single optimum "
+               "here (too few cameras or frames, images whose edges are mostly texture, or motion)")
+        return _EdgeOutcome(pose_net, report(best.a_T_lidar, best, False, why, []), {}, None)
     pose = best.a_T_lidar
 
+    # each camera alone: its own rotation and focal-length scale, started from the fused solution
     own: dict[str, np.ndarray] = {}
     focal: dict[str, float] = {}
     for cid in cams:
@@ -568,34 +585,23 @@ def _edge_stage(rig: Rig, frames: list[_EdgeFrame], pose_net: np.ndarray, prior:
                 abs(focal[cid] - 1.0) > opts.suspect_focal_frac:
             suspects.append(cid)
     good = [c for c in cams if c not in suspects]
+    excluded = suspects if len(good) >= 2 else []
     use = np.ones(len(views), bool)
     final = best
-    if suspects and len(good) >= 2:
+    if excluded:
         use = np.array([v.camera_id in good for v in views])
         final = problem.solve(pose, _REFIT, use=use)
         pose = final.a_T_lidar
     rot_c, trans_c = residuals(pose[None], pose_net)
-    near = rot_c[0] <= opts.edge_max_change_deg and trans_c[0] <= opts.edge_max_change_m
-    applied = agree and near
-    reason = (f"LiDAR edges on image edges: mean robust cost {cost_at_network:.3f} at the network's estimate, "
-              f"{final.cost:.3f} after ({final.inliers} of {final.samples} samples within 1.5 px of an edge); "
-              f"the two starts agree to {gap_rot[0]:.3f}° / {gap_trans[0]:.4f} m")
-    if not agree:
-        reason = (f"not applied: the solutions from two starts are {gap_rot[0]:.2f}° / {gap_trans[0]:.3f} m apart "
-                  f"(limits {opts.edge_agree_deg}° / {opts.edge_agree_m} m): the edge objective has no single "
-                  "optimum here (too few cameras or frames, images whose edges are mostly texture, or motion)")
-    elif not near:
-        reason = (f"not applied: the edge solution is {rot_c[0]:.2f}° / {trans_c[0]:.3f} m from the network's "
-                  f"estimate (limits {opts.edge_max_change_deg}° / {opts.edge_max_change_m} m): too far for a polish")
-    report = EdgeAlignment(
-        applied=bool(applied), reason=reason, start=start, network_rig_T_lidar=pose_net.tolist(),
-        change_from_network=RotTrans(rot_deg=float(rot_c[0]), trans_m=float(trans_c[0])), frames=len(frames),
-        samples=final.samples, inliers=final.inliers, cost_start=float(cost_at_network), cost=float(final.cost),
-        excluded_cameras=suspects if len(good) >= 2 else [],
-    )
-    if not applied:
-        return _EdgeOutcome(pose_net, report, {}, None)
-    return _EdgeOutcome(pose, report, own, _jackknife(problem, frame_of, use, pose), focal)
+    if rot_c[0] > opts.edge_max_change_deg or trans_c[0] > opts.edge_max_change_m:
+        why = (f"not applied: the edge solution is {rot_c[0]:.2f}° / {trans_c[0]:.3f} m from the network's "
+               f"estimate (limits {opts.edge_max_change_deg}° / {opts.edge_max_change_m} m): too far for a polish")
+        return _EdgeOutcome(pose_net, report(pose, final, False, why, excluded), {}, None)
+    why = (f"LiDAR edges on image edges: mean robust cost {cost_at_network:.3f} at the network's estimate, "
+           f"{final.cost:.3f} after ({final.inliers} of {final.samples} samples within 1.5 px of an edge); "
+           f"the two starts agree to {gap_rot[0]:.3f}° / {gap_trans[0]:.4f} m")
+    return _EdgeOutcome(pose, report(pose, final, True, why, excluded), own,
+                        _jackknife(problem, frame_of, use, pose), focal)
 
 
 def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, opts: CalibrationOptions,
