@@ -3,8 +3,9 @@
 - :func:`projection_stats`: points in view and the share of image grid cells they cover.
 - :func:`edge_score`: image edges against LiDAR depth discontinuities (Levinson & Thrun, RSS 2013, in spirit). The
   image edge map is turned into a smooth "closeness to an edge" map ``E = exp(-d/σ)`` (d = distance in pixels to the
-  nearest Canny edge); the score is the mean of E at the projections of LiDAR points that sit on a depth
-  discontinuity, divided by the mean of E over all projected points. 1 means "discontinuities are no closer to image
+  nearest Canny edge); the score is the mean of E at the projections of the sweep's occluding-contour samples (the
+  range jumps of :func:`calibbev.edge_align.lidar_edges`, the same samples the edge alignment uses), divided by the
+  mean of E over all projected points. 1 means "discontinuities are no closer to image
   edges than any point"; aligned calibrations score clearly above 1, a misaligned camera falls towards 1.
 - :func:`feature_score`: the mean cosine similarity between the learned pixel features (F_rgb) at the projected
   points and the points' own features (F_pts) — what the CLIP loss trains to be high for true correspondences.
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from calibbev.edge_align import canny_edges
+from calibbev.edge_align import LidarEdges, canny_edges
 from calibbev.geometry import project_points
 
 
@@ -45,40 +46,26 @@ def edge_closeness(image: np.ndarray, sigma_px: float = 3.0) -> np.ndarray:
     return np.exp(-dist / sigma_px).astype(np.float32)
 
 
-def depth_discontinuities(uv: np.ndarray, depth: np.ndarray, width: int, height: int, cell_px: int = 4,
-                          rel_jump: float = 0.1) -> np.ndarray:
-    """Mask of projected points ``(n,)`` that sit on a depth discontinuity: their depth exceeds the nearest depth in
-    the 3x3 neighbourhood of ``cell_px`` cells by more than ``rel_jump`` of their own depth, or is far below the
-    farthest (a foreground edge). Works on unordered clouds (no scan-line order needed)."""
-    rows, cols = height // cell_px + 1, width // cell_px + 1
-    r = (uv[:, 1] / cell_px).astype(int)
-    c = (uv[:, 0] / cell_px).astype(int)
-    near = np.full((rows, cols), np.inf, np.float32)
-    far = np.zeros((rows, cols), np.float32)
-    np.minimum.at(near, (r, c), depth.astype(np.float32))
-    np.maximum.at(far, (r, c), depth.astype(np.float32))
-    k = np.ones((3, 3), np.uint8)
-    near_n = -cv2.dilate(-np.where(np.isinf(near), 1e6, near).astype(np.float32), k)  # min filter
-    far_n = cv2.dilate(far, k)
-    d = depth.astype(np.float32)
-    return (d - near_n[r, c] > rel_jump * d) | (far_n[r, c] - d > rel_jump * far_n[r, c])
-
-
 def edge_score(image: np.ndarray, xyz_lidar: np.ndarray, K: np.ndarray, cam_T_lidar: np.ndarray,
-               closeness: np.ndarray | None = None) -> float | None:
-    """See the module docstring; None when fewer than 20 discontinuity points are in view."""
+               edges: LidarEdges, closeness: np.ndarray | None = None) -> float | None:
+    """See the module docstring. ``xyz_lidar (P, 3)``: the sweep (or a strided sample of it); ``edges``: its edge
+    samples (:func:`calibbev.edge_align.lidar_edges`; the range jumps are used). None when fewer than 50 points or
+    20 range-edge samples are in view."""
     H, W = image.shape[:2]
     uv, depth, front = project_points(K, cam_T_lidar, xyz_lidar.astype(np.float64))
     ok = _visible(uv, depth, front, W, H)
     if ok.sum() < 50:
         return None
-    uv, depth = uv[ok], depth[ok]
-    E = edge_closeness(image) if closeness is None else closeness
-    e = E[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
-    disc = depth_discontinuities(uv, depth, W, H)
-    if disc.sum() < 20:
+    uv_e, depth_e, front_e = project_points(K, cam_T_lidar, edges.xyz[edges.kind == 0])
+    ok_e = _visible(uv_e, depth_e, front_e, W, H)
+    if ok_e.sum() < 20:
         return None
-    return float(e[disc].mean() / max(float(e.mean()), 1e-6))
+    E = edge_closeness(image) if closeness is None else closeness
+
+    def mean_at(p: np.ndarray) -> float:
+        return float(E[np.round(p[:, 1]).astype(int), np.round(p[:, 0]).astype(int)].mean())
+
+    return mean_at(uv_e[ok_e]) / max(mean_at(uv[ok]), 1e-6)
 
 
 def feature_score(f_rgb: torch.Tensor, f_pts: torch.Tensor, xyz_lidar: np.ndarray, K: np.ndarray,

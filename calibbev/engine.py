@@ -616,13 +616,16 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
     prior = rig.base_T(lid)
 
     edge_frames: list[_EdgeFrame] = []
+    diag_edges: dict[int, LidarEdges] = {}  # LiDAR edges per frame index, for the edge score too
     if opts.edge_align:
         t = time.perf_counter()
-        edge_frames = _edge_frames(rig, inputs, _spread_indices(len(inputs), max(1, opts.edge_frames)), lid)
-        if sum(len(ef.samples) for ef in edge_frames) < opts.edge_min_samples:
-            warnings.append(f"edge alignment skipped: {sum(len(ef.samples) for ef in edge_frames)} LiDAR edge "
-                            f"samples in {len(edge_frames)} frames (need {opts.edge_min_samples}; a ring-scanning "
-                            "LiDAR is needed)")
+        edge_idx = _spread_indices(len(inputs), max(1, opts.edge_frames))
+        edge_frames = _edge_frames(rig, inputs, edge_idx, lid)
+        diag_edges = {i: ef.samples for i, ef in zip(edge_idx, edge_frames, strict=True)}
+        n_samples = sum(len(ef.samples) for ef in edge_frames)
+        if n_samples < opts.edge_min_samples:
+            warnings.append(f"edge alignment skipped: {n_samples} LiDAR edge samples in {len(edge_frames)} frames "
+                            f"(need {opts.edge_min_samples}; a ring-scanning LiDAR is needed)")
             edge_frames = []
         timings["edge_align_s"] = timings.get("edge_align_s", 0.0) + time.perf_counter() - t
 
@@ -687,10 +690,13 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
             own[cid] = median_pose(np.stack(mine))
 
     t = time.perf_counter()
+    for i in diag_idx:
+        if i not in diag_edges:
+            diag_edges[i] = lidar_edges(inputs[i].frame.clouds[lid].points)
     cams = []
     for cid in cam_ids:
         cams.append(_camera_diagnostics(lm, rig, inputs, diag_idx, feats, cid, lid, pose, own.get(cid), opts,
-                                        focal.get(cid)))
+                                        focal.get(cid), diag_edges))
     timings["diagnostics_s"] = timings.get("diagnostics_s", 0.0) + time.perf_counter() - t
     _flag_relative(cams, opts)
 
@@ -722,8 +728,8 @@ def _calibrate_lidar(lm: LoadedModel, rig: Rig, frames: list[Frame], lid: str, o
 
 def _camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[_FrameInput], diag_idx: list[int],
                         feats: dict[int, tuple[torch.Tensor, torch.Tensor]], cid: str, lid: str, pose: np.ndarray,
-                        own: np.ndarray | None, opts: CalibrationOptions, focal: float | None = None
-                        ) -> CameraDiagnostics:
+                        own: np.ndarray | None, opts: CalibrationOptions, focal: float | None,
+                        lidar_edges_of: dict[int, LidarEdges]) -> CameraDiagnostics:
     cam = rig.sensor(cid)
     intr = cam.intrinsics
     assert intr is not None
@@ -743,7 +749,7 @@ def _camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[_FrameInput], di
         img = x.frame.images[cid].image
         if intr.is_distorted:
             img = undistort(img, intr)
-        e = edge_score(img, xyz, intr.K, cam_T_lidar)
+        e = edge_score(img, xyz, intr.K, cam_T_lidar, lidar_edges_of[i])
         if e is not None:
             edges.append(e)
         if i in feats and cid in x.pf.camera_ids:

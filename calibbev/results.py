@@ -84,7 +84,8 @@ class CameraDiagnostics(_Model):
     points_in_view: int = Field(description="mean number of LiDAR points projecting into the image per frame")
     coverage: float = Field(description="share of the image's grid cells that hold at least one projected point")
     feature_score: float | None = Field(None, description="learned pixel/point feature similarity at the projections")
-    edge_score: float | None = Field(None, description="image edges vs LiDAR depth discontinuities (0..1)")
+    edge_score: float | None = Field(None, description="closeness to image edges at LiDAR occluding contours over "
+                                                       "that at all projected points (1 = chance; aligned > 1)")
     disagreement: RotTrans | None = Field(None, description="this camera's own estimate vs the fused one")
     estimate_rig_T_lidar: Matrix4 | None = Field(None, description="the LiDAR pose estimated from this camera alone")
     focal_scale: float | None = Field(None, description="the focal-length scale this camera's own edge alignment "

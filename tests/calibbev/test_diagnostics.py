@@ -6,6 +6,7 @@ import torch
 
 from calibbev import geometry as g
 from calibbev.diagnostics import edge_score, feature_score, projection_stats
+from calibbev.edge_align import lidar_edges
 from calibbev.rig import Rig
 from calibbev.sim.simulate import simulate
 
@@ -29,13 +30,14 @@ def frame_and_rig(tiny_rig_path):
 def test_edge_score_drops_when_the_camera_is_misaligned(frame_and_rig):
     frame, rig = frame_and_rig
     xyz = frame.clouds["lidar_top"].xyz
+    edges = lidar_edges(frame.clouds["lidar_top"].points)
     for cid in ("cam_front", "cam_back_left"):
         K = rig.sensor(cid).intrinsics.K
         T = rig.T(cid, "lidar_top")
         scores = []
         for deg in (0.0, 2.0, 5.0):
             P = g.make_se3(g.euler_zyx_to_matrix(np.radians([0, deg, 0])), np.zeros(3))
-            scores.append(edge_score(frame.images[cid].image, xyz, K, P @ T))
+            scores.append(edge_score(frame.images[cid].image, xyz, K, P @ T, edges))
         assert scores[0] > 1.1, (cid, scores)
         assert scores[0] > scores[1] > scores[2], (cid, scores)
 
