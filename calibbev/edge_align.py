@@ -73,10 +73,31 @@ def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> tuple[np.ndar
     Rings are runs of occupied bins in the histogram of elevation angles, so the stored point order does not matter.
     Where the elevations do not form clean rings (KITTI's HDL-64: its per-laser corrections smear them), the stored
     order is used when it is a scan order: almost every point then follows an azimuth neighbour of its own ring
-    (:func:`_scan_rows`). None when neither holds (a non-scanning sweep, or a shuffled unclean one).
+    (:func:`_scan_rows`), or a firing order of columns (:func:`_firing_columns`). None when none holds (a
+    non-scanning sweep, or a shuffled unclean one).
     """
-    rings = _elevation_rings(xyz, cfg)
-    return rings if rings is not None else _scan_rows(xyz, cfg)
+    for method in (_elevation_rings, _scan_rows, _firing_columns):
+        rings = method(xyz, cfg)
+        if rings is not None:
+            return rings
+    return None
+
+
+def _firing_columns(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """The stored order as firing columns: ``n`` lasers fire in turn, so point ``i`` is laser ``i mod n`` (nuScenes'
+    HDL-32E sweeps, stored column by column, with per-laser elevations too smeared for the histogram). Accepted for
+    the smallest ``n`` of 16, 32, 40, 64, 128 at which points ``n`` apart keep their elevation (to 0.3°) for at least
+    ``min_ring_share`` of the points; each ring is then sorted by azimuth."""
+    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    for n in (16, 32, 40, 64, 128):
+        if len(el) < 8 * n:
+            break
+        if np.mean(np.abs(el[n:] - el[:-n]) < 0.3) >= cfg.min_ring_share:
+            ring = np.arange(len(el)) % n
+            az = np.arctan2(xyz[:, 1], xyz[:, 0])
+            order = np.lexsort((az, ring))
+            return order, ring[order]
+    return None
 
 
 def _scan_rows(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
@@ -118,7 +139,7 @@ def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdge
         raise BadInputError(f"lidar_edges needs points of shape (P, >=3), got {points.shape}")
     xyz = points[:, :3].astype(np.float64)
     r = np.linalg.norm(xyz, axis=1)
-    ok = np.isfinite(r) & (r > cfg.min_range_m)
+    ok = np.isfinite(r) & (r > 1e-6)  # rings are found on every return (a firing order needs them all) ...
     xyz, r = xyz[ok], r[ok]
     inten = points[ok, 3].astype(np.float64) if points.shape[1] > 3 else None
     empty = LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8))
@@ -128,6 +149,7 @@ def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdge
     if ro is None:
         return empty
     order, ring = ro
+    order, ring = order[r[order] > cfg.min_range_m], ring[r[order] > cfg.min_range_m]  # ... edges on the far ones
     xyz, r = xyz[order], r[order]
     d = xyz / r[:, None]
     cos = np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)

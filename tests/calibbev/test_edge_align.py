@@ -114,6 +114,18 @@ def test_a_scan_ordered_sweep_with_smeared_rings_uses_its_stored_order():
     assert len(lidar_edges(pts[np.random.default_rng(0).permutation(len(pts))])) == 0
 
 
+def test_a_column_major_firing_order_is_recognised():
+    """Lasers firing in turn, stored column by column (nuScenes' HDL-32E), with smeared rings: laser = index mod n."""
+    pts = ring_scan(wall_and_box, wobble_deg=0.45)
+    n_rings = len(ELEVATIONS_DEG)
+    col_major = pts.reshape(n_rings, -1, 4).transpose(1, 0, 2).reshape(-1, 4)  # every ray hits the wall or the box
+    e = lidar_edges(col_major)
+    ref = lidar_edges(pts)
+    key = lambda e: e.xyz[np.lexsort(e.xyz.T)]  # noqa: E731
+    assert len(e) == len(ref) > 0
+    np.testing.assert_allclose(key(e), key(ref), atol=1e-9)
+
+
 def test_a_sweep_without_rings_gives_no_samples():
     d = np.random.default_rng(1).normal(size=(20000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)

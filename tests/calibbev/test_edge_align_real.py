@@ -1,0 +1,58 @@
+"""Edge alignment's LiDAR edges on the real nuScenes keyframe (HDL-32E stored in firing order, 6 cameras): the edges
+are found, and at the dataset's calibration they sit closer to image edges than the sweep's points do. Then the
+engine on it: the network (trained on simulation only) starts far off, so the two starts of the edge stage disagree
+and it must decline rather than apply a solution."""
+
+from __future__ import annotations
+
+import glob
+
+import cv2
+import numpy as np
+import pytest
+
+from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.diagnostics import edge_score
+from calibbev.edge_align import lidar_edges
+from calibbev.rig import Rig
+from calibbev.weights import DEFAULT_CHECKPOINT
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope="module")
+def nusc(real_data, rigs_dir):
+    d = real_data / "nuscenes_mmdet3d_demo"
+    rig = Rig.load(rigs_dir / "nuscenes_n015.json")
+    lid = rig.lidars[0].id
+    pts = np.fromfile(glob.glob(str(d / "*__LIDAR_TOP__*.pcd.bin"))[0], np.float32).reshape(-1, 5)[:, :4].copy()
+    images = {c.id: cv2.cvtColor(cv2.imread(glob.glob(str(d / f"*__{c.id}__*.jpg"))[0]), cv2.COLOR_BGR2RGB)
+              for c in rig.cameras}
+    return rig, lid, pts, images
+
+
+def test_lidar_edges_are_found_and_line_up_with_the_images_at_the_true_calibration(nusc):
+    rig, lid, pts, images = nusc
+    e = lidar_edges(pts)
+    assert (e.kind == 0).sum() > 500  # the elevation histogram fails on this sweep; the firing order does not
+    scores = [edge_score(images[c.id], pts[:, :3], c.intrinsics.K, rig.T(c.id, lid), e) for c in rig.cameras]
+    assert all(s is not None and s > 1.0 for s in scores), scores
+    assert float(np.mean(scores)) > 1.5, scores  # 1.02-2.50, mean 1.81 measured
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason=f"the shipped checkpoint {DEFAULT_CHECKPOINT} is absent")
+def test_the_engine_declines_an_edge_solution_its_two_starts_disagree_on(nusc):
+    from calibbev.engine import CalibrationOptions, calibrate
+
+    rig, lid, pts, images = nusc
+    frame = Frame(timestamp_ns=0, images={k: CameraImage(v, 0) for k, v in images.items()},
+                  clouds={lid: LidarSweep(pts, 0)}, index=0)
+    lr = calibrate(rig, [frame], options=CalibrationOptions(overlays=False, min_points_in_view=10)).lidars[0]
+    ea = lr.edge_alignment
+    assert ea is not None and ea.samples > 0
+    print(f"nuScenes: network {ea.change_from_network}, edge stage applied={ea.applied}: {ea.reason}")
+    # The shipped network starts 25-48° off here (simulation only), far outside the stage's basin: the starts cannot
+    # agree. (A checkpoint that starts inside the basin changes this; then assert the accuracy instead.)
+    assert not ea.applied and "two starts" in ea.reason
+    np.testing.assert_allclose(np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar), atol=1e-12)
