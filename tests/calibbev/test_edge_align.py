@@ -241,3 +241,25 @@ def test_one_camera_alone_finds_a_wrong_focal_length(sim):
     assert residuals(r.a_T_lidar[None], c_T_l)[0][0] < 0.3
     plain = align(views, c_T_l, AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True))
     assert plain.focal_scale == 1.0 and r.cost < plain.cost
+
+
+def test_views_of_different_image_sizes_evaluate_as_they_do_alone():
+    """Maps of different sizes share one padded stack: each sample must see its own map and its own bounds."""
+    rng = np.random.default_rng(4)
+
+    def view(h, w, seed):
+        img = np.zeros((h, w, 3), np.uint8)
+        r = np.random.default_rng(seed)
+        for _ in range(5):
+            x, y = r.integers(0, w - 20), r.integers(0, h - 20)
+            img[y:y + 15, x:x + 25] = r.integers(60, 255)
+        K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1]])
+        pts = np.c_[rng.uniform(-4, 4, 300), rng.uniform(-2, 2, 300), rng.uniform(4, 12, 300)]
+        return View(np.eye(4), K, edge_map(img), LidarEdges(pts, np.zeros(300, np.uint8)))
+
+    big, small = view(120, 200, 1), view(60, 90, 2)
+    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([0.5, 0.3, 0.0])), np.zeros(3))
+    both = _Stack([big, small]).evaluate(T, 4.0, 0.5, False)
+    alone = [_Stack([v]).evaluate(T, 4.0, 0.5, False) for v in (big, small)]
+    for k in range(3):  # rho, d, inside
+        np.testing.assert_array_equal(both[k], np.concatenate([alone[0][k], alone[1][k]]))
