@@ -76,45 +76,48 @@ def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> tuple[np.ndar
     (:func:`_scan_rows`), or a firing order of columns (:func:`_firing_columns`). None when none holds (a
     non-scanning sweep, or a shuffled unclean one).
     """
+    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))  # elevation and azimuth, once for all
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
     for method in (_elevation_rings, _scan_rows, _firing_columns):
-        rings = method(xyz, cfg)
+        rings = method(xyz, el, az, cfg)
         if rings is not None:
             return rings
     return None
 
 
-def _firing_columns(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
+def _firing_columns(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
     """The stored order as firing columns: ``n`` lasers fire in turn, so point ``i`` is laser ``i mod n`` (nuScenes'
     HDL-32E sweeps, stored column by column, with per-laser elevations too smeared for the histogram). Accepted for
     the smallest ``n`` of 16, 32, 40, 64, 128 at which points ``n`` apart keep their elevation (to 0.3°) for at least
     ``min_ring_share`` of the points; each ring is then sorted by azimuth."""
-    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
     for n in (16, 32, 40, 64, 128):
         if len(el) < 8 * n:
             break
         if np.mean(np.abs(el[n:] - el[:-n]) < 0.3) >= cfg.min_ring_share:
             ring = np.arange(len(el)) % n
-            az = np.arctan2(xyz[:, 1], xyz[:, 0])
             order = np.lexsort((az, ring))
             return order, ring[order]
     return None
 
 
-def _scan_rows(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
+def _scan_rows(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+               ) -> tuple[np.ndarray, np.ndarray] | None:
     """The stored order as rows: consecutive points are neighbours when they are less than 0.5° apart and the step
     is mostly in azimuth; a row breaks elsewhere. Accepted when at least ``min_ring_share`` of the steps are
     neighbour steps."""
     d = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
     step = np.degrees(np.arccos(np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)))
-    d_el = np.abs(np.diff(np.degrees(np.arcsin(d[:, 2].clip(-1.0, 1.0)))))
+    d_el = np.abs(np.diff(el))
     neighbour = (step < 0.5) & (d_el <= 0.5 * step + 0.02)
     if neighbour.mean() < cfg.min_ring_share:
         return None
     return np.arange(len(xyz)), np.r_[0, np.cumsum(~neighbour)]
 
 
-def _elevation_rings(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+def _elevation_rings(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rings as runs of occupied bins in the histogram of elevation angles (see :func:`ring_order`)."""
     bins = np.floor((el - el.min()) / cfg.ring_bin_deg).astype(np.int64)
     counts = np.bincount(bins)
     occupied = counts >= max(3, int(2e-4 * len(el)))
@@ -126,7 +129,6 @@ def _elevation_rings(xyz: np.ndarray, cfg: EdgeConfig) -> tuple[np.ndarray, np.n
             keep.mean() < cfg.min_ring_share:
         return None
     ring = label[bins]
-    az = np.arctan2(xyz[:, 1], xyz[:, 0])
     idx = np.flatnonzero(keep)
     order = idx[np.lexsort((az[idx], ring[idx]))]
     return order, ring[order]
@@ -149,7 +151,8 @@ def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdge
     if ro is None:
         return empty
     order, ring = ro
-    order, ring = order[r[order] > cfg.min_range_m], ring[r[order] > cfg.min_range_m]  # ... edges on the far ones
+    far = r[order] > cfg.min_range_m  # ... edges only on the returns beyond min_range_m
+    order, ring = order[far], ring[far]
     xyz, r = xyz[order], r[order]
     d = xyz / r[:, None]
     cos = np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)

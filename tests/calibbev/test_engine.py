@@ -176,18 +176,17 @@ def test_edge_alignment_is_reported_and_consistent(rig, frames, model):
     assert ea.applied, ea.reason
     assert res.timings_s["edge_align_s"] > 0 and res.timings_s["per_camera_s"] == 0
     T, net = np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar)
-    if ea.applied:
-        assert ea.cost <= ea.cost_start
-        assert lr.uncertainty.method == "jackknife" and lr.uncertainty.bootstrap is None
-        rot = g.rotation_geodesic_deg(T, net)
-        assert ea.change_from_network.rot_deg == pytest.approx(rot, abs=1e-6)
-        assert ea.change_from_network.trans_m == pytest.approx(np.linalg.norm(T[:3, 3] - net[:3, 3]), abs=1e-9)
-        for c in lr.cameras:  # each camera's own estimate is a rotation about that camera (rotation-only solve)
-            own = np.array(c.estimate_rig_T_lidar)
-            cam = rig.base_T(c.camera_id)
-            assert np.allclose(np.linalg.inv(cam) @ own, np.linalg.inv(cam) @ T, atol=0.2) or c.status == "suspect"
-            np.testing.assert_allclose((np.linalg.inv(cam) @ own)[:3, 3], (np.linalg.inv(cam) @ T)[:3, 3],
-                                       atol=1e-9)
+    assert ea.cost <= ea.cost_start
+    assert lr.uncertainty.method == "jackknife" and lr.uncertainty.bootstrap is None
+    rot = g.rotation_geodesic_deg(T, net)
+    assert ea.change_from_network.rot_deg == pytest.approx(rot, abs=1e-6)
+    assert ea.change_from_network.trans_m == pytest.approx(np.linalg.norm(T[:3, 3] - net[:3, 3]), abs=1e-9)
+    for c in lr.cameras:  # each camera's own estimate is a rotation about that camera (rotation-only solve)
+        own = np.array(c.estimate_rig_T_lidar)
+        cam = rig.base_T(c.camera_id)
+        assert np.allclose(np.linalg.inv(cam) @ own, np.linalg.inv(cam) @ T, atol=0.2) or c.status == "suspect"
+        np.testing.assert_allclose((np.linalg.inv(cam) @ own)[:3, 3], (np.linalg.inv(cam) @ T)[:3, 3],
+                                   atol=1e-9)
 
 
 def test_edge_alignment_declines_when_its_starts_disagree(rig, frames, model):
