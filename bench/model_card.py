@@ -29,7 +29,7 @@ HEADER = ("| | RTE (m) | RRE (°) | Acc. (%) | geodesic (°) | ‖Δt‖ (m) | n
 
 def compact_card(checkpoint: str, out: dict) -> dict:
     """Final-estimate means per protocol (6 and 1 cameras) and the checkpoint's provenance."""
-    from calibbev.train import load_checkpoint
+    from calibbev.model.checkpoint import load_checkpoint
 
     blob = load_checkpoint(checkpoint)
     keys = ("rre_mean", "rte_mean", "accuracy", "n")

@@ -148,7 +148,7 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu") -> Loa
     import json
 
     from calibbev.data.specs import parse_data_spec
-    from calibbev.train import config_from_checkpoint, load_checkpoint, model_from_checkpoint
+    from calibbev.model.checkpoint import config_from_checkpoint, load_checkpoint, model_from_checkpoint
     from calibbev.weights import default_checkpoint
 
     path = Path(checkpoint) if checkpoint else default_checkpoint()

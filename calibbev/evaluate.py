@@ -161,7 +161,8 @@ def evaluation_samples(checkpoint: str | Path, data: str, protocol: str, frames:
                        max_cameras: int | None = None) -> tuple[dict[str, Any], CalibBEV, list[ModelSample]]:
     """The checkpoint blob, its model, and the held-out samples that :func:`evaluate_checkpoint` scores."""
     from calibbev.data.specs import open_frames
-    from calibbev.train import build_sample, config_from_checkpoint, load_checkpoint, model_from_checkpoint, sample_rng
+    from calibbev.model.checkpoint import config_from_checkpoint, load_checkpoint, model_from_checkpoint
+    from calibbev.samples import build_sample, sample_rng
 
     blob = load_checkpoint(checkpoint)
     cfg = config_from_checkpoint(blob)

@@ -22,130 +22,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from calibbev import __version__
-from calibbev.data.frame import Frame
-from calibbev.data.perturb import PROTOCOL_NAMES, PROTOCOLS, sample_perturbations
-from calibbev.data.preprocess import CROP_PRESETS, preprocess_frame, spec_for_size
-from calibbev.data.specs import FrameDataset, SyntheticOptions, open_frames, parse_data_spec
-from calibbev.errors import BadInputError, ConfigMismatchError, NotFoundError
+from calibbev.data.perturb import PROTOCOLS
+from calibbev.data.specs import FrameDataset, open_frames
+from calibbev.errors import BadInputError, ConfigMismatchError
 from calibbev.model.calibbev import STAGES, CalibBEV
-from calibbev.model.config import ModelConfig, apply_overrides, config_to_dict, get_config
-from calibbev.model.inputs import ModelSample, collate, make_training_sample, select_cameras
+from calibbev.model.checkpoint import load_checkpoint, save_checkpoint
+from calibbev.model.config import config_to_dict
+from calibbev.model.inputs import ModelSample, collate
 from calibbev.model.losses import LossWeights, calibbev_losses
-
-CHECKPOINT_FORMAT = "calibbev-checkpoint"
-CHECKPOINT_VERSION = 1
-
-
-@dataclass
-class StageConfig:
-    steps: int = 2000  # optimiser steps of this stage
-    lr: float = 5e-4  # Adam learning rate
-    lr_halve_every: int = 1000  # the learning rate halves every this many steps
-    warmup_steps: int = 200  # linear learning-rate warm-up from lr / warmup_steps
-    weight_decay: float = 0.0
-
-
-@dataclass
-class TrainConfig:
-    preset: str = "lite"
-    model: ModelConfig = field(default_factory=ModelConfig)
-    data: str = "synthetic"
-    val_data: str | None = None  # default: the same spec, held-out split
-    protocol: str = "mix"  # planar360 | sixdof | drift | mix
-    batch_size: int = 4  # per process
-    implicit: StageConfig = field(default_factory=StageConfig)
-    explicit: StageConfig = field(default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
-    clip_weight: float = 0.5  # α of the CLIP loss (0 disables it: the ablation's "implicit only")
-    camera_dropout: float = 0.3  # share of training samples that keep only a random subset (1..NC-1) of cameras
-    curriculum_steps: int = 0  # with protocol "mix": the first N steps of stage 1 draw only sixdof and drift
-    grad_clip: float = 10.0  # max gradient norm
-    seed: int = 0
-    crop: str | None = None  # crop preset (kitti, nuscenes, synthetic); default from the data kind
-    num_workers: int = 0  # DataLoader worker processes per training process
-    ckpt_every: int = 250
-    val_every: int = 250
-    val_frames: int = 48
-    log_every: int = 10
-    synthetic: SyntheticOptions = field(default_factory=SyntheticOptions)
-
-
-# Fields that may change between a run and its resume: bookkeeping, plus the stage lengths (the learning-rate
-# schedule is a function of the step alone, so lengthening or cutting a stage leaves the steps already run valid).
-RESUME_SAFE = {"num_workers", "ckpt_every", "val_every", "log_every", "val_frames", "synthetic.workers",
-               "synthetic.cache_dir", "implicit.steps", "explicit.steps"}
-
-TRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's schedule: batch 8, Adam 1e-4 halved every 51k, 260k stage-1 and 120k stage-2 iterations.
-    "paper": {"batch_size": 8, "implicit": {"steps": 260_000, "lr": 1e-4, "lr_halve_every": 51_000},
-              "explicit": {"steps": 120_000, "lr": 1e-5, "lr_halve_every": 51_000}, "ckpt_every": 5000,
-              "val_every": 5000, "val_frames": 500},
-    # Sized for two CPU cores (a few hours); see docs/MODEL_CARD.md for the run that made the shipped weights.
-    "lite": {"batch_size": 4, "curriculum_steps": 1500,
-             "implicit": {"steps": 6000, "lr": 5e-4, "lr_halve_every": 2000},
-             "explicit": {"steps": 2000, "lr": 1e-4, "lr_halve_every": 1000}},
-}
-
-
-def get_train_config(preset: str = "lite", overrides: dict[str, Any] | None = None) -> TrainConfig:
-    if preset not in TRAIN_PRESETS:
-        raise BadInputError(f"unknown training preset {preset!r}; expected one of {', '.join(TRAIN_PRESETS)}")
-    cfg = TrainConfig(preset=preset, model=get_config(preset))
-    apply_overrides(cfg, TRAIN_PRESETS[preset])
-    overrides = dict(overrides or {})
-    # "model.x" and bare model fields both work on the command line
-    apply_overrides(cfg, overrides)
-    if cfg.protocol not in PROTOCOL_NAMES:
-        raise BadInputError(f"unknown protocol {cfg.protocol!r}; expected one of {', '.join(PROTOCOL_NAMES)}")
-    parse_data_spec(cfg.data)
-    return cfg
-
-
-def crop_for(cfg: TrainConfig, frame: Frame) -> Any:
-    """The crop preset of the data kind (``crop`` overrides it) when it yields the model's input size; otherwise a
-    crop derived from the image size (:func:`calibbev.data.preprocess.spec_for_size`)."""
-    H, W = cfg.model.image_size
-    name = cfg.crop or parse_data_spec(cfg.data).kind
-    preset = CROP_PRESETS.get(name)
-    if cfg.crop and preset is None:
-        raise BadInputError(f"unknown crop preset {cfg.crop!r}; expected one of {', '.join(CROP_PRESETS)}")
-    if preset is not None and (preset.out_h, preset.out_w) == (H, W):
-        return preset
-    img = next(iter(frame.images.values()))
-    return spec_for_size(img.width, img.height, out=(H, W))
-
+from calibbev.samples import build_sample, sample_rng
+from calibbev.train_config import StageConfig, TrainConfig, config_differences, flat_config
 
 # ----------------------------------------------------------------------------------------------------------------------
 # Samples
 # ----------------------------------------------------------------------------------------------------------------------
-
-
-def sample_rng(seed: int, epoch: int, index: int, salt: int = 0) -> np.random.Generator:
-    """The generator of one training draw: depends only on (seed, epoch, index), so resumed runs draw the same."""
-    return np.random.default_rng([seed, salt, epoch, index])
-
-
-def build_sample(frame: Frame, cfg: TrainConfig, protocol: str, rng: np.random.Generator, mode: str,
-                 lidar_id: str | None = None, mix_weights: dict[str, float] | None = None) -> ModelSample:
-    """Preprocess a frame (random or centre crop), sample points, perturb the LiDAR by the protocol."""
-    rig = frame.gt_rig
-    if rig is None:
-        raise BadInputError(f"frame {frame.index} has no ground-truth rig; training and evaluation need one")
-    lidars = [s.id for s in rig.lidars if s.id in frame.clouds]
-    if not lidars:
-        raise BadInputError(f"frame {frame.index} has no LiDAR sweep")
-    lid = lidar_id or lidars[int(rng.integers(len(lidars)))]
-    pf = preprocess_frame(frame, rig, crop_for(cfg, frame), cfg.model.points.num_points, mode=mode, rng=rng,
-                          lidar_ids=[lid])
-    P = sample_perturbations(protocol, 1, rng, mix_weights)[0]
-    sample = make_training_sample(pf, lid, P)
-    nc = len(sample.camera_ids)
-    if mode == "random" and nc > 1 and rng.random() < cfg.camera_dropout:
-        # Camera dropout: the model also learns to work from fewer cameras (rigs with fewer cameras, the engine's
-        # per-camera estimates). The volume placement stays that of the whole rig.
-        k = int(rng.integers(1, nc))
-        sample = select_cameras(sample, sorted(rng.choice(nc, size=k, replace=False).tolist()))
-    return sample
 
 
 class TrainingSamples(torch.utils.data.Dataset):
@@ -202,95 +92,6 @@ class EpochSampler(torch.utils.data.Sampler):
 
 def _collate_list(items: list[ModelSample]) -> list[ModelSample]:
     return items
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# Checkpoints
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flat(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def config_differences(a: dict[str, Any], b: dict[str, Any], ignore: set[str] = RESUME_SAFE) -> list[str]:
-    fa, fb = _flat(a), _flat(b)
-    return sorted(k for k in set(fa) | set(fb) if k not in ignore and fa.get(k) != fb.get(k))
-
-
-def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str, step: int, done: bool,
-                    optimizer: torch.optim.Optimizer | None, scheduler: Any, position: int,
-                    metrics: dict[str, Any] | None = None, elapsed_s: float = 0.0) -> None:
-    """Write atomically (a resumable checkpoint; :func:`export_weights` makes the shipped inference form)."""
-    state = model.state_dict()
-    blob = {
-        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "calibbev_version": __version__,
-        "config": config_to_dict(cfg), "stage": stage, "step": step, "stage_done": done, "model": state,
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
-        "scheduler": scheduler.state_dict() if scheduler is not None else None,
-        "position": position, "metrics": metrics or {}, "elapsed_s": elapsed_s,
-        "rng": {"torch": torch.get_rng_state()},
-    }
-    _atomic_save(blob, Path(path))
-
-
-def _atomic_save(blob: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(blob, tmp)
-    os.replace(tmp, path)
-
-
-def export_weights(src: str | Path, dst: str | Path, half: bool = True) -> dict[str, Any]:
-    """Write the inference-only form of a training checkpoint: no optimiser, scheduler or RNG state, float tensors
-    as float16 when ``half`` (about a quarter of a resumable checkpoint). The model config, stage, step and the
-    last validation metrics stay, so the engine knows what it loads. Returns a summary of what was written."""
-    blob = load_checkpoint(src)
-    state = blob["model"]
-    if half:
-        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
-    out = {**blob, "model": state, "optimizer": None, "scheduler": None, "rng": None, "position": 0}
-    dst = Path(dst)
-    _atomic_save(out, dst)
-    return {"path": str(dst), "bytes": dst.stat().st_size, "stage": blob["stage"], "step": blob["step"],
-            "stage_done": blob["stage_done"], "half": half,
-            "parameters": sum(v.numel() for v in state.values() if v.is_floating_point())}
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
-    if not p.is_file():
-        raise NotFoundError(f"checkpoint not found: {p}")
-    try:
-        blob = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as exc:  # a truncated or foreign file: torch raises many kinds
-        raise BadInputError(f"{p}: not a readable checkpoint: {exc}") from None
-    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-        raise BadInputError(f"{p}: not a calibbev checkpoint")
-    if blob.get("version") != CHECKPOINT_VERSION:
-        raise BadInputError(f"{p}: checkpoint version {blob.get('version')} is not supported")
-    return blob
-
-
-def config_from_checkpoint(blob: dict[str, Any]) -> TrainConfig:
-    cfg = TrainConfig()
-    apply_overrides(cfg, blob["config"])
-    return cfg
-
-
-def model_from_checkpoint(blob: dict[str, Any], device: str | torch.device = "cpu") -> CalibBEV:
-    cfg = config_from_checkpoint(blob)
-    model = CalibBEV(cfg.model)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in blob["model"].items()}
-    model.load_state_dict(state)
-    return model.to(device).eval()
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -383,7 +184,7 @@ class Trainer:
         blob = load_checkpoint(last)
         diff = config_differences(blob["config"], config_to_dict(self.cfg))
         if diff:
-            fa, fb = _flat(blob["config"]), _flat(config_to_dict(self.cfg))
+            fa, fb = flat_config(blob["config"]), flat_config(config_to_dict(self.cfg))
             shown = "; ".join(f"{k}: run {fa.get(k)!r} vs now {fb.get(k)!r}" for k in diff[:6])
             raise ConfigMismatchError(f"cannot resume {self.out}: the config differs ({shown})")
         return blob
@@ -592,4 +393,4 @@ def train(cfg: TrainConfig, out_dir: str | Path, stage: str = "both", resume: bo
             torch.distributed.destroy_process_group()
 
 
-__all__ = ["StageConfig", "TrainConfig", "Trainer", "get_train_config", "train"]
+__all__ = ["Trainer", "train"]

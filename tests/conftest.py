@@ -61,7 +61,8 @@ def tiny_checkpoint(tmp_path_factory, tiny_rig_path) -> Path:
     import torch
 
     from calibbev.model.calibbev import CalibBEV
-    from calibbev.train import get_train_config, save_checkpoint
+    from calibbev.model.checkpoint import save_checkpoint
+    from calibbev.train_config import get_train_config
 
     cfg = get_train_config("lite", {**TINY_MODEL, "data": f"synthetic:{tiny_rig_path}"})
     torch.manual_seed(0)

@@ -53,7 +53,7 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
 @command("model-export", "write the inference-only weights of a training checkpoint (no optimiser state, fp16)",
          _configure_export)
 def run_export(args: argparse.Namespace) -> int:
-    from calibbev.train import export_weights
+    from calibbev.model.checkpoint import export_weights
 
     info = export_weights(args.checkpoint, args.out, half=not args.fp32)
     print(f"wrote {info['path']}: {info['bytes'] / 2**20:.1f} MiB, {info['parameters']:,} parameters, "

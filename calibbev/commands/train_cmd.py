@@ -29,7 +29,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 @command("train", "train the CalibBEV model (both stages; torchrun for several processes)", _configure_train)
 def run_train(args: argparse.Namespace) -> int:
     from calibbev.model.config import load_config_file, parse_set_args
-    from calibbev.train import get_train_config, train
+    from calibbev.train import train
+    from calibbev.train_config import get_train_config
 
     overrides: dict = {}
     if args.config:

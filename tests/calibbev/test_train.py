@@ -15,7 +15,9 @@ import torch
 
 from calibbev.cli import main
 from calibbev.errors import BadInputError, ConfigMismatchError
-from calibbev.train import Trainer, get_train_config, load_checkpoint, train
+from calibbev.model.checkpoint import load_checkpoint
+from calibbev.train import Trainer, train
+from calibbev.train_config import get_train_config
 from tests.conftest import TINY_MODEL
 
 REPO = Path(__file__).resolve().parents[2]
@@ -140,7 +142,7 @@ def test_model_export_writes_half_weights_that_load(tiny_setup, tmp_path, capsys
         else:
             assert torch.equal(w, v), k
     # a model built from the exported file has the trained weights (to fp16 precision)
-    from calibbev.train import model_from_checkpoint
+    from calibbev.model.checkpoint import model_from_checkpoint
 
     m = model_from_checkpoint(dst)
     for k, v in m.state_dict().items():
@@ -214,8 +216,8 @@ def test_torchrun_two_processes_gloo(tiny_setup, tmp_path):
 def test_training_sample_target_moves_points_back_to_the_truth(tiny_setup):
     from calibbev import geometry as g
     from calibbev.rig import Rig
+    from calibbev.samples import build_sample, sample_rng
     from calibbev.sim.simulate import simulate
-    from calibbev.train import build_sample, sample_rng
 
     rig_path, _ = tiny_setup
     rig = Rig.load(rig_path)

@@ -1,0 +1,96 @@
+"""The training configuration a checkpoint carries: :class:`TrainConfig` (model config, data, protocol, both stages'
+schedules) and its named presets.
+
+It lives below :mod:`calibbev.train` so that inference (:mod:`calibbev.model.checkpoint`, the engine, evaluation) can
+read a checkpoint's config without importing the trainer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from calibbev.data.perturb import PROTOCOL_NAMES
+from calibbev.data.specs import SyntheticOptions, parse_data_spec
+from calibbev.errors import BadInputError
+from calibbev.model.config import ModelConfig, apply_overrides, get_config
+
+
+@dataclass
+class StageConfig:
+    steps: int = 2000  # optimiser steps of this stage
+    lr: float = 5e-4  # Adam learning rate
+    lr_halve_every: int = 1000  # the learning rate halves every this many steps
+    warmup_steps: int = 200  # linear learning-rate warm-up from lr / warmup_steps
+    weight_decay: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "lite"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: str = "synthetic"
+    val_data: str | None = None  # default: the same spec, held-out split
+    protocol: str = "mix"  # planar360 | sixdof | drift | mix
+    batch_size: int = 4  # per process
+    implicit: StageConfig = field(default_factory=StageConfig)
+    explicit: StageConfig = field(default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
+    clip_weight: float = 0.5  # α of the CLIP loss (0 disables it: the ablation's "implicit only")
+    camera_dropout: float = 0.3  # share of training samples that keep only a random subset (1..NC-1) of cameras
+    curriculum_steps: int = 0  # with protocol "mix": the first N steps of stage 1 draw only sixdof and drift
+    grad_clip: float = 10.0  # max gradient norm
+    seed: int = 0
+    crop: str | None = None  # crop preset (kitti, nuscenes, synthetic); default from the data kind
+    num_workers: int = 0  # DataLoader worker processes per training process
+    ckpt_every: int = 250
+    val_every: int = 250
+    val_frames: int = 48
+    log_every: int = 10
+    synthetic: SyntheticOptions = field(default_factory=SyntheticOptions)
+
+
+# Fields that may change between a run and its resume: bookkeeping, plus the stage lengths (the learning-rate
+# schedule is a function of the step alone, so lengthening or cutting a stage leaves the steps already run valid).
+RESUME_SAFE = {"num_workers", "ckpt_every", "val_every", "log_every", "val_frames", "synthetic.workers",
+               "synthetic.cache_dir", "implicit.steps", "explicit.steps"}
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's schedule: batch 8, Adam 1e-4 halved every 51k, 260k stage-1 and 120k stage-2 iterations.
+    "paper": {"batch_size": 8, "implicit": {"steps": 260_000, "lr": 1e-4, "lr_halve_every": 51_000},
+              "explicit": {"steps": 120_000, "lr": 1e-5, "lr_halve_every": 51_000}, "ckpt_every": 5000,
+              "val_every": 5000, "val_frames": 500},
+    # Sized for two CPU cores (a few hours); see docs/MODEL_CARD.md for the run that made the shipped weights.
+    "lite": {"batch_size": 4, "curriculum_steps": 1500,
+             "implicit": {"steps": 6000, "lr": 5e-4, "lr_halve_every": 2000},
+             "explicit": {"steps": 2000, "lr": 1e-4, "lr_halve_every": 1000}},
+}
+
+
+def get_train_config(preset: str = "lite", overrides: dict[str, Any] | None = None) -> TrainConfig:
+    if preset not in TRAIN_PRESETS:
+        raise BadInputError(f"unknown training preset {preset!r}; expected one of {', '.join(TRAIN_PRESETS)}")
+    cfg = TrainConfig(preset=preset, model=get_config(preset))
+    apply_overrides(cfg, TRAIN_PRESETS[preset])
+    overrides = dict(overrides or {})
+    # "model.x" and bare model fields both work on the command line
+    apply_overrides(cfg, overrides)
+    if cfg.protocol not in PROTOCOL_NAMES:
+        raise BadInputError(f"unknown protocol {cfg.protocol!r}; expected one of {', '.join(PROTOCOL_NAMES)}")
+    parse_data_spec(cfg.data)
+    return cfg
+
+
+def flat_config(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flat_config(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any], ignore: set[str] = RESUME_SAFE) -> list[str]:
+    fa, fb = flat_config(a), flat_config(b)
+    return sorted(k for k in set(fa) | set(fb) if k not in ignore and fa.get(k) != fb.get(k))
