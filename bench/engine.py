@@ -40,9 +40,8 @@ def main() -> None:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from calibbev.data.mcap_log import McapFrameSource
     from calibbev.data.mcap_write import write_log
-    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.engine import CalibrationOptions, InferenceSettings, McapSource, calibrate, load_model
     from calibbev.rig import Rig
     from calibbev.sim.simulate import simulate
 
@@ -53,22 +52,22 @@ def main() -> None:
         write_log(log, rig, simulate(rig, args.frames, args.seed))
         mb = log.stat().st_size / 1e6
         print(f"simulated {args.frames} frames into {mb:.0f} MB in {time.perf_counter() - t:.0f} s")
-        model = load_model(args.checkpoint)
+        runtime = InferenceSettings(**{k: getattr(args, k) for k in ("precision", "batch_size")
+                                       if getattr(args, k) is not None})
+        model = load_model(args.checkpoint, runtime)
+        extra = {k: getattr(args, k) for k in ("refine_iterations", "per_camera_frames", "edge_frames")
+                 if getattr(args, k) is not None}
         opts = CalibrationOptions(max_frames=args.frames, per_camera=not args.no_per_camera,
-                                  overlays=not args.no_overlays, edge_align=not args.no_edge_align)
-        for name in ("refine_iterations", "batch_size", "precision", "per_camera_frames", "edge_frames"):
-            if getattr(args, name) is not None:
-                setattr(opts, name, getattr(args, name))
+                                  overlays=not args.no_overlays, edge_align=not args.no_edge_align, **extra)
         runs = []
         for _ in range(max(1, args.repeat)):
             t = time.perf_counter()
-            res = calibrate(rig, McapFrameSource(log, rig), options=opts, model=model,
-                            artifacts_dir=Path(tmp) / "overlays")
+            res = calibrate(rig, McapSource(path=log), opts, model=model, artifacts_dir=Path(tmp) / "overlays")
             runs.append((time.perf_counter() - t, res))
     res = runs[0][1]
     used = res.lidars[0].frames_used + res.lidars[0].frames_rejected
-    print(f"precision {res.model.precision}, batch size {opts.batch_size}, per-camera frames {opts.per_camera_frames}, "
-          f"edge alignment {opts.edge_align} ({opts.edge_frames} frames)")
+    print(f"precision {res.model.precision}, batch size {model.batch_size}, per-camera frames "
+          f"{opts.per_camera_frames}, edge alignment {opts.edge_align} ({opts.edge_frames} frames)")
     print("\n| frames | wall s | frames/s | threads | per-camera | " + " | ".join(res.timings_s) + " |")
     print("|---|---|---|---|---|" + "---|" * len(res.timings_s))
     for wall, r in runs:

@@ -6,7 +6,7 @@ Writes a log of N frames (6 cameras 640x320 raw rgb8 + one 30k-point cloud, the 
 temporary directory, then times, on one process (single-threaded: mcap, zstd and numpy here use one core):
 
 * ``inventory``: the summary-section read;
-* ``sync only``: the streaming pass with stamps/frame ids (``McapLog.sync``, what ``calibbev inspect`` does);
+* ``sync only``: the streaming pass with stamps/frame ids (``mcap_frames.sync``, what ``calibbev inspect`` does);
 * ``decode+sync``: the full ``iter_frames`` pass that materialises every Frame (RGB arrays + (P, 4) clouds).
 
 MB/s is file bytes divided by CPU time of the pass (``time.process_time``), i.e. per core. ``smooth`` images are
@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--no-crc", action="store_true", help="skip chunk CRC validation")
     args = ap.parse_args()
 
+    from calibbev.data.mcap_frames import iter_frames, sync
     from calibbev.data.mcap_log import open_log
     from calibbev.data.mcap_write import write_log
     from calibbev.rig import Rig
@@ -88,9 +89,9 @@ def main() -> None:
                 log = open_log(path, validate_crcs=not args.no_crc)
                 _, c, w = timed(log.inventory)
                 best["inventory"] = min(best.get("inventory", (1e9, 1e9, 0)), (c, w, 0))
-                rep, c, w = timed(lambda log=log: log.sync(rig))
+                rep, c, w = timed(lambda log=log: sync(log, rig))
                 best["sync only"] = min(best.get("sync only", (1e9, 1e9, 0)), (c, w, rep.frames_synced))
-                n, c, w = timed(lambda log=log: sum(1 for _ in log.iter_frames(rig)))
+                n, c, w = timed(lambda log=log: sum(1 for _ in iter_frames(log, rig)))
                 best["decode+sync"] = min(best.get("decode+sync", (1e9, 1e9, 0)), (c, w, n))
             for phase, (c, w, n) in best.items():
                 rows.append((kind, phase, size, raw_bytes, c, w, n))

@@ -33,13 +33,13 @@ def main() -> None:
     print("| protocol | explicit steps | RRE (°) | RTE (m) | median RRE (°) | median RTE (m) | Acc. (%) |")
     print("|---|---|---|---|---|---|---|")
     for proto in args.protocol or ["drift", "sixdof"]:
-        blob, model, samples = evaluation_samples(args.checkpoint, args.data, proto, args.frames, args.seed,
-                                                  cache_dir=args.cache_dir,
-                                                  progress=lambda m: print(m, file=sys.stderr))
-        if blob["stage"] != "explicit":
-            raise SystemExit(f"{args.checkpoint} is a stage-1 ({blob['stage']}) checkpoint: nothing to refine")
+        lm, samples, meta = evaluation_samples(args.checkpoint, args.data, proto, args.frames, args.seed,
+                                               cache_dir=args.cache_dir,
+                                               progress=lambda m: print(m, file=sys.stderr))
+        if meta["stage"] != "explicit":
+            raise SystemExit(f"{args.checkpoint} is a stage-1 ({meta['stage']}) checkpoint: nothing to refine")
         gt = np.stack([_gt(s) for s in samples])
-        est = predict_iterations(model, samples, args.iterations)
+        est = predict_iterations(lm, samples, args.iterations)
         rows = []
         for i, e_i in enumerate(est):
             e = errors(e_i, gt)

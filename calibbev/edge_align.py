@@ -32,7 +32,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from pydantic import ConfigDict, Field, field_validator
 
+from calibbev.config_model import ConfigModel
 from calibbev.errors import BadInputError
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -40,19 +42,22 @@ from calibbev.errors import BadInputError
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class EdgeConfig:
-    ring_bin_deg: float = 0.02  # elevation histogram bin for ring clustering
-    max_ring_width_deg: float = 0.6  # a cluster wider than this is not a ring: the sweep is not a ring scan ...
-    max_rings: int = 256  # ... nor is one with more clusters than this ...
-    min_ring_share: float = 0.8  # ... or with fewer of its points in rings than this
-    neighbour_steps: float = 3.0  # azimuth neighbours: at most this many median azimuth steps apart
-    jump_rel: float = 0.1  # a range jump: the far return is this share of the near range farther ...
-    jump_abs_m: float = 0.3  # ... and at least this much
-    intensity_ratio: float = 2.0  # a texture edge: intensities differ by this factor ...
-    same_surface_rel: float = 0.05  # ... between returns whose ranges agree to this share
-    min_range_m: float = 1.0
-    max_intensity_samples: int = 800  # keep at most this many intensity-edge samples per sweep (evenly strided)
+class EdgeConfig(ConfigModel):
+    """How LiDAR edge samples are found in a sweep."""
+
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    ring_bin_deg: float = Field(0.02, gt=0)  # elevation histogram bin for ring clustering
+    max_ring_width_deg: float = Field(0.6, gt=0)  # a wider cluster is not a ring: the sweep is not a ring scan ...
+    max_rings: int = Field(256, ge=1)  # ... nor is one with more clusters than this ...
+    min_ring_share: float = Field(0.8, ge=0, le=1)  # ... or with fewer of its points in rings than this
+    neighbour_steps: float = Field(3.0, gt=0)  # azimuth neighbours: at most this many median azimuth steps apart
+    jump_rel: float = Field(0.1, ge=0)  # a range jump: the far return is this share of the near range farther ...
+    jump_abs_m: float = Field(0.3, ge=0)  # ... and at least this much
+    intensity_ratio: float = Field(2.0, gt=1)  # a texture edge: intensities differ by this factor ...
+    same_surface_rel: float = Field(0.05, ge=0)  # ... between returns whose ranges agree to this share
+    min_range_m: float = Field(1.0, ge=0)  # returns nearer than this are not used
+    max_intensity_samples: int = Field(800, ge=0)  # at most this many intensity-edge samples per sweep (strided)
 
 
 @dataclass
@@ -233,16 +238,26 @@ class View:
     camera_id: str = ""
 
 
-@dataclass(frozen=True)
-class AlignConfig:
-    taus_px: tuple[float, ...] = (16.0, 8.0, 4.0, 2.0)  # Geman-McClure scale, coarse to fine
-    iterations: int = 12  # LM iterations per scale (at most)
+class AlignConfig(ConfigModel):
+    """How the edge objective is solved (a schedule of robust scales and what is solved for)."""
+
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    taus_px: tuple[float, ...] = Field((16.0, 8.0, 4.0, 2.0), min_length=1)  # Geman-McClure scale, coarse to fine
+    iterations: int = Field(12, ge=1)  # LM iterations per scale (at most)
     rotation_only: bool = False  # solve the rotation alone (a single camera constrains translation poorly)
-    rotation_first_px: float = 0.0  # scales at or above this solve the rotation alone (widens the basin)
-    focal: bool = False  # also solve for a common scale of the views' focal lengths (a camera alone: wrong intrinsics)
-    starts_deg: float = 0.0  # > 0: also start from the rotations ±this about each axis; keep the lowest final cost
-    min_depth_m: float = 0.5
-    step_tol: float = 1e-5  # stop a scale when the step is below this (rad / m)
+    rotation_first_px: float = Field(0.0, ge=0)  # scales at or above this solve the rotation alone (wider basin)
+    focal: bool = False  # also solve a common scale of the views' focal lengths (a camera alone: wrong intrinsics)
+    starts_deg: float = Field(0.0, ge=0)  # > 0: also start from rotations ±this about each axis; lowest cost wins
+    min_depth_m: float = Field(0.5, gt=0)  # samples nearer to the camera than this are out of view
+    step_tol: float = Field(1e-5, gt=0)  # stop a scale when the step is below this (rad / m)
+
+    @field_validator("taus_px")
+    @classmethod
+    def _positive(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if any(t <= 0 for t in v):
+            raise ValueError(f"every scale must be > 0 px, got {v}")
+        return v
 
 
 @dataclass

@@ -1,7 +1,8 @@
 """The one exception hierarchy of CalibBEV.
 
-Every error the library raises on purpose derives from :class:`CalibBEVError`. The service translates these classes,
-in one place, into RFC 9457 problem responses (``status`` below is the HTTP status the class maps to), so that bad input
+Every error the library raises on purpose derives from :class:`CalibBEVError`. Each class carries a ``code``, a stable
+machine-readable slug (e.g. ``invalid-rig``), and nothing about transport: the library knows no HTTP. The service maps
+these classes, in one place (``service/errors.py``), to HTTP statuses and RFC 9457 problem responses, so that bad input
 never becomes a 500.
 """
 
@@ -9,9 +10,9 @@ from __future__ import annotations
 
 
 class CalibBEVError(Exception):
-    """Base class. ``status`` is the HTTP status the service answers with; ``code`` a stable machine-readable slug."""
+    """Base class. ``code`` is a stable machine-readable slug; ``message`` the human-readable text; ``detail`` extra
+    structured context (e.g. ``{"errors": [...]}``, one entry per invalid field)."""
 
-    status: int = 500
     code: str = "internal-error"
 
     def __init__(self, message: str, *, detail: dict | None = None) -> None:
@@ -23,7 +24,6 @@ class CalibBEVError(Exception):
 class BadInputError(CalibBEVError, ValueError):
     """The caller gave something malformed (wrong shape, invalid value, broken file)."""
 
-    status = 422
     code = "bad-input"
 
 
@@ -48,47 +48,40 @@ class CorruptFileError(BadInputError):
 class UnsupportedFormatError(BadInputError):
     """A format, encoding or schema that CalibBEV does not read (or write)."""
 
-    status = 415
     code = "unsupported-format"
 
 
 class LimitExceededError(BadInputError):
     """An input exceeds a configured limit (record size, image dimensions, point count, body size)."""
 
-    status = 413
     code = "limit-exceeded"
 
 
 class InsufficientDataError(CalibBEVError):
     """The input is valid but does not contain enough to do the job (no synced frames, no points in view...)."""
 
-    status = 422
     code = "insufficient-data"
 
 
 class NotFoundError(CalibBEVError, LookupError):
     """A named thing (sensor, frame, file, resource id) does not exist."""
 
-    status = 404
     code = "not-found"
 
 
 class ConfigMismatchError(CalibBEVError):
     """A checkpoint or run directory was made with a configuration that does not match the one requested."""
 
-    status = 409
     code = "config-mismatch"
 
 
 class ConflictError(CalibBEVError):
     """The request conflicts with the current state of a resource (e.g. an idempotency key reused with another body)."""
 
-    status = 409
     code = "conflict"
 
 
 class CancelledError(CalibBEVError):
     """A long-running operation (a calibration job) was cancelled by its caller between two units of work."""
 
-    status = 409
     code = "cancelled"

@@ -1,6 +1,10 @@
 """Evaluation in the paper's table format: RTE (m) and RRE (°) mean ± std, accuracy (%), plus the geodesic angle and
 the translation difference, for the coarse and the final estimate; JSON and an error-histogram PNG.
 
+Estimates come from the engine's batched inference path (:func:`calibbev.engine.run_network` on a model loaded by
+:func:`calibbev.engine.load_model`: BatchNorm folded, bf16 where the device runs it natively), so the numbers in the
+model card are those of the code that calibrates in production.
+
 Errors compare ``rig_T_lidar`` predicted vs ground truth. Because the cameras' poses in the rig are fixed and known,
 ``inv(P_pred) @ P_gt`` is the same for ``P = rig_T_lidar`` and for ``P = cam_T_lidar`` of any camera, so these are the
 point-to-pixel papers' RRE/RTE of the camera-LiDAR transform.
@@ -13,8 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
+from calibbev.engine.inference import LoadedModel, load_model, run_network
+from calibbev.engine.options import InferenceSettings
 from calibbev.errors import BadInputError
 from calibbev.geometry import (
     registration_accuracy,
@@ -24,8 +29,7 @@ from calibbev.geometry import (
     se3_inverse,
     translation_error_m,
 )
-from calibbev.model.calibbev import CalibBEV
-from calibbev.model.inputs import ModelSample, collate, delta_to_rig
+from calibbev.model.inputs import ModelSample
 
 
 def summarise(rre: np.ndarray, rte: np.ndarray, geo: np.ndarray, tdiff: np.ndarray) -> dict[str, Any]:
@@ -48,54 +52,30 @@ def errors(P_pred: np.ndarray, P_gt: np.ndarray) -> dict[str, np.ndarray]:
             "geo": rotation_geodesic_deg(P_pred, P_gt), "tdiff": translation_error_m(P_pred, P_gt)}
 
 
-def _delta_to_rig(delta: torch.Tensor, batch: Any, chunk: Sequence[ModelSample]) -> np.ndarray:
-    """A volume-frame correction ``Δ_vol (B, 4, 4)`` applied to the chunk's initial guesses: ``rig_T_lidar`` float64."""
-    return delta_to_rig(delta, batch.vol_T_rig) @ np.stack([s.rig_T_lidar_init for s in chunk])
+def predict(lm: LoadedModel, samples: Sequence[ModelSample]) -> dict[str, np.ndarray]:
+    """``rig_T_lidar`` estimates ``(N, 4, 4)`` float64, coarse and final (the two-stage network; a stage-1 model's
+    final estimate is its coarse one), through the engine's batched pass (:func:`calibbev.engine.run_network`)."""
+    net = run_network(lm, samples, iterations=1)
+    return {"coarse": net.coarse, "final": net.final}
 
 
-@torch.no_grad()
-def predict(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4,
-            device: str | torch.device = "cpu", explicit: bool = True) -> dict[str, np.ndarray]:
-    """``rig_T_lidar`` estimates ``(N, 4, 4)`` float64, coarse and final, for samples with initial guesses.
-    ``explicit=False`` (a stage-1 model) makes the final estimate the coarse one."""
-    coarse, final = [], []
-    model.eval()
-    for k in range(0, len(samples), batch_size):
-        chunk = samples[k:k + batch_size]
-        batch, _ = collate(chunk, device)
-        out = model(batch, run_explicit=explicit)
-        coarse.append(_delta_to_rig(out.delta_coarse, batch, chunk))
-        final.append(_delta_to_rig(out.delta, batch, chunk))
-    return {"coarse": np.concatenate(coarse), "final": np.concatenate(final)}
-
-
-@torch.no_grad()
-def predict_iterations(model: CalibBEV, samples: Sequence[ModelSample], iterations: int, batch_size: int = 4,
-                       device: str | torch.device = "cpu", tol_deg: float = 0.01,
+def predict_iterations(lm: LoadedModel, samples: Sequence[ModelSample], iterations: int, tol_deg: float = 0.01,
                        tol_m: float = 0.001) -> np.ndarray:
     """Estimates after 0 (coarse) .. ``iterations`` explicit refinement steps, ``(iterations + 1, N, 4, 4)``; a batch
     whose updates fell below the tolerance keeps its last estimate for the remaining steps."""
-    steps: list[list[np.ndarray]] = [[] for _ in range(iterations + 1)]
-    model.eval()
-    for k in range(0, len(samples), batch_size):
-        chunk = samples[k:k + batch_size]
-        batch, _ = collate(chunk, device)
-        out = model(batch, run_explicit=False)
-        _, history = model.refine(batch, iterations, tol_deg=tol_deg, tol_m=tol_m, out=out)
-        history = history + [history[-1]] * (iterations + 1 - len(history))
-        for i, delta in enumerate(history):
-            steps[i].append(_delta_to_rig(delta, batch, chunk))
-    return np.stack([np.concatenate(x) for x in steps])
+    if not lm.explicit_trained:
+        raise BadInputError("a stage-1 checkpoint has no explicit stage to iterate")
+    net = run_network(lm, samples, iterations=iterations, history=True, tol_deg=tol_deg, tol_m=tol_m)
+    assert net.history is not None
+    return net.history
 
 
-def evaluate_samples(model: CalibBEV, samples: Sequence[ModelSample], batch_size: int = 4,
-                     device: str | torch.device = "cpu", explicit: bool = True) -> dict[str, Any]:
-    """Summaries for the coarse and final estimates, and the per-sample errors (``explicit=False``: a stage-1
-    model, whose final estimate is its coarse one)."""
+def evaluate_samples(lm: LoadedModel, samples: Sequence[ModelSample]) -> dict[str, Any]:
+    """Summaries for the initial guess and the coarse and final estimates, and the per-sample errors."""
     if not samples:
         raise BadInputError("no samples to evaluate")
     gt = np.stack([_gt(s) for s in samples])
-    pred = predict(model, samples, batch_size, device, explicit)
+    pred = predict(lm, samples)
     out: dict[str, Any] = {"per_sample": {}}
     for name in ("coarse", "final"):
         e = errors(pred[name], gt)
@@ -157,11 +137,13 @@ def write_histogram(res: dict[str, Any], path: str | Path, title: str = "") -> P
 
 
 def evaluation_samples(checkpoint: str | Path, data: str, protocol: str, frames: int = 200, seed: int = 0,
-                       device: str = "cpu", cache_dir: str | Path | None = None, progress: Any = None,
-                       max_cameras: int | None = None) -> tuple[dict[str, Any], CalibBEV, list[ModelSample]]:
-    """The checkpoint blob, its model, and the held-out samples that :func:`evaluate_checkpoint` scores."""
+                       runtime: InferenceSettings | None = None, cache_dir: str | Path | None = None,
+                       progress: Any = None, max_cameras: int | None = None
+                       ) -> tuple[LoadedModel, list[ModelSample], dict[str, Any]]:
+    """The checkpoint loaded as the engine loads it (:func:`calibbev.engine.load_model`), the held-out samples that
+    :func:`evaluate_checkpoint` scores, and the checkpoint's stage and step."""
     from calibbev.data.specs import open_frames
-    from calibbev.model.checkpoint import config_from_checkpoint, load_checkpoint, model_from_checkpoint
+    from calibbev.model.checkpoint import config_from_checkpoint, load_checkpoint
     from calibbev.samples import build_sample, sample_rng
 
     blob = load_checkpoint(checkpoint)
@@ -169,7 +151,7 @@ def evaluation_samples(checkpoint: str | Path, data: str, protocol: str, frames:
     cfg.data = data
     cfg.synthetic.val_frames = frames
     cfg.synthetic.seed = seed
-    model = model_from_checkpoint(blob, device)
+    lm = load_model(checkpoint, runtime)
     ds = open_frames(data, "test", synthetic=cfg.synthetic, cache_dir=cache_dir, progress=progress,
                      max_frames=frames)
     n = min(frames, len(ds))
@@ -181,21 +163,21 @@ def evaluation_samples(checkpoint: str | Path, data: str, protocol: str, frames:
 
             s = select_cameras(s, range(min(max_cameras, len(s.camera_ids))))
         samples.append(s)
-    return blob, model, samples
+    return lm, samples, {"stage": blob["stage"], "step": blob["step"]}
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data: str, protocol: str, frames: int = 200, seed: int = 0,
-                        batch_size: int = 4, device: str = "cpu", cache_dir: str | Path | None = None,
+                        runtime: InferenceSettings | None = None, cache_dir: str | Path | None = None,
                         progress: Any = None, max_cameras: int | None = None) -> dict[str, Any]:
-    """Evaluate a checkpoint on the held-out (``test``) split of ``data`` under ``protocol``.
+    """Evaluate a checkpoint on the held-out (``test``) split of ``data`` under ``protocol``, through the engine's
+    inference path (BatchNorm folded, the device's arithmetic: ``runtime``, default CPU and ``auto``).
 
     Perturbations and (for synthetic data) the test scenes are drawn from ``seed``. ``max_cameras`` keeps only the
     first N cameras of each frame (the 1-camera vs 6-camera comparison).
     """
-    blob, model, samples = evaluation_samples(checkpoint, data, protocol, frames, seed, device, cache_dir, progress,
-                                              max_cameras)
-    res = evaluate_samples(model, samples, batch_size=batch_size, device=device,
-                           explicit=blob["stage"] == "explicit")
-    res["meta"] = {"checkpoint": str(checkpoint), "data": data, "protocol": protocol, "seed": seed,
-                   "stage": blob["stage"], "step": blob["step"], "cameras": max_cameras or "all"}
+    lm, samples, meta = evaluation_samples(checkpoint, data, protocol, frames, seed, runtime, cache_dir, progress,
+                                           max_cameras)
+    res = evaluate_samples(lm, samples)
+    res["meta"] = {"checkpoint": str(checkpoint), "data": data, "protocol": protocol, "seed": seed, **meta,
+                   "cameras": max_cameras or "all", "precision": lm.precision, "batch_size": lm.batch_size}
     return res

@@ -1,4 +1,5 @@
-"""Rig specification: the sensors of a vehicle, their intrinsics and their extrinsics (DESIGN §9).
+"""Rig specification: the sensors of a vehicle, their intrinsics and their extrinsics (docs/ARCHITECTURE.md,
+"Rig specification").
 
 A rig is a tree of frames rooted at ``base_frame``. Every sensor (and every optional intermediate static frame) has an
 ``extrinsic`` = ``parent_T_sensor``: the sensor's pose in its parent frame, as ROS tf publishes it. Quaternions are

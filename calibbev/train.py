@@ -1,4 +1,4 @@
-"""Training: both stages of DESIGN §5.8 with one trainer and named parameter groups.
+"""Training: both stages (docs/METHOD.md, "8. Stages and parameter groups") with one trainer and named parameter groups.
 
 ``calibbev train --preset lite --data synthetic --protocol mix --out runs/lite`` trains the implicit stage, then the
 explicit stage initialised from it (``--stage both``, the default). A stage is data (:class:`StageConfig`: which
@@ -27,7 +27,6 @@ from calibbev.data.specs import FrameDataset, open_frames
 from calibbev.errors import BadInputError, ConfigMismatchError
 from calibbev.model.calibbev import STAGES, CalibBEV
 from calibbev.model.checkpoint import load_checkpoint, save_checkpoint
-from calibbev.model.config import config_to_dict
 from calibbev.model.inputs import ModelSample, collate
 from calibbev.model.losses import LossWeights, calibbev_losses
 from calibbev.samples import build_sample, sample_rng
@@ -155,12 +154,12 @@ class Trainer:
         self.ckpt_dir = self.out / "checkpoints"
         self._resume_blob = self._check_resume(resume)
         if self.dist.main:
-            (self.out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+            (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
         torch.manual_seed(cfg.seed)
         self.model = CalibBEV(cfg.model).to(self.dist.device)
         if init is not None and self._resume_blob is None:
             blob = load_checkpoint(init)
-            diff = config_differences(blob["config"]["model"], config_to_dict(cfg.model), ignore=set())
+            diff = config_differences(blob["config"]["model"], cfg.model.to_dict(), ignore=set())
             if diff:
                 raise ConfigMismatchError(f"--init {init}: its model config differs ({', '.join(diff[:6])})")
             self.model.load_state_dict({k: v.float() if v.is_floating_point() else v
@@ -182,9 +181,9 @@ class Trainer:
             self.log(f"--resume: no checkpoint in {self.ckpt_dir}, starting fresh")
             return None
         blob = load_checkpoint(last)
-        diff = config_differences(blob["config"], config_to_dict(self.cfg))
+        diff = config_differences(blob["config"], self.cfg.to_dict())
         if diff:
-            fa, fb = flat_config(blob["config"]), flat_config(config_to_dict(self.cfg))
+            fa, fb = flat_config(blob["config"]), flat_config(self.cfg.to_dict())
             shown = "; ".join(f"{k}: run {fa.get(k)!r} vs now {fb.get(k)!r}" for k in diff[:6])
             raise ConfigMismatchError(f"cannot resume {self.out}: the config differs ({shown})")
         return blob
@@ -335,17 +334,20 @@ class Trainer:
     def validate(self, stage: str, step: int, metrics_file: Any) -> dict[str, Any] | None:
         if not self.dist.main:
             return None
+        from calibbev.engine.inference import LoadedModel
         from calibbev.evaluate import evaluate_samples
 
         model = self.model
         was = model.training
         model.eval()
+        # the engine's batched pass, on the model being trained (no inference rewrites; fp32 as it trains)
+        lm = LoadedModel.wrap(model, device=self.dist.device, precision="fp32", batch_size=self.cfg.batch_size,
+                              explicit_trained=stage == "explicit")
         samples = self.val_samples()
         rec: dict[str, Any] = {"stage": stage, "step": step}
         for proto in sorted({s.meta["protocol"] for s in samples}):
             group = [s for s in samples if s.meta["protocol"] == proto]
-            res = evaluate_samples(model, group, batch_size=self.cfg.batch_size, device=self.dist.device,
-                                   explicit=stage == "explicit")
+            res = evaluate_samples(lm, group)
             rec[f"val/{proto}"] = res["final"]
             rec[f"val_coarse/{proto}"] = res["coarse"]
             f, c = res["final"], res["coarse"]

@@ -7,46 +7,61 @@ read a checkpoint's config without importing the trainer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
+from pydantic import Field, field_validator
+
+from calibbev.config_model import ConfigModel
 from calibbev.data.perturb import PROTOCOL_NAMES
 from calibbev.data.specs import SyntheticOptions, parse_data_spec
 from calibbev.errors import BadInputError
-from calibbev.model.config import ModelConfig, apply_overrides, get_config
+from calibbev.model.config import ModelConfig, get_config
 
 
-@dataclass
-class StageConfig:
+class StageConfig(ConfigModel):
     steps: int = 2000  # optimiser steps of this stage
     lr: float = 5e-4  # Adam learning rate
     lr_halve_every: int = 1000  # the learning rate halves every this many steps
     warmup_steps: int = 200  # linear learning-rate warm-up from lr / warmup_steps
-    weight_decay: float = 0.0
+    weight_decay: float = 0.0  # Adam weight decay
 
 
-@dataclass
-class TrainConfig:
-    preset: str = "lite"
-    model: ModelConfig = field(default_factory=ModelConfig)
-    data: str = "synthetic"
+class TrainConfig(ConfigModel):
+    preset: str = "lite"  # name of the training preset (TRAIN_PRESETS) this config started from
+    model: ModelConfig = Field(default_factory=ModelConfig)  # the network
+    data: str = "synthetic"  # data spec (calibbev.data.specs): synthetic[:RIG], kitti:ROOT, nuscenes:ROOT, mcap:LOG
     val_data: str | None = None  # default: the same spec, held-out split
     protocol: str = "mix"  # planar360 | sixdof | drift | mix
     batch_size: int = 4  # per process
-    implicit: StageConfig = field(default_factory=StageConfig)
-    explicit: StageConfig = field(default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
+    implicit: StageConfig = Field(default_factory=StageConfig)  # stage 1 (implicit alignment + CLIP) schedule
+    explicit: StageConfig = Field(  # stage 2 (explicit alignment) schedule
+        default_factory=lambda: StageConfig(steps=1000, lr=1e-4, lr_halve_every=500))
     clip_weight: float = 0.5  # α of the CLIP loss (0 disables it: the ablation's "implicit only")
     camera_dropout: float = 0.3  # share of training samples that keep only a random subset (1..NC-1) of cameras
     curriculum_steps: int = 0  # with protocol "mix": the first N steps of stage 1 draw only sixdof and drift
     grad_clip: float = 10.0  # max gradient norm
-    seed: int = 0
+    seed: int = 0  # seed of initialisation, perturbations and sample order
     crop: str | None = None  # crop preset (kitti, nuscenes, synthetic); default from the data kind
     num_workers: int = 0  # DataLoader worker processes per training process
-    ckpt_every: int = 250
-    val_every: int = 250
-    val_frames: int = 48
-    log_every: int = 10
-    synthetic: SyntheticOptions = field(default_factory=SyntheticOptions)
+    ckpt_every: int = 250  # steps between checkpoints
+    val_every: int = 250  # steps between validations
+    val_frames: int = 48  # held-out frames per validation
+    log_every: int = 10  # steps between metrics.jsonl lines
+    synthetic: SyntheticOptions = Field(default_factory=SyntheticOptions)  # rendering of the synthetic source
+
+    @field_validator("protocol")
+    @classmethod
+    def _known_protocol(cls, v: str) -> str:
+        if v not in PROTOCOL_NAMES:
+            raise ValueError(f"unknown protocol {v!r}; expected one of {', '.join(PROTOCOL_NAMES)}")
+        return v
+
+    @field_validator("data", "val_data")
+    @classmethod
+    def _parsable_data(cls, v: str | None) -> str | None:
+        if v is not None:
+            parse_data_spec(v)  # a BadInputError (a ValueError) names the accepted forms
+        return v
 
 
 # Fields that may change between a run and its resume: bookkeeping, plus the stage lengths (the learning-rate
@@ -67,20 +82,17 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 
 def get_train_config(preset: str = "lite", overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """A new :class:`TrainConfig`: the model preset and schedule of ``preset``, then ``overrides`` (validated)."""
     if preset not in TRAIN_PRESETS:
         raise BadInputError(f"unknown training preset {preset!r}; expected one of {', '.join(TRAIN_PRESETS)}")
-    cfg = TrainConfig(preset=preset, model=get_config(preset))
-    apply_overrides(cfg, TRAIN_PRESETS[preset])
-    overrides = dict(overrides or {})
-    # "model.x" and bare model fields both work on the command line
-    apply_overrides(cfg, overrides)
-    if cfg.protocol not in PROTOCOL_NAMES:
-        raise BadInputError(f"unknown protocol {cfg.protocol!r}; expected one of {', '.join(PROTOCOL_NAMES)}")
-    parse_data_spec(cfg.data)
-    return cfg
+    cfg = TrainConfig(preset=preset, model=get_config(preset)).with_overrides(TRAIN_PRESETS[preset])
+    # dotted ("model.points.k", "implicit.steps") or nested keys, as --set and --config give them
+    return cfg.with_overrides(overrides or {})
 
 
 def flat_config(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dotted keys of a nested :meth:`ConfigModel.to_dict` output: ``{"implicit": {"steps": 3}}`` ->
+    ``{"implicit.steps": 3}``."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
@@ -92,5 +104,6 @@ def flat_config(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def config_differences(a: dict[str, Any], b: dict[str, Any], ignore: set[str] = RESUME_SAFE) -> list[str]:
+    """Sorted dotted keys whose values differ between two :meth:`ConfigModel.to_dict` outputs (less ``ignore``)."""
     fa, fb = flat_config(a), flat_config(b)
     return sorted(k for k in set(fa) | set(fb) if k not in ignore and fa.get(k) != fb.get(k))

@@ -24,6 +24,7 @@ from service.core.workers import WorkerRegistry
 from service.db.database import Database
 from service.errors import install_error_handlers
 from service.jobs.dispatch import make_dispatcher
+from service.jobs.execute import EngineFactory
 from service.jobs.local_worker import LocalWorkerSupervisor, Maintenance
 from service.jobs.store import JobStore
 from service.jobs.submit import JobService
@@ -51,8 +52,9 @@ def _configure_logging(level: str) -> None:
         logger.addHandler(handler)
 
 
-def build_services(settings: Settings) -> Services:
-    """Everything the routes need (no thread or process is started here)."""
+def build_services(settings: Settings, engine_factory: EngineFactory | None = None) -> Services:
+    """Everything the routes need (no thread or process is started here). ``engine_factory`` builds the engine in
+    the embedded worker (None: the real CalibBEV engine)."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     db = Database(settings.db_url)
     metrics = Metrics()
@@ -64,7 +66,7 @@ def build_services(settings: Settings) -> Services:
     jobs = JobService(settings, store, rigs, uploads, dispatcher)
     metrics.add_job_collector(store.stats)
     return Services(settings=settings, db=db, auth=ApiKeyAuth(settings), metrics=metrics, rigs=rigs, uploads=uploads,
-                    store=store, jobs=jobs, workers=workers, dispatcher=dispatcher)
+                    store=store, jobs=jobs, workers=workers, dispatcher=dispatcher, engine_factory=engine_factory)
 
 
 def startup(services: Services) -> None:
@@ -78,7 +80,7 @@ def startup(services: Services) -> None:
     if stale:
         log.warning("removed %d uploads left incomplete by an earlier run", stale)
     if s.uses_embedded_worker:
-        services.supervisor = LocalWorkerSupervisor(s, services.store, services.workers,
+        services.supervisor = LocalWorkerSupervisor(s, services.store, services.workers, services.engine_factory,
                                                     on_restart=services.metrics.worker_restarts.inc)
         services.supervisor.start()
     services.maintenance = Maintenance(s, services.store, services.dispatcher, services.workers, services.supervisor)
@@ -96,11 +98,13 @@ def shutdown(services: Services) -> None:
     services.db.dispose()
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The app for ``settings`` (default: from the environment)."""
+def create_app(settings: Settings | None = None, *, engine_factory: EngineFactory | None = None) -> FastAPI:
+    """The app for ``settings`` (default: from the environment). ``engine_factory`` (a picklable callable returning
+    a :class:`calibbev.engine.Engine`) is what the embedded worker runs jobs with; None is the real CalibBEV engine.
+    Tests inject their stand-in here."""
     settings = settings or get_settings()
     _configure_logging(settings.log_level)
-    services = build_services(settings)
+    services = build_services(settings, engine_factory)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:

@@ -1,7 +1,9 @@
 """The ONE place where errors become HTTP responses: RFC 9457 ``application/problem+json``.
 
 * :class:`calibbev.errors.CalibBEVError` and its subclasses (the library's hierarchy, plus the service's own below)
-  answer with the class's ``status``, ``code`` and message.
+  answer with the class's ``code`` and message, and the HTTP status :data:`STATUSES` gives the class (read through
+  :func:`status_of`, which walks the class's MRO: a subclass without an entry gets its nearest ancestor's status).
+  The library knows only codes; HTTP statuses live here and nowhere else.
 * FastAPI's :class:`RequestValidationError` answers 422 with an ``errors`` list (one entry per bad field).
 * Starlette's :class:`HTTPException` (unknown route, wrong method...) keeps its status.
 * Anything else is a 500 whose detail hides the internals (the traceback goes to the log).
@@ -22,7 +24,17 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from calibbev.errors import BadInputError, CalibBEVError, LimitExceededError, UnsupportedFormatError
+from calibbev.errors import (
+    BadInputError,
+    CalibBEVError,
+    CancelledError,
+    ConfigMismatchError,
+    ConflictError,
+    InsufficientDataError,
+    LimitExceededError,
+    NotFoundError,
+    UnsupportedFormatError,
+)
 
 log = logging.getLogger("calibbev.service")
 
@@ -63,14 +75,12 @@ TITLES: dict[str, str] = {
 class UnauthorizedError(CalibBEVError):
     """No API key, or one that is not configured."""
 
-    status = 401
     code = "unauthorized"
 
 
 class ForbiddenError(CalibBEVError):
     """A valid API key without the scope the operation needs."""
 
-    status = 403
     code = "forbidden"
 
 
@@ -95,8 +105,41 @@ class IdempotencyKeyReusedError(BadInputError):
 class ServiceUnavailableError(CalibBEVError):
     """A dependency (database, broker, worker) is not available."""
 
-    status = 503
     code = "service-unavailable"
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# HTTP statuses
+# ----------------------------------------------------------------------------------------------------------------------
+
+#: The HTTP status of each error class. A class without an entry answers with its nearest ancestor's (so
+#: ``ShapeError``, ``CorruptFileError``, ``PayloadTooLargeError``... inherit from ``BadInputError``,
+#: ``LimitExceededError``...); ``CalibBEVError`` itself, the root, is 500.
+STATUSES: dict[type[CalibBEVError], int] = {
+    CalibBEVError: 500,
+    BadInputError: 422,
+    UnsupportedFormatError: 415,
+    LimitExceededError: 413,
+    InsufficientDataError: 422,
+    NotFoundError: 404,
+    ConfigMismatchError: 409,
+    ConflictError: 409,
+    CancelledError: 409,
+    UnauthorizedError: 401,
+    ForbiddenError: 403,
+    ServiceUnavailableError: 503,
+}
+
+
+def status_of(exc: CalibBEVError | type[CalibBEVError]) -> int:
+    """The HTTP status of an error (or error class): the :data:`STATUSES` entry of the first class in its MRO that
+    has one."""
+    cls = exc if isinstance(exc, type) else type(exc)
+    for klass in cls.__mro__:
+        status = STATUSES.get(klass)
+        if status is not None:
+            return status
+    return 500  # not a CalibBEVError at all: an internal error
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -127,7 +170,7 @@ def problem_response(status: int, code: str, detail: str, instance: str | None =
 def error_to_dict(exc: CalibBEVError) -> dict[str, Any]:
     """A library/service error as a problem body without ``instance`` (stored as a failed job's ``error``)."""
     errors, context = _split_detail(exc.detail)
-    return problem_body(exc.status, exc.code, exc.message, errors=errors, context=context)
+    return problem_body(status_of(exc), exc.code, exc.message, errors=errors, context=context)
 
 
 def _split_detail(detail: dict[str, Any]) -> tuple[list[Any] | None, dict[str, Any] | None]:
@@ -162,10 +205,11 @@ def validation_errors(errors: Any) -> list[dict[str, str]]:
 async def _calibbev_handler(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, CalibBEVError)
     errors, context = _split_detail(exc.detail)
-    headers = {"WWW-Authenticate": 'ApiKey header="X-API-Key"'} if exc.status == 401 else None
-    if exc.status >= 500:
+    status = status_of(exc)
+    headers = {"WWW-Authenticate": 'ApiKey header="X-API-Key"'} if status == 401 else None
+    if status >= 500:
         log.error("%s %s: %s", request.method, request.url.path, exc.message)
-    return problem_response(exc.status, exc.code, exc.message, request.url.path, headers=headers, errors=errors,
+    return problem_response(status, exc.code, exc.message, request.url.path, headers=headers, errors=errors,
                             context=context)
 
 

@@ -20,6 +20,9 @@ _ALPHABET = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
 ID_PATTERN = r"^[a-z]{2,6}_[0-9A-HJKMNP-TV-Z]{26}$"
 _ID_RE = re.compile(ID_PATTERN)
 
+#: The message of every refused cursor (one that does not decode, or lacks the key its list reads).
+BAD_CURSOR = "cursor: not a cursor returned by this API"
+
 
 def new_id(prefix: str) -> str:
     """A new time-ordered id, e.g. ``job_01JF3Q1M8T0ZC6Y2V4N7R9K5PB``."""
@@ -42,11 +45,12 @@ def encode_cursor(data: dict[str, Any]) -> str:
 
 
 def decode_cursor(cursor: str) -> dict[str, Any]:
+    """The dict inside a cursor; :class:`BadInputError` if ``cursor`` is not base64url JSON of an object."""
     try:
         pad = "=" * (-len(cursor) % 4)
         data = json.loads(base64.urlsafe_b64decode(cursor + pad))
     except (ValueError, TypeError):
-        raise BadInputError("cursor: not a cursor returned by this API") from None
+        raise BadInputError(BAD_CURSOR) from None
     if not isinstance(data, dict):
-        raise BadInputError("cursor: not a cursor returned by this API")
+        raise BadInputError(BAD_CURSOR)
     return data

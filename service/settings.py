@@ -84,8 +84,6 @@ class Settings(BaseSettings):
                                                         "= bf16 where the device has native bf16 units, else fp32")
     batch_size: int = Field(4, ge=1, le=256, description="frames per engine batch (GPU memory vs speed); "
                                                          "cancellation is checked between batches")
-    engine_module: str = Field("calibbev.engine", description="module providing calibrate() and load_model(); "
-                                                              "tests point it at service.testing.engine_double")
     lease_seconds: float = Field(60.0, gt=0, description="a running job whose lease is not renewed for this long "
                                                          "is requeued (or failed after max_attempts)")
     heartbeat_seconds: float | None = Field(None, gt=0, description="lease renewal period (default lease/3)")

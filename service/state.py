@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from service.core.rigs import RigRegistry
 from service.core.uploads import UploadStore
@@ -29,5 +30,6 @@ class Services:
     jobs: JobService
     workers: WorkerRegistry
     dispatcher: Dispatcher
+    engine_factory: Any = None  # service.jobs.execute.EngineFactory: what the embedded worker builds
     supervisor: LocalWorkerSupervisor | None = None
     maintenance: Maintenance | None = None

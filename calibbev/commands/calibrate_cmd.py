@@ -18,8 +18,9 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lidar", help="calibrate only this LiDAR (default: all)")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
     p.add_argument("--max-frames", type=int, default=50)
-    p.add_argument("--start-ns", type=int)
-    p.add_argument("--end-ns", type=int)
+    p.add_argument("--start-ns", type=int, help="time window start, inclusive (ns; MCAP log time, or the frames' "
+                                                "stamps for --frames)")
+    p.add_argument("--end-ns", type=int, help="time window end, exclusive (ns)")
     p.add_argument("--no-refine", action="store_true", help="coarse (implicit) estimate only")
     p.add_argument("--refine-iterations", type=int, default=None, help="explicit refinement steps")
     p.add_argument("--batch-size", type=int, default=4)
@@ -27,6 +28,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="network arithmetic: auto = bf16 where the device has native bf16 units (docs/RESULTS.md)")
     p.add_argument("--tolerance-ms", type=float, default=50.0, help="image-to-sweep sync tolerance (--log)")
+    p.add_argument("--point-fields", type=int, choices=(4, 5), default=4,
+                   help="float32 values per point in .bin clouds (--frames; 4 KITTI, 5 nuScenes)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -36,32 +39,39 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.data.mcap_sync import SyncOptions
+    from calibbev.engine import (
+        CalibrationOptions,
+        FolderSource,
+        InferenceSettings,
+        McapSource,
+        TimeWindow,
+        calibrate,
+        load_model,
+        open_source,
+    )
     from calibbev.errors import BadInputError
     from calibbev.rig import Rig
 
     out = Path(args.out)
     rig = Rig.load(args.rig) if args.rig else None
+    window = TimeWindow(start_ns=args.start_ns, end_ns=args.end_ns)
     if args.log:
-        from calibbev.data.mcap_log import McapFrameSource, SyncOptions
-
-        source = McapFrameSource(args.log, rig, SyncOptions(tolerance_ns=int(args.tolerance_ms * 1e6)))
-        rig = source.rig
+        spec: McapSource | FolderSource = McapSource(
+            path=args.log, window=window, sync=SyncOptions(tolerance_ns=int(args.tolerance_ms * 1e6)))
     else:
-        from calibbev.data.files import FolderFrameSource
-
         if rig is None:
             raise BadInputError("--frames needs --rig")
-        source = FolderFrameSource(args.frames, rig)
-    opts = CalibrationOptions(max_frames=args.max_frames, start_ns=args.start_ns, end_ns=args.end_ns,
-                              refine=not args.no_refine, batch_size=args.batch_size, device=args.device,
-                              precision=args.precision)
-    if args.refine_iterations is not None:
-        opts.refine_iterations = args.refine_iterations
-    model = load_model(args.checkpoint, device=args.device)
+        spec = FolderSource(path=args.frames, window=window, point_fields=args.point_fields)
+    source = open_source(spec, rig)  # errors in the source (a missing file, bad names) before the model loads
+    extra = {"refine_iterations": args.refine_iterations} if args.refine_iterations is not None else {}
+    opts = CalibrationOptions(max_frames=args.max_frames, refine=not args.no_refine,
+                              lidar_ids=[args.lidar] if args.lidar else None, **extra)
+    model = load_model(args.checkpoint, InferenceSettings(device=args.device, precision=args.precision,
+                                                          batch_size=args.batch_size))
     console = Console(stderr=True)
     if args.no_progress:
-        result = calibrate(rig, source, args.lidar, opts, model=model, artifacts_dir=out / "overlays")
+        result = calibrate(source.rig, source, opts, model=model, artifacts_dir=out / "overlays")
     else:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -71,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
             def update(stage: str, fraction: float) -> None:
                 prog.update(task, description=stage, completed=fraction)
 
-            result = calibrate(rig, source, args.lidar, opts, model=model, progress=update,
+            result = calibrate(source.rig, source, opts, model=model, progress=update,
                                artifacts_dir=out / "overlays")
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(result.model_dump_json(indent=2) + "\n")

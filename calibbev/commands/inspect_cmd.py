@@ -28,6 +28,7 @@ def _configure(p: argparse.ArgumentParser) -> None:
 
 def _sync_info(log: Any, rig_path: str | None) -> tuple[Any, str | None, list[str]]:
     """(rig, where it came from, notes)."""
+    from calibbev.data.mcap_rig import draft_rig_from_log
     from calibbev.errors import CalibBEVError, CorruptFileError
     from calibbev.rig import Rig
 
@@ -42,7 +43,7 @@ def _sync_info(log: Any, rig_path: str | None) -> tuple[Any, str | None, list[st
     if rig is not None:
         return rig, "embedded", notes
     try:
-        rig = log.draft_rig()
+        rig = draft_rig_from_log(log)
     except CalibBEVError as exc:
         notes.append(f"no rig given, none embedded, and none could be drafted: {exc.message}")
         return None, None, notes
@@ -57,7 +58,8 @@ def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float =
     ``skipped`` plus ``summary_present``, ``warnings``, ``notes``, ``rig_source``, ``inventory`` and ``sync``."""
     import warnings as _warnings
 
-    from calibbev.data.mcap_log import McapSalvageWarning, SyncOptions, open_log
+    from calibbev.data.mcap_frames import SyncOptions, iter_frames, sync
+    from calibbev.data.mcap_log import McapSalvageWarning, open_log
 
     log = open_log(path)
     with _warnings.catch_warnings():
@@ -71,11 +73,11 @@ def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float =
             opt = SyncOptions(tolerance_ns=round(tolerance_ms * 1e6), reference_lidar=reference_lidar,
                               allow_partial=allow_partial, max_frames=max_frames, attach_gt_rig=False)
             if decode:
-                for _ in log.iter_frames(rig, opt):
+                for _ in iter_frames(log, rig, opt):
                     pass
                 report = log.sync_report
             else:
-                report = log.sync(rig, opt)
+                report = sync(log, rig, opt)
     warnings_ = list(inv.warnings)
     if report is not None:
         warnings_ += [w for w in report.warnings if w not in warnings_]

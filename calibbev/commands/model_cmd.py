@@ -18,7 +18,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
 
 @command("model-info", "parameter counts, volume and feature sizes, and MACs of a model preset", _configure)
 def run(args: argparse.Namespace) -> int:
-    from calibbev.model.config import get_config, parse_set_args
+    from calibbev.config_model import parse_set_args
+    from calibbev.model.config import get_config
     from calibbev.model.info import model_info
 
     cfg = get_config(args.preset, parse_set_args(args.set))

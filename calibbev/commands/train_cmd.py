@@ -28,7 +28,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 
 @command("train", "train the CalibBEV model (both stages; torchrun for several processes)", _configure_train)
 def run_train(args: argparse.Namespace) -> int:
-    from calibbev.model.config import load_config_file, parse_set_args
+    from calibbev.config_model import load_config_file, parse_set_args
     from calibbev.train import train
     from calibbev.train_config import get_train_config
 
@@ -55,29 +55,44 @@ def _configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cameras", type=int, help="use only the first N cameras of each frame")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="network arithmetic, as the engine runs it (auto = bf16 where the device has native bf16)")
     p.add_argument("--cache-dir", help="where synthetic test frames are rendered and cached (default var/cache)")
-    p.add_argument("--histogram", help="error histogram PNG (default: next to the checkpoint)")
+    p.add_argument("--out", help="also write the JSON summary to this file")
+    p.add_argument("--histogram", nargs="?", const="", default=None, metavar="PNG",
+                   help="write the error histogram (default name: beside --out, else in the working directory)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
 
 
 @command("evaluate", "evaluate a checkpoint: RTE/RRE mean ± std, accuracy, coarse and final", _configure_eval)
 def run_eval(args: argparse.Namespace) -> int:
+    from calibbev.engine import InferenceSettings
     from calibbev.evaluate import evaluate_checkpoint, format_table, json_summary, write_histogram
     from calibbev.weights import default_checkpoint
 
     ckpt = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
-    res = evaluate_checkpoint(ckpt, args.data, args.protocol, frames=args.frames, seed=args.seed,
-                              batch_size=args.batch_size, device=args.device, cache_dir=args.cache_dir,
-                              progress=lambda m: print(m, file=sys.stderr), max_cameras=args.cameras)
-    hist = Path(args.histogram) if args.histogram else ckpt.with_name(
-        f"{ckpt.stem}-{args.protocol}-errors.png")
-    try:
-        write_histogram(res, hist, title=f"{ckpt.name} on {args.data} ({args.protocol}, n={res['final']['n']})")
-    except OSError as exc:  # a read-only checkpoint folder must not lose the numbers
-        print(f"could not write the histogram {hist}: {exc}", file=sys.stderr)
+    runtime = InferenceSettings(device=args.device, precision=args.precision, batch_size=args.batch_size)
+    res = evaluate_checkpoint(ckpt, args.data, args.protocol, frames=args.frames, seed=args.seed, runtime=runtime,
+                              cache_dir=args.cache_dir, progress=lambda m: print(m, file=sys.stderr),
+                              max_cameras=args.cameras)
+    summary = {**json_summary(res), "meta": res["meta"]}
+    hist = None
+    if args.histogram is not None:
+        name = f"{ckpt.stem}-{args.protocol}-errors.png"
+        hist = Path(args.histogram) if args.histogram else (Path(args.out).parent if args.out else Path()) / name
+        try:
+            write_histogram(res, hist, title=f"{ckpt.name} on {args.data} ({args.protocol}, n={res['final']['n']})")
+            summary["histogram"] = str(hist)
+        except OSError as exc:  # an unwritable folder must not lose the numbers
+            print(f"could not write the histogram {hist}: {exc}", file=sys.stderr)
+            hist = None
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
-        print(json.dumps({**json_summary(res), "meta": res["meta"], "histogram": str(hist)}, indent=2))
+        print(json.dumps(summary, indent=2))
     else:
         print(format_table(res, f"{ckpt} — {args.data}, {args.protocol}, seed {args.seed}"))
-        print(f"histogram: {hist}")
+        if hist is not None:
+            print(f"histogram: {hist}")
     return 0

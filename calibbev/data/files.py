@@ -32,10 +32,16 @@ Frame folders
 ``sensor_id`` is a sensor id of the rig (cameras take image files, LiDARs cloud files), ``frame_index`` a decimal
 integer grouping the files of one frame (leading zeros do not matter), and the optional ``stamp_ns`` the capture time
 in integer nanoseconds (0 when absent). See ``docs/DATA_READERS.md``.
+
+A folder may instead list its files in a ``manifest.json`` (:class:`FrameManifest`): each entry names a plain file of
+the folder with its sensor id, frame index, stamp and, optionally, its SHA-256, which is checked when the file is
+read. This is how the service stores uploaded frames (under generated names, since sensor ids may contain ``/``),
+and any tool can write one to keep its own file names.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import re
 import struct
@@ -46,7 +52,9 @@ from typing import Literal
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from calibbev.config_model import ConfigModel
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.errors import (
     BadInputError,
@@ -70,14 +78,16 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8\xff"
 
 
-@dataclass(frozen=True)
-class DecodeLimits:
-    """Upper bounds checked before (or while) decoding, so that a hostile file cannot exhaust memory."""
+class DecodeLimits(ConfigModel):
+    """Upper bounds checked before (or while) decoding, so that a hostile file cannot exhaust memory. Frozen (shared
+    defaults); :meth:`~calibbev.config_model.ConfigModel.replace` makes a validated copy."""
 
-    max_bytes: int = 512 * 2**20  # size of one file
-    max_image_side: int = 8192  # width and height, pixels
-    max_image_pixels: int = 40_000_000  # width * height
-    max_points: int = 5_000_000  # points in one cloud (before dropping non-finite ones)
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    max_bytes: int = Field(512 * 2**20, gt=0)  # size of one file
+    max_image_side: int = Field(8192, gt=0)  # width and height, pixels
+    max_image_pixels: int = Field(40_000_000, gt=0)  # width * height
+    max_points: int = Field(5_000_000, gt=0)  # points in one cloud (before dropping non-finite ones)
 
 
 DEFAULT_LIMITS = DecodeLimits()
@@ -565,12 +575,51 @@ _TAIL = re.compile(r"^(\d{1,18})(?:__(\d{1,20}))?$")
 
 @dataclass(frozen=True)
 class FrameFile:
-    """One file of a frame folder, parsed from its name ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>``."""
+    """One file of a frame folder: parsed from its name ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>``, or
+    listed in the folder's manifest (then with its expected SHA-256)."""
 
     path: Path
     sensor_id: str
     frame_index: int
     stamp_ns: int
+    sha256: str | None = None
+
+
+MANIFEST_NAME = "manifest.json"
+MAX_MANIFEST_BYTES = 16 * 2**20
+
+
+class FrameManifestEntry(BaseModel):
+    """One file of a frame folder's manifest."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    file: str = Field(min_length=1, max_length=255)  # a plain file name inside the folder
+    sensor_id: str = Field(min_length=1)
+    frame_index: int = Field(ge=0, le=10**18)
+    stamp_ns: int = Field(0, ge=0, le=2**63 - 1)
+    sha256: str | None = Field(None, pattern=r"^[0-9a-f]{64}$")  # checked when the file is read
+    bytes: int | None = Field(None, ge=0)  # informative
+
+
+class FrameManifest(BaseModel):
+    """``manifest.json`` of a frame folder: its files, and the float32 values per point of its ``.bin`` clouds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    point_fields: Literal[4, 5] | None = None
+    files: list[FrameManifestEntry] = Field(max_length=1_000_000)
+
+    @classmethod
+    def read(cls, path: Path) -> FrameManifest:
+        """Parse and validate a manifest file; a broken one is a :class:`CorruptFileError` naming the problem."""
+        if path.stat().st_size > MAX_MANIFEST_BYTES:
+            raise LimitExceededError(f"{path}: manifest is over {MAX_MANIFEST_BYTES} bytes")
+        try:
+            return cls.model_validate_json(path.read_bytes())
+        except ValidationError as exc:
+            errs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()[:5])
+            raise CorruptFileError(f"{path}: not a valid frame manifest ({errs})") from None
 
 
 def parse_frame_file_name(name: str, sensor_ids: list[str]) -> tuple[str, int, int]:
@@ -595,10 +644,26 @@ def parse_frame_file_name(name: str, sensor_ids: list[str]) -> tuple[str, int, i
     )
 
 
+def _check_kind(name: str, sid: str, kinds: dict[str, str]) -> None:
+    is_image = name.lower().endswith(IMAGE_EXTENSIONS)
+    if (kinds[sid] == "camera") != is_image:
+        want = "an image (.png/.jpg)" if kinds[sid] == "camera" else "a cloud (.bin/.npy/.pcd)"
+        raise BadInputError(f"{name}: sensor {sid!r} is a {kinds[sid]}, expected {want}")
+
+
+def _add(frames: dict[int, dict[str, FrameFile]], problems: list[str], ff: FrameFile) -> None:
+    slot = frames.setdefault(ff.frame_index, {})
+    if ff.sensor_id in slot:
+        problems.append(f"{ff.path.name}: frame {ff.frame_index} already has {slot[ff.sensor_id].path.name} for "
+                        f"{ff.sensor_id!r}")
+        return
+    slot[ff.sensor_id] = ff
+
+
 class FolderFrameSource:
-    """Frames from a folder of files named ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>`` (see the module
-    docstring). The folder is scanned on construction (names only, so naming errors surface at once); files are
-    decoded lazily, frame by frame, in increasing ``frame_index``.
+    """Frames from a folder of files named ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>``, or listed in its
+    ``manifest.json`` (see the module docstring). The folder is scanned on construction (names only, so naming errors
+    surface at once); files are decoded lazily, frame by frame, in increasing ``frame_index``.
 
     A frame's ``timestamp_ns`` is its first LiDAR file's stamp (else its first image's; 0 when the names carry
     none). Cameras or LiDARs missing from a frame are simply absent from it. Frames are checked against the rig
@@ -623,6 +688,25 @@ class FolderFrameSource:
         self.on_nonfinite: NonFinite = on_nonfinite
         self.limits = limits
         kinds = {s.id: s.type for s in rig.sensors}
+        manifest = self.root / MANIFEST_NAME
+        if manifest.is_file():
+            frames, problems = self._from_manifest(FrameManifest.read(manifest), kinds)
+        else:
+            frames, problems = self._from_names(kinds)
+        if problems:
+            shown = "; ".join(problems[:10]) + (f"; ... ({len(problems) - 10} more)" if len(problems) > 10 else "")
+            what = "its manifest" if manifest.is_file() else "the frame naming"
+            raise BadInputError(f"{self.root}: {len(problems)} file(s) do not fit {what}: {shown}",
+                                detail={"problems": problems})
+        if not frames:
+            raise InsufficientDataError(f"{self.root}: no frame files (expected names like "
+                                          f"'{rig.sensors[0].id}__000000.<ext>')")
+        if len(frames) > max_frames:
+            raise LimitExceededError(f"{self.root}: {len(frames)} frames, the limit is {max_frames}")
+        self._frames = [frames[i] for i in sorted(frames)]
+        self._indices = sorted(frames)
+
+    def _from_names(self, kinds: dict[str, str]) -> tuple[dict[int, dict[str, FrameFile]], list[str]]:
         frames: dict[int, dict[str, FrameFile]] = {}
         problems: list[str] = []
         for p in sorted(self.root.iterdir()):
@@ -633,29 +717,35 @@ class FolderFrameSource:
                 continue
             try:
                 sid, idx, stamp = parse_frame_file_name(p.name, list(kinds))
-                is_image = p.suffix.lower() in IMAGE_EXTENSIONS
-                if (kinds[sid] == "camera") != is_image:
-                    want = "an image (.png/.jpg)" if kinds[sid] == "camera" else "a cloud (.bin/.npy/.pcd)"
-                    raise BadInputError(f"{p.name}: sensor {sid!r} is a {kinds[sid]}, expected {want}")
+                _check_kind(p.name, sid, kinds)
             except BadInputError as exc:
                 problems.append(exc.message)
                 continue
-            slot = frames.setdefault(idx, {})
-            if sid in slot:
-                problems.append(f"{p.name}: frame {idx} already has {slot[sid].path.name} for {sid!r}")
+            _add(frames, problems, FrameFile(p, sid, idx, stamp))
+        return frames, problems
+
+    def _from_manifest(self, m: FrameManifest, kinds: dict[str, str]
+                       ) -> tuple[dict[int, dict[str, FrameFile]], list[str]]:
+        if m.point_fields is not None and m.point_fields != self.point_fields:
+            raise BadInputError(f"{self.root}: its manifest says {m.point_fields} float32 values per point in .bin "
+                                f"clouds, the reader was asked for {self.point_fields} (point_fields)")
+        frames: dict[int, dict[str, FrameFile]] = {}
+        problems: list[str] = []
+        for e in m.files:
+            p = self.root / e.file
+            try:
+                if Path(e.file).name != e.file or e.file.startswith(".") or e.file == MANIFEST_NAME:
+                    raise BadInputError(f"{e.file!r}: manifest entries must name plain files of the folder")
+                if e.sensor_id not in kinds:
+                    raise BadInputError(f"{e.file}: sensor {e.sensor_id!r} is not a sensor of the rig")
+                _check_kind(e.file, e.sensor_id, kinds)
+                if not p.is_file():
+                    raise BadInputError(f"{e.file}: listed in the manifest but not a file of the folder")
+            except BadInputError as exc:
+                problems.append(exc.message)
                 continue
-            slot[sid] = FrameFile(p, sid, idx, stamp)
-        if problems:
-            shown = "; ".join(problems[:10]) + (f"; ... ({len(problems) - 10} more)" if len(problems) > 10 else "")
-            raise BadInputError(f"{self.root}: {len(problems)} file(s) do not fit the frame naming: {shown}",
-                                detail={"problems": problems})
-        if not frames:
-            raise InsufficientDataError(f"{self.root}: no frame files (expected names like "
-                                          f"'{rig.sensors[0].id}__000000.<ext>')")
-        if len(frames) > max_frames:
-            raise LimitExceededError(f"{self.root}: {len(frames)} frames, the limit is {max_frames}")
-        self._frames = [frames[i] for i in sorted(frames)]
-        self._indices = sorted(frames)
+            _add(frames, problems, FrameFile(p, e.sensor_id, e.frame_index, e.stamp_ns, e.sha256))
+        return frames, problems
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -671,10 +761,14 @@ class FolderFrameSource:
         clouds: dict[str, LidarSweep] = {}
         dropped: dict[str, int] = {}
         for sid, ff in files.items():
+            data = _read_bytes(ff.path, self.limits)
+            if ff.sha256 is not None and hashlib.sha256(data).hexdigest() != ff.sha256:
+                raise CorruptFileError(f"{ff.path}: its SHA-256 is not the manifest's: the file changed after it was "
+                                       "stored")
             if ff.path.suffix.lower() in IMAGE_EXTENSIONS:
-                images[sid] = CameraImage(read_image(ff.path, self.limits), ff.stamp_ns)
+                images[sid] = CameraImage(decode_image_bytes(data, str(ff.path), self.limits), ff.stamp_ns)
             else:
-                dc = read_cloud(ff.path, self.point_fields, self.on_nonfinite, self.limits)
+                dc = decode_cloud_bytes(data, str(ff.path), self.point_fields, self.on_nonfinite, self.limits)
                 clouds[sid] = LidarSweep(dc.points, ff.stamp_ns)
                 dropped[sid] = dc.n_nonfinite
         stamps = [files[s].stamp_ns for s in clouds] or [files[s].stamp_ns for s in images]

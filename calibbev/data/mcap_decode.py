@@ -25,7 +25,9 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from pydantic import ConfigDict, Field
 
+from calibbev.config_model import ConfigModel
 from calibbev.errors import CorruptFileError, LimitExceededError, UnsupportedFormatError
 
 MiB = 1024 * 1024
@@ -35,18 +37,20 @@ MiB = 1024 * 1024
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class McapLimits:
-    """Upper bounds checked before anything big is allocated. Exceeding one raises :class:`LimitExceededError`."""
+class McapLimits(ConfigModel):
+    """Upper bounds checked before anything big is allocated. Exceeding one raises :class:`LimitExceededError`.
+    Frozen (shared defaults); :meth:`~calibbev.config_model.ConfigModel.replace` makes a validated copy."""
 
-    max_record_bytes: int = 256 * MiB  # any top-level record, and a chunk's compressed and uncompressed size
-    max_message_bytes: int = 256 * MiB  # one message's payload
-    max_image_width: int = 8192  # pixels
-    max_image_height: int = 8192  # pixels
-    max_points: int = 4_000_000  # points in one cloud (width * height, before dropping invalid points)
-    max_channels: int = 10_000  # channels in one file
-    max_schemas: int = 10_000  # schemas in one file
-    max_metadata_bytes: int = 16 * MiB  # the rig JSON embedded as metadata, and any metadata record we parse
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    max_record_bytes: int = Field(256 * MiB, gt=0)  # any top-level record; a chunk's compressed and uncompressed size
+    max_message_bytes: int = Field(256 * MiB, gt=0)  # one message's payload
+    max_image_width: int = Field(8192, gt=0)  # pixels
+    max_image_height: int = Field(8192, gt=0)  # pixels
+    max_points: int = Field(4_000_000, gt=0)  # points in one cloud (width * height, before dropping invalid points)
+    max_channels: int = Field(10_000, gt=0)  # channels in one file
+    max_schemas: int = Field(10_000, gt=0)  # schemas in one file
+    max_metadata_bytes: int = Field(16 * MiB, gt=0)  # the embedded rig JSON, and any metadata record we parse
 
 
 DEFAULT_LIMITS = McapLimits()

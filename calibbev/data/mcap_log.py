@@ -1,10 +1,14 @@
-"""MCAP logs: inventory, bounded streaming reads, synchronised frames, and the rig a log carries.
+"""MCAP logs: inventory, metadata, bounded streaming reads and the rig a log carries (low-level reading).
 
     log = open_log("drive.mcap")
     log.inventory()                      # topics, schemas, encodings, counts, time range (summary section only)
-    for frame in log.iter_frames(rig):   # one streaming pass, frames yielded as they complete
+    log.embedded_rig()                   # the rig in the ``calibbev.rig`` metadata record, or None
+    for schema, channel, message, decoded in log.iter_decoded({"/tf_static"}):
         ...
-    log.sync_report                      # what was synced, skipped and why
+
+Synchronised frames are :mod:`calibbev.data.mcap_frames` (``iter_frames(log, rig)``, ``sync(log, rig)``,
+``McapFrameSource``; the latest pass's report is left in ``log.sync_report``); a rig drafted from the log's camera
+infos and static transforms is :func:`calibbev.data.mcap_rig.draft_rig_from_log`. This module imports neither.
 
 Reading is one pass in file order, never a whole-file sort (mcap's ``log_time_order=True`` would sort in memory).
 With a summary section the pass walks the chunk index (``make_reader(...).get_summary()``), skipping chunks outside
@@ -12,7 +16,9 @@ the time window or without a wanted topic, exactly as ``iter_messages(log_time_o
 own (on mcap's ``Chunk``/``breakup_chunk`` records) so that every chunk's sizes are checked against
 :class:`McapLimits` *before* it is read, and a corrupt chunk is skipped and counted instead of ending the read.
 Without a summary (or with an unreadable one, e.g. a truncated file) the pass is mcap's ``StreamReader`` over the
-records, which stops at the first damage.
+records, which stops at the first damage. Both passes feed the same record loop (``McapLog._iter_messages``): it
+collects channels and schemas (counted against ``McapLimits.max_channels`` / ``max_schemas``), stores metadata and
+yields the wanted messages.
 
 Damage: an empty file, a wrong magic or a file with nothing readable raises :class:`CorruptFileError`. When messages
 could be read before (or around) the damage they are used, and a :class:`McapSalvageWarning` plus the report's
@@ -26,34 +32,22 @@ import re
 import struct
 import warnings
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.data.mcap_decode import (
     DEFAULT_LIMITS,
-    CloudMessage,
     Decoded,
-    ImageMessage,
     McapLimits,
     MessageDecodeError,
     MessageDecoder,
     kind_of,
-    message_stamp,
 )
-from calibbev.data.mcap_sync import Entry, StreamSynchronizer, SyncedSet, SyncOptions, SyncReport
+from calibbev.data.mcap_sync import SyncReport
 from calibbev.data.mcap_write import RIG_METADATA_NAME
-from calibbev.errors import (
-    BadInputError,
-    CalibBEVError,
-    CorruptFileError,
-    LimitExceededError,
-    NotFoundError,
-    RigValidationError,
-    UnsupportedFormatError,
-)
+from calibbev.errors import BadInputError, CorruptFileError, LimitExceededError, NotFoundError, RigValidationError
 from calibbev.rig import Rig
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -172,7 +166,7 @@ def _describe(exc: BaseException) -> str:
 
 class McapLog:
     """A handle on one MCAP file. Cheap to create; each read opens the file itself, so one handle can serve several
-    passes (and :class:`McapFrameSource` can be iterated repeatedly). Not thread-safe."""
+    passes (and :class:`~calibbev.data.mcap_frames.McapFrameSource` can be iterated repeatedly). Not thread-safe."""
 
     def __init__(self, path: str | Path, limits: McapLimits | None = None, validate_crcs: bool = True) -> None:
         self.path = Path(path)
@@ -185,7 +179,7 @@ class McapLog:
         self._header: tuple[str, str] = ("", "")
         self._inventory: Inventory | None = None
         self._metadata: dict[str, dict[str, str]] | None = None
-        self.sync_report: SyncReport | None = None
+        self.sync_report: SyncReport | None = None  # the latest frame pass's report (set by calibbev.data.mcap_frames)
 
     # -- file checks ---------------------------------------------------------------------------------------------------
 
@@ -306,154 +300,162 @@ class McapLog:
 
     def _iter_indexed(self, state: _PassState, topics: set[str] | None, start_ns: int | None, end_ns: int | None,
                       strict: bool) -> Iterator[tuple[Any, Any, Any]]:
-        from mcap.data_stream import ReadDataStream
-        from mcap.opcode import Opcode
-        from mcap.records import Channel, Chunk, Message, Schema
-        from mcap.stream_reader import breakup_chunk
-
+        """The pass over the summary's chunk index: channels and schemas from the summary, then the records of every
+        wanted chunk through :meth:`_iter_messages`."""
         summary = self._summary
         state.schemas.update(summary.schemas)
         state.channels.update(summary.channels)
-        lim = self.limits
         with open(self.path, "rb") as f:
-            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-                if start_ns is not None and ci.message_end_time < start_ns:
-                    continue
-                if end_ns is not None and ci.message_start_time >= end_ns:
-                    continue
-                chunk_topics = {state.channels[c].topic for c in ci.message_index_offsets if c in state.channels}
-                if topics is not None and ci.message_index_offsets and not (chunk_topics & topics):
-                    continue
-                if max(ci.chunk_length, ci.uncompressed_size) > lim.max_record_bytes:
+            yield from self._iter_messages(state, self._indexed_records(f, state, topics, start_ns, end_ns, strict),
+                                           topics, start_ns, end_ns, strict)
+
+    def _indexed_records(self, f: Any, state: _PassState, topics: set[str] | None, start_ns: int | None,
+                         end_ns: int | None, strict: bool) -> Iterator[Any]:
+        """The records of each chunk the index says may hold wanted messages, in file order; every chunk's sizes are
+        checked against the limits before it is read, and an unreadable chunk is recorded as damage and skipped."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.opcode import Opcode
+        from mcap.records import Chunk
+        from mcap.stream_reader import breakup_chunk
+
+        lim = self.limits
+        for ci in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            if start_ns is not None and ci.message_end_time < start_ns:
+                continue
+            if end_ns is not None and ci.message_start_time >= end_ns:
+                continue
+            chunk_topics = {state.channels[c].topic for c in ci.message_index_offsets if c in state.channels}
+            if topics is not None and ci.message_index_offsets and not (chunk_topics & topics):
+                continue
+            if max(ci.chunk_length, ci.uncompressed_size) > lim.max_record_bytes:
+                raise LimitExceededError(
+                    f"{self.path}: chunk at offset {ci.chunk_start_offset} is {ci.chunk_length} bytes "
+                    f"({ci.uncompressed_size} uncompressed), over the limit of {lim.max_record_bytes} "
+                    f"(McapLimits.max_record_bytes); topics in it: {', '.join(sorted(chunk_topics)) or '?'}",
+                    detail={"topics": sorted(chunk_topics)})
+            try:
+                f.seek(ci.chunk_start_offset)
+                opcode, length = struct.unpack("<BQ", f.read(9))
+                if opcode != Opcode.CHUNK or length > lim.max_record_bytes:
+                    raise CorruptFileError(f"expected a chunk record, found opcode {opcode:#x} length {length}")
+                raw = f.read(length)
+                if len(raw) != length:
+                    raise CorruptFileError(f"chunk has {len(raw)} of {length} bytes")
+                chunk = Chunk.read(ReadDataStream(io.BytesIO(raw)))
+                if len(chunk.data) != ci.compressed_size:
+                    raise CorruptFileError(f"chunk holds {len(chunk.data)} data bytes, its index says "
+                                           f"{ci.compressed_size}")
+                if chunk.uncompressed_size > lim.max_record_bytes:
                     raise LimitExceededError(
-                        f"{self.path}: chunk at offset {ci.chunk_start_offset} is {ci.chunk_length} bytes "
-                        f"({ci.uncompressed_size} uncompressed), over the limit of {lim.max_record_bytes} "
-                        f"(McapLimits.max_record_bytes); topics in it: {', '.join(sorted(chunk_topics)) or '?'}",
-                        detail={"topics": sorted(chunk_topics)})
-                try:
-                    f.seek(ci.chunk_start_offset)
-                    opcode, length = struct.unpack("<BQ", f.read(9))
-                    if opcode != Opcode.CHUNK or length > lim.max_record_bytes:
-                        raise CorruptFileError(f"expected a chunk record, found opcode {opcode:#x} length {length}")
-                    raw = f.read(length)
-                    if len(raw) != length:
-                        raise CorruptFileError(f"chunk has {len(raw)} of {length} bytes")
-                    chunk = Chunk.read(ReadDataStream(io.BytesIO(raw)))
-                    if len(chunk.data) != ci.compressed_size:
-                        raise CorruptFileError(f"chunk holds {len(chunk.data)} data bytes, its index says "
-                                               f"{ci.compressed_size}")
-                    if chunk.uncompressed_size > lim.max_record_bytes:
-                        raise LimitExceededError(
-                            f"{self.path}: chunk at offset {ci.chunk_start_offset} claims {chunk.uncompressed_size} "
-                            f"uncompressed bytes, over the limit of {lim.max_record_bytes} "
-                            "(McapLimits.max_record_bytes)")
-                    records = breakup_chunk(chunk, validate_crc=self.validate_crcs)
-                except LimitExceededError:
-                    raise
-                except Exception as exc:  # zstd/lz4/CRC/struct errors: this chunk is damaged, the next may be fine
-                    state.chunks_failed += 1
-                    self._damage(state, f"chunk at offset {ci.chunk_start_offset} is unreadable ({_describe(exc)})",
-                                 strict)
-                    continue
-                state.chunk_count += 1
-                state.compression.add(chunk.compression or "none")
-                for rec in records:
-                    if isinstance(rec, Message):
-                        ch = state.channels.get(rec.channel_id)
-                        if ch is None:
-                            self._damage(state, f"message for unknown channel id {rec.channel_id}", strict)
-                            continue
-                        if topics is not None and ch.topic not in topics:
-                            continue
-                        if (start_ns is not None and rec.log_time < start_ns) or (
-                                end_ns is not None and rec.log_time >= end_ns):
-                            continue
-                        self._check_message(ch, rec)
-                        state.messages += 1
-                        yield state.schemas.get(ch.schema_id), ch, rec
-                    elif isinstance(rec, Channel):
-                        state.channels[rec.id] = rec
-                    elif isinstance(rec, Schema):
-                        state.schemas[rec.id] = rec
+                        f"{self.path}: chunk at offset {ci.chunk_start_offset} claims {chunk.uncompressed_size} "
+                        f"uncompressed bytes, over the limit of {lim.max_record_bytes} "
+                        "(McapLimits.max_record_bytes)")
+                records = breakup_chunk(chunk, validate_crc=self.validate_crcs)
+            except LimitExceededError:
+                raise
+            except Exception as exc:  # zstd/lz4/CRC/struct errors: this chunk is damaged, the next may be fine
+                state.chunks_failed += 1
+                self._damage(state, f"chunk at offset {ci.chunk_start_offset} is unreadable ({_describe(exc)})",
+                             strict)
+                continue
+            state.chunk_count += 1
+            state.compression.add(chunk.compression or "none")
+            yield from records
 
     def _iter_stream(self, state: _PassState, topics: set[str] | None, start_ns: int | None, end_ns: int | None,
                      strict: bool) -> Iterator[tuple[Any, Any, Any]]:
+        """The pass over the records in file order (no summary, or an unusable one), through :meth:`_iter_messages`."""
+        with open(self.path, "rb") as f:
+            yield from self._iter_messages(state, self._streamed_records(f, state, start_ns, end_ns, strict),
+                                           topics, start_ns, end_ns, strict)
+
+    def _streamed_records(self, f: Any, state: _PassState, start_ns: int | None, end_ns: int | None,
+                          strict: bool) -> Iterator[Any]:
+        """Every record of the file in order, with the records of each chunk in the time window in place of the
+        chunk; the first damage that the stream cannot step over ends it (recorded as damage)."""
         from mcap.exceptions import RecordLengthLimitExceeded
-        from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+        from mcap.records import Chunk
         from mcap.stream_reader import StreamReader, breakup_chunk
 
         lim = self.limits
-        with open(self.path, "rb") as f:
-            reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=self.validate_crcs,
-                                  record_size_limit=lim.max_record_bytes)
-            records = reader.records
-            while True:
-                try:
-                    rec = next(records)
-                except StopIteration:
-                    break
-                except RecordLengthLimitExceeded as exc:
-                    m = re.search(r"length (\d+)", str(exc))
-                    length = int(m.group(1)) if m else 0
-                    remaining = self.size - f.tell()
-                    if 0 < length <= remaining:
-                        raise LimitExceededError(
-                            f"{self.path}: a record of {length} bytes at offset {f.tell() - 9}, over the limit of "
-                            f"{lim.max_record_bytes} (McapLimits.max_record_bytes)") from None
-                    self._damage(state, f"record at offset {f.tell() - 9} claims {length} bytes but only {remaining} "
-                                 "remain: the file is truncated or corrupt", strict)
-                    break
-                except Exception as exc:  # EndOfFile, struct.error, CRC errors... : the stream cannot go on
-                    where = f"at offset {f.tell()} of {self.size}"
-                    if type(exc).__name__ == "EndOfFile" or isinstance(exc, struct.error):
-                        self._damage(state, f"file ends unexpectedly {where} (truncated; no footer)", strict)
-                    else:
-                        self._damage(state, f"unreadable record {where} ({_describe(exc)})", strict)
-                    break
-                if isinstance(rec, Chunk):
-                    if rec.uncompressed_size > lim.max_record_bytes:
-                        raise LimitExceededError(
-                            f"{self.path}: a chunk claims {rec.uncompressed_size} uncompressed bytes, over the limit "
-                            f"of {lim.max_record_bytes} (McapLimits.max_record_bytes)")
-                    if start_ns is not None and rec.message_end_time < start_ns:
-                        continue
-                    if end_ns is not None and rec.message_start_time >= end_ns:
-                        continue
-                    try:
-                        inner = breakup_chunk(rec, validate_crc=self.validate_crcs)
-                    except Exception as exc:  # the chunk's framing was fine: skip it and go on
-                        state.chunks_failed += 1
-                        self._damage(state, f"a chunk near offset {f.tell()} is unreadable ({_describe(exc)})",
-                                     strict)
-                        continue
-                    state.chunk_count += 1
-                    state.compression.add(rec.compression or "none")
+        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=self.validate_crcs,
+                              record_size_limit=lim.max_record_bytes)
+        records = reader.records
+        while True:
+            try:
+                rec = next(records)
+            except StopIteration:
+                break
+            except RecordLengthLimitExceeded as exc:
+                m = re.search(r"length (\d+)", str(exc))
+                length = int(m.group(1)) if m else 0
+                remaining = self.size - f.tell()
+                if 0 < length <= remaining:
+                    raise LimitExceededError(
+                        f"{self.path}: a record of {length} bytes at offset {f.tell() - 9}, over the limit of "
+                        f"{lim.max_record_bytes} (McapLimits.max_record_bytes)") from None
+                self._damage(state, f"record at offset {f.tell() - 9} claims {length} bytes but only {remaining} "
+                             "remain: the file is truncated or corrupt", strict)
+                break
+            except Exception as exc:  # EndOfFile, struct.error, CRC errors... : the stream cannot go on
+                where = f"at offset {f.tell()} of {self.size}"
+                if type(exc).__name__ == "EndOfFile" or isinstance(exc, struct.error):
+                    self._damage(state, f"file ends unexpectedly {where} (truncated; no footer)", strict)
                 else:
-                    inner = [rec]
-                for r in inner:
-                    if isinstance(r, Message):
-                        ch = state.channels.get(r.channel_id)
-                        if ch is None:
-                            self._damage(state, f"message for unknown channel id {r.channel_id}", strict)
-                            continue
-                        if topics is not None and ch.topic not in topics:
-                            continue
-                        if (start_ns is not None and r.log_time < start_ns) or (
-                                end_ns is not None and r.log_time >= end_ns):
-                            continue
-                        self._check_message(ch, r)
-                        state.messages += 1
-                        yield state.schemas.get(ch.schema_id), ch, r
-                    elif isinstance(r, Channel):
-                        state.channels[r.id] = r
-                        self._check_counts(len(state.channels), len(state.schemas))
-                    elif isinstance(r, Schema):
-                        state.schemas[r.id] = r
-                        self._check_counts(len(state.channels), len(state.schemas))
-                    elif isinstance(r, Metadata):
-                        self._store_metadata(state.metadata, r.name, r.metadata)
-                    elif isinstance(r, (Footer, DataEnd)):
-                        state.footer_seen = state.footer_seen or isinstance(r, Footer)
+                    self._damage(state, f"unreadable record {where} ({_describe(exc)})", strict)
+                break
+            if not isinstance(rec, Chunk):
+                yield rec
+                continue
+            if rec.uncompressed_size > lim.max_record_bytes:
+                raise LimitExceededError(
+                    f"{self.path}: a chunk claims {rec.uncompressed_size} uncompressed bytes, over the limit "
+                    f"of {lim.max_record_bytes} (McapLimits.max_record_bytes)")
+            if start_ns is not None and rec.message_end_time < start_ns:
+                continue
+            if end_ns is not None and rec.message_start_time >= end_ns:
+                continue
+            try:
+                inner = breakup_chunk(rec, validate_crc=self.validate_crcs)
+            except Exception as exc:  # the chunk's framing was fine: skip it and go on
+                state.chunks_failed += 1
+                self._damage(state, f"a chunk near offset {f.tell()} is unreadable ({_describe(exc)})", strict)
+                continue
+            state.chunk_count += 1
+            state.compression.add(rec.compression or "none")
+            yield from inner
+
+    def _iter_messages(self, state: _PassState, records: Iterable[Any], topics: set[str] | None,
+                       start_ns: int | None, end_ns: int | None, strict: bool) -> Iterator[tuple[Any, Any, Any]]:
+        """The one loop over records, for both passes: ``(schema, channel, message)`` for each message of a wanted
+        topic in ``[start_ns, end_ns)`` (checked against the message size limit); channels and schemas are collected
+        (and counted against the limits), metadata stored, a footer noted."""
+        from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+
+        for rec in records:
+            if isinstance(rec, Message):
+                ch = state.channels.get(rec.channel_id)
+                if ch is None:
+                    self._damage(state, f"message for unknown channel id {rec.channel_id}", strict)
+                    continue
+                if topics is not None and ch.topic not in topics:
+                    continue
+                if (start_ns is not None and rec.log_time < start_ns) or (
+                        end_ns is not None and rec.log_time >= end_ns):
+                    continue
+                self._check_message(ch, rec)
+                state.messages += 1
+                yield state.schemas.get(ch.schema_id), ch, rec
+            elif isinstance(rec, Channel):
+                state.channels[rec.id] = rec
+                self._check_counts(len(state.channels), len(state.schemas))
+            elif isinstance(rec, Schema):
+                state.schemas[rec.id] = rec
+                self._check_counts(len(state.channels), len(state.schemas))
+            elif isinstance(rec, Metadata):
+                self._store_metadata(state.metadata, rec.name, rec.metadata)
+            elif isinstance(rec, (Footer, DataEnd)):
+                state.footer_seen = state.footer_seen or isinstance(rec, Footer)
 
     def _store_metadata(self, into: dict[str, dict[str, str]], name: str, data: dict[str, str]) -> None:
         size = sum(len(k) + len(v) for k, v in data.items())
@@ -551,12 +553,6 @@ class McapLog:
         md = self.metadata().get(RIG_METADATA_NAME)
         return None if md is None else _parse_rig_metadata(md, self.path)
 
-    def draft_rig(self, name: str | None = None) -> Rig:
-        """A rig drafted from the log's camera infos and static transforms (see :func:`draft_rig_from_log`)."""
-        from calibbev.data.mcap_rig import draft_rig_from_log
-
-        return draft_rig_from_log(self, name=name)
-
     # -- decoded messages ----------------------------------------------------------------------------------------------
 
     def iter_decoded(self, topics: set[str] | None = None, start_ns: int | None = None, end_ns: int | None = None,
@@ -584,23 +580,6 @@ class McapLog:
                 yield schema, ch, msg, d
         self._finish_pass(state, "decode", notes)
 
-    # -- synchronised frames -------------------------------------------------------------------------------------------
-
-    def iter_frames(self, rig: Rig, options: SyncOptions | None = None) -> Iterator[Frame]:
-        """Frames of ``rig`` synchronised on its reference LiDAR, yielded as they complete (see
-        :mod:`calibbev.data.mcap_sync`). ``self.sync_report`` holds the report (updated while iterating)."""
-        for frame in _FramePass(self, rig, options or SyncOptions(), materialize=True).run():
-            assert frame is not None
-            yield frame
-
-    def sync(self, rig: Rig, options: SyncOptions | None = None) -> SyncReport:
-        """Run the synchronisation without converting pixels or points (stamps, frame ids and sizes only) and return
-        the report. Fast; used by ``calibbev inspect``."""
-        for _ in _FramePass(self, rig, options or SyncOptions(), materialize=False).run():
-            pass
-        assert self.sync_report is not None
-        return self.sync_report
-
 
 def _parse_rig_metadata(md: dict[str, str], path: Path) -> Rig:
     text = md.get("rig")
@@ -611,343 +590,6 @@ def _parse_rig_metadata(md: dict[str, str], path: Path) -> Rig:
     except RigValidationError as exc:
         raise CorruptFileError(f"{path}: the embedded rig ({RIG_METADATA_NAME!r} metadata) is invalid: "
                                f"{exc.message}") from None
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# The frame pass: sensor matching + synchroniser + materialisation
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Binding:
-    sensor: str
-    kind: str  # 'camera' | 'lidar'
-    by: str  # 'topic' | 'frame_id'
-    messages: int = 0
-
-
-class _FramePass:
-    def __init__(self, log: McapLog, rig: Rig, opt: SyncOptions, materialize: bool) -> None:
-        if not rig.lidars:
-            raise BadInputError(f"rig {rig.name!r} has no LiDAR: frames are synchronised on a LiDAR sweep")
-        ref = opt.reference_lidar or rig.lidars[0].id
-        if ref not in {s.id for s in rig.lidars}:
-            raise BadInputError(f"reference_lidar {ref!r} is not a LiDAR of rig {rig.name!r} "
-                                f"(LiDARs: {', '.join(s.id for s in rig.lidars)})")
-        self.log, self.rig, self.opt, self.materialize = log, rig, opt, materialize
-        self.ref = ref
-        self.report = SyncReport(reference_lidar=ref, tolerance_ns=opt.tolerance_ns)
-        log.sync_report = self.report
-        self.decoder = MessageDecoder(log.limits)
-        self.sensor_kind = {s.id: ("camera" if s.type == "camera" else "lidar") for s in rig.sensors}
-        self.by_topic: dict[str, str] = {}
-        for s in rig.sensors:
-            if s.topic:
-                if s.topic in self.by_topic:
-                    raise BadInputError(f"rig {rig.name!r}: sensors {self.by_topic[s.topic]!r} and {s.id!r} share "
-                                        f"topic {s.topic}")
-                self.by_topic[s.topic] = s.id
-        self.by_frame = {s.frame_id: s.id for s in rig.sensors}
-        self.bindings: dict[int, _Binding | None] = {}  # channel id -> binding (None = ignored)
-        self.bound: dict[str, str] = {}  # sensor id -> topic
-        self.pending_frame_check: set[int] = set()  # channels waiting for a first message to compare frame ids
-        self.topic_issue: dict[str, str] = {}
-        self.unreadable: set[str] = set()
-        self.gt_rig: Rig | None = None
-        self.sync = StreamSynchronizer([s.id for s in rig.cameras], ref, [s.id for s in rig.lidars], opt,
-                                       self.report)
-        self.frames = 0
-
-    # -- sensor matching -----------------------------------------------------------------------------------------------
-
-    def _bind_channel(self, schema: Any, ch: Any) -> None:
-        """Bind a channel whose topic is a sensor's ``topic`` (a topic match replaces an earlier frame_id match);
-        image/cloud channels of other topics wait for their first message's frame_id."""
-        kind = kind_of(schema.name) if schema is not None else None
-        sid = self.by_topic.get(ch.topic)
-        if sid is not None:
-            want = "image" if self.sensor_kind[sid] == "camera" else "cloud"
-            if kind != want:
-                self.topic_issue[sid] = (f"topic {ch.topic} carries {schema.name if schema else 'schemaless'} "
-                                         f"messages, not {'images' if want == 'image' else 'point clouds'}")
-                self.bindings[ch.id] = None
-                return
-            self.decoder.supports(schema, ch)  # raises UnsupportedFormatError for an unreadable encoding
-            old = [cid for cid, b in self.bindings.items() if b is not None and b.sensor == sid]
-            if any(self.bindings[cid].by == "topic" for cid in old):  # type: ignore[union-attr]
-                self.bindings[ch.id] = _Binding(sid, self.sensor_kind[sid], "topic")  # same topic, another channel
-                return
-            for cid in old:  # a frame_id match made before this channel was seen
-                self.bindings[cid] = None
-            self.bindings[ch.id] = _Binding(sid, self.sensor_kind[sid], "topic")
-            self.bound[sid] = ch.topic
-            self.topic_issue.pop(sid, None)
-            return
-        self.bindings[ch.id] = None
-        if kind in ("image", "cloud"):
-            self.pending_frame_check.add(ch.id)
-
-    def _bind_by_frame(self, schema: Any, ch: Any, d: Decoded) -> _Binding | None:
-        """Bind an unmatched image/cloud channel to the sensor whose frame_id its first message carries."""
-        self.pending_frame_check.discard(ch.id)
-        sid = self.by_frame.get(d.frame_id)
-        if sid is None or sid in self.bound:
-            return None
-        want = "image" if self.sensor_kind[sid] == "camera" else "cloud"
-        if kind_of(schema.name) != want:
-            return None
-        self.decoder.supports(schema, ch)
-        b = _Binding(sid, self.sensor_kind[sid], "frame_id")
-        self.bindings[ch.id] = b
-        self.bound[sid] = ch.topic
-        return b
-
-    def _prime_from_summary(self) -> None:
-        """With a summary, bind topic matches up front and mark sensors that cannot deliver anything as ended."""
-        s = self.log.summary
-        if s is None:
-            return
-        for ch in s.channels.values():
-            self._bind_channel(s.schemas.get(ch.schema_id), ch)
-        counts = s.statistics.channel_message_counts if s.statistics is not None else None
-        candidates = bool(self.pending_frame_check)
-        for sensor in self.rig.sensors:
-            chans = [cid for cid, b in self.bindings.items() if b is not None and b.sensor == sensor.id]
-            if chans and counts is not None and all(counts.get(c, 0) == 0 for c in chans):
-                self.sync.mark_ended(sensor.id)
-            elif not chans and not candidates:
-                self.sync.mark_ended(sensor.id)
-
-    # -- pass ----------------------------------------------------------------------------------------------------------
-
-    def _wanted_topics(self) -> set[str] | None:
-        s = self.log.summary
-        if s is None:
-            return None
-        return {ch.topic for cid, ch in s.channels.items()
-                if self.bindings.get(cid) is not None or cid in self.pending_frame_check}
-
-    def run(self) -> Iterator[Frame | None]:
-        opt = self.opt
-        self._prime_from_summary()
-        self._gt_checked = not opt.attach_gt_rig
-        if self.log.summary is not None and opt.attach_gt_rig:
-            self._load_gt(self.log.metadata().get(RIG_METADATA_NAME))
-        state = _PassState()
-        try:
-            if opt.max_frames != 0:
-                yield from self._frames(state)
-        finally:  # also when the consumer stops early: the report then still names the matched sensors
-            self._finalize(state)
-
-    def _frames(self, state: _PassState) -> Iterator[Frame | None]:
-        opt, rep = self.opt, self.report
-        tol = opt.tolerance_ns
-        start = None if opt.start_ns is None else opt.start_ns - tol
-        end = None if opt.end_ns is None else opt.end_ns + tol
-        for schema, ch, msg in self.log._iter_records(state, self._wanted_topics(), start, end, opt.strict):
-            rep.messages_read = state.messages
-            if ch.id not in self.bindings:  # bind every channel seen so far, topic matches before frame ids
-                for cid, c in list(state.channels.items()):
-                    if cid not in self.bindings:
-                        self._bind_channel(state.schemas.get(c.schema_id), c)
-            b = self.bindings[ch.id]
-            if b is None and ch.id not in self.pending_frame_check:
-                continue
-            try:
-                d = self.decoder.decode(schema, ch, msg)
-            except UnsupportedFormatError as exc:
-                if b is not None:  # a rig sensor's own topic: the user must know
-                    raise
-                self.pending_frame_check.discard(ch.id)  # an unrelated topic we cannot read: ignore it
-                if ch.topic not in self.unreadable:
-                    self.unreadable.add(ch.topic)
-                    rep.warnings.append(f"ignored {ch.topic}: {exc.message}")
-                continue
-            except MessageDecodeError as exc:
-                rep.note_error(ch.topic, exc.message)
-                if b is not None:
-                    target = rep.skipped_images if b.kind == "camera" else rep.skipped_sweeps
-                    target[f"decode_error:{ch.topic}"] += 1
-                continue
-            if d is None:
-                continue
-            if b is None:
-                b = self._bind_by_frame(schema, ch, d)
-                if b is None:
-                    continue
-            if not self._gt_checked and state.metadata.get(RIG_METADATA_NAME):
-                self._load_gt(state.metadata[RIG_METADATA_NAME])
-            b.messages += 1
-            for synced in self._push(b, d, msg.log_time):
-                frame = self._emit(synced)
-                if frame is not False:
-                    yield frame
-                    if opt.max_frames is not None and self.frames >= opt.max_frames:
-                        rep.stopped = "max_frames"
-                        return
-        self.log._finish_pass(state, "frames", rep.warnings)
-        if state.damage:
-            rep.complete = False
-            rep.stopped = "corruption"
-        for synced in self.sync.finish():
-            if opt.max_frames is not None and self.frames >= opt.max_frames:
-                rep.stopped = "max_frames"
-                return
-            frame = self._emit(synced)
-            if frame is not False:
-                yield frame
-
-    def _load_gt(self, md: dict[str, str] | None) -> None:
-        """Attach the embedded rig as ground truth; a broken one is reported, not fatal (the caller has a rig)."""
-        if md is None:
-            return
-        self._gt_checked = True
-        try:
-            self.gt_rig = _parse_rig_metadata(md, self.log.path)
-        except CorruptFileError as exc:
-            self.report.warnings.append(f"Frame.gt_rig left unset: {exc.message}")
-
-    def _push(self, b: _Binding, d: Decoded, log_time: int) -> list[SyncedSet]:
-        opt, rep = self.opt, self.report
-        if (b.kind == "lidar" and not isinstance(d, CloudMessage)) or (
-                b.kind == "camera" and not isinstance(d, ImageMessage)):
-            return []
-        before = opt.start_ns is not None and log_time < opt.start_ns
-        after = opt.end_ns is not None and log_time >= opt.end_ns
-        if b.sensor == self.ref and (before or after):
-            return []  # read only as context for the window's edge
-        if b.kind == "camera":
-            intr = self.rig.sensor(b.sensor).intrinsics
-            assert intr is not None and isinstance(d, ImageMessage)
-            if d.width and d.height and (d.width, d.height) != (intr.width, intr.height):
-                rep.skipped_images[f"size_mismatch:{b.sensor}"] += 1
-                if len(rep.errors) < 20:
-                    rep.errors.append(f"{d.topic}: image is {d.width}x{d.height}, rig {b.sensor!r} says "
-                                      f"{intr.width}x{intr.height}")
-                return []
-        stamp, source = message_stamp(d, log_time, opt.stamp_source)
-        rep.stamp_sources[source] += 1
-        return self.sync.add(b.sensor, Entry(stamp, log_time, d))
-
-    def _emit(self, synced: SyncedSet) -> Frame | bool | None:
-        """Frame for a completed set (None in dry-run mode), or False when the set had to be skipped."""
-        rep = self.report
-        sweep: CloudMessage = synced.sweep.payload
-        if not self.materialize:
-            rep.frames_synced += 1
-            self.frames += 1
-            self._offsets(synced)
-            for m in synced.missing:
-                rep.missing[m] += 1
-            return None
-        clouds: dict[str, LidarSweep] = {}
-        images: dict[str, CameraImage] = {}
-        missing = list(synced.missing)
-        try:
-            pts = sweep.points(self.opt.drop_origin_points)
-        except MessageDecodeError as exc:
-            return self._skip(f"decode_error:{sweep.topic}", exc)
-        self._count_points(sweep)
-        if pts.shape[0] == 0:
-            return self._skip(f"empty_cloud:{self.ref}", None)
-        clouds[self.ref] = LidarSweep(pts, synced.sweep.stamp_ns)
-        for lid, e in synced.clouds.items():
-            try:
-                p = e.payload.points(self.opt.drop_origin_points)
-            except MessageDecodeError as exc:
-                rep.note_error(e.payload.topic, exc.message)
-                missing.append(lid)
-                continue
-            self._count_points(e.payload)
-            if p.shape[0]:
-                clouds[lid] = LidarSweep(p, e.stamp_ns)
-            else:
-                missing.append(lid)
-        required = self.sync.required
-        for cam, e in synced.images.items():
-            try:
-                rgb = e.payload.to_rgb(self.log.limits)
-            except MessageDecodeError as exc:
-                if cam in required:
-                    return self._skip(f"decode_error:{e.payload.topic}", exc)
-                rep.note_error(e.payload.topic, exc.message)
-                missing.append(cam)
-                continue
-            intr = self.rig.sensor(cam).intrinsics
-            assert intr is not None
-            if (rgb.shape[1], rgb.shape[0]) != (intr.width, intr.height):
-                if cam in required:
-                    return self._skip(f"size_mismatch:{cam}", None)
-                missing.append(cam)
-                continue
-            images[cam] = CameraImage(rgb, e.stamp_ns)
-        if self.rig.cameras and not images:
-            return self._skip("no_images", None)
-        for m in missing:
-            rep.missing[m] += 1
-        self._offsets(synced)
-        frame = Frame(
-            timestamp_ns=synced.sweep.stamp_ns, images=images, clouds=clouds, gt_rig=self.gt_rig, index=self.frames,
-            meta={"source": str(self.log.path), "log_time_ns": synced.sweep.log_time_ns,
-                  "offsets_ns": {c: e.stamp_ns - synced.sweep.stamp_ns for c, e in synced.images.items()
-                                 if c in images},
-                  "topics": {s: self.bound.get(s) for s in [*clouds, *images]}},
-        )
-        rep.frames_synced += 1
-        self.frames += 1
-        return frame
-
-    def _offsets(self, synced: SyncedSet) -> None:
-        for sid, e in [*synced.images.items(), *synced.clouds.items()]:
-            self.report.add_offset(sid, e.stamp_ns - synced.sweep.stamp_ns)
-
-    def _count_points(self, c: CloudMessage) -> None:
-        if c.n_nonfinite:
-            self.report.points_dropped["nonfinite"] += c.n_nonfinite
-        if c.n_origin:
-            self.report.points_dropped["origin"] += c.n_origin
-
-    def _skip(self, reason: str, exc: CalibBEVError | None) -> bool:
-        rep = self.report
-        rep.sweeps_skipped += 1
-        rep.skipped_sweeps[reason] += 1
-        if exc is not None:
-            rep.note_error(reason.split(":", 1)[-1], exc.message)
-        return False
-
-    def _finalize(self, state: _PassState) -> None:
-        rep = self.report
-        rep.messages_read = state.messages
-        for sid, b in self._bindings_by_sensor().items():
-            rep.sensors_matched[sid] = {"topic": self.bound[sid], "by": b.by, "messages": b.messages}
-        for s in self.rig.sensors:
-            if s.id in rep.sensors_matched:
-                if rep.sensors_matched[s.id]["messages"] == 0:
-                    rep.sensors_unmatched[s.id] = f"topic {self.bound[s.id]} has no messages in the read window"
-                continue
-            if s.id in self.topic_issue:
-                rep.sensors_unmatched[s.id] = self.topic_issue[s.id]
-            elif s.topic:
-                rep.sensors_unmatched[s.id] = (f"topic {s.topic} is not in the log, and no "
-                                               f"{'image' if s.type == 'camera' else 'point cloud'} topic has "
-                                               f"frame_id {s.frame_id!r}")
-            else:
-                rep.sensors_unmatched[s.id] = (f"no topic in the rig, and no "
-                                               f"{'image' if s.type == 'camera' else 'point cloud'} topic has "
-                                               f"frame_id {s.frame_id!r}")
-
-    def _bindings_by_sensor(self) -> dict[str, _Binding]:
-        """One summary binding per sensor (messages summed over its channels); the bindings are not modified."""
-        out: dict[str, _Binding] = {}
-        for b in self.bindings.values():
-            if b is None:
-                continue
-            if b.sensor not in out:
-                out[b.sensor] = _Binding(b.sensor, b.kind, b.by, b.messages)
-            else:
-                out[b.sensor].messages += b.messages
-        return out
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -965,34 +607,4 @@ def read_rig_metadata(path: str | Path, limits: McapLimits | None = None) -> Rig
     return open_log(path, limits).embedded_rig()
 
 
-class McapFrameSource:
-    """A :class:`~calibbev.data.frame.FrameSource` over an MCAP log: ``rig`` plus an iterator of synced frames.
-
-    ``rig`` defaults to the rig embedded in the log (``calibbev.rig`` metadata), else one drafted from its camera infos
-    and ``/tf_static``. Every iteration is a fresh streaming pass; ``sync_report`` is the latest pass's report.
-    """
-
-    def __init__(self, path: str | Path, rig: Rig | None = None, options: SyncOptions | None = None,
-                 limits: McapLimits | None = None) -> None:
-        self.log = open_log(path, limits)
-        self.rig: Rig = rig or self.log.embedded_rig() or self.log.draft_rig()
-        self.options = options or SyncOptions()
-
-    def __iter__(self) -> Iterator[Frame]:
-        return self.log.iter_frames(self.rig, self.options)
-
-    @property
-    def sync_report(self) -> SyncReport | None:
-        return self.log.sync_report
-
-
-def draft_rig_from_log(path: str | Path | McapLog, *, name: str | None = None,
-                       limits: McapLimits | None = None) -> Rig:
-    """See :func:`calibbev.data.mcap_rig.draft_rig_from_log`."""
-    from calibbev.data.mcap_rig import draft_rig_from_log as _draft
-
-    return _draft(path, name=name, limits=limits)
-
-
-__all__ = ["Inventory", "McapFrameSource", "McapLimits", "McapLog", "McapSalvageWarning", "SyncOptions", "SyncReport",
-           "TopicInfo", "draft_rig_from_log", "open_log", "read_rig_metadata"]
+__all__ = ["Inventory", "McapLimits", "McapLog", "McapSalvageWarning", "TopicInfo", "open_log", "read_rig_metadata"]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -31,11 +31,9 @@ from calibbev.data.mcap_decode import (
     McapLimits,
     TransformsMessage,
 )
+from calibbev.data.mcap_log import McapLog, open_log
 from calibbev.errors import InsufficientDataError, RigValidationError
 from calibbev.rig import Extrinsic, Intrinsics, Rig
-
-if TYPE_CHECKING:
-    from calibbev.data.mcap_log import McapLog
 
 _SUFFIXES = {"image", "image_raw", "image_rect", "image_rect_color", "image_color", "compressed", "points",
              "pointcloud", "point_cloud", "cloud", "camera_info", "raw", "color", "rgb", "data"}
@@ -190,8 +188,6 @@ def draft_rig_from_log(path: str | Path | McapLog, *, name: str | None = None,
                        limits: McapLimits | None = None) -> Rig:
     """A rig drafted from a log (see the module docstring). Raises :class:`InsufficientDataError` when the log has no
     usable sensor or a sensor frame is not connected to the static tf tree."""
-    from calibbev.data.mcap_log import McapLog, open_log
-
     log = path if isinstance(path, McapLog) else open_log(path, limits)
     inv = log.inventory()
     seen = _collect(log)

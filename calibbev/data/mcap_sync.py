@@ -28,41 +28,41 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from pydantic import Field, ValidationInfo, field_validator
+
+from calibbev.config_model import ConfigModel
 from calibbev.errors import BadInputError
 
 DEFAULT_TOLERANCE_NS = 50_000_000
 
 
-@dataclass
-class SyncOptions:
-    """Options of :meth:`calibbev.data.mcap_log.McapLog.iter_frames`."""
+class SyncOptions(ConfigModel):
+    """Options of :func:`calibbev.data.mcap_frames.iter_frames` (and ``sync``, ``McapFrameSource``)."""
 
-    tolerance_ns: int = DEFAULT_TOLERANCE_NS  # max |image stamp - sweep stamp| (and other LiDARs' sweeps)
+    tolerance_ns: int = Field(DEFAULT_TOLERANCE_NS, ge=0)  # max |image stamp - sweep stamp| (and other LiDARs' sweeps)
     reference_lidar: str | None = None  # sensor id; default: the rig's first LiDAR
-    required_cameras: Sequence[str] | None = None  # default: all cameras (or none when allow_partial)
+    required_cameras: tuple[str, ...] | None = None  # default: all cameras (or none when allow_partial)
     allow_partial: bool = False  # emit frames lacking cameras that are not required (counted in `missing`)
     start_ns: int | None = None  # window on MCAP log time, inclusive (reference sweeps logged before are ignored)
-    end_ns: int | None = None  # window on MCAP log time, exclusive
-    max_frames: int | None = None  # stop after this many frames
+    end_ns: int | None = None  # window on MCAP log time, exclusive; not before start_ns
+    max_frames: int | None = Field(None, ge=0)  # stop after this many frames
     stamp_source: Literal["header", "log_time"] = "header"  # header stamp when non-zero, else log time
-    max_pending_sweeps: int = 16  # reference sweeps waiting for their images
-    max_buffered: int = 64  # messages buffered per sensor
+    max_pending_sweeps: int = Field(16, ge=1)  # reference sweeps waiting for their images
+    max_buffered: int = Field(64, ge=1)  # messages buffered per sensor
     max_latency_ns: int = 2_000_000_000  # log-time wait after which a pending sweep completes regardless
     attach_gt_rig: bool = True  # put the log's embedded rig (calibbev.rig metadata) in Frame.gt_rig
     strict: bool = False  # raise CorruptFileError on any damage instead of salvaging what can be read
     drop_origin_points: bool = True  # drop points at exactly (0, 0, 0) ("no return" in organised clouds)
 
-    def __post_init__(self) -> None:
-        if self.tolerance_ns < 0:
-            raise BadInputError(f"tolerance_ns must be >= 0, got {self.tolerance_ns}")
-        if self.max_frames is not None and self.max_frames < 0:
-            raise BadInputError(f"max_frames must be >= 0, got {self.max_frames}")
-        if self.start_ns is not None and self.end_ns is not None and self.end_ns < self.start_ns:
-            raise BadInputError(f"end_ns {self.end_ns} is before start_ns {self.start_ns}")
-        if self.stamp_source not in ("header", "log_time"):
-            raise BadInputError(f"stamp_source must be 'header' or 'log_time', got {self.stamp_source!r}")
-        if self.max_pending_sweeps < 1 or self.max_buffered < 1:
-            raise BadInputError("max_pending_sweeps and max_buffered must be >= 1")
+    @field_validator("start_ns", "end_ns")
+    @classmethod
+    def _window_in_order(cls, value: int | None, info: ValidationInfo) -> int | None:
+        # a field validator (not a model validator) so that a refused assignment leaves the old value
+        start = value if info.field_name == "start_ns" else info.data.get("start_ns")
+        end = value if info.field_name == "end_ns" else info.data.get("end_ns")
+        if start is not None and end is not None and end < start:
+            raise ValueError(f"end_ns {end} is before start_ns {start}")
+        return value
 
 
 @dataclass

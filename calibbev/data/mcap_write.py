@@ -189,6 +189,8 @@ def _mcap_compression(compression: str) -> Any:
 
 
 class _Ros2Backend:
+    log_delay_ns = 0  # log time - header stamp (McapLogWriter's log_delay_ns)
+
     def __init__(self, stream: Any, compression: str, chunk_size: int) -> None:
         from mcap_ros2.writer import Writer
 
@@ -196,7 +198,8 @@ class _Ros2Backend:
         self.schemas = {name: self.w.register_msgdef(name, text) for name, text in ROS2_MSGDEFS.items()}
 
     def _write(self, topic: str, schema: str, msg: dict, stamp_ns: int) -> None:
-        self.w.write_message(topic, self.schemas[schema], msg, log_time=stamp_ns, publish_time=stamp_ns)
+        t = stamp_ns + self.log_delay_ns
+        self.w.write_message(topic, self.schemas[schema], msg, log_time=t, publish_time=t)
 
     @staticmethod
     def _header(stamp_ns: int, frame_id: str) -> dict:
@@ -251,6 +254,8 @@ class _Ros2Backend:
 
 class _FoxgloveBase:
     """Builds Foxglove messages as dicts; the protobuf and JSON backends serialise them differently."""
+
+    log_delay_ns = 0  # log time - header stamp (McapLogWriter's log_delay_ns)
 
     @staticmethod
     def _ts(stamp_ns: int) -> dict:
@@ -332,7 +337,8 @@ class _ProtobufBackend(_FoxgloveBase):
 
     def _write(self, topic: str, schema: str, d: dict, stamp_ns: int) -> None:
         msg = _fill_pb(self.classes[schema](), d)
-        self.w.write_message(topic, msg, log_time=stamp_ns, publish_time=stamp_ns)
+        t = stamp_ns + self.log_delay_ns
+        self.w.write_message(topic, msg, log_time=t, publish_time=t)
 
     def tf_static(self, topic: str, rig: Rig, stamp_ns: int) -> None:
         self._write(topic, "foxglove.FrameTransforms", self._tf_dict(rig, stamp_ns), stamp_ns)
@@ -422,7 +428,8 @@ class _JsonBackend(_FoxgloveBase):
         if topic not in self.channel_ids:
             self.channel_ids[topic] = self.w.register_channel(topic, "json", self.schema_ids[schema])
         data = json.dumps(_jsonable(d), separators=(",", ":")).encode()
-        self.w.add_message(self.channel_ids[topic], log_time=stamp_ns, data=data, publish_time=stamp_ns)
+        t = stamp_ns + self.log_delay_ns
+        self.w.add_message(self.channel_ids[topic], log_time=t, data=data, publish_time=t)
 
     tf_static = _ProtobufBackend.tf_static
     camera_info = _ProtobufBackend.camera_info
@@ -454,14 +461,16 @@ class McapLogWriter:
     ``/tf_static`` (and the ``calibbev.rig`` metadata when ``embed_rig``) is written before the first frame, stamped
     with that frame's earliest stamp (or 0 for a log without frames). Each frame's messages are written in stamp
     order: every cloud on its LiDAR's topic, every image on its camera's topic with a camera-info message of the
-    same stamp. ``log_time`` = ``publish_time`` = header stamp.
+    same stamp. ``log_time`` = ``publish_time`` = header stamp + ``log_delay_ns``: a recorder that stores messages
+    some time after their capture (``log_delay_ns`` > 0, common on real vehicles) writes header stamps that lag log
+    time.
 
     Use as a context manager, or call :meth:`close`.
     """
 
     def __init__(self, path: str | Path, rig: Rig, *, encoding: Encoding = "ros2", compression: Compression = "zstd",
                  image_format: ImageFormat = "raw", jpeg_quality: int = 95, chunk_size: int = 4 * 1024 * 1024,
-                 embed_rig: bool = True, gt_rig: Rig | None = None) -> None:
+                 embed_rig: bool = True, gt_rig: Rig | None = None, log_delay_ns: int = 0) -> None:
         if encoding not in ENCODINGS:
             raise BadInputError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
         if image_format not in IMAGE_FORMATS:
@@ -485,6 +494,7 @@ class McapLogWriter:
         self._stream = open(self.path, "wb")  # closed in close()
         try:
             self._backend = _BACKENDS[encoding](self._stream, compression, chunk_size)
+            self._backend.log_delay_ns = int(log_delay_ns)
         except Exception:
             self._stream.close()
             raise
@@ -511,8 +521,9 @@ class McapLogWriter:
         if not items:
             return
         for stamp, _, _, _ in items:
-            if stamp < 0:
-                raise BadInputError(f"frame {frame.index}: negative stamp {stamp}")
+            if stamp < 0 or stamp + self._backend.log_delay_ns < 0:
+                raise BadInputError(f"frame {frame.index}: negative stamp or log time ({stamp}, log delay "
+                                    f"{self._backend.log_delay_ns} ns)")
         items.sort(key=lambda it: (it[0], it[1], it[2]))
         if not self._started:
             self._start(items[0][0])
@@ -556,14 +567,16 @@ class McapLogWriter:
 
 def write_log(path: str | Path, rig: Rig, frames: Iterable[Frame], *, encoding: Encoding = "ros2",
               compression: Compression = "zstd", image_format: ImageFormat = "raw", jpeg_quality: int = 95,
-              chunk_size: int = 4 * 1024 * 1024, embed_rig: bool = True, gt_rig: Rig | None = None) -> Path:
+              chunk_size: int = 4 * 1024 * 1024, embed_rig: bool = True, gt_rig: Rig | None = None,
+              log_delay_ns: int = 0) -> Path:
     """Write ``frames`` of ``rig`` to ``path`` (see :class:`McapLogWriter`); returns the path.
 
     ``embed_rig`` stores ``gt_rig`` (or ``rig`` when ``gt_rig`` is None) as the ``calibbev.rig`` metadata record;
     ``/tf_static`` and the camera infos always carry ``rig``.
     """
     with McapLogWriter(path, rig, encoding=encoding, compression=compression, image_format=image_format,
-                       jpeg_quality=jpeg_quality, chunk_size=chunk_size, embed_rig=embed_rig, gt_rig=gt_rig) as w:
+                       jpeg_quality=jpeg_quality, chunk_size=chunk_size, embed_rig=embed_rig, gt_rig=gt_rig,
+                       log_delay_ns=log_delay_ns) as w:
         for f in frames:
             w.write_frame(f)
     return Path(path)

@@ -2,7 +2,8 @@
 
 Why not nuscenes-devkit: ``pip install nuscenes-devkit`` (1.2.0) would downgrade numpy to 1.26 and
 opencv-python-headless to 4.11 in our environment (it pins them), so it does not install cleanly beside our stack
-(DESIGN asks for that). Reading the seven tables we need with :mod:`json` is short, and lets us raise our own errors.
+(the project's dependency ranges must install together). Reading the seven tables we need with :mod:`json` is
+short, and lets us raise our own errors.
 
 Layout (``root`` = the dataset folder)::
 
@@ -17,8 +18,9 @@ index is dropped) stamped with its own time, and each camera's keyframe image wi
 The rig: ``calibrated_sensor`` records are sensor-in-ego poses (``ego_T_sensor``, quaternion w, x, y, z), so the ego
 (vehicle) frame is the rig's base frame and each sensor's extrinsic is its record's pose; the LiDAR->camera
 extrinsic is ``inv(ego_T_cam) @ ego_T_lidar`` (= ``rig.T(cam, "LIDAR_TOP")``). Ego motion between the sweep and image
-stamps is *not* folded in (DESIGN §11): tools that do (mmdetection3d's ``lidar2cam``) differ by up to ~0.4 m. The ego
-poses of each sample_data are in ``frame.meta["global_T_ego"]`` for those who want to compensate it themselves.
+stamps is *not* folded in (docs/DATA_READERS.md, "nuScenes v1.0"): tools that do (mmdetection3d's ``lidar2cam``)
+differ by up to ~0.4 m. The ego poses of each sample_data are in ``frame.meta["global_T_ego"]`` for those who want
+to compensate it themselves.
 Calibrations differ between logs (vehicles, recording days), so each frame carries its own ``gt_rig``; the source's
 ``rig`` is the first frame's.
 

@@ -1,4 +1,5 @@
-"""The benchmark perturbation protocols (DESIGN §6) as seeded samplers of 4x4 perturbations.
+"""The benchmark perturbation protocols (docs/ARCHITECTURE.md, "Metrics and protocols") as seeded samplers of
+4x4 perturbations.
 
 A perturbation ``P`` is defined in the **volume frame** (x right, y down = vertical, z forward; see
 :data:`calibbev.geometry.VOL_R_RIG`) and applied to the LiDAR: the mis-calibrated initial guess is

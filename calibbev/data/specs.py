@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Protocol
 
+from calibbev.config_model import ConfigModel
 from calibbev.data.frame import Frame
 from calibbev.errors import BadInputError, NotFoundError
 from calibbev.rig import Rig
@@ -79,18 +80,17 @@ def parse_data_spec(text: str) -> DataSpec:
     return DataSpec("mcap", rest)
 
 
-@dataclass
-class SyntheticOptions:
+class SyntheticOptions(ConfigModel):
     """How the synthetic source is rendered and cached."""
 
     train_frames: int = 2000  # frames rendered for training (each reused with fresh perturbations)
     val_frames: int = 200  # held-out frames (disjoint scene seeds)
     frames_per_scene: int = 20  # consecutive frames of one drive (one scene, one rig jitter)
-    frames_per_shard: int = 32
-    seed: int = 0
-    jitter_placement_m: float = 0.05  # rig variations in training (camera placement / angle / intrinsics)
-    jitter_angle_deg: float = 1.0
-    jitter_focal_frac: float = 0.03
+    frames_per_shard: int = 32  # frames per shard file
+    seed: int = 0  # scene seed of the train split (val and test are offset from it)
+    jitter_placement_m: float = 0.05  # rig variations in training: camera placement (m) ...
+    jitter_angle_deg: float = 1.0  # ... camera angle (degrees) ...
+    jitter_focal_frac: float = 0.03  # ... and focal length (fraction)
     workers: int = 1  # render processes (shard sets rendered in parallel)
     cache_dir: str | None = None  # default: <run dir>/cache
 
@@ -244,7 +244,8 @@ def open_frames(spec: DataSpec | str, split: Split, *, synthetic: SyntheticOptio
             ns_split = {"train": "mini_train", "val": "mini_val", "test": "mini_val"}[split]
         return _WithGroundTruth(NuScenesSource(path, version=version, split=ns_split))
     # mcap
-    from calibbev.data.mcap_log import McapFrameSource, read_rig_metadata
+    from calibbev.data.mcap_frames import McapFrameSource
+    from calibbev.data.mcap_log import read_rig_metadata
 
     gt = Rig.load(spec.extra) if spec.extra else read_rig_metadata(path)
     if gt is None:

@@ -17,7 +17,6 @@ import torch
 from calibbev import __version__
 from calibbev.errors import BadInputError, NotFoundError
 from calibbev.model.calibbev import CalibBEV
-from calibbev.model.config import apply_overrides, config_to_dict
 from calibbev.train_config import TrainConfig
 
 CHECKPOINT_FORMAT = "calibbev-checkpoint"
@@ -31,7 +30,7 @@ def save_checkpoint(path: Path, *, cfg: TrainConfig, model: CalibBEV, stage: str
     state = model.state_dict()
     blob = {
         "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "calibbev_version": __version__,
-        "config": config_to_dict(cfg), "stage": stage, "step": step, "stage_done": done, "model": state,
+        "config": cfg.to_dict(), "stage": stage, "step": step, "stage_done": done, "model": state,
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
         "position": position, "metrics": metrics or {}, "elapsed_s": elapsed_s,
@@ -80,9 +79,12 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def config_from_checkpoint(blob: dict[str, Any]) -> TrainConfig:
-    cfg = TrainConfig()
-    apply_overrides(cfg, blob["config"])
-    return cfg
+    """The checkpoint's :class:`TrainConfig`: its stored fields over the defaults, field by field (a checkpoint from
+    before a field existed keeps that field's default, nested configs included). Unknown fields are errors."""
+    config = blob.get("config")
+    if not isinstance(config, dict):
+        raise BadInputError("the checkpoint carries no training config")
+    return TrainConfig().with_overrides(config)
 
 
 def model_from_checkpoint(blob: dict[str, Any], device: str | torch.device = "cpu") -> CalibBEV:

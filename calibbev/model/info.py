@@ -9,7 +9,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from calibbev.geometry import vol_T_rig
 from calibbev.model.calibbev import CalibBatch, CalibBEV, parameter_counts
-from calibbev.model.config import ModelConfig, config_to_dict
+from calibbev.model.config import ModelConfig
 
 
 def dummy_batch(cfg: ModelConfig, cameras: int, batch: int = 1, seed: int = 0) -> CalibBatch:
@@ -53,7 +53,7 @@ def model_info(cfg: ModelConfig, cameras: int | None = None, measure_macs: bool 
         "volume": {"shape_xyz": [X, Y, Z], "voxel_m": list(model.grid.voxel_size_m),
                    "half_extent_m": list(cfg.volume.half_extent_m)},
         "bev": {"per_modality": [cfg.channels * Y, Z, X], "fused": [cfg.bev.fusion_channels, Z, X]},
-        "config": config_to_dict(cfg),
+        "config": cfg.to_dict(),
     }
     if measure_macs:
         batch = dummy_batch(cfg, cameras)

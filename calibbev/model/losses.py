@@ -1,4 +1,5 @@
-"""Training losses (DESIGN §5.6): CLIP loss between pixel and point features, L1 on sin/cos, L2 norm on translation.
+"""Training losses (docs/METHOD.md, "6. Losses"): CLIP loss between pixel and point features, L1 on sin/cos, L2
+norm on translation.
 
 Targets are built from the ground-truth correction ``Δ_gt`` in the volume frame (``vol_T_lidar_gt = Δ_gt @
 vol_T_lidar_init``). The rotation target is the sin/cos of ``Δ_gt``'s upright Euler angles (see

@@ -25,21 +25,21 @@ by ``(seed, q)``.
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import os
 import zipfile
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import cv2
 import numpy as np
+from pydantic import ConfigDict, Field
 
 from calibbev import __version__
+from calibbev.config_model import ConfigModel
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.errors import BadInputError, CalibBEVError, CorruptFileError, NotFoundError, UnsupportedFormatError
 from calibbev.rig import Rig
@@ -55,15 +55,16 @@ MANIFEST = "manifest.json"
 ImageCodec = Literal["jpeg", "png"]
 
 
-@dataclass(frozen=True)
-class JitterSpec:
-    """Bounds of the per-sequence rig jitter (see :func:`calibbev.sim.jitter.jitter_rig`)."""
+class JitterSpec(ConfigModel):
+    """Bounds of the per-sequence rig jitter (see :func:`calibbev.sim.jitter.jitter_rig`, which checks the same)."""
 
-    placement_m: float = 0.05
-    angle_deg: float = 1.0
-    focal_frac: float = 0.03
-    principal_frac: float = 0.02
-    jitter_lidars: bool = True
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True, allow_inf_nan=False)
+
+    placement_m: float = Field(0.05, ge=0.0)  # each translation axis moves by U(-this, this) metres
+    angle_deg: float = Field(1.0, ge=0.0)  # each sensor turns by up to this many degrees (about a random axis)
+    focal_frac: float = Field(0.03, ge=0.0, lt=0.5)  # fx and fy scale by 1 + U(-this, this)
+    principal_frac: float = Field(0.02, ge=0.0, lt=0.25)  # cx, cy move by up to this fraction of the width, height
+    jitter_lidars: bool = True  # move the LiDARs too (else only the cameras)
 
 
 def derive_seed(seed: int, sequence: int) -> int:
@@ -146,13 +147,13 @@ def write_shards(
     for q in range(n_seq):
         scene_seed = derive_seed(seed, q)
         seq_rig = rig if jitter is None else jitter_rig(rig, np.random.default_rng([int(seed), int(q), 17]),
-                                                         **asdict(jitter))
+                                                         **jitter.to_dict())
         key = seq_rig.to_json(indent=None)
         if key not in rig_index:
             rig_index[key] = len(rigs)
             rigs.append(seq_rig.to_dict())
         n_here = min(frames_per_scene, n_frames - done)
-        seq_cfg = dataclasses.replace(cfg, start_time_ns=cfg.start_time_ns + q * SEQUENCE_SPACING_NS)
+        seq_cfg = cfg.replace(start_time_ns=cfg.start_time_ns + q * SEQUENCE_SPACING_NS)
         for f in simulate(seq_rig, n_here, scene_seed, seq_cfg):
             for cid, im in f.images.items():
                 buf[f"{slot}/image/{cid}"] = encode_image(im.image, image_codec, jpeg_quality)
@@ -176,7 +177,7 @@ def write_shards(
         "format": FORMAT, "version": VERSION, "created_by": f"calibbev {__version__}", "seed": int(seed),
         "n_frames": int(n_frames), "frames_per_shard": int(frames_per_shard), "frames_per_scene": int(frames_per_scene),
         "image_codec": image_codec, "jpeg_quality": int(jpeg_quality),
-        "jitter": None if jitter is None else asdict(jitter), "config": cfg.to_dict(),
+        "jitter": None if jitter is None else jitter.to_dict(), "config": cfg.to_dict(),
         "cameras": [s.id for s in rig.cameras], "lidars": [s.id for s in rig.lidars],
         "rigs": rigs, "shards": shards, "frames": frames_meta,
     }

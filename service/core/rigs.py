@@ -15,8 +15,9 @@ from calibbev.errors import BadInputError, ConflictError, NotFoundError
 from calibbev.rig import Rig
 from service.db.database import Database
 from service.db.models import RigRow, RigVersionRow
+from service.db.pagination import keyset_page
 from service.db.types import utcnow
-from service.ids import decode_cursor, encode_cursor, new_id
+from service.ids import new_id
 from service.schemas.rigs import RigList, RigPublic, RigSummary, RigVersionList, RigVersionSummary
 
 #: Media types and file extensions of exported formats.
@@ -51,19 +52,11 @@ class RigRegistry:
     # -- reads ---------------------------------------------------------------------------------------------------------
 
     def list(self, limit: int, cursor: str | None = None) -> RigList:
-        q = select(RigRow).order_by(RigRow.id).limit(limit + 1)
-        if cursor:
-            after = decode_cursor(cursor).get("after")
-            if not isinstance(after, str):
-                raise BadInputError("cursor: not a cursor returned by this API")
-            q = q.where(RigRow.id > after)
         with self.db.read() as s:
-            rows = list(s.scalars(q))
-        more = len(rows) > limit
-        rows = rows[:limit]
+            rows, next_cursor = keyset_page(s, select(RigRow), RigRow.id, direction="asc", limit=limit, cursor=cursor)
         items = [RigSummary(id=r.id, name=r.name, latest_version=r.latest_version, created_at=r.created_at,
                             updated_at=r.updated_at) for r in rows]
-        return RigList(items=items, next_cursor=encode_cursor({"after": rows[-1].id}) if more and rows else None)
+        return RigList(items=items, next_cursor=next_cursor)
 
     def get(self, rig_id: str, version: int | None = None) -> RigPublic:
         with self.db.read() as s:

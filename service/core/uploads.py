@@ -25,9 +25,10 @@ from sqlalchemy import select
 from calibbev.errors import BadInputError, ConflictError, CorruptFileError, InsufficientDataError, NotFoundError
 from service.db.database import Database
 from service.db.models import JobRow, UploadRow
+from service.db.pagination import keyset_page
 from service.db.types import utcnow
 from service.errors import PayloadTooLargeError
-from service.ids import decode_cursor, encode_cursor, is_id, new_id
+from service.ids import is_id, new_id
 from service.schemas.uploads import InventoryPublic, UploadInspection, UploadList, UploadPublic
 from service.settings import Settings
 
@@ -196,18 +197,10 @@ class UploadStore:
         return self.path(upload_id)
 
     def list(self, limit: int, cursor: str | None = None) -> UploadList:
-        q = select(UploadRow).where(UploadRow.status == "ready").order_by(UploadRow.id.desc()).limit(limit + 1)
-        if cursor:
-            before = decode_cursor(cursor).get("before")
-            if not isinstance(before, str):
-                raise BadInputError("cursor: not a cursor returned by this API")
-            q = q.where(UploadRow.id < before)
+        q = select(UploadRow).where(UploadRow.status == "ready")
         with self.db.read() as s:
-            rows = list(s.scalars(q))
-        more = len(rows) > limit
-        rows = rows[:limit]
-        return UploadList(items=[_to_public(r) for r in rows],
-                          next_cursor=encode_cursor({"before": rows[-1].id}) if more and rows else None)
+            rows, next_cursor = keyset_page(s, q, UploadRow.id, direction="desc", limit=limit, cursor=cursor)
+        return UploadList(items=[_to_public(r) for r in rows], next_cursor=next_cursor)
 
     def delete(self, upload_id: str) -> None:
         with self.db.write() as s:
@@ -226,7 +219,9 @@ class UploadStore:
     def inspect(self, upload_id: str, rig: Any = None, rig_id: str | None = None,
                 rig_version: int | None = None) -> UploadInspection:
         """Inventory plus a synchronisation dry run against ``rig`` (else the log's embedded or drafted rig)."""
-        from calibbev.data.mcap_log import McapSalvageWarning, SyncOptions, open_log
+        from calibbev.data.mcap_frames import SyncOptions, sync
+        from calibbev.data.mcap_log import McapSalvageWarning, open_log
+        from calibbev.data.mcap_rig import draft_rig_from_log
 
         path = self.require_ready(upload_id)
         if not path.exists():
@@ -240,9 +235,9 @@ class UploadStore:
                 rig = log_.embedded_rig()
                 source = "embedded"
                 if rig is None:
-                    rig = log_.draft_rig()
+                    rig = draft_rig_from_log(log_)
                     source = "drafted"
-            report = log_.sync(rig, SyncOptions())
+            report = sync(log_, rig, SyncOptions())
         return UploadInspection(upload_id=upload_id, inventory=InventoryPublic.model_validate(public_inventory(
             inv.to_dict())), rig_source=source, rig_id=rig_id, rig_version=rig_version,  # type: ignore[arg-type]
             rig_name=rig.name, sync=report.to_dict())

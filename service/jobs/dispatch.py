@@ -22,8 +22,8 @@ TASK_NAME = "calibbev.run_job"
 
 
 def celery_config(settings: Settings) -> dict[str, Any]:
-    """Celery settings shared by the API (sender) and the workers (DESIGN §11: acks_late, prefetch 1, visibility
-    timeout above the longest job)."""
+    """Celery settings shared by the API (sender) and the workers (docs/SERVICE.md, "Execution": acks_late,
+    prefetch 1, visibility timeout above the longest job)."""
     return {
         "broker_url": settings.redis_url,
         "task_acks_late": True,

@@ -14,13 +14,15 @@ job timeout), stores the result and the overlay artifacts, and maps failures:
 
 A heartbeat thread renews the lease every ``heartbeat_interval`` while the engine runs.
 
-The engine is imported lazily from ``settings.engine_module`` (``calibbev.engine``). :class:`JobRunner` takes
-``calibrate_fn`` / ``load_model_fn`` to substitute it explicitly (tests, benchmarks).
+The engine is injected: :class:`JobRunner` receives an :class:`calibbev.engine.Engine` (the worker process builds it
+with the ``engine_factory`` the app was created with; :func:`default_engine` is the real CalibBEV engine, imported
+only in the worker so that the API process never loads torch). The job's stored options are parsed back into the
+request model they were validated with (:mod:`service.schemas.jobs`), which turns them into the engine's
+``CalibrationOptions`` and a frame-source spec; the engine opens that spec and alone applies its time window.
 """
 
 from __future__ import annotations
 
-import importlib
 import logging
 import shutil
 import threading
@@ -28,7 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from calibbev.errors import CalibBEVError, CancelledError, NotFoundError
 from service.db.database import Database
@@ -36,14 +38,32 @@ from service.errors import error_to_dict, problem_body
 from service.jobs.store import ClaimedJob, JobStore
 from service.settings import Settings
 
+if TYPE_CHECKING:
+    from calibbev.engine import Engine, ModelHandle
+    from calibbev.engine.sources import FolderSource, McapSource
+
 log = logging.getLogger("calibbev.service.worker")
 
-CalibrateFn = Callable[..., Any]
-LoadModelFn = Callable[..., Any]
+EngineFactory = Callable[[], "Engine"]
 
 
 class EngineUnavailable(RuntimeError):
-    """The engine module cannot be imported or its model cannot be loaded."""
+    """The engine cannot be built or its model cannot be loaded."""
+
+
+def default_engine() -> Engine:
+    """The CalibBEV engine (imported here, in the worker process, not at the service's import)."""
+    from calibbev.engine import CalibBEVEngine
+
+    return CalibBEVEngine()
+
+
+def build_engine(factory: EngineFactory | None) -> Engine:
+    """``factory()`` (default :func:`default_engine`), with failures as :class:`EngineUnavailable`."""
+    try:
+        return (factory or default_engine)()
+    except Exception as exc:  # an import error (torch missing), a broken install...
+        raise EngineUnavailable(f"the calibration engine cannot be built: {type(exc).__name__}: {exc}") from exc
 
 
 def job_dir(settings: Settings, job_id: str) -> Path:
@@ -64,51 +84,53 @@ class _Lease:
 
 
 class JobRunner:
-    """Holds the engine functions and the loaded model of one worker process.
+    """Holds the engine and the loaded model of one worker process.
 
-    ``calibrate_fn`` / ``load_model_fn`` replace ``<engine_module>.calibrate`` / ``.load_model`` (the explicit
-    injection point for tests); ``stop_requested`` (a callable) lets a shutting-down worker give its job back.
+    The engine is injected (see the module docstring): an ``engine`` object, or an ``engine_factory`` that
+    :meth:`load` calls the first time (default :func:`default_engine`; a failure is reported like a model that does
+    not load, and retried). ``stop_requested`` (a callable) lets a shutting-down worker give its job back.
     """
 
-    def __init__(self, settings: Settings, db: Database | None = None, *, calibrate_fn: CalibrateFn | None = None,
-                 load_model_fn: LoadModelFn | None = None, worker_id: str = "worker",
+    def __init__(self, settings: Settings, db: Database | None = None, *, engine: Engine | None = None,
+                 engine_factory: EngineFactory | None = None, worker_id: str = "worker",
                  stop_requested: Callable[[], bool] | None = None) -> None:
         self.settings = settings
         self.db = db or Database(settings.db_url)
         self.store = JobStore(self.db, settings.lease_seconds, settings.max_attempts)
         self.worker_id = worker_id
-        self._calibrate = calibrate_fn
-        self._load_model = load_model_fn
-        self.model: Any = None
+        self._engine = engine
+        self._engine_factory = engine_factory
+        self.model: ModelHandle | None = None
         self.load_error: str | None = None
         self.stop_requested = stop_requested or (lambda: False)
         self.current_job: str | None = None
 
     # -- engine --------------------------------------------------------------------------------------------------------
 
-    def _engine(self) -> tuple[CalibrateFn, LoadModelFn]:
-        if self._calibrate is not None and self._load_model is not None:
-            return self._calibrate, self._load_model
-        try:
-            mod = importlib.import_module(self.settings.engine_module)
-        except ImportError as exc:
-            raise EngineUnavailable(f"the calibration engine ({self.settings.engine_module}) cannot be imported: "
-                                    f"{exc}") from exc
-        return self._calibrate or mod.calibrate, self._load_model or mod.load_model
+    @property
+    def engine(self) -> Engine:
+        if self._engine is None:
+            try:
+                self._engine = build_engine(self._engine_factory)
+            except EngineUnavailable as exc:
+                self.load_error = str(exc)
+                raise
+        return self._engine
 
-    def load(self) -> Any:
+    def load(self) -> ModelHandle:
         """Load the model once (the shipped checkpoint unless ``settings.checkpoint``). Raises EngineUnavailable."""
         if self.model is not None:
             return self.model
+        from calibbev.engine.options import InferenceSettings
+
+        s = self.settings
+        engine = self.engine
         try:
-            _, load_model = self._engine()
             t0 = time.perf_counter()
-            self.model = load_model(self.settings.checkpoint, device=self.settings.device)
-            log.info("model %s loaded on %s in %.1f s", getattr(self.model.info, "id", "?"), self.settings.device,
+            runtime = InferenceSettings(device=s.device, precision=s.precision, batch_size=s.batch_size)
+            self.model = engine.load_model(s.checkpoint, runtime)
+            log.info("model %s loaded on %s in %.1f s", getattr(self.model.info, "id", "?"), s.device,
                      time.perf_counter() - t0)
-        except EngineUnavailable as exc:
-            self.load_error = str(exc)
-            raise
         except Exception as exc:
             self.load_error = f"the model could not be loaded: {type(exc).__name__}: {exc}"
             raise EngineUnavailable(self.load_error) from exc
@@ -122,10 +144,7 @@ class JobRunner:
     def model_report(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
         if self.model is None:
             return None, None
-        info = self.model.info
-        info_d = info.model_dump(mode="json") if hasattr(info, "model_dump") else dict(info)
-        card = getattr(self.model, "card", None) or {}
-        return info_d, dict(card)
+        return self.model.info.model_dump(mode="json"), dict(self.model.card or {})
 
     # -- one job -------------------------------------------------------------------------------------------------------
 
@@ -143,30 +162,26 @@ class JobRunner:
         return run_job(job.id, runner=self, job=job)
 
 
-def _frames_for(runner: JobRunner, job: ClaimedJob, rig: Any) -> Any:
-    s = runner.settings
-    opts = job.options
-    if job.source == "upload":
-        from calibbev.data.mcap_decode import McapLimits
-        from calibbev.data.mcap_log import McapFrameSource, SyncOptions
-        from service.core.uploads import UploadStore
+def source_for(runner: JobRunner, job: ClaimedJob) -> McapSource | FolderSource:
+    """The job's frame source: its uploaded MCAP log, or the frame files stored with it (with the server's limits)."""
+    from calibbev.data.files import DecodeLimits
+    from calibbev.data.mcap_decode import McapLimits
+    from service.core.uploads import UploadStore
+    from service.schemas.jobs import stored_options
 
+    s = runner.settings
+    opts = stored_options(job.source, job.options)
+    if job.source == "upload":
         if job.upload_id is None:
             raise NotFoundError("the job's upload was deleted before the job ran")
         path = UploadStore(runner.db, s).require_ready(job.upload_id)
         if not path.exists():
             raise NotFoundError(f"upload {job.upload_id}'s file was deleted before the job ran")
-        sync_kw: dict[str, Any] = {"start_ns": opts.get("start_ns"), "end_ns": opts.get("end_ns")}
-        if opts.get("tolerance_ns") is not None:
-            sync_kw["tolerance_ns"] = int(opts["tolerance_ns"])
         limits = McapLimits(max_image_width=s.max_image_side, max_image_height=s.max_image_side,
                             max_points=s.max_points)
-        return McapFrameSource(path, rig, options=SyncOptions(**sync_kw), limits=limits)
-    from calibbev.data.files import DecodeLimits
-    from service.jobs.frames import StoredFrameSource
-
+        return opts.source_spec(path, limits)
     limits = DecodeLimits(max_bytes=s.max_file_bytes, max_image_side=s.max_image_side, max_points=s.max_points)
-    return StoredFrameSource(job_dir(s, job.id) / "frames", rig, limits)
+    return opts.source_spec(job_dir(s, job.id) / "frames", limits)
 
 
 class _Progress:
@@ -205,7 +220,7 @@ def _heartbeat_loop(store: JobStore, job_id: str, owner: str, interval: float, l
 def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) -> str:
     """Run a job the runner's worker has claimed; returns its new state (``lost`` if the lease was lost).
 
-    This is the one function that calls the calibration engine (lazily imported).
+    This is the one function that calls the calibration engine.
     """
     store, settings, owner = runner.store, runner.settings, runner.worker_id
     if job is None or job.id != job_id:
@@ -231,23 +246,22 @@ def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) ->
 
     t0 = time.perf_counter()
     try:
-        calibrate, _ = runner._engine()
         model = runner.load()
         from calibbev.rig import Rig
+        from service.schemas.jobs import stored_options
 
         progress = _Progress(store, job_id, owner)
         progress("reading", 0.0)
         rig = Rig.parse(job.rig_json)
-        frames = _frames_for(runner, job, rig)
+        source = source_for(runner, job)
+        options = stored_options(job.source, job.options).calibration_options()
         out = artifacts_dir(settings, job_id)
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True, exist_ok=True)
-        engine_mod = importlib.import_module(settings.engine_module) if runner._calibrate is None else None
-        options = _engine_options(engine_mod, job.options, settings)
         if should_cancel():
             raise CancelledError("cancelled before the engine started")
-        result = calibrate(rig, frames, None, options, model=model, progress=progress, should_cancel=should_cancel,
-                           artifacts_dir=out)
+        result = runner.engine.calibrate(rig, source, options, model=model, progress=progress,
+                                         should_cancel=should_cancel, artifacts_dir=out)
         result_d, artifacts = _check_result(result, out)
         ok = store.succeed(job_id, owner, result_d, artifacts)
         state = "succeeded" if ok else "lost"
@@ -280,19 +294,6 @@ def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) ->
         lease.stop.set()
         hb.join(timeout=5)
         runner.current_job = None
-
-
-def _engine_options(engine_mod: Any, opts: dict[str, Any], settings: Settings) -> Any:
-    """``CalibrationOptions`` of the engine (or a plain namespace for an injected engine without one)."""
-    kw = {"lidar_ids": opts.get("lidar_ids"), "max_frames": int(opts.get("max_frames", 50)),
-          "start_ns": opts.get("start_ns"), "end_ns": opts.get("end_ns"), "refine": bool(opts.get("refine", True)),
-          "batch_size": settings.batch_size, "device": settings.device}
-    cls = getattr(engine_mod, "CalibrationOptions", None) if engine_mod is not None else None
-    if cls is None:
-        from service.testing.engine_double import CalibrationOptions as cls  # the same fields
-    if "precision" in getattr(cls, "__dataclass_fields__", {}):
-        kw["precision"] = settings.precision
-    return cls(**kw)
 
 
 def _check_result(result: Any, out: Path) -> tuple[dict[str, Any], list[str]]:

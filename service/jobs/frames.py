@@ -1,45 +1,34 @@
-"""Frames uploaded as files (multipart ``POST /v1/calibration-jobs:frames``): validation and the job's frame source.
+"""Frames uploaded as files (multipart ``POST /v1/calibration-jobs:frames``): validation before the job is queued.
 
 Each file is named ``<sensor_id>__<frame_index>[__<stamp_ns>].<ext>`` (as in a frame folder,
 :mod:`calibbev.data.files`). Every file is decoded (``decode_image_bytes`` / ``decode_cloud_bytes`` with
 ``on_nonfinite="error"``) and checked against the rig *before* the job is queued. Files are then stored under the
-job's folder by generated names (``000000.png``...) with a ``manifest.json``: sensor ids may contain ``/`` or ``..``
-(the rig schema allows both), so they never become part of a path.
+job's folder by generated names (``000000.png``...) with the library's ``manifest.json``
+(:class:`calibbev.data.files.FrameManifest`, with each file's SHA-256): sensor ids may contain ``/`` or ``..`` (the
+rig schema allows both), so they never become part of a path. The job reads the folder back as any frame folder
+(``calibbev.engine.FolderSource``), which checks the hashes.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
-from collections.abc import Iterator
-from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 from calibbev.data.files import (
     CLOUD_EXTENSIONS,
     IMAGE_EXTENSIONS,
+    MANIFEST_NAME,
     DecodeLimits,
+    FrameManifest,
+    FrameManifestEntry,
     decode_cloud_bytes,
     decode_image_bytes,
     parse_frame_file_name,
 )
-from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.errors import BadInputError, InsufficientDataError, LimitExceededError
 from calibbev.rig import Rig
 
-MANIFEST = "manifest.json"
-
-
-@dataclass(frozen=True)
-class FrameFileEntry:
-    sensor_id: str
-    frame_index: int
-    stamp_ns: int
-    file: str  # generated name inside the job's frames folder
-    ext: str
-    sha256: str
-    bytes: int
+MANIFEST = MANIFEST_NAME
 
 
 def _ext(name: str) -> str:
@@ -62,10 +51,10 @@ class FrameFilesValidator:
         self.max_frames = max_frames
         self.max_files = max_files
         self.kinds = {s.id: s.type for s in rig.sensors}
-        self.entries: list[FrameFileEntry] = []
+        self.entries: list[FrameManifestEntry] = []
         self._seen: dict[tuple[int, str], str] = {}
 
-    def add(self, name: str | None, data: bytes) -> tuple[FrameFileEntry, bytes]:
+    def add(self, name: str | None, data: bytes) -> tuple[FrameManifestEntry, bytes]:
         """Validate one file; returns its entry (with a generated file name) and the bytes to store."""
         if not name:
             raise BadInputError("a file part has no filename; name files '<sensor_id>__<frame_index>.<ext>'")
@@ -91,8 +80,8 @@ class FrameFilesValidator:
         else:
             decode_cloud_bytes(data, name, point_fields=self.point_fields, on_nonfinite="error", limits=self.limits)
         self._seen[(idx, sid)] = name
-        entry = FrameFileEntry(sid, idx, stamp, f"{len(self.entries):06d}{ext}", ext, hashlib.sha256(data).hexdigest(),
-                               len(data))
+        entry = FrameManifestEntry(file=f"{len(self.entries):06d}{ext}", sensor_id=sid, frame_index=idx,
+                                   stamp_ns=stamp, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
         self.entries.append(entry)
         frames = {e.frame_index for e in self.entries}
         if len(frames) > self.max_frames:
@@ -117,47 +106,8 @@ class FrameFilesValidator:
             if not sensors & cams:
                 raise InsufficientDataError(f"frame {idx} has no camera image")
 
-    def manifest(self) -> dict[str, Any]:
-        return {"point_fields": self.point_fields, "files": [asdict(e) for e in self.entries]}
+    def manifest(self) -> FrameManifest:
+        return FrameManifest(point_fields=self.point_fields, files=self.entries)  # type: ignore[arg-type]
 
     def request_digest(self) -> list[tuple[str, int, int, str]]:
         return sorted((e.sensor_id, e.frame_index, e.stamp_ns, e.sha256) for e in self.entries)
-
-
-class StoredFrameSource:
-    """A :class:`~calibbev.data.frame.FrameSource` over a job's stored frame files (decoded lazily, frame by frame,
-    in increasing frame index)."""
-
-    def __init__(self, folder: Path, rig: Rig, limits: DecodeLimits) -> None:
-        self.folder = folder
-        self.rig = rig
-        self.limits = limits
-        data = json.loads((folder / MANIFEST).read_text())
-        self.point_fields = int(data["point_fields"])
-        frames: dict[int, list[dict[str, Any]]] = {}
-        for e in data["files"]:
-            frames.setdefault(int(e["frame_index"]), []).append(e)
-        self._frames = [frames[i] for i in sorted(frames)]
-
-    def __len__(self) -> int:
-        return len(self._frames)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for entries in self._frames:
-            images: dict[str, CameraImage] = {}
-            clouds: dict[str, LidarSweep] = {}
-            for e in entries:
-                data = (self.folder / Path(e["file"]).name).read_bytes()
-                if e["ext"] in IMAGE_EXTENSIONS:
-                    images[e["sensor_id"]] = CameraImage(decode_image_bytes(data, e["file"], self.limits),
-                                                         int(e["stamp_ns"]))
-                else:
-                    name = e["file"]
-                    dc = decode_cloud_bytes(data, name, self.point_fields, "error", self.limits)
-                    clouds[e["sensor_id"]] = LidarSweep(dc.points, int(e["stamp_ns"]))
-            stamps = [c.stamp_ns for c in clouds.values()] or [i.stamp_ns for i in images.values()]
-            frame = Frame(timestamp_ns=stamps[0] if stamps else 0, images=images, clouds=clouds,
-                          index=int(entries[0]["frame_index"]),
-                          meta={"source": "upload:frames", "files": {e["sensor_id"]: e["file"] for e in entries}})
-            frame.check_against(self.rig)
-            yield frame

@@ -20,7 +20,7 @@ import uuid
 from typing import Any
 
 from service.core.workers import WorkerRegistry, start_heartbeat
-from service.jobs.execute import EngineUnavailable, JobRunner
+from service.jobs.execute import EngineFactory, EngineUnavailable, JobRunner
 from service.jobs.store import JobStore
 from service.settings import Settings
 
@@ -42,9 +42,10 @@ def load_and_report(runner: JobRunner, registry: WorkerRegistry) -> bool:
     return True
 
 
-def worker_main(settings: Settings, worker_id: str) -> None:
+def worker_main(settings: Settings, worker_id: str, engine_factory: EngineFactory | None = None) -> None:
     """Entry point of the spawned worker process. SIGTERM asks it to stop: a running job is given back to the queue
-    at its next batch boundary (no multiprocessing primitives: nothing to leak if the parent dies)."""
+    at its next batch boundary (no multiprocessing primitives: nothing to leak if the parent dies).
+    ``engine_factory`` (picklable: it crosses the spawn) builds the engine here, in the worker."""
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if settings.worker_nice:
         # The worker shares the CPUs with the API process: inference at full priority makes poll latency follow
@@ -57,8 +58,8 @@ def worker_main(settings: Settings, worker_id: str) -> None:
 
     db = Database(settings.db_url)
     registry = WorkerRegistry(db, stale_after_s=3 * settings.heartbeat_interval)
-    runner = JobRunner(settings, db, worker_id=worker_id, stop_requested=stop.is_set)
     registry.register(worker_id, "local", settings.device)
+    runner = JobRunner(settings, db, engine_factory=engine_factory, worker_id=worker_id, stop_requested=stop.is_set)
     beat = start_heartbeat(registry, worker_id, lambda: runner.current_job, min(settings.heartbeat_interval, 2.0))
     ready = load_and_report(runner, registry)
     retry_at = time.monotonic() + MODEL_RETRY_SECONDS
@@ -96,8 +97,9 @@ class LocalWorkerSupervisor:
     """Starts, watches and restarts the embedded worker process (all from the API process)."""
 
     def __init__(self, settings: Settings, store: JobStore, registry: WorkerRegistry,
-                 on_restart: Any = None) -> None:
+                 engine_factory: EngineFactory | None = None, on_restart: Any = None) -> None:
         self.settings = settings
+        self.engine_factory = engine_factory
         self.store = store
         self.registry = registry
         self.on_restart = on_restart
@@ -116,7 +118,7 @@ class LocalWorkerSupervisor:
 
     def _spawn(self) -> None:
         self.worker_id = f"local-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        self._proc = self._ctx.Process(target=worker_main, args=(self.settings, self.worker_id),
+        self._proc = self._ctx.Process(target=worker_main, args=(self.settings, self.worker_id, self.engine_factory),
                                        name="calibbev-worker", daemon=False)
         self._proc.start()
         self._started_at = time.monotonic()

@@ -25,12 +25,13 @@ from sqlalchemy import and_, bindparam, case, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import undefer
 
-from calibbev.errors import BadInputError, ConflictError, NotFoundError
+from calibbev.errors import ConflictError, NotFoundError
 from service.db.database import Database
 from service.db.models import FINAL_STATES, JobRow
+from service.db.pagination import keyset_page
 from service.db.types import utcnow
 from service.errors import IdempotencyKeyReusedError, problem_body
-from service.ids import decode_cursor, encode_cursor, new_id
+from service.ids import new_id
 
 log = logging.getLogger("calibbev.service.jobs")
 
@@ -137,21 +138,13 @@ class JobStore:
     def list(self, *, state: str | None, rig_id: str | None, limit: int, cursor: str | None
              ) -> tuple[list[JobRow], str | None]:
         """Newest first (ids are time-ordered), ``limit`` per page; the cursor is the last id seen."""
-        q = select(JobRow).order_by(JobRow.id.desc()).limit(limit + 1)
+        q = select(JobRow)
         if state is not None:
             q = q.where(JobRow.state == state)
         if rig_id is not None:
             q = q.where(JobRow.rig_id == rig_id)
-        if cursor:
-            before = decode_cursor(cursor).get("before")
-            if not isinstance(before, str):
-                raise BadInputError("cursor: not a cursor returned by this API")
-            q = q.where(JobRow.id < before)
         with self.db.read() as s:
-            rows = list(s.scalars(q))
-        more = len(rows) > limit
-        rows = rows[:limit]
-        return rows, (encode_cursor({"before": rows[-1].id}) if more and rows else None)
+            return keyset_page(s, q, JobRow.id, direction="desc", limit=limit, cursor=cursor)
 
     def cancel(self, job_id: str) -> JobRow:
         """Queued: cancelled now. Running: ``cancel_requested`` (the worker stops between batches). Cancelled: no-op.

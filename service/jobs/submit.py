@@ -21,13 +21,13 @@ from service.jobs.dispatch import Dispatcher
 from service.jobs.execute import artifacts_dir, job_dir
 from service.jobs.frames import MANIFEST, FrameFilesValidator
 from service.jobs.store import Idempotency, JobStore
-from service.schemas.jobs import FramesJobOptions, JobCreate, JobLinks, JobList, JobPublic
+from service.schemas.jobs import FramesJobOptions, JobCreate, JobLinks, JobList, JobOptions, JobPublic
 from service.settings import Settings
 
 log = logging.getLogger("calibbev.service.jobs")
 
 MAX_IDEMPOTENCY_KEY = 255
-DEFAULT_MAX_FRAMES = 50
+MAX_TOLERANCE_NS = 10_000_000_000  # image/sweep sync tolerance a request may ask for (10 s)
 
 
 def request_hash(kind: str, payload: Any) -> str:
@@ -75,24 +75,29 @@ class JobService:
             raise BadInputError(f"Idempotency-Key must be 1 to {MAX_IDEMPOTENCY_KEY} printable characters")
         return Idempotency(scope, key, payload_hash)
 
-    def _check_options(self, rig: Rig, lidar_ids: list[str] | None, max_frames: int | None) -> int:
-        """Check the options against the rig and the limits; returns the effective ``max_frames``."""
+    def _check_options(self, rig: Rig, opts: JobOptions | FramesJobOptions) -> dict[str, Any]:
+        """Check the options against the rig and this server's limits; returns them as the job row stores them
+        (``max_frames`` made explicit: the engine's default, or the server's limit when that is lower)."""
         if not rig.lidars:
             raise BadInputError(f"rig {rig.name!r} has no LiDAR to calibrate")
         if not rig.cameras:
             raise BadInputError(f"rig {rig.name!r} has no camera")
         known = {s.id for s in rig.lidars}
-        for lid in lidar_ids or []:
+        for lid in opts.lidar_ids or []:
             if lid not in known:
                 raise BadInputError(f"lidar_ids: {lid!r} is not a LiDAR of rig {rig.name!r} (LiDARs: "
                                     f"{', '.join(sorted(known))})")
         limit = self.settings.max_frames_per_job
-        if max_frames is None:
-            return min(DEFAULT_MAX_FRAMES, limit)
-        if max_frames > limit:
+        max_frames = opts.max_frames
+        if "max_frames" not in opts.model_fields_set:
+            max_frames = min(max_frames, limit)
+        elif max_frames > limit:
             raise BadInputError(f"max_frames: {max_frames} is over this server's limit of {limit} "
                                 "(CALIBBEV_MAX_FRAMES_PER_JOB)")
-        return max_frames
+        if isinstance(opts, JobOptions) and opts.tolerance_ns > MAX_TOLERANCE_NS:
+            raise BadInputError(f"tolerance_ns: {opts.tolerance_ns} is over this server's limit of "
+                                f"{MAX_TOLERANCE_NS} ns")
+        return {**opts.model_dump(mode="json"), "max_frames": max_frames}
 
     # -- creation ------------------------------------------------------------------------------------------------------
 
@@ -114,9 +119,8 @@ class JobService:
         self.uploads.require_ready(body.upload_id)
         if not self.uploads.path(body.upload_id).exists():
             raise ConflictError(f"upload {body.upload_id}'s file was deleted")
-        max_frames = self._check_options(rig, body.lidar_ids, body.max_frames)
-        options = body.model_dump(mode="json", include={"lidar_ids", "start_ns", "end_ns", "refine", "tolerance_ns"})
-        options["max_frames"] = max_frames
+        options = self._check_options(rig, JobOptions.model_validate(
+            body.model_dump(include=set(JobOptions.model_fields) & body.model_fields_set)))
         row, created = self.store.create(source="upload", rig_json=rig.to_dict(), rig_id=body.rig_id,
                                          rig_version=rig_version, upload_id=body.upload_id, options=options,
                                          created_by=principal, idempotency=idem)
@@ -136,7 +140,7 @@ class JobService:
             errs = validation_errors(exc.errors())
             raise BadInputError("options: " + "; ".join(f"{e['field']}: {e['message']}" for e in errs),
                                 detail={"errors": errs}) from None
-        max_frames = self._check_options(rig, opts.lidar_ids, opts.max_frames)
+        options = self._check_options(rig, opts)
         s = self.settings
         limits = DecodeLimits(max_bytes=s.max_file_bytes, max_image_side=s.max_image_side, max_points=s.max_points)
         validator = FrameFilesValidator(rig, limits, opts.point_fields, max_frames=s.max_frames_per_job,
@@ -153,12 +157,10 @@ class JobService:
                 entry, data = validator.add(name, data)
                 (folder / entry.file).write_bytes(data)
             validator.finish(opts.lidar_ids)
-            (folder / MANIFEST).write_text(json.dumps(validator.manifest(), indent=1))
+            (folder / MANIFEST).write_text(validator.manifest().model_dump_json(indent=1))
             payload = {"rig": rig.to_dict(), "options": opts.model_dump(mode="json"),
                        "files": validator.request_digest()}
             idem = self._idempotency(idempotency_key, principal, request_hash("frames", payload))
-            options = {**opts.model_dump(mode="json", include={"lidar_ids", "refine", "point_fields"}),
-                       "max_frames": max_frames}
             row, created = self.store.create(source="frames", rig_json=rig.to_dict(), rig_id=None, rig_version=None,
                                              upload_id=None, options=options, created_by=principal,
                                              idempotency=idem, job_id=job_id)

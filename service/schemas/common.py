@@ -8,9 +8,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 #: Integers that reach the database are bounded to what every backend stores (32-bit versions, 64-bit stamps).
 Version = Annotated[int, Field(ge=1, le=2**31 - 1)]
-Nanoseconds = Annotated[int, Field(ge=0, le=2**63 - 1)]
-
-
 class Problem(BaseModel):
     """An RFC 9457 problem document (``application/problem+json``)."""
 

@@ -2,37 +2,85 @@
 
 from __future__ import annotations
 
+import copy
+import typing
 from datetime import datetime
+from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field, create_model, model_validator
 
+from calibbev.data.files import DecodeLimits
+from calibbev.data.mcap_decode import McapLimits
+from calibbev.data.mcap_sync import SyncOptions
+from calibbev.engine.options import CalibrationOptions
+from calibbev.engine.sources import FolderSource, McapSource, TimeWindow
 from calibbev.rig import Rig
-from service.schemas.common import Nanoseconds, Problem, StrictModel, Version
+from service.schemas.common import Problem, StrictModel, Version
 from service.schemas.rigs import RigId
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 SensorId = str
 
 
-class JobOptions(StrictModel):
-    """What the engine is asked to do."""
+def _derived(model: type[BaseModel], *names: str) -> dict[str, Any]:
+    """Fields of a library model, re-used as they are (type, default, constraints, description): the service
+    restates none of them."""
+    return {n: (model.model_fields[n].annotation, copy.deepcopy(model.model_fields[n])) for n in names}
 
-    lidar_ids: list[SensorId] | None = Field(None, min_length=1, max_length=16,
-                                             description="LiDARs to calibrate (default: every LiDAR of the rig)")
-    max_frames: int | None = Field(None, ge=1, le=100_000, description=(
-        "frames to use at most (default: 50, or the server's CALIBBEV_MAX_FRAMES_PER_JOB if lower)"))
-    start_ns: Nanoseconds | None = Field(None, description="MCAP log-time window start (inclusive, ns)")
-    end_ns: Nanoseconds | None = Field(None, description="MCAP log-time window end (exclusive, ns)")
-    refine: bool = Field(True, description="run the fine (explicit) stage after the coarse one")
-    tolerance_ns: int | None = Field(None, ge=0, le=10_000_000_000,
-                                     description="image/sweep sync tolerance for MCAP logs (default 50 ms)")
+
+#: The engine options a request may set; every other CalibrationOptions field keeps the engine's default.
+ENGINE_FIELDS = ("lidar_ids", "max_frames", "refine")
+
+
+class _NullMeansDefault(StrictModel):
+    """``null`` for a field that has a default means that default (as clients that send every key expect)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_nulls(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        return {k: v for k, v in data.items()
+                if v is not None or k not in cls.model_fields or _admits_none(cls.model_fields[k].annotation)}
+
+
+def _admits_none(annotation: Any) -> bool:
+    return annotation is None or type(None) in typing.get_args(annotation)
+
+
+_UploadJobFields = create_model(
+    "_UploadJobFields", __base__=_NullMeansDefault, **_derived(CalibrationOptions, *ENGINE_FIELDS),
+    **_derived(TimeWindow, "start_ns", "end_ns"), **_derived(SyncOptions, "tolerance_ns"))
+
+_FramesJobFields = create_model(
+    "_FramesJobFields", __base__=_NullMeansDefault, **_derived(CalibrationOptions, *ENGINE_FIELDS),
+    **_derived(FolderSource, "point_fields"))
+
+
+class _EngineOptions:
+    """What both job kinds share: the engine's options from the request fields."""
+
+    def calibration_options(self) -> CalibrationOptions:
+        return CalibrationOptions(**{k: getattr(self, k) for k in ENGINE_FIELDS})
+
+
+class JobOptions(_UploadJobFields, _EngineOptions):  # type: ignore[misc, valid-type]
+    """What the engine is asked to do with an uploaded MCAP log. The fields are the engine's own
+    (``calibbev.engine.CalibrationOptions``), the time window's (``TimeWindow``, MCAP log time) and the
+    synchroniser's (``SyncOptions.tolerance_ns``), with their defaults and limits. ``max_frames`` left out means the
+    engine's default, or this server's ``CALIBBEV_MAX_FRAMES_PER_JOB`` when that is lower."""
 
     @model_validator(mode="after")
     def _window(self) -> JobOptions:
         if self.start_ns is not None and self.end_ns is not None and self.end_ns <= self.start_ns:
             raise ValueError("end_ns must be after start_ns")
         return self
+
+    def source_spec(self, path: Path, limits: McapLimits) -> McapSource:
+        """The job's log as the engine's frame source: the window applies to log time, once."""
+        return McapSource(path=path, window=TimeWindow(start_ns=self.start_ns, end_ns=self.end_ns),
+                          sync=SyncOptions(tolerance_ns=self.tolerance_ns), limits=limits)
 
 
 class JobCreate(JobOptions):
@@ -52,14 +100,20 @@ class JobCreate(JobOptions):
         return self
 
 
-class FramesJobOptions(StrictModel):
-    """The ``options`` part of a multipart frames job (JSON)."""
+class FramesJobOptions(_FramesJobFields, _EngineOptions):  # type: ignore[misc, valid-type]
+    """The ``options`` part of a multipart frames job (JSON): the engine's fields as in :class:`JobOptions`, and
+    how many float32 values a point has in ``.bin`` clouds (4 KITTI, 5 nuScenes)."""
 
-    lidar_ids: list[SensorId] | None = Field(None, min_length=1, max_length=16)
-    max_frames: int | None = Field(None, ge=1, le=100_000, description="as in JobOptions")
-    refine: bool = True
-    point_fields: Literal[4, 5] = Field(4, description="float32 values per point in .bin clouds (4 KITTI, "
-                                                       "5 nuScenes)")
+    def source_spec(self, folder: Path, limits: DecodeLimits) -> FolderSource:
+        return FolderSource(path=folder, point_fields=self.point_fields, limits=limits)
+
+
+def stored_options(source: str, options: dict[str, Any]) -> JobOptions | FramesJobOptions:
+    """A job row's ``options`` parsed back into the model they were validated with (``None`` values, which rows
+    written by earlier versions hold for unset fields, mean the field's default)."""
+    cls = JobOptions if source == "upload" else FramesJobOptions
+    data = {k: v for k, v in (options or {}).items() if v is not None or k == "lidar_ids"}
+    return cls.model_validate({k: v for k, v in data.items() if k in cls.model_fields})
 
 
 class JobLinks(BaseModel):

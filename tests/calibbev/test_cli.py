@@ -46,3 +46,18 @@ def test_rig_convert_round_trip(tmp_path, rigs_dir):
     for s in a.sensors:
         assert abs(a.base_T(s.id) - b.base_T(s.id)).max() < 1e-9
     assert main(["rig", "convert", str(src), "--to", "nope"]) == 2
+
+
+def test_set_overrides_on_the_command_line(tmp_path, capsys):
+    assert main(["model-info", "--no-macs", "--json", "--set", "points.k=8", "--set", "volume.size=[50,4,50]"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["config"]["points"]["k"] == 8 and info["volume"]["shape_xyz"] == [50, 4, 50]
+    assert main(["model-info", "--no-macs", "--set", "points.k=many"]) == 2  # a bad value names its field
+    assert "points.k" in capsys.readouterr().err
+    # train refuses a bad --set or --config before it writes anything
+    assert main(["train", "--out", str(tmp_path / "run"), "--set", "implicit.steps=abc"]) == 2
+    assert "implicit.steps" in capsys.readouterr().err
+    (tmp_path / "c.json").write_text(json.dumps({"model": {"points": {"nope": 1}}}))
+    assert main(["train", "--out", str(tmp_path / "run"), "--config", str(tmp_path / "c.json")]) == 2
+    assert "unknown config field" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -12,7 +12,7 @@ from calibbev import geometry as g
 from calibbev.cli import main
 from calibbev.data.frame import LidarSweep
 from calibbev.engine import CalibrationOptions, apply_result, calibrate, load_model, select_frames
-from calibbev.errors import CancelledError, InsufficientDataError, NotFoundError
+from calibbev.errors import BadInputError, CancelledError, InsufficientDataError, NotFoundError
 from calibbev.rig import Rig
 from calibbev.sim.simulate import simulate
 
@@ -66,24 +66,25 @@ def test_result_is_consistent_and_complete(rig, frames, model, tmp_path):
     assert new.sensor("lidar_top").extrinsic.source == "calibrated"
 
 
-def test_selection_spreads_frames_and_honours_the_window(rig, frames):
+def test_selection_spreads_frames(rig, frames):
     sel = select_frames(frames, rig, ["lidar_top"], CalibrationOptions(max_frames=3))
     idx = [f.index for f in sel.frames]
     assert len(idx) <= 3 and idx[0] == 0 and idx[-1] >= 4  # spread over the stream, not the first three
     assert sel.skipped["decimated"] == 8 - len(idx)
-    start, end = frames[2].timestamp_ns, frames[5].timestamp_ns
-    sel = select_frames(frames, rig, ["lidar_top"], CalibrationOptions(max_frames=50, start_ns=start, end_ns=end))
-    assert [f.index for f in sel.frames] == [2, 3, 4]
-    assert sel.skipped == {"before_start": 2, "after_end": 3}
+    # the time window is not the selection's business (the source applies it): it has no such option
+    with pytest.raises(BadInputError, match="start_ns"):
+        CalibrationOptions(max_frames=50, start_ns=frames[2].timestamp_ns)
 
 
 def test_failure_modes(rig, frames, model):
     with pytest.raises(InsufficientDataError, match="no usable frames"):
         calibrate(rig, [], options=FAST, model=model)
     with pytest.raises(NotFoundError, match="'lidar_nope' is not a LiDAR"):
-        calibrate(rig, frames[:2], lidar_id="lidar_nope", options=FAST, model=model)
+        calibrate(rig, frames[:2], FAST.replace(lidar_ids=["lidar_nope"]), model=model)
     with pytest.raises(NotFoundError, match="not a LiDAR"):
-        calibrate(rig, frames[:2], lidar_id="cam_front", options=FAST, model=model)
+        calibrate(rig, frames[:2], FAST.replace(lidar_ids=["cam_front"]), model=model)
+    with pytest.raises(BadInputError, match="needs a rig"):
+        calibrate(None, frames[:2], FAST, model=model)
     big = json.loads(rig.to_json())
     for s in big["sensors"]:
         if s["type"] == "camera":
@@ -117,8 +118,8 @@ def test_cancellation_between_batches(rig, frames, model):
         return len(calls) > 1
 
     with pytest.raises(CancelledError):
-        calibrate(rig, frames[:4], options=CalibrationOptions(max_frames=4, batch_size=1, bootstrap=0),
-                  model=model, should_cancel=cancel)
+        calibrate(rig, frames[:4], options=CalibrationOptions(max_frames=4, bootstrap=0),
+                  model=model.with_runtime(batch_size=1), should_cancel=cancel)
 
 
 @pytest.mark.slow
@@ -145,9 +146,9 @@ def test_calibrate_and_export_cli(rig, frames, tiny_rig_path, tiny_checkpoint, t
 
 
 def test_precision_bf16_stays_close_to_fp32_and_is_reported(rig, frames, model):
-    opts = dict(max_frames=3, per_camera_frames=2, bootstrap=0, overlays=False)
-    a = calibrate(rig, frames[:3], options=CalibrationOptions(**opts, precision="fp32"), model=model)
-    b = calibrate(rig, frames[:3], options=CalibrationOptions(**opts, precision="bf16"), model=model)
+    opts = CalibrationOptions(max_frames=3, per_camera_frames=2, bootstrap=0, overlays=False)
+    a = calibrate(rig, frames[:3], opts, model=model.with_runtime(precision="fp32"))
+    b = calibrate(rig, frames[:3], opts, model=model.with_runtime(precision="bf16"))
     assert (a.model.precision, b.model.precision) == ("fp32", "bf16")
     Ta, Tb = np.array(a.lidars[0].rig_T_lidar), np.array(b.lidars[0].rig_T_lidar)
     # bf16 layers move the estimate a little (measured on the shipped model: 0.02° / 2 mm per frame on drift), not
@@ -158,12 +159,13 @@ def test_precision_bf16_stays_close_to_fp32_and_is_reported(rig, frames, model):
         assert abs(ca.disagreement.rot_deg - cb.disagreement.rot_deg) < 0.5
 
 
-def test_unknown_precision_is_refused(rig, frames, model):
-    from calibbev.errors import BadInputError
+def test_unknown_precision_is_refused(model):
+    from calibbev.engine import InferenceSettings
 
+    with pytest.raises(BadInputError, match="precision"):
+        InferenceSettings(precision="fp16")  # type: ignore[arg-type]
     with pytest.raises(BadInputError, match="precision must be auto, fp32 or bf16"):
-        calibrate(rig, frames[:2], options=CalibrationOptions(max_frames=2, precision="fp16"),  # type: ignore[arg-type]
-                  model=model)
+        model.with_runtime(precision="fp16")
 
 
 def test_edge_alignment_is_reported_and_consistent(rig, frames, model):

@@ -12,7 +12,8 @@ import pytest
 
 from calibbev import geometry as g
 from calibbev.data.perturb import perturb_extrinsic, sample_perturbations
-from calibbev.engine import CalibrationOptions, _estimate, _prepare, calibrate, load_model
+from calibbev.engine import CalibrationOptions, calibrate, load_model, run_network
+from calibbev.engine.inference import prepare
 from calibbev.model.inputs import volume_placement
 from calibbev.rig import Rig
 from calibbev.sim.simulate import simulate
@@ -57,8 +58,8 @@ def _drift_run(model, truth, frames, edge_align=True):
     prior_err = float(g.rre_i2p(prior.base_T("lidar_top"), gt)), float(g.rte_i2p(prior.base_T("lidar_top"), gt))
     # the per-frame estimates the aggregate is made of
     opts = CalibrationOptions()
-    inputs = _prepare(model, prior, frames, "lidar_top", opts.seed)
-    per_frame = _estimate(model, [x.sample for x in inputs], opts, None, None, "inference").fused
+    inputs = prepare(model, prior, frames, "lidar_top", opts.seed)
+    per_frame = run_network(model, [x.sample for x in inputs], iterations=opts.refine_iterations).final
     gts = np.broadcast_to(gt, per_frame.shape).copy()
     median = float(np.median(g.rre_i2p(per_frame, gts))), float(np.median(g.rte_i2p(per_frame, gts)))
     print(f"aggregated (edge_align={edge_align}): RRE {err[0]:.3f}° RTE {err[1]:.4f} m; prior {prior_err[0]:.3f}° "

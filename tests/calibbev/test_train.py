@@ -17,7 +17,7 @@ from calibbev.cli import main
 from calibbev.errors import BadInputError, ConfigMismatchError
 from calibbev.model.checkpoint import load_checkpoint
 from calibbev.train import Trainer, train
-from calibbev.train_config import get_train_config
+from calibbev.train_config import TRAIN_PRESETS, TrainConfig, config_differences, flat_config, get_train_config
 from tests.conftest import TINY_MODEL
 
 REPO = Path(__file__).resolve().parents[2]
@@ -148,12 +148,17 @@ def test_model_export_writes_half_weights_that_load(tiny_setup, tmp_path, capsys
     for k, v in m.state_dict().items():
         torch.testing.assert_close(v, src["model"][k].to(v.dtype), rtol=1e-3, atol=1e-4)
     # refinement iterations: step 0 is the coarse estimate and step 1 the two-stage network's final one
+    from calibbev.engine import InferenceSettings
     from calibbev.evaluate import evaluation_samples, predict, predict_iterations
 
     rig_path, cache = tiny_setup
-    _, m2, samples = evaluation_samples(out, f"synthetic:{rig_path}", "drift", 3, cache_dir=cache)
-    steps = predict_iterations(m2, samples, 2, batch_size=2, tol_deg=0.0, tol_m=0.0)
-    ref = predict(m2, samples, batch_size=2)
+    lm, samples, meta = evaluation_samples(out, f"synthetic:{rig_path}", "drift", 3, cache_dir=cache,
+                                           runtime=InferenceSettings(precision="fp32", batch_size=2))
+    # evaluation runs the model as the engine loads it: BatchNorm folded into the convolutions, fp32 as asked
+    assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in lm.model.modules())
+    assert (lm.precision, lm.batch_size, meta["stage"]) == ("fp32", 2, "explicit")
+    steps = predict_iterations(lm, samples, 2, tol_deg=0.0, tol_m=0.0)
+    ref = predict(lm, samples)
     assert steps.shape == (3, 3, 4, 4)
     np.testing.assert_allclose(steps[0], ref["coarse"], atol=1e-5)
     np.testing.assert_allclose(steps[1], ref["final"], atol=1e-5)
@@ -174,6 +179,53 @@ def test_bad_train_configs():
         get_train_config("lite", {"model.points.nope": 3})
     with pytest.raises(BadInputError, match="unknown data source"):
         get_train_config("lite", {"data": "imagenet:/x"})
+    with pytest.raises(BadInputError, match=r"model\.points\.k"):  # a bad --set value names the field
+        get_train_config("lite", {"model.points.k": "many"})
+    with pytest.raises(BadInputError, match=r"implicit\.lr"):
+        get_train_config("lite", {"implicit.lr": "fast"})
+    with pytest.raises(BadInputError, match=r"val_data: .*needs a path"):
+        get_train_config("lite", {"val_data": "kitti"})
+    assert get_train_config("lite", {"val_data": "null"}).val_data is None
+    with pytest.raises(BadInputError, match="unknown training preset"):
+        get_train_config("huge")
+    cfg = get_train_config("lite")
+    with pytest.raises(BadInputError, match="unknown protocol"):
+        cfg.protocol = "spin"  # assignment is validated too
+    with pytest.raises(BadInputError, match=r"synthetic\.val_frames|val_frames"):
+        cfg.synthetic.val_frames = "all"
+    assert cfg.protocol == "mix" and cfg.synthetic.val_frames == 200
+    cfg.data, cfg.synthetic.val_frames = "kitti:/data/kitti", 7  # what evaluation does to a checkpoint's config
+    assert (cfg.data, cfg.synthetic.val_frames) == ("kitti:/data/kitti", 7)
+
+
+@pytest.mark.parametrize("preset", list(TRAIN_PRESETS))
+def test_train_presets_round_trip_and_apply_their_schedule(preset):
+    cfg = get_train_config(preset)
+    spec = TRAIN_PRESETS[preset]
+    assert cfg.preset == cfg.model.preset == preset and cfg.batch_size == spec["batch_size"]
+    for stage in ("implicit", "explicit"):
+        for k, v in spec[stage].items():
+            assert getattr(getattr(cfg, stage), k) == v, (stage, k)
+    assert cfg.explicit.warmup_steps == 200  # nested preset values merge into the stage, they do not replace it
+    d = json.loads(json.dumps(cfg.to_dict()))
+    assert TrainConfig.from_dict(d) == cfg
+    assert config_differences(d, cfg.to_dict(), ignore=set()) == []
+    other = cfg.with_overrides({"implicit.steps": 5, "seed": 3, "model.points.k": 8})
+    assert cfg.implicit.steps == spec["implicit"]["steps"]  # with_overrides returns a new config
+    assert config_differences(cfg.to_dict(), other.to_dict()) == ["model.points.k", "seed"]  # steps: resume-safe
+    assert flat_config(other.to_dict())["model.points.k"] == 8
+
+
+def test_set_and_config_file_overrides_combine(tmp_path):
+    from calibbev.config_model import load_config_file, parse_set_args
+
+    f = tmp_path / "over.yaml"
+    f.write_text("implicit:\n  steps: 7\nmodel:\n  points:\n    k: 4\nsynthetic.workers: 3\n")
+    over = {**load_config_file(f), **parse_set_args(["model.points.centroids=[64,16]", "crop=none", "seed=5"])}
+    cfg = get_train_config("lite", over)
+    assert (cfg.implicit.steps, cfg.implicit.lr) == (7, TRAIN_PRESETS["lite"]["implicit"]["lr"])
+    assert (cfg.model.points.k, cfg.model.points.centroids, cfg.synthetic.workers) == (4, (64, 16), 3)
+    assert cfg.crop is None and cfg.seed == 5
 
 
 @pytest.mark.slow
@@ -192,6 +244,15 @@ def test_evaluate_cli_prints_table_and_json(tiny_setup, tmp_path, capsys):
         assert key in res and key in res["coarse"]
     assert res["n"] == 3 and 0 <= res["accuracy"] <= 100
     assert (tmp_path / "h.png").stat().st_size > 1000
+    # without --histogram nothing is written, least of all beside the checkpoint; with --out it goes beside the JSON
+    before = set(model.parent.iterdir())
+    assert main([*args[:-2], "--out", str(tmp_path / "eval" / "res.json")]) == 0
+    assert set(model.parent.iterdir()) == before
+    assert not list((tmp_path / "eval").glob("*.png"))
+    assert json.loads((tmp_path / "eval" / "res.json").read_text())["n"] == 3
+    assert main([*args[:-2], "--out", str(tmp_path / "eval" / "res.json"), "--histogram"]) == 0
+    assert (tmp_path / "eval" / f"{model.stem}-drift-errors.png").stat().st_size > 1000
+    assert set(model.parent.iterdir()) == before
     # drift perturbations are small: the initial error is bounded by the protocol (3° per axis, 0.2 m per axis)
     assert res["initial"]["rte_mean"] < 0.2 * 3**0.5 + 1e-6
 

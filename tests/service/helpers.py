@@ -1,12 +1,13 @@
 """Helpers shared by tests/service and tests/clients: small simulated logs, settings, in-process and real servers.
 
-The engine used by the service under test is chosen here: the engine double (``service.testing.engine_double``) by
-default, the real ``calibbev.engine`` with ``CALIBBEV_TEST_REAL_ENGINE=1``.
+The engine the service under test runs is chosen here and injected (``create_app(engine_factory=...)``): the engine
+double (``tests/service/engine_double.py``) by default, the real CalibBEV engine with ``CALIBBEV_TEST_REAL_ENGINE=1``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import json
 import os
@@ -25,7 +26,6 @@ from calibbev.rig import Rig
 
 REPO = Path(__file__).resolve().parents[2]
 RIGS = REPO / "rigs"
-DOUBLE = "service.testing.engine_double"
 LOOPBACK_CLIENT = ("127.0.0.1", 50000)
 FINAL = ("succeeded", "failed", "cancelled")
 
@@ -53,9 +53,19 @@ def real_engine_unavailable_reason() -> str | None:
     return None
 
 
-def engine_module() -> str:
-    """The engine the service under test runs."""
-    return "calibbev.engine" if real_engine_requested() else DOUBLE
+def engine_factory_for_tests(**double_options: Any) -> Any:
+    """The engine factory the service under test is created with: the engine double (a picklable
+    ``DoubleEngine(**double_options)``), or None (the real engine) when ``CALIBBEV_TEST_REAL_ENGINE`` is set."""
+    if real_engine_requested():
+        return None
+    from tests.service.engine_double import DoubleEngine
+
+    return functools.partial(DoubleEngine, **double_options) if double_options else DoubleEngine
+
+
+#: ``app_client(..., engine_factory=REAL_ENGINE)``: the CalibBEV engine whatever the environment asks.
+REAL_ENGINE = None
+_CHOSEN = object()
 
 
 def small_rig(width: int = 64, height: int = 48, n_cameras: int | None = None) -> Rig:
@@ -118,21 +128,24 @@ def frame_files(frames: list[Any]) -> list[tuple[str, bytes]]:
 def settings(data_dir: Path, **kw: Any) -> Any:
     from service.settings import Settings
 
-    base: dict[str, Any] = {"data_dir": data_dir, "engine_module": engine_module(), "lease_seconds": 10.0,
+    base: dict[str, Any] = {"data_dir": data_dir, "lease_seconds": 10.0,
                             "poll_seconds": 0.05, "reaper_seconds": 0.5, "log_level": "warning"}
     base.update(kw)
     return Settings(**base)
 
 
 @contextlib.contextmanager
-def app_client(s: Any, client: tuple[str, int] = LOOPBACK_CLIENT, raise_server_exceptions: bool = True
-               ) -> Iterator[Any]:
-    """A TestClient over ``create_app(s)`` with its lifespan (migrations, worker) running."""
+def app_client(s: Any, client: tuple[str, int] = LOOPBACK_CLIENT, raise_server_exceptions: bool = True,
+               engine_factory: Any = _CHOSEN) -> Iterator[Any]:
+    """A TestClient over ``create_app(s, engine_factory=...)`` with its lifespan (migrations, worker) running; the
+    engine is :func:`engine_factory_for_tests` unless given (``REAL_ENGINE`` for the CalibBEV engine)."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
 
-    with TestClient(create_app(s), client=client, raise_server_exceptions=raise_server_exceptions) as c:
+    factory = engine_factory_for_tests() if engine_factory is _CHOSEN else engine_factory
+    with TestClient(create_app(s, engine_factory=factory), client=client,
+                    raise_server_exceptions=raise_server_exceptions) as c:
         yield c
 
 
@@ -181,21 +194,23 @@ def free_port() -> int:
 
 
 class LiveServer:
-    """``uvicorn --factory service.app:create_app`` on a free loopback port, in its own process."""
+    """``uvicorn --factory tests.service.live_app:create_app`` (the service with the tests' engine injected) on a
+    free loopback port, in its own process."""
 
     def __init__(self, data_dir: Path, env: dict[str, str] | None = None) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.data_dir = data_dir
         self.log = data_dir.parent / f"uvicorn-{self.port}.log"
-        e = {**os.environ, "CALIBBEV_DATA_DIR": str(data_dir), "CALIBBEV_ENGINE_MODULE": engine_module(),
-             "CALIBBEV_LEASE_SECONDS": "10", "CALIBBEV_POLL_SECONDS": "0.05", "CALIBBEV_REAPER_SECONDS": "0.5",
+        e = {**os.environ, "CALIBBEV_DATA_DIR": str(data_dir), "CALIBBEV_LEASE_SECONDS": "10",
+             "CALIBBEV_POLL_SECONDS": "0.05", "CALIBBEV_REAPER_SECONDS": "0.5",
              "CALIBBEV_LOG_LEVEL": "warning", "PYTHONPATH": str(REPO)}
         e.update(env or {})
         self._out = open(self.log, "wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app", "--host", "127.0.0.1", "--port",
-             str(self.port), "--log-level", "warning"], cwd=REPO, env=e, stdout=self._out, stderr=subprocess.STDOUT)
+            [sys.executable, "-m", "uvicorn", "--factory", "tests.service.live_app:create_app", "--host", "127.0.0.1",
+             "--port", str(self.port), "--log-level", "warning"],
+            cwd=REPO, env=e, stdout=self._out, stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout: float = 60.0) -> None:
         import httpx

@@ -38,9 +38,9 @@ def drive(tmp_path_factory: pytest.TempPathFactory):
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory):
-    s = h.settings(tmp_path_factory.mktemp("e2e-data"), engine_module="calibbev.engine", lease_seconds=60.0,
-                   max_frames_per_job=FRAMES, checkpoint=os.environ.get("CALIBBEV_CHECKPOINT"))
-    with h.app_client(s) as c:
+    s = h.settings(tmp_path_factory.mktemp("e2e-data"), lease_seconds=60.0, max_frames_per_job=FRAMES,
+                   checkpoint=os.environ.get("CALIBBEV_CHECKPOINT"))
+    with h.app_client(s, engine_factory=h.REAL_ENGINE) as c:
         h.wait_ready(c, timeout=300)
         yield c
 
@@ -72,11 +72,9 @@ def test_real_engine_from_an_upload_matches_the_engine_in_process(client, drive)
     assert job.status_code == 202, job.text
     lid = _check(client, job.json()["id"], gt, prior)
 
-    from calibbev.data.mcap_log import McapFrameSource
-    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
 
-    direct = calibrate(prior, McapFrameSource(log, prior), options=CalibrationOptions(max_frames=FRAMES,
-                                                                                     overlays=False),
+    direct = calibrate(prior, McapSource(path=log), CalibrationOptions(max_frames=FRAMES, overlays=False),
                        model=load_model(os.environ.get("CALIBBEV_CHECKPOINT"))).lidars[0]
     rot, trans = h.pose_error(lid["rig_T_lidar"], direct.rig_T_lidar)
     assert rot < 1e-3 and trans < 1e-5, (rot, trans)

@@ -1,5 +1,5 @@
-"""run_job in-process, with the engine substituted through JobRunner's explicit injection point: the job timeout,
-a lease taken over while running (fencing), the engine's own errors, and results the engine gets wrong."""
+"""run_job in-process, with the engine injected into JobRunner: the job timeout, a lease taken over while running
+(fencing), the engine's own errors, results the engine gets wrong, and what reaches the engine."""
 
 from __future__ import annotations
 
@@ -15,14 +15,26 @@ from service.db.database import Database
 from service.db.types import utcnow
 from service.jobs.execute import JobRunner
 from service.jobs.frames import MANIFEST, FrameFilesValidator
-from service.testing import engine_double
 from tests.service import helpers as h
+from tests.service.engine_double import DoubleEngine
+
+
+class _Engine(DoubleEngine):
+    """The double, with its calibrate replaced by ``fn`` (an engine that fails or returns garbage)."""
+
+    def __init__(self, fn=None) -> None:
+        super().__init__()
+        self.fn = fn
+        self.calls: list[tuple] = []
+
+    def calibrate(self, rig, source, options, **kw):
+        self.calls.append((rig, source, options))
+        return self.fn(rig, source, options, **kw) if self.fn else super().calibrate(rig, source, options, **kw)
 
 
 @pytest.fixture
 def setup(tmp_path: Path, rig, sim_frames):
     """A database with one frames job (its files stored as the API would) and a runner factory."""
-    import json
 
     from calibbev.data.files import DecodeLimits
 
@@ -41,27 +53,36 @@ def setup(tmp_path: Path, rig, sim_frames):
         for name, data in h.frame_files(sim_frames):
             entry, data = v.add(name, data)
             (folder / entry.file).write_bytes(data)
-        (folder / MANIFEST).write_text(json.dumps(v.manifest()))
-        runner = JobRunner(s, db)
+        (folder / MANIFEST).write_text(v.manifest().model_dump_json())
+        runner = JobRunner(s, db, engine=_Engine())
         runner.store.create(source="frames", rig_json=r.to_dict(), rig_id=None, rig_version=None, upload_id=None,
                             options={"max_frames": 3}, created_by="t", job_id=job_id)
         return job_id
 
     def runner(**kw) -> JobRunner:
-        calibrate = kw.pop("calibrate_fn", engine_double.calibrate)
-        return JobRunner(s.model_copy(update=kw), db, calibrate_fn=calibrate, load_model_fn=engine_double.load_model,
-                         worker_id=f"w-{time.monotonic_ns()}")
+        engine = _Engine(kw.pop("calibrate_fn", None))
+        return JobRunner(s.model_copy(update=kw), db, engine=engine, worker_id=f"w-{time.monotonic_ns()}")
 
     return make_job, runner
 
 
 def test_injected_engine_runs_and_stores_the_result(setup):
+    from calibbev.engine import CalibrationOptions, FolderSource
+
     make_job, runner = setup
     job_id = make_job()
-    r = runner()
+    r = runner(batch_size=2, device="cpu", precision="fp32")
     assert r.run_next() == "succeeded"
     row = r.store.get(job_id, full=True)
     assert row.result["lidars"][0]["frames_used"] == 3 and row.artifacts
+    # what crossed the seam: typed options (the stored ones, parsed back; the rest the engine's defaults), a folder
+    # source spec with the server's limits, and the worker's runtime given to load_model
+    (job_rig, source, options), = r.engine.calls
+    assert job_rig.name == r.store.get(job_id, full=True).rig_name
+    assert isinstance(options, CalibrationOptions) and options == CalibrationOptions(max_frames=3)
+    assert isinstance(source, FolderSource) and source.path.name == "frames" and source.path.parent.name == job_id
+    assert source.limits.max_points == r.settings.max_points and source.window.is_open
+    assert r.model.batch_size == 2 and isinstance(r.engine, DoubleEngine)
 
 
 def test_job_timeout_fails_the_job(setup):

@@ -21,7 +21,7 @@ from tests.service import helpers as h
 def env(tmp_path_factory: pytest.TempPathFactory):
     data = tmp_path_factory.mktemp("jobs")
     s = h.settings(data, batch_size=1, max_frames_per_job=20)
-    with h.app_client(s) as c:
+    with h.app_client(s, engine_factory=h.engine_factory_for_tests(state_dir=str(data / "double"))) as c:
         h.wait_ready(c)
         yield c, data
 
@@ -191,10 +191,12 @@ def test_engine_errors_fail_the_job_with_a_problem(env, upload_id, rig):
 
 
 @h.needs_double
-def test_a_transient_crash_is_retried(env, upload_id, rig, tmp_path: Path):
-    client, _ = env
-    marker = tmp_path / "crashed"
-    job = submit(client, upload_id=upload_id, rig=h.with_knobs(rig, crash_once=str(marker)).to_dict(),
+def test_a_transient_crash_is_retried(env, upload_id, rig):
+    from tests.service.engine_double import crash_marker
+
+    client, data = env
+    marker = crash_marker(data / "double", "transient-1")
+    job = submit(client, upload_id=upload_id, rig=h.with_knobs(rig, crash_once="transient-1").to_dict(),
                  max_frames=1).json()
     done = h.wait_job(client, job["id"])
     assert marker.exists() and done["state"] == "succeeded" and done["attempts"] == 2

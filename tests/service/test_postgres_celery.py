@@ -122,9 +122,9 @@ class CeleryWorker:
     def __init__(self, env: dict[str, str], log: Path) -> None:
         self.log = open(log, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "service.worker", "worker", "--pool", "solo", "--concurrency", "1",
-             "-Q", env["CALIBBEV_CELERY_QUEUE"], "--loglevel", "WARNING", "--without-mingle", "--without-gossip",
-             "--without-heartbeat", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"],
+            [sys.executable, "-m", "celery", "-A", "tests.service.celery_double", "worker", "--pool", "solo",
+             "--concurrency", "1", "-Q", env["CALIBBEV_CELERY_QUEUE"], "--loglevel", "WARNING", "--without-mingle",
+             "--without-gossip", "--without-heartbeat", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"],
             cwd=h.REPO, env=env, stdout=self.log, stderr=subprocess.STDOUT)
 
     def kill(self) -> None:
@@ -149,7 +149,7 @@ def celery_env(tmp_path_factory: pytest.TempPathFactory, pg_url, redis_url):
     kw = {"database_url": pg_url, "queue": "celery", "redis_url": redis_url, "celery_queue": queue,
           "lease_seconds": 4.0, "redispatch_seconds": 2.0, "batch_size": 1}
     env = {**os.environ, "PYTHONPATH": str(h.REPO), "CALIBBEV_DATA_DIR": str(data),
-           "CALIBBEV_ENGINE_MODULE": h.engine_module(), "CALIBBEV_LOG_LEVEL": "warning",
+           "CALIBBEV_LOG_LEVEL": "warning",
            **{f"CALIBBEV_{k.upper()}": str(v) for k, v in kw.items()}}
     return data, kw, env
 

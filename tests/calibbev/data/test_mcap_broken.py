@@ -13,7 +13,8 @@ import pytest
 
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.data.mcap_decode import McapLimits
-from calibbev.data.mcap_log import McapSalvageWarning, SyncOptions, open_log
+from calibbev.data.mcap_frames import SyncOptions, iter_frames
+from calibbev.data.mcap_log import McapSalvageWarning, _PassState, open_log
 from calibbev.data.mcap_write import write_log
 from calibbev.errors import CorruptFileError, LimitExceededError, NotFoundError
 from tests.calibbev.data.mcap_testlib import chunk_offsets, make_frames, small_rig, strip_summary
@@ -38,7 +39,7 @@ def good(tmp_path_factory, rig):
 def _read_all(path, rig, **opt):
     log = open_log(path)
     inv = log.inventory()
-    frames = list(log.iter_frames(rig, SyncOptions(**opt)))
+    frames = list(iter_frames(log, rig, SyncOptions(**opt)))
     return log, inv, frames
 
 
@@ -79,7 +80,7 @@ def test_header_only_has_nothing_to_salvage(tmp_path, good, rig):
     with pytest.raises(CorruptFileError, match="no message could be read"):
         open_log(p).inventory()
     with pytest.raises(CorruptFileError, match="no message could be read"):
-        list(open_log(p).iter_frames(rig))
+        list(iter_frames(open_log(p), rig))
 
 
 @pytest.mark.parametrize("where", ["mid_chunk_2", "mid_last_chunk", "missing_footer", "mid_summary"])
@@ -115,7 +116,7 @@ def test_truncated_files_are_salvaged_with_a_warning(tmp_path, good, rig, where)
     rep = log.sync_report
     assert not rep.complete and rep.stopped == "corruption" and "salvaged" in rep.warnings[0]
     with pytest.raises(CorruptFileError, match="truncated"):
-        list(open_log(p).iter_frames(rig, SyncOptions(strict=True)))
+        list(iter_frames(open_log(p), rig, SyncOptions(strict=True)))
 
 
 def _flip(data: bytes, offset: int) -> bytes:
@@ -149,7 +150,7 @@ def test_corrupt_chunk_is_skipped_and_counted(tmp_path, good, rig, damage):
     assert "chunk at offset" in log.sync_report.warnings[0]
     assert not log.sync_report.complete
     with pytest.raises(CorruptFileError, match="chunk at offset"):
-        list(open_log(p).iter_frames(rig, SyncOptions(strict=True)))
+        list(iter_frames(open_log(p), rig, SyncOptions(strict=True)))
     if damage == "length":  # without the summary the record length keeps the stream aligned: chunk skipped too
         q = strip_summary(p, tmp_path / "cs.mcap")
         with pytest.warns(McapSalvageWarning, match="unreadable"):
@@ -158,7 +159,7 @@ def test_corrupt_chunk_is_skipped_and_counted(tmp_path, good, rig, damage):
     if damage == "crc":  # without CRC checks the (intact) payload reads fine
         with warnings.catch_warnings():
             warnings.simplefilter("error")
-            assert len(list(open_log(p, validate_crcs=False).iter_frames(rig))) == N_FRAMES
+            assert len(list(iter_frames(open_log(p, validate_crcs=False), rig))) == N_FRAMES
 
 
 def test_corrupt_chunk_without_summary_is_skipped(tmp_path, good, rig):
@@ -180,23 +181,23 @@ def test_every_chunk_corrupt_raises(tmp_path, good, rig):
     p = tmp_path / "all.mcap"
     p.write_bytes(data)
     with pytest.raises(CorruptFileError, match="no message could be read"):
-        list(open_log(p).iter_frames(rig))
+        list(iter_frames(open_log(p), rig))
 
 
 @pytest.mark.parametrize("summary", [True, False])
 def test_message_and_record_limits(tmp_path, good, rig, summary):
     path = good[0] if summary else strip_summary(good[0], tmp_path / "ns.mcap")
     with pytest.raises(LimitExceededError, match=r"message on /cam_\w+/image/compressed is \d+ bytes.*max_message"):
-        list(open_log(path, McapLimits(max_message_bytes=5000)).iter_frames(rig))
+        list(iter_frames(open_log(path, McapLimits(max_message_bytes=5000)), rig))
     with pytest.raises(LimitExceededError, match="max_record_bytes"):
-        list(open_log(path, McapLimits(max_record_bytes=8000)).iter_frames(rig))
+        list(iter_frames(open_log(path, McapLimits(max_record_bytes=8000)), rig))
 
 
 def test_image_dimension_and_point_limits(tmp_path, rig, good):
     with pytest.raises(LimitExceededError, match=r"image on /cam_\w+/image/compressed is 64x48.*max_image_width"):
-        list(open_log(good[0], McapLimits(max_image_width=32)).iter_frames(rig))
+        list(iter_frames(open_log(good[0], McapLimits(max_image_width=32)), rig))
     with pytest.raises(LimitExceededError, match=r"point cloud on /lidar_top/points has 200 points.*max_points"):
-        list(open_log(good[0], McapLimits(max_points=100)).iter_frames(rig))
+        list(iter_frames(open_log(good[0], McapLimits(max_points=100)), rig))
     with pytest.raises(LimitExceededError, match="max_channels"):
         open_log(good[0], McapLimits(max_channels=3)).inventory()
     big = small_rig(rig_dir_of(), width=200, height=100, n_cameras=1)
@@ -206,7 +207,40 @@ def test_image_dimension_and_point_limits(tmp_path, rig, good):
     for fmt in ("png", "jpeg"):  # compressed: refused from the header, before decoding
         p = write_log(tmp_path / f"big_{fmt}.mcap", big, [f], image_format=fmt)
         with pytest.raises(LimitExceededError, match="200x100"):
-            list(open_log(p, McapLimits(max_image_height=64)).iter_frames(big))
+            list(iter_frames(open_log(p, McapLimits(max_image_height=64)), big))
+
+
+def _many_channels_log(path, n_channels, n_schemas):
+    """A chunked log whose summary indexes the chunks but does not repeat channels or schemas: they are declared only
+    inside the chunks, so only the record loop of the indexed pass can count them."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=256, repeat_channels=False, repeat_schemas=False)
+        w.start(profile="", library="calibbev-tests")
+        schemas = [w.register_schema(f"test/Thing{k}", "jsonschema", b"{}") for k in range(n_schemas)]
+        for k in range(n_channels):
+            cid = w.register_channel(f"/thing_{k}", "json", schemas[k % n_schemas])
+            w.add_message(cid, log_time=1_000 + k, data=b"{}", publish_time=1_000 + k)
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize("what,limits", [("channels", McapLimits(max_channels=3)),
+                                         ("schemas", McapLimits(max_schemas=3))])
+def test_channels_and_schemas_declared_in_chunks_count_in_the_indexed_pass(tmp_path, what, limits):
+    path = _many_channels_log(tmp_path / f"many_{what}.mcap", n_channels=5, n_schemas=5 if what == "schemas" else 1)
+    s = open_log(path).summary
+    assert s is not None and len(s.chunk_indexes) > 1  # the indexed pass reads this log ...
+    assert not s.channels and not s.schemas  # ... and the summary's own counts pass the limits
+    state = _PassState()
+    assert len(list(open_log(path)._iter_records(state))) == 5  # within the default limits every message is read
+    assert state.chunk_count == len(s.chunk_indexes) and len(state.channels) == 5
+    log = open_log(path, limits)
+    with pytest.raises(LimitExceededError, match=rf"{what}, over the limit of 3 \(McapLimits.max_{what}\)"):
+        list(log.iter_decoded())
+    relaxed = limits.replace(**{f"max_{what}": 5})  # exactly at the limit is allowed
+    assert list(open_log(path, relaxed)._iter_records(_PassState())) != []
 
 
 def rig_dir_of():
@@ -249,12 +283,12 @@ def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
                                 log_time=t)
         w.finish()
     log = open_log(q)
-    got = list(log.iter_frames(rig))
+    got = list(iter_frames(log, rig))
     assert len(got) == 1
     rep = log.sync_report
     topic = rig.cameras[0].topic
     assert rep.skipped_sweeps == {f"decode_error:{topic}": 1}
     assert rep.decode_errors == {topic: 1} and "needs" in rep.errors[0]
-    got = list(log.iter_frames(rig, SyncOptions(required_cameras=[c.id for c in rig.cameras[1:]])))
+    got = list(iter_frames(log, rig, SyncOptions(required_cameras=[c.id for c in rig.cameras[1:]])))
     assert len(got) == 2 and rig.cameras[0].id not in got[1].images
     assert log.sync_report.missing == {rig.cameras[0].id: 1}

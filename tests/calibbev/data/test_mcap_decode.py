@@ -350,7 +350,7 @@ def test_single_foxglove_frame_transform_on_a_static_topic(tmp_path):
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from mcap_protobuf.writer import Writer
 
-    from calibbev.data.mcap_log import draft_rig_from_log
+    from calibbev.data.mcap_rig import draft_rig_from_log
 
     M = make_se3(quat_to_matrix(np.array([0.6, 0.0, 0.8, 0.0])), np.array([0.5, -0.25, 2.0]))
     path = tmp_path / "ft.mcap"

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from calibbev.data.mcap_decode import ROS_POINTFIELD_TYPES
-from calibbev.data.mcap_log import McapFrameSource, open_log
+from calibbev.data.mcap_frames import McapFrameSource
+from calibbev.data.mcap_log import open_log
 
 pytestmark = pytest.mark.realdata
 

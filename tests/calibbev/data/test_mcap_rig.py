@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calibbev.data.mcap_log import draft_rig_from_log, open_log
+from calibbev.data.mcap_log import open_log
+from calibbev.data.mcap_rig import draft_rig_from_log
 from calibbev.data.mcap_write import ROS2_MSGDEFS
 from calibbev.errors import InsufficientDataError
 from calibbev.geometry import make_se3, matrix_to_quat, quat_to_matrix, se3_inverse
@@ -131,11 +132,11 @@ def test_clear_errors(tmp_path, case, match):
 
 
 def test_unrepresentable_distortion_is_left_out_with_a_note(tmp_path):
-    rig = open_log(write(tmp_path / "d.mcap", [
+    rig = draft_rig_from_log(open_log(write(tmp_path / "d.mcap", [
         ("/tf_static", "tf", {"transforms": [_tf("base", "cam", _pose(1)), _tf("base", "lidar", _pose(2))]}),
         ("/cam/camera_info", "info", _info("cam", "fisheye62", (0.1,) * 7)),
         ("/cam/image", "image", _image("cam")),
         ("/lidar/points", "cloud", _cloud("lidar")),
-    ])).draft_rig(name="custom")
+    ])), name="custom")
     assert rig.name == "custom" and [s.id for s in rig.sensors] == ["lidar"]
     assert any("fisheye62" in n for n in rig.metadata["draft_notes"])

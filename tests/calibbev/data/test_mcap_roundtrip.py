@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from calibbev.data.frame import FrameSource
-from calibbev.data.mcap_log import McapFrameSource, SyncOptions, draft_rig_from_log, open_log, read_rig_metadata
+from calibbev.data.mcap_frames import McapFrameSource, SyncOptions, iter_frames
+from calibbev.data.mcap_log import open_log, read_rig_metadata
+from calibbev.data.mcap_rig import draft_rig_from_log
 from calibbev.data.mcap_write import ENCODINGS, RIG_METADATA_NAME, McapLogWriter, write_log
 from calibbev.errors import BadInputError
 from calibbev.geometry import make_se3, quat_to_matrix
@@ -80,7 +82,7 @@ def test_round_trip_every_encoding(tmp_path, rig, frames, encoding, image_format
     want_enc = {"ros2": "cdr", "foxglove-protobuf": "protobuf", "foxglove-json": "json"}[encoding]
     assert {t.message_encoding for t in inv.topics} == {want_enc}
 
-    got = list(log.iter_frames(rig))
+    got = list(iter_frames(log, rig))
     _assert_frames_equal(got, frames, exact_images=True)  # raw and png are lossless
     rep = log.sync_report
     assert rep.frames_synced == N_FRAMES and rep.sweeps_skipped == 0 and rep.complete
@@ -101,7 +103,7 @@ def test_jpeg_round_trip_is_close(tmp_path, rig):
         for img in f.images.values():
             img.image[:] = smooth
     path = write_log(tmp_path / "j.mcap", rig, frames, image_format="jpeg")
-    got = list(open_log(path).iter_frames(rig))
+    got = list(iter_frames(open_log(path), rig))
     assert len(got) == 2
     for g in got:
         for img in g.images.values():
@@ -139,7 +141,7 @@ def test_no_summary_and_unchunked_give_the_same_inventory_and_frames(tmp_path, r
     assert (a.start_ns, a.end_ns, a.message_count) == (b.start_ns, b.end_ns, b.message_count)
     assert b.metadata == [RIG_METADATA_NAME] and b.complete
     log = open_log(dst)
-    _assert_frames_equal(list(log.iter_frames(rig)), frames, exact_images=True)
+    _assert_frames_equal(list(iter_frames(log, rig)), frames, exact_images=True)
     assert log.sync_report.warnings == []
     assert log.embedded_rig() == rig
     _assert_rigs_equal(draft_rig_from_log(dst), rig)
@@ -161,12 +163,12 @@ def test_frame_source_protocol_and_repeat_iteration(tmp_path, rig, frames):
 def test_time_window_and_max_frames(tmp_path, rig, frames):
     path = write_log(tmp_path / "w.mcap", rig, frames)
     log = open_log(path)
-    got = list(log.iter_frames(rig, SyncOptions(start_ns=frames[1].timestamp_ns, end_ns=frames[3].timestamp_ns)))
+    got = list(iter_frames(log, rig, SyncOptions(start_ns=frames[1].timestamp_ns, end_ns=frames[3].timestamp_ns)))
     assert [f.timestamp_ns for f in got] == [frames[1].timestamp_ns, frames[2].timestamp_ns]
-    got = list(log.iter_frames(rig, SyncOptions(max_frames=3)))
+    got = list(iter_frames(log, rig, SyncOptions(max_frames=3)))
     assert len(got) == 3 and log.sync_report.stopped == "max_frames"
     assert [f.index for f in got] == [0, 1, 2]
-    assert list(log.iter_frames(rig, SyncOptions(max_frames=0))) == []
+    assert list(iter_frames(log, rig, SyncOptions(max_frames=0))) == []
 
 
 def test_topicless_rig_matches_by_frame_id(tmp_path, rig, frames):
@@ -179,7 +181,7 @@ def test_topicless_rig_matches_by_frame_id(tmp_path, rig, frames):
     log = open_log(path)
     assert "/cam_front/image" in {t.name for t in log.inventory().topics}
     renamed = Rig.parse({**d, "sensors": [{**s, "topic": f"/elsewhere/{s['id']}"} for s in d["sensors"]]})
-    got = list(log.iter_frames(renamed))
+    got = list(iter_frames(log, renamed))
     _assert_frames_equal(got, frames, exact_images=True)
     assert all(m["by"] == "frame_id" for m in log.sync_report.sensors_matched.values())
     assert log.sync_report.sensors_matched["cam_front"]["topic"] == "/cam_front/image"
@@ -248,15 +250,15 @@ def test_unrelated_unreadable_topic_is_ignored_but_a_rig_topic_is_refused(tmp_pa
             w.add_message(idl, msg.log_time, b"\0\1\0\0", msg.log_time)
         w.finish()
     log = open_log(dst)
-    _assert_frames_equal(list(log.iter_frames(rig)), frames, exact_images=True)
+    _assert_frames_equal(list(iter_frames(log, rig)), frames, exact_images=True)
     assert any("/thermal/image" in w and "ros2idl" in w for w in log.sync_report.warnings)
-    drafted = log.draft_rig()
+    drafted = draft_rig_from_log(log)
     _assert_rigs_equal(drafted, rig)
     assert any("/thermal/image" in n for n in drafted.metadata["draft_notes"])
     d = rig.to_dict()
     d["sensors"][0]["topic"] = "/thermal/image"
     with pytest.raises(UnsupportedFormatError, match=r"/thermal/image.*ros2idl"):
-        list(log.iter_frames(Rig.parse(d)))
+        list(iter_frames(log, Rig.parse(d)))
 
 
 def test_broken_embedded_rig_is_a_clear_error_but_does_not_stop_frames(tmp_path, rig, frames):
@@ -269,7 +271,7 @@ def test_broken_embedded_rig_is_a_clear_error_but_does_not_stop_frames(tmp_path,
     log = open_log(tmp_path / "r.mcap")
     with pytest.raises(CorruptFileError, match="embedded rig"):
         log.embedded_rig()
-    got = list(log.iter_frames(rig))
+    got = list(iter_frames(log, rig))
     assert len(got) == N_FRAMES and got[0].gt_rig is None
     assert any("gt_rig left unset" in w for w in log.sync_report.warnings)
     with McapLogWriter(tmp_path / "s.mcap", rig) as w, pytest.raises(BadInputError, match="strings"):
@@ -278,7 +280,7 @@ def test_broken_embedded_rig_is_a_clear_error_but_does_not_stop_frames(tmp_path,
 
 def test_report_is_complete_when_the_consumer_stops_early(tmp_path, rig, frames):
     log = open_log(write_log(tmp_path / "e.mcap", rig, frames))
-    for _ in log.iter_frames(rig):
+    for _ in iter_frames(log, rig):
         break
     rep = log.sync_report
     assert rep.frames_synced == 1 and set(rep.sensors_matched) == set(rig.sensor_ids)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
-from calibbev.data.mcap_log import SyncOptions, open_log
-from calibbev.data.mcap_sync import Entry, StreamSynchronizer, SyncReport
+from calibbev.data.mcap_frames import iter_frames, sync
+from calibbev.data.mcap_log import open_log
+from calibbev.data.mcap_sync import Entry, StreamSynchronizer, SyncOptions, SyncReport
 from calibbev.data.mcap_write import McapLogWriter
 from calibbev.errors import BadInputError
 from tests.calibbev.data.mcap_testlib import T0, make_frames, small_rig
@@ -181,7 +182,7 @@ def test_log_with_jitter_and_dropped_images(tmp_path, rig):
         for f in out_frames:
             w.write_frame(f)
     log = open_log(path)
-    got = list(log.iter_frames(rig, SyncOptions(tolerance_ns=40 * MS)))
+    got = list(iter_frames(log, rig, SyncOptions(tolerance_ns=40 * MS)))
     bad = {3, 7, 8, 10}
     assert [f.timestamp_ns for f in got] == [f.timestamp_ns for i, f in enumerate(frames) if i not in bad]
     for g in got:
@@ -199,13 +200,14 @@ def test_log_with_jitter_and_dropped_images(tmp_path, rig):
                 orphans[f"sweep_skipped:{c}"] = orphans.get(f"sweep_skipped:{c}", 0) + 1
     assert rep.skipped_images == {f"outside_window:{cams[0]}": 1, **orphans}
 
-    partial = list(log.iter_frames(rig, SyncOptions(tolerance_ns=40 * MS, allow_partial=True)))
+    partial = list(iter_frames(log, rig, SyncOptions(tolerance_ns=40 * MS, allow_partial=True)))
     assert len(partial) == 12
     assert log.sync_report.missing == {cams[1]: 1, cams[2]: 2, cams[0]: 1}
     assert sorted(partial[3].images) == sorted(set(cams) - {cams[1]})
 
-    dry = log.sync(rig, SyncOptions(tolerance_ns=40 * MS))
+    dry = sync(log, rig, SyncOptions(tolerance_ns=40 * MS))
     assert dry.frames_synced == 8 and dry.skipped == rep.skipped
+    assert log.sync_report is dry  # the dry run's report is also the log's latest
 
 
 def test_stamp_source_log_time_vs_header(tmp_path, rig):
@@ -216,9 +218,9 @@ def test_stamp_source_log_time_vs_header(tmp_path, rig):
         for f in frames:
             w.write_frame(f)
     log = open_log(path)
-    a = list(log.iter_frames(rig))
+    a = list(iter_frames(log, rig))
     assert log.sync_report.stamp_sources == {"header": 3 * (1 + len(rig.cameras))}
-    b = list(log.iter_frames(rig, SyncOptions(stamp_source="log_time")))
+    b = list(iter_frames(log, rig, SyncOptions(stamp_source="log_time")))
     assert log.sync_report.stamp_sources == {"log_time": 3 * (1 + len(rig.cameras))}
     assert [f.timestamp_ns for f in a] == [f.timestamp_ns for f in b]  # the writer sets log time = stamp
 
@@ -245,7 +247,7 @@ def test_zero_header_stamp_falls_back_to_log_time(tmp_path, rig):
                                              "step": 64, "data": bytes(64 * 48)}, log_time=T0 + 3 * MS)
         w.finish()
     log = open_log(path)
-    [f] = list(log.iter_frames(rig))
+    [f] = list(iter_frames(log, rig))
     assert f.timestamp_ns == T0 and all(im.stamp_ns == T0 + 3 * MS for im in f.images.values())
     assert log.sync_report.stamp_sources == {"log_time": 1 + len(rig.cameras)}
     np.testing.assert_array_equal(f.clouds["lidar_top"].points, [[1, 2, 3, 0]])  # no intensity field -> 0
@@ -264,13 +266,13 @@ def test_unmatched_and_mismatched_sensors_are_reported(tmp_path, rig, rigs_dir):
 
     other = Rig.parse(d)
     log = open_log(path)
-    assert list(log.iter_frames(other)) == []
+    assert list(iter_frames(log, other)) == []
     rep = log.sync_report
     assert "carries sensor_msgs/msg/CameraInfo" in rep.sensors_unmatched[d["sensors"][0]["id"]]
     assert "/no/such/topic is not in the log" in rep.sensors_unmatched[d["sensors"][1]["id"]]
     assert rep.skipped_sweeps[f"no_image:{d['sensors'][0]['id']}"] == 2
     small = small_rig(rigs_dir, width=32, height=24, n_cameras=3)  # wrong image size
-    assert list(log.iter_frames(small)) == []
+    assert list(iter_frames(log, small)) == []
     assert log.sync_report.skipped_images[f"size_mismatch:{small.cameras[0].id}"] == 2
 
 
@@ -282,12 +284,12 @@ def test_empty_cloud_and_lidar_only_rig(tmp_path, rig):
         for f in frames:
             w.write_frame(f)
     log = open_log(path)
-    assert len(list(log.iter_frames(rig))) == 1
+    assert len(list(iter_frames(log, rig))) == 1
     assert log.sync_report.skipped_sweeps == {"empty_cloud:lidar_top": 1}
     assert log.sync_report.points_dropped == {"origin": 5}
     from calibbev.rig import Rig
 
     d = rig.to_dict()
     d["sensors"] = [s for s in d["sensors"] if s["type"] == "lidar"]
-    lidar_only = list(log.iter_frames(Rig.parse(d)))
+    lidar_only = list(iter_frames(log, Rig.parse(d)))
     assert len(lidar_only) == 1 and lidar_only[0].images == {}

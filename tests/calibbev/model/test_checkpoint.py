@@ -16,7 +16,8 @@ from calibbev.model.checkpoint import (
     model_from_checkpoint,
     save_checkpoint,
 )
-from calibbev.train_config import get_train_config
+from calibbev.train_config import TrainConfig, get_train_config
+from calibbev.weights import default_checkpoint
 
 
 class _RunsOnLoad:
@@ -52,6 +53,38 @@ def test_round_trip_and_export(tmp_path, tiny):
     floats = [v for v in w["model"].values() if v.is_floating_point()]
     assert floats and all(v.dtype == torch.float16 for v in floats)
     assert (tmp_path / "w.pt").stat().st_size < p.stat().st_size
+
+
+def test_the_shipped_checkpoint_config_loads_equal():
+    """The shipped weights were written from the old dataclass config (``asdict``, tuples as lists): it must still
+    load, field for field, into the same config."""
+    blob = load_checkpoint(default_checkpoint())
+    cfg = config_from_checkpoint(blob)
+    assert isinstance(cfg, TrainConfig)
+    assert cfg.to_dict() == blob["config"]  # nothing added, dropped or changed
+    assert cfg == TrainConfig.from_dict(blob["config"])
+    assert cfg.model.image_size == tuple(blob["config"]["model"]["image_size"])
+    assert cfg.model.points.centroids == tuple(blob["config"]["model"]["points"]["centroids"])
+    assert cfg.model == get_train_config("lite").model  # the shipped model is the lite preset
+
+
+def test_older_checkpoint_configs_fill_missing_fields_with_the_defaults():
+    blob = load_checkpoint(default_checkpoint())
+    old = {k: v for k, v in blob["config"].items() if k != "curriculum_steps"}  # a field added later
+    old["explicit"] = {k: v for k, v in old["explicit"].items() if k != "steps"}
+    old["model"] = {**old["model"], "points": {"k": 8}}
+    cfg = config_from_checkpoint({**blob, "config": old})
+    default = TrainConfig()
+    assert cfg.curriculum_steps == default.curriculum_steps
+    assert cfg.explicit.steps == default.explicit.steps == 1000  # TrainConfig's stage-2 default, not StageConfig's
+    assert cfg.explicit.lr_halve_every == blob["config"]["explicit"]["lr_halve_every"]
+    assert cfg.model.points.k == 8 and cfg.model.points.num_points == default.model.points.num_points
+    with pytest.raises(BadInputError, match="unknown config field 'nope'"):
+        config_from_checkpoint({**blob, "config": {**blob["config"], "model": {**old["model"], "nope": 1}}})
+    with pytest.raises(BadInputError, match="batch_size"):
+        config_from_checkpoint({**blob, "config": {**blob["config"], "batch_size": "four"}})
+    with pytest.raises(BadInputError, match="no training config"):
+        config_from_checkpoint({k: v for k, v in blob.items() if k != "config"})
 
 
 def test_broken_and_foreign_files_are_refused(tmp_path):

@@ -9,7 +9,7 @@ import pytest
 
 from calibbev.errors import BadInputError
 from calibbev.sim.config import BeamPattern
-from calibbev.sim.lidar import cast_lidar, column_azimuths
+from calibbev.sim.lidar import _beam_grid, cast_lidar, column_azimuths
 from calibbev.sim.primitives import BOX, PrimitiveBuilder
 from calibbev.sim.scene import PlainGround, StaticScene
 from calibbev.sim.textures import Material
@@ -107,19 +107,37 @@ def test_beam_patterns():
     dense = BeamPattern.dense_horizon(64, -25, 15)
     gaps = np.diff(np.asarray(dense.elevations_deg))
     assert gaps.min() < gaps.max() / 4  # denser near the horizon
-    custom = BeamPattern((-2.0, -20.0, 3.0, -1.5), 2.0)  # an unsorted table
+    custom = BeamPattern(elevations_deg=(-2.0, -20.0, 3.0, -1.5), azimuth_res_deg=2.0)  # an unsorted table
     cast = cast_lidar(empty_scene(), pose(), custom)
     assert set(np.unique(cast.ring).tolist()) == {0, 1, 3}  # the downward beams, by table index
     r = np.linalg.norm(cast.points[:, :3], axis=1)
     np.testing.assert_allclose(r, H / np.sin(-np.radians(np.asarray(custom.elevations_deg)[cast.ring])), rtol=1e-5)
-    for bad in (dict(elevations_deg=()), dict(elevations_deg=(95.0,)), dict(elevations_deg=(0.0,), azimuth_res_deg=0),
-                dict(elevations_deg=(0.0,), min_range_m=5.0, max_range_m=1.0)):
-        with pytest.raises(BadInputError):
+    for bad, field in ((dict(elevations_deg=()), "elevations_deg"), (dict(elevations_deg=(95.0,)), "elevations_deg"),
+                       (dict(elevations_deg=(0.0, -90.0)), "elevations_deg"),
+                       (dict(elevations_deg=(0.0,), azimuth_res_deg=0), "azimuth_res_deg"),
+                       (dict(elevations_deg=(0.0,), azimuth_res_deg=10.5), "azimuth_res_deg"),
+                       (dict(elevations_deg=(0.0,), min_range_m=-1.0), "min_range_m"),
+                       (dict(elevations_deg=(0.0,), min_range_m=5.0, max_range_m=1.0), "min_range_m < max_range_m"),
+                       (dict(elevations_deg=(0.0,), min_range_m=5.0, max_range_m=5.0), "min_range_m < max_range_m")):
+        with pytest.raises(BadInputError, match=field):
             BeamPattern(**bad)
+    with pytest.raises(BadInputError, match="beams"):
+        BeamPattern.uniform(0)
+
+
+def test_beam_patterns_are_frozen_hashable_cache_keys():
+    a, b = BeamPattern.uniform(8, -20, 5, 2.0), BeamPattern.uniform(8, -20, 5, 2.0)
+    assert a == b and a is not b and hash(a) == hash(b) and len({a, b}) == 1
+    assert a != a.replace(max_range_m=50.0)
+    assert _beam_grid(a) is _beam_grid(b)  # equal patterns share the cached ray table
+    with pytest.raises(BadInputError, match="frozen"):
+        a.azimuth_res_deg = 1.0
+    assert BeamPattern.from_dict(a.to_dict()) == a and isinstance(a.to_dict()["elevations_deg"], list)
 
 
 def test_max_range():
-    cast = cast_lidar(empty_scene(), pose(), BeamPattern((-1.0,), 1.0, max_range_m=50.0))
+    one_beam = BeamPattern(elevations_deg=(-1.0,), azimuth_res_deg=1.0)
+    cast = cast_lidar(empty_scene(), pose(), one_beam.replace(max_range_m=50.0))
     assert len(cast.points) == 0  # the -1° beam meets the ground at 103 m
-    cast = cast_lidar(empty_scene(), pose(), BeamPattern((-1.0,), 1.0, max_range_m=150.0))
+    cast = cast_lidar(empty_scene(), pose(), one_beam.replace(max_range_m=150.0))
     assert len(cast.points) == 360

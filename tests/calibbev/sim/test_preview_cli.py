@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from calibbev.cli import main
+from calibbev.data.mcap_frames import iter_frames
 from calibbev.data.mcap_log import open_log
 from calibbev.geometry import project_points
 from calibbev.rig import Rig
@@ -77,7 +78,7 @@ def test_simulate_to_mcap_round_trip(tmp_path, rig_file, encoding):
     log = open_log(out)
     assert log.embedded_rig() == rig
     want = list(simulate(rig, 2, 3, SimConfig(lidar=BeamPattern.uniform(8))))
-    got = list(log.iter_frames(rig))
+    got = list(iter_frames(log, rig))
     assert len(got) == 2
     for g, w in zip(got, want, strict=True):
         assert g.timestamp_ns == w.timestamp_ns

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import shutil
@@ -11,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibbev.errors import CorruptFileError, NotFoundError, UnsupportedFormatError
+from calibbev.errors import BadInputError, CorruptFileError, NotFoundError, UnsupportedFormatError
 from calibbev.rig import Rig
 from calibbev.sim.config import BeamPattern, SimConfig
 from calibbev.sim.shards import MANIFEST, SEQUENCE_SPACING_NS, JitterSpec, ShardDataset, derive_seed, write_shards
@@ -34,7 +33,7 @@ def png_dir(tmp_path_factory, rig) -> Path:
 
 
 def expected(rig: Rig, seed: int) -> list:
-    later = dataclasses.replace(CFG, start_time_ns=CFG.start_time_ns + SEQUENCE_SPACING_NS)
+    later = CFG.replace(start_time_ns=CFG.start_time_ns + SEQUENCE_SPACING_NS)
     return [*simulate(rig, 3, derive_seed(seed, 0), CFG), *simulate(rig, 2, derive_seed(seed, 1), later)]
 
 
@@ -67,7 +66,7 @@ def test_jpeg_round_trip_within_tolerance_and_jitter(tmp_path, rig):
     assert len(ds.rigs) == 2  # one jittered rig per sequence
     assert ds.rig_of(0) == ds.rig_of(2) != ds.rig_of(3)
     assert ds.rig_of(0) != rig
-    later = dataclasses.replace(CFG, start_time_ns=CFG.start_time_ns + SEQUENCE_SPACING_NS)
+    later = CFG.replace(start_time_ns=CFG.start_time_ns + SEQUENCE_SPACING_NS)
     want = [*simulate(ds.rig_of(0), 3, derive_seed(11, 0), CFG),
             *simulate(ds.rig_of(3), 2, derive_seed(11, 1), later)]
     for i in (0, 4, 1):  # jumps between shards exercise the one-shard cache
@@ -188,3 +187,15 @@ def test_manifest_missing_unparseable_or_foreign(png_dir, tmp_path):
     (d / MANIFEST).write_text(json.dumps({"format": "calibbev-sim-shards", "version": 99}))
     with pytest.raises(UnsupportedFormatError, match="version"):
         ShardDataset(d)
+
+
+def test_jitter_spec_refuses_what_jitter_rig_refuses():
+    for field, bad in (("placement_m", -0.1), ("angle_deg", float("inf")), ("focal_frac", 0.5),
+                       ("principal_frac", 0.25), ("principal_frac", float("nan"))):
+        with pytest.raises(BadInputError, match=field):
+            JitterSpec(**{field: bad})
+    spec = JitterSpec(placement_m=0.1, jitter_lidars=False)
+    assert spec.to_dict() == {"placement_m": 0.1, "angle_deg": 1.0, "focal_frac": 0.03, "principal_frac": 0.02,
+                              "jitter_lidars": False}  # the manifest's "jitter" and jitter_rig's keyword arguments
+    assert JitterSpec(**spec.to_dict()) == spec and hash(spec) == hash(JitterSpec(**spec.to_dict()))
+

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -197,9 +198,60 @@ def test_argument_errors(rig):
     d["sensors"][0]["intrinsics"].update(distortion_model="plumb_bob", D=[0.1, 0, 0, 0, 0])
     with pytest.raises(UnsupportedFormatError, match=d["sensors"][0]["id"]):
         simulate(Rig.parse(d), 1, 0)
-    with pytest.raises(BadInputError):
+    with pytest.raises(BadInputError, match="dropout"):
         SimConfig(dropout=1.0)
-    with pytest.raises(BadInputError):
+    with pytest.raises(BadInputError, match="traffic_density"):
         SceneConfig(traffic_density=2.0)
     assert list(simulate(rig, 0, 0)) == []
     assert len(Primitives.empty()) == 0
+
+
+@pytest.mark.parametrize(("field", "bad", "ok"), [
+    ("frame_rate_hz", 0.05, 0.1), ("frame_rate_hz", 1001.0, 1000.0), ("speed_mps", (0.0, 5.0), (0.1, 5.0)),
+    ("speed_mps", (10.0, 5.0), (5.0, 5.0)), ("speed_mps", (5.0, 41.0), (5.0, 40.0)), ("image_noise_std", -0.1, 0.0),
+    ("exposure_jitter", -0.1, 0.0), ("white_balance_jitter", -1.0, 0.0), ("range_noise_m", -0.01, 0.0),
+    ("dropout", -0.1, 0.0), ("dropout", 1.0, 0.99), ("camera_far_m", 1.0, 1.5), ("intensity_scale", 0.0, 255.0),
+    ("intensity_falloff_m", 0.0, 1.0), ("ego_box_m", (0.0,) * 5, (0.0,) * 6),
+])
+def test_sim_config_range_checks(field, bad, ok):
+    with pytest.raises(BadInputError, match=field):
+        SimConfig(**{field: bad})
+    assert getattr(SimConfig(**{field: ok}), field) == ok
+    with pytest.raises(BadInputError, match=field):
+        CFG.replace(**{field: bad})  # replace() is validated, unlike a bare copy
+
+
+@pytest.mark.parametrize(("field", "bad", "ok"), [
+    ("block_m", 9.9, 10.0), ("building_prob", 1.1, 1.0), ("parked_car_prob", -0.1, 0.0), ("lead_car_prob", 2.0, 1.0),
+    ("tree_prob", -1.0, 0.0), ("traffic_density", 1.01, 1.0),
+])
+def test_scene_config_range_checks(field, bad, ok):
+    with pytest.raises(BadInputError, match=field):
+        SceneConfig(**{field: bad})
+    assert getattr(SceneConfig(**{field: ok}), field) == ok
+    with pytest.raises(BadInputError, match=field):
+        SimConfig(scene={field: bad})
+
+
+def test_sim_configs_are_frozen_and_round_trip():
+    cfg = SimConfig(lidar=SMALL_LIDAR, lidar_patterns={"lidar_front": BeamPattern.uniform(4, -10, 5, 1.0)},
+                    scene=SceneConfig(tree_prob=0.0), keep_depth=True)
+    with pytest.raises(BadInputError, match="frozen"):
+        cfg.dropout = 0.5
+    with pytest.raises(BadInputError, match="frozen"):
+        cfg.scene.tree_prob = 1.0
+    assert cfg.dropout == 0.03 and cfg.scene.tree_prob == 0.0
+    quiet = cfg.noiseless()
+    assert (quiet.image_noise_std, quiet.exposure_jitter, quiet.white_balance_jitter, quiet.range_noise_m,
+            quiet.dropout) == (0.0,) * 5
+    assert quiet.replace(image_noise_std=cfg.image_noise_std, exposure_jitter=cfg.exposure_jitter,
+                         white_balance_jitter=cfg.white_balance_jitter, range_noise_m=cfg.range_noise_m,
+                         dropout=cfg.dropout) == cfg
+    d = json.loads(json.dumps(cfg.to_dict()))  # the manifest's form
+    assert d["speed_mps"] == [5.0, 12.0] and d["lidar_patterns"]["lidar_front"]["elevations_deg"][0] == -10.0
+    back = SimConfig.from_dict(d)
+    assert back == cfg and isinstance(back.lidar_patterns["lidar_front"], BeamPattern)
+    assert back.pattern_for("lidar_front") == BeamPattern.uniform(4, -10, 5, 1.0)
+    assert back.pattern_for("lidar_top") == SMALL_LIDAR
+    assert hash(SceneConfig()) == hash(SceneConfig())  # every field is hashable
+

@@ -1,22 +1,28 @@
-"""A stand-in for ``calibbev.engine`` with the same contract, for the service's tests and benchmark.
+"""A stand-in for the CalibBEV engine with the same contract (:class:`calibbev.engine.Engine`), for the service's
+tests and benchmark. The tests inject it: ``create_app(settings, engine_factory=DoubleEngine)`` (an in-process
+app; the factory crosses the spawn into the embedded worker), ``tests/service/live_app.py`` for a server in its own
+process, ``tests/service/celery_double.py`` for a Celery worker. Nothing in ``calibbev/`` or ``service/`` knows it.
 
 It exercises everything the service relies on, without a network: ``load_model`` returns a model with ``info`` and
-``card``; ``calibrate`` walks the frames in batches of ``options.batch_size``, calls ``progress(stage, fraction)``,
-checks ``should_cancel()`` between batches (raising :class:`CancelledError`), raises :class:`NotFoundError` for an
-unknown LiDAR and :class:`InsufficientDataError` without usable frames, writes one overlay PNG per camera and returns
-a valid :class:`CalibrationResult` built from the rig.
+``card``; ``calibrate`` opens the frame source exactly as the engine does (:func:`calibbev.engine.sources.frames_of`,
+so the time window applies), walks the frames in batches of the loaded model's batch size, calls
+``progress(stage, fraction)``, checks ``should_cancel()`` between batches (raising :class:`CancelledError`), raises
+:class:`NotFoundError` for an unknown LiDAR and :class:`InsufficientDataError` without usable frames, writes one
+overlay PNG per camera and returns a valid :class:`CalibrationResult` built from the rig.
 
 Its "estimate" is the frames' ground-truth rig when they carry one (a simulated log's ``calibbev.rig`` metadata),
-else the prior: it checks plumbing, not accuracy. Select it with
-``CALIBBEV_ENGINE_MODULE=service.testing.engine_double``.
+else the prior: it checks plumbing, not accuracy.
 
-Knobs, per job in the rig's ``metadata["engine_double"]`` (so a test controls one job without touching the
-worker process), or for every job in the environment of the worker:
+Knobs, per job in the rig's ``metadata["engine_double"]`` (so a test controls one job without touching the worker
+process), or for every job through the constructor (or, for servers the tests start in another process, the
+environment):
 
-* ``delay_s`` / ``CALIBBEV_DOUBLE_BATCH_DELAY_S``: sleep per batch (time to cancel or kill a running job);
-* ``crash_once`` / ``CALIBBEV_DOUBLE_CRASH_ONCE``: a file path; a ``calibrate`` that finds it missing creates it and
-  raises ``RuntimeError`` (a transient failure that the retry gets past);
-* ``CALIBBEV_DOUBLE_LOAD_FAIL``: ``load_model`` raises (an engine that cannot load its checkpoint).
+* ``delay_s`` / ``batch_delay_s`` / ``CALIBBEV_DOUBLE_BATCH_DELAY_S``: sleep per batch (time to cancel or kill a
+  running job);
+* ``crash_once``: a token; a ``calibrate`` that finds no marker for it in ``state_dir`` (``CALIBBEV_DOUBLE_STATE_DIR``)
+  writes one and raises ``RuntimeError`` (a transient failure that the retry gets past). The marker's name is a hash
+  of the token: the rig names no path;
+* ``load_fail`` / ``CALIBBEV_DOUBLE_LOAD_FAIL``: ``load_model`` raises (an engine that cannot load its checkpoint).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import math
 import os
 import re
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +41,8 @@ import numpy as np
 
 from calibbev import __version__
 from calibbev.data.frame import Frame
+from calibbev.engine.options import CalibrationOptions, InferenceSettings
+from calibbev.engine.sources import frames_of
 from calibbev.errors import CancelledError, InsufficientDataError, NotFoundError
 from calibbev.results import (
     CalibrationResult,
@@ -49,33 +57,46 @@ from calibbev.rig import Rig
 
 BATCH_DELAY_ENV = "CALIBBEV_DOUBLE_BATCH_DELAY_S"
 LOAD_FAIL_ENV = "CALIBBEV_DOUBLE_LOAD_FAIL"
-CRASH_ONCE_ENV = "CALIBBEV_DOUBLE_CRASH_ONCE"
+STATE_DIR_ENV = "CALIBBEV_DOUBLE_STATE_DIR"
 
 
 @dataclass
-class CalibrationOptions:
-    lidar_ids: list[str] | None = None
-    max_frames: int = 50
-    start_ns: int | None = None
-    end_ns: int | None = None
-    refine: bool = True
-    batch_size: int = 4
-    device: str = "cpu"
-
-
-@dataclass
-class LoadedModel:
+class DoubleModel:
     info: ModelInfo
     card: dict[str, Any] = field(default_factory=dict)
-    device: str = "cpu"
+    batch_size: int = 4
 
 
-def load_model(checkpoint: str | None = None, device: str = "cpu") -> LoadedModel:
-    if os.environ.get(LOAD_FAIL_ENV):
-        raise RuntimeError(f"engine double: {LOAD_FAIL_ENV} is set")
-    sha = hashlib.sha256((checkpoint or "engine-double").encode()).hexdigest()
-    info = ModelInfo(id=sha[:12], preset="double", version=__version__, checkpoint_sha256=sha)
-    return LoadedModel(info, {"engine": "double", "note": "test stand-in, not a trained model"}, device)
+def crash_marker(state_dir: str | Path, token: str) -> Path:
+    """Where the double records that the ``crash_once`` knob ``token`` has crashed once."""
+    return Path(state_dir) / f"crashed-{hashlib.sha256(token.encode()).hexdigest()[:16]}"
+
+
+class DoubleEngine:
+    """The stand-in engine (see the module docstring). Picklable: it crosses the embedded worker's spawn."""
+
+    def __init__(self, state_dir: str | Path | None = None, batch_delay_s: float | None = None,
+                 load_fail: bool | None = None) -> None:
+        self.state_dir = str(state_dir) if state_dir is not None else os.environ.get(STATE_DIR_ENV)
+        self.batch_delay_s = float(batch_delay_s if batch_delay_s is not None
+                                   else os.environ.get(BATCH_DELAY_ENV, "0") or 0)
+        self.load_fail = bool(load_fail if load_fail is not None else os.environ.get(LOAD_FAIL_ENV))
+
+    def load_model(self, checkpoint: str | Path | None = None, runtime: InferenceSettings | None = None
+                   ) -> DoubleModel:
+        if self.load_fail:
+            raise RuntimeError(f"engine double: {LOAD_FAIL_ENV} is set")
+        sha = hashlib.sha256(str(checkpoint or "engine-double").encode()).hexdigest()
+        info = ModelInfo(id=sha[:12], preset="double", version=__version__, checkpoint_sha256=sha)
+        return DoubleModel(info, {"engine": "double", "note": "test stand-in, not a trained model"},
+                           (runtime or InferenceSettings()).batch_size)
+
+    def calibrate(self, rig: Rig | None, source: Any, options: CalibrationOptions | None = None, *,
+                  model: DoubleModel | None = None, progress: Callable[[str, float], None] | None = None,
+                  should_cancel: Callable[[], bool] | None = None, artifacts_dir: Path | None = None
+                  ) -> CalibrationResult:
+        return _calibrate(self, rig, source, options, model=model, progress=progress, should_cancel=should_cancel,
+                          artifacts_dir=artifacts_dir)
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -102,22 +123,28 @@ def _project(rig: Rig, cam_id: str, cam_T_lidar: np.ndarray, xyz: np.ndarray) ->
     return uv[inside]
 
 
-def calibrate(rig: Rig, frames: Iterable[Frame], lidar_id: str | None = None,
-              options: CalibrationOptions | None = None, *, model: LoadedModel | None = None,
-              progress: Callable[[str, float], None] | None = None, should_cancel: Callable[[], bool] | None = None,
-              artifacts_dir: Path | None = None) -> CalibrationResult:
+def _calibrate(engine: DoubleEngine, rig: Rig | None, source: Any, options: CalibrationOptions | None, *,
+               model: DoubleModel | None, progress: Callable[[str, float], None] | None,
+               should_cancel: Callable[[], bool] | None, artifacts_dir: Path | None) -> CalibrationResult:
     opts = options or CalibrationOptions()
+    rig, frames, _ = frames_of(source, rig)
     say = progress or (lambda stage, fraction: None)
-    lidar_ids = list(opts.lidar_ids or ([lidar_id] if lidar_id else [s.id for s in rig.lidars]))
+    lidar_ids = list(opts.lidar_ids or [s.id for s in rig.lidars])
     for lid in lidar_ids:
-        if rig.sensor(lid).type != "lidar":
+        if lid not in rig.sensor_ids or rig.sensor(lid).type != "lidar":
             raise NotFoundError(f"{lid!r} is not a LiDAR of rig {rig.name!r}")
     knobs = rig.metadata.get("engine_double", {}) if isinstance(rig.metadata.get("engine_double"), dict) else {}
-    crash = knobs.get("crash_once") or os.environ.get(CRASH_ONCE_ENV)
-    if crash and not Path(crash).exists():
-        Path(crash).write_text("crashed once\n")
-        raise RuntimeError("engine double: simulated transient failure")
-    delay = float(knobs.get("delay_s", os.environ.get(BATCH_DELAY_ENV, "0")) or 0)
+    token = knobs.get("crash_once")
+    if token:
+        if not engine.state_dir:
+            raise RuntimeError(f"engine double: crash_once needs a state dir ({STATE_DIR_ENV})")
+        marker = crash_marker(engine.state_dir, str(token))
+        if not marker.exists():
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.write_text("crashed once\n")
+            raise RuntimeError("engine double: simulated transient failure")
+    delay = float(knobs.get("delay_s", engine.batch_delay_s) or 0)
+    batch_size = model.batch_size if model is not None else 4
     t0 = time.perf_counter()
     say("reading", 0.0)
     used: list[Frame] = []
@@ -136,7 +163,7 @@ def calibrate(rig: Rig, frames: Iterable[Frame], lidar_id: str | None = None,
         total += 1
         if all(lid in frame.clouds for lid in lidar_ids) and frame.images:
             batch.append(frame)
-        if len(batch) >= opts.batch_size:
+        if len(batch) >= batch_size:
             run_batch()
         if len(used) + len(batch) >= opts.max_frames:
             break
@@ -184,7 +211,7 @@ def calibrate(rig: Rig, frames: Iterable[Frame], lidar_id: str | None = None,
                                   delta_from_prior=d, drift=d.rot_deg > 0.5 or d.trans_m > 0.05,
                                   frames_used=len(used), frames_rejected=total - len(used), cameras=cams))
     say("done", 1.0)
-    info = model.info if model is not None else load_model().info
+    info = model.info if model is not None else engine.load_model().info
     return CalibrationResult(rig_name=rig.name, lidars=lidars, model=info, frames_total=total,
                              timings_s={"total": time.perf_counter() - t0}, artifacts=artifacts,
                              warnings=["computed by the engine double (service tests), not by the CalibBEV model"])

@@ -1,0 +1,421 @@
+"""Synchronised frames from an MCAP log: the frame pass (sensor matching, the streaming synchroniser of
+:mod:`calibbev.data.mcap_sync`, materialisation into :class:`~calibbev.data.frame.Frame`) and
+:class:`McapFrameSource`.
+
+    log = open_log("drive.mcap")
+    for frame in iter_frames(log, rig):  # one streaming pass, frames yielded as they complete
+        ...
+    log.sync_report                      # what was synced, skipped and why (also returned by ``sync(log, rig)``)
+
+    source = McapFrameSource("drive.mcap")  # a FrameSource: .rig (embedded, else drafted) plus an iterator of Frames
+
+Reading, limits and damage handling are :class:`~calibbev.data.mcap_log.McapLog`'s; rig drafting is
+:func:`calibbev.data.mcap_rig.draft_rig_from_log`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.data.mcap_decode import (
+    CloudMessage,
+    Decoded,
+    ImageMessage,
+    McapLimits,
+    MessageDecodeError,
+    MessageDecoder,
+    kind_of,
+    message_stamp,
+)
+from calibbev.data.mcap_log import McapLog, _parse_rig_metadata, _PassState, open_log
+from calibbev.data.mcap_rig import draft_rig_from_log
+from calibbev.data.mcap_sync import Entry, StreamSynchronizer, SyncedSet, SyncOptions, SyncReport
+from calibbev.data.mcap_write import RIG_METADATA_NAME
+from calibbev.errors import BadInputError, CalibBEVError, CorruptFileError, UnsupportedFormatError
+from calibbev.rig import Rig
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The frame pass: sensor matching + synchroniser + materialisation
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Binding:
+    sensor: str
+    kind: str  # 'camera' | 'lidar'
+    by: str  # 'topic' | 'frame_id'
+    messages: int = 0
+
+
+class _FramePass:
+    def __init__(self, log: McapLog, rig: Rig, opt: SyncOptions, materialize: bool) -> None:
+        if not rig.lidars:
+            raise BadInputError(f"rig {rig.name!r} has no LiDAR: frames are synchronised on a LiDAR sweep")
+        ref = opt.reference_lidar or rig.lidars[0].id
+        if ref not in {s.id for s in rig.lidars}:
+            raise BadInputError(f"reference_lidar {ref!r} is not a LiDAR of rig {rig.name!r} "
+                                f"(LiDARs: {', '.join(s.id for s in rig.lidars)})")
+        self.log, self.rig, self.opt, self.materialize = log, rig, opt, materialize
+        self.ref = ref
+        self.report = SyncReport(reference_lidar=ref, tolerance_ns=opt.tolerance_ns)
+        log.sync_report = self.report
+        self.decoder = MessageDecoder(log.limits)
+        self.sensor_kind = {s.id: ("camera" if s.type == "camera" else "lidar") for s in rig.sensors}
+        self.by_topic: dict[str, str] = {}
+        for s in rig.sensors:
+            if s.topic:
+                if s.topic in self.by_topic:
+                    raise BadInputError(f"rig {rig.name!r}: sensors {self.by_topic[s.topic]!r} and {s.id!r} share "
+                                        f"topic {s.topic}")
+                self.by_topic[s.topic] = s.id
+        self.by_frame = {s.frame_id: s.id for s in rig.sensors}
+        self.bindings: dict[int, _Binding | None] = {}  # channel id -> binding (None = ignored)
+        self.bound: dict[str, str] = {}  # sensor id -> topic
+        self.pending_frame_check: set[int] = set()  # channels waiting for a first message to compare frame ids
+        self.topic_issue: dict[str, str] = {}
+        self.unreadable: set[str] = set()
+        self.gt_rig: Rig | None = None
+        self.sync = StreamSynchronizer([s.id for s in rig.cameras], ref, [s.id for s in rig.lidars], opt,
+                                       self.report)
+        self.frames = 0
+
+    # -- sensor matching -----------------------------------------------------------------------------------------------
+
+    def _bind_channel(self, schema: Any, ch: Any) -> None:
+        """Bind a channel whose topic is a sensor's ``topic`` (a topic match replaces an earlier frame_id match);
+        image/cloud channels of other topics wait for their first message's frame_id."""
+        kind = kind_of(schema.name) if schema is not None else None
+        sid = self.by_topic.get(ch.topic)
+        if sid is not None:
+            want = "image" if self.sensor_kind[sid] == "camera" else "cloud"
+            if kind != want:
+                self.topic_issue[sid] = (f"topic {ch.topic} carries {schema.name if schema else 'schemaless'} "
+                                         f"messages, not {'images' if want == 'image' else 'point clouds'}")
+                self.bindings[ch.id] = None
+                return
+            self.decoder.supports(schema, ch)  # raises UnsupportedFormatError for an unreadable encoding
+            old = [cid for cid, b in self.bindings.items() if b is not None and b.sensor == sid]
+            if any(self.bindings[cid].by == "topic" for cid in old):  # type: ignore[union-attr]
+                self.bindings[ch.id] = _Binding(sid, self.sensor_kind[sid], "topic")  # same topic, another channel
+                return
+            for cid in old:  # a frame_id match made before this channel was seen
+                self.bindings[cid] = None
+            self.bindings[ch.id] = _Binding(sid, self.sensor_kind[sid], "topic")
+            self.bound[sid] = ch.topic
+            self.topic_issue.pop(sid, None)
+            return
+        self.bindings[ch.id] = None
+        if kind in ("image", "cloud"):
+            self.pending_frame_check.add(ch.id)
+
+    def _bind_by_frame(self, schema: Any, ch: Any, d: Decoded) -> _Binding | None:
+        """Bind an unmatched image/cloud channel to the sensor whose frame_id its first message carries."""
+        self.pending_frame_check.discard(ch.id)
+        sid = self.by_frame.get(d.frame_id)
+        if sid is None or sid in self.bound:
+            return None
+        want = "image" if self.sensor_kind[sid] == "camera" else "cloud"
+        if kind_of(schema.name) != want:
+            return None
+        self.decoder.supports(schema, ch)
+        b = _Binding(sid, self.sensor_kind[sid], "frame_id")
+        self.bindings[ch.id] = b
+        self.bound[sid] = ch.topic
+        return b
+
+    def _prime_from_summary(self) -> None:
+        """With a summary, bind topic matches up front and mark sensors that cannot deliver anything as ended."""
+        s = self.log.summary
+        if s is None:
+            return
+        for ch in s.channels.values():
+            self._bind_channel(s.schemas.get(ch.schema_id), ch)
+        counts = s.statistics.channel_message_counts if s.statistics is not None else None
+        candidates = bool(self.pending_frame_check)
+        for sensor in self.rig.sensors:
+            chans = [cid for cid, b in self.bindings.items() if b is not None and b.sensor == sensor.id]
+            if chans and counts is not None and all(counts.get(c, 0) == 0 for c in chans):
+                self.sync.mark_ended(sensor.id)
+            elif not chans and not candidates:
+                self.sync.mark_ended(sensor.id)
+
+    # -- pass ----------------------------------------------------------------------------------------------------------
+
+    def _wanted_topics(self) -> set[str] | None:
+        s = self.log.summary
+        if s is None:
+            return None
+        return {ch.topic for cid, ch in s.channels.items()
+                if self.bindings.get(cid) is not None or cid in self.pending_frame_check}
+
+    def run(self) -> Iterator[Frame | None]:
+        opt = self.opt
+        self._prime_from_summary()
+        self._gt_checked = not opt.attach_gt_rig
+        if self.log.summary is not None and opt.attach_gt_rig:
+            self._load_gt(self.log.metadata().get(RIG_METADATA_NAME))
+        state = _PassState()
+        try:
+            if opt.max_frames != 0:
+                yield from self._frames(state)
+        finally:  # also when the consumer stops early: the report then still names the matched sensors
+            self._finalize(state)
+
+    def _frames(self, state: _PassState) -> Iterator[Frame | None]:
+        opt, rep = self.opt, self.report
+        tol = opt.tolerance_ns
+        start = None if opt.start_ns is None else opt.start_ns - tol
+        end = None if opt.end_ns is None else opt.end_ns + tol
+        for schema, ch, msg in self.log._iter_records(state, self._wanted_topics(), start, end, opt.strict):
+            rep.messages_read = state.messages
+            if ch.id not in self.bindings:  # bind every channel seen so far, topic matches before frame ids
+                for cid, c in list(state.channels.items()):
+                    if cid not in self.bindings:
+                        self._bind_channel(state.schemas.get(c.schema_id), c)
+            b = self.bindings[ch.id]
+            if b is None and ch.id not in self.pending_frame_check:
+                continue
+            try:
+                d = self.decoder.decode(schema, ch, msg)
+            except UnsupportedFormatError as exc:
+                if b is not None:  # a rig sensor's own topic: the user must know
+                    raise
+                self.pending_frame_check.discard(ch.id)  # an unrelated topic we cannot read: ignore it
+                if ch.topic not in self.unreadable:
+                    self.unreadable.add(ch.topic)
+                    rep.warnings.append(f"ignored {ch.topic}: {exc.message}")
+                continue
+            except MessageDecodeError as exc:
+                rep.note_error(ch.topic, exc.message)
+                if b is not None:
+                    target = rep.skipped_images if b.kind == "camera" else rep.skipped_sweeps
+                    target[f"decode_error:{ch.topic}"] += 1
+                continue
+            if d is None:
+                continue
+            if b is None:
+                b = self._bind_by_frame(schema, ch, d)
+                if b is None:
+                    continue
+            if not self._gt_checked and state.metadata.get(RIG_METADATA_NAME):
+                self._load_gt(state.metadata[RIG_METADATA_NAME])
+            b.messages += 1
+            for synced in self._push(b, d, msg.log_time):
+                frame = self._emit(synced)
+                if frame is not False:
+                    yield frame
+                    if opt.max_frames is not None and self.frames >= opt.max_frames:
+                        rep.stopped = "max_frames"
+                        return
+        self.log._finish_pass(state, "frames", rep.warnings)
+        if state.damage:
+            rep.complete = False
+            rep.stopped = "corruption"
+        for synced in self.sync.finish():
+            if opt.max_frames is not None and self.frames >= opt.max_frames:
+                rep.stopped = "max_frames"
+                return
+            frame = self._emit(synced)
+            if frame is not False:
+                yield frame
+
+    def _load_gt(self, md: dict[str, str] | None) -> None:
+        """Attach the embedded rig as ground truth; a broken one is reported, not fatal (the caller has a rig)."""
+        if md is None:
+            return
+        self._gt_checked = True
+        try:
+            self.gt_rig = _parse_rig_metadata(md, self.log.path)
+        except CorruptFileError as exc:
+            self.report.warnings.append(f"Frame.gt_rig left unset: {exc.message}")
+
+    def _push(self, b: _Binding, d: Decoded, log_time: int) -> list[SyncedSet]:
+        opt, rep = self.opt, self.report
+        if (b.kind == "lidar" and not isinstance(d, CloudMessage)) or (
+                b.kind == "camera" and not isinstance(d, ImageMessage)):
+            return []
+        before = opt.start_ns is not None and log_time < opt.start_ns
+        after = opt.end_ns is not None and log_time >= opt.end_ns
+        if b.sensor == self.ref and (before or after):
+            return []  # read only as context for the window's edge
+        if b.kind == "camera":
+            intr = self.rig.sensor(b.sensor).intrinsics
+            assert intr is not None and isinstance(d, ImageMessage)
+            if d.width and d.height and (d.width, d.height) != (intr.width, intr.height):
+                rep.skipped_images[f"size_mismatch:{b.sensor}"] += 1
+                if len(rep.errors) < 20:
+                    rep.errors.append(f"{d.topic}: image is {d.width}x{d.height}, rig {b.sensor!r} says "
+                                      f"{intr.width}x{intr.height}")
+                return []
+        stamp, source = message_stamp(d, log_time, opt.stamp_source)
+        rep.stamp_sources[source] += 1
+        return self.sync.add(b.sensor, Entry(stamp, log_time, d))
+
+    def _emit(self, synced: SyncedSet) -> Frame | bool | None:
+        """Frame for a completed set (None in dry-run mode), or False when the set had to be skipped."""
+        rep = self.report
+        sweep: CloudMessage = synced.sweep.payload
+        if not self.materialize:
+            rep.frames_synced += 1
+            self.frames += 1
+            self._offsets(synced)
+            for m in synced.missing:
+                rep.missing[m] += 1
+            return None
+        clouds: dict[str, LidarSweep] = {}
+        images: dict[str, CameraImage] = {}
+        missing = list(synced.missing)
+        try:
+            pts = sweep.points(self.opt.drop_origin_points)
+        except MessageDecodeError as exc:
+            return self._skip(f"decode_error:{sweep.topic}", exc)
+        self._count_points(sweep)
+        if pts.shape[0] == 0:
+            return self._skip(f"empty_cloud:{self.ref}", None)
+        clouds[self.ref] = LidarSweep(pts, synced.sweep.stamp_ns)
+        for lid, e in synced.clouds.items():
+            try:
+                p = e.payload.points(self.opt.drop_origin_points)
+            except MessageDecodeError as exc:
+                rep.note_error(e.payload.topic, exc.message)
+                missing.append(lid)
+                continue
+            self._count_points(e.payload)
+            if p.shape[0]:
+                clouds[lid] = LidarSweep(p, e.stamp_ns)
+            else:
+                missing.append(lid)
+        required = self.sync.required
+        for cam, e in synced.images.items():
+            try:
+                rgb = e.payload.to_rgb(self.log.limits)
+            except MessageDecodeError as exc:
+                if cam in required:
+                    return self._skip(f"decode_error:{e.payload.topic}", exc)
+                rep.note_error(e.payload.topic, exc.message)
+                missing.append(cam)
+                continue
+            intr = self.rig.sensor(cam).intrinsics
+            assert intr is not None
+            if (rgb.shape[1], rgb.shape[0]) != (intr.width, intr.height):
+                if cam in required:
+                    return self._skip(f"size_mismatch:{cam}", None)
+                missing.append(cam)
+                continue
+            images[cam] = CameraImage(rgb, e.stamp_ns)
+        if self.rig.cameras and not images:
+            return self._skip("no_images", None)
+        for m in missing:
+            rep.missing[m] += 1
+        self._offsets(synced)
+        frame = Frame(
+            timestamp_ns=synced.sweep.stamp_ns, images=images, clouds=clouds, gt_rig=self.gt_rig, index=self.frames,
+            meta={"source": str(self.log.path), "log_time_ns": synced.sweep.log_time_ns,
+                  "offsets_ns": {c: e.stamp_ns - synced.sweep.stamp_ns for c, e in synced.images.items()
+                                 if c in images},
+                  "topics": {s: self.bound.get(s) for s in [*clouds, *images]}},
+        )
+        rep.frames_synced += 1
+        self.frames += 1
+        return frame
+
+    def _offsets(self, synced: SyncedSet) -> None:
+        for sid, e in [*synced.images.items(), *synced.clouds.items()]:
+            self.report.add_offset(sid, e.stamp_ns - synced.sweep.stamp_ns)
+
+    def _count_points(self, c: CloudMessage) -> None:
+        if c.n_nonfinite:
+            self.report.points_dropped["nonfinite"] += c.n_nonfinite
+        if c.n_origin:
+            self.report.points_dropped["origin"] += c.n_origin
+
+    def _skip(self, reason: str, exc: CalibBEVError | None) -> bool:
+        rep = self.report
+        rep.sweeps_skipped += 1
+        rep.skipped_sweeps[reason] += 1
+        if exc is not None:
+            rep.note_error(reason.split(":", 1)[-1], exc.message)
+        return False
+
+    def _finalize(self, state: _PassState) -> None:
+        rep = self.report
+        rep.messages_read = state.messages
+        for sid, b in self._bindings_by_sensor().items():
+            rep.sensors_matched[sid] = {"topic": self.bound[sid], "by": b.by, "messages": b.messages}
+        for s in self.rig.sensors:
+            if s.id in rep.sensors_matched:
+                if rep.sensors_matched[s.id]["messages"] == 0:
+                    rep.sensors_unmatched[s.id] = f"topic {self.bound[s.id]} has no messages in the read window"
+                continue
+            if s.id in self.topic_issue:
+                rep.sensors_unmatched[s.id] = self.topic_issue[s.id]
+            elif s.topic:
+                rep.sensors_unmatched[s.id] = (f"topic {s.topic} is not in the log, and no "
+                                               f"{'image' if s.type == 'camera' else 'point cloud'} topic has "
+                                               f"frame_id {s.frame_id!r}")
+            else:
+                rep.sensors_unmatched[s.id] = (f"no topic in the rig, and no "
+                                               f"{'image' if s.type == 'camera' else 'point cloud'} topic has "
+                                               f"frame_id {s.frame_id!r}")
+
+    def _bindings_by_sensor(self) -> dict[str, _Binding]:
+        """One summary binding per sensor (messages summed over its channels); the bindings are not modified."""
+        out: dict[str, _Binding] = {}
+        for b in self.bindings.values():
+            if b is None:
+                continue
+            if b.sensor not in out:
+                out[b.sensor] = _Binding(b.sensor, b.kind, b.by, b.messages)
+            else:
+                out[b.sensor].messages += b.messages
+        return out
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Public API
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def iter_frames(log: McapLog, rig: Rig, options: SyncOptions | None = None) -> Iterator[Frame]:
+    """Frames of ``rig`` synchronised on its reference LiDAR, yielded as they complete (see
+    :mod:`calibbev.data.mcap_sync`). ``log.sync_report`` holds the report (updated while iterating)."""
+    for frame in _FramePass(log, rig, options or SyncOptions(), materialize=True).run():
+        assert frame is not None
+        yield frame
+
+
+def sync(log: McapLog, rig: Rig, options: SyncOptions | None = None) -> SyncReport:
+    """Run the synchronisation without converting pixels or points (stamps, frame ids and sizes only) and return
+    the report (also left in ``log.sync_report``). Fast; used by ``calibbev inspect``."""
+    frame_pass = _FramePass(log, rig, options or SyncOptions(), materialize=False)
+    for _ in frame_pass.run():
+        pass
+    return frame_pass.report
+
+
+class McapFrameSource:
+    """A :class:`~calibbev.data.frame.FrameSource` over an MCAP log: ``rig`` plus an iterator of synced frames.
+
+    ``rig`` defaults to the rig embedded in the log (``calibbev.rig`` metadata), else one drafted from its camera infos
+    and ``/tf_static``. Every iteration is a fresh streaming pass; ``sync_report`` is the latest pass's report.
+    """
+
+    def __init__(self, path: str | Path, rig: Rig | None = None, options: SyncOptions | None = None,
+                 limits: McapLimits | None = None) -> None:
+        self.log = open_log(path, limits)
+        self.rig: Rig = rig or self.log.embedded_rig() or draft_rig_from_log(self.log)
+        self.options = options or SyncOptions()
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter_frames(self.log, self.rig, self.options)
+
+    @property
+    def sync_report(self) -> SyncReport | None:
+        return self.log.sync_report
+
+
+__all__ = ["McapFrameSource", "SyncOptions", "SyncReport", "iter_frames", "sync"]

@@ -1,0 +1,278 @@
+"""``calibrate``: the stages of the engine in order, for every LiDAR of the rig (docs/ARCHITECTURE.md, "Engine").
+
+1. :mod:`~calibbev.engine.sources` opens the frame source (and alone applies its time window);
+2. :mod:`~calibbev.engine.selection` skips unusable frames and keeps at most ``max_frames`` spread evenly;
+3. :mod:`~calibbev.engine.inference` preprocesses them and runs the network in batches (coarse, then explicit);
+4. :mod:`~calibbev.engine.aggregation` makes one pose of the per-frame estimates, with its spread;
+5. :mod:`~calibbev.engine.edges` polishes it by edge alignment, when both of its starts agree, and solves each
+   camera alone;
+6. :mod:`~calibbev.engine.cameras` gives every camera its diagnostics and status;
+7. the drift against the prior, and the before/after overlays (:mod:`calibbev.overlays`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calibbev.aggregate import residuals
+from calibbev.data.frame import Frame
+from calibbev.edge_align import LidarEdges, lidar_edges
+from calibbev.engine.aggregation import aggregate_frames, own_estimates
+from calibbev.engine.cameras import camera_diagnostics, flag_relative
+from calibbev.engine.contract import ModelHandle
+from calibbev.engine.edges import EdgeFrame, EdgeOutcome, edge_frames, edge_stage
+from calibbev.engine.inference import (
+    FrameInput,
+    LoadedModel,
+    NetworkEstimates,
+    Progress,
+    ShouldCancel,
+    load_model,
+    prepare,
+    run_network,
+)
+from calibbev.engine.options import CalibrationOptions, InferenceSettings
+from calibbev.engine.selection import select_frames, spread_indices
+from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, frames_of
+from calibbev.errors import BadInputError, CancelledError, InsufficientDataError, NotFoundError
+from calibbev.results import CalibrationResult, LidarResult, RotTrans, Uncertainty, pose_fields
+from calibbev.rig import Rig
+
+
+class Timings:
+    """Seconds per stage, summed over the LiDARs of a run: ``with timings("inference_s"): ...``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, key: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(key, time.perf_counter() - t)
+
+    def add(self, key: str, seconds: float) -> None:
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+
+    def rounded(self) -> dict[str, float]:
+        return {k: round(v, 3) for k, v in self.seconds.items()}
+
+
+@dataclass
+class _Run:
+    """What every stage of one calibration shares."""
+
+    lm: LoadedModel
+    rig: Rig
+    opts: CalibrationOptions
+    progress: Progress | None
+    should_cancel: ShouldCancel | None
+    artifacts_dir: Path | None
+    timings: Timings
+
+    def say(self, stage: str, fraction: float) -> None:
+        if self.progress is not None:
+            self.progress(stage, fraction)
+
+    def check_cancel(self, where: str) -> None:
+        if self.should_cancel is not None and self.should_cancel():
+            raise CancelledError(f"calibration cancelled {where}")
+
+
+def calibrate(
+    rig: Rig | None,
+    source: McapSource | FolderSource | OpenedSource | Iterable[Frame],
+    options: CalibrationOptions | None = None,
+    *,
+    model: LoadedModel | None = None,
+    progress: Progress | None = None,
+    should_cancel: ShouldCancel | None = None,
+    artifacts_dir: str | Path | None = None,
+) -> CalibrationResult:
+    """Estimate ``rig_T_lidar`` of every LiDAR (``options.lidar_ids``, default all) from ``source``.
+
+    ``source`` is a frame-source spec (opened here; an MCAP log may then bring its own rig when ``rig`` is None) or
+    frames already in memory. Raises :class:`NotFoundError` for a LiDAR id that is not a LiDAR of the rig,
+    :class:`InsufficientDataError` when no frame is usable, :class:`CancelledError` when ``should_cancel()`` turns
+    true (checked between batches).
+    """
+    opts = options or CalibrationOptions()
+    timings = Timings()
+    t_start = time.perf_counter()
+    rig, frames, opened = frames_of(source, rig)
+    if not isinstance(rig, Rig):
+        raise BadInputError(f"calibrate needs a Rig, got {type(rig).__name__}")
+    if not rig.cameras:
+        raise InsufficientDataError(f"rig {rig.name!r} has no cameras")
+    lidar_ids = opts.lidar_ids or [s.id for s in rig.lidars]
+    for lid in lidar_ids:
+        if lid not in rig.sensor_ids or rig.sensor(lid).type != "lidar":
+            raise NotFoundError(f"{lid!r} is not a LiDAR of rig {rig.name!r} (LiDARs: "
+                                f"{', '.join(s.id for s in rig.lidars) or 'none'})")
+    run = _Run(model or load_model(), rig, opts, progress, should_cancel,
+               Path(artifacts_dir) if artifacts_dir is not None else None, timings)
+
+    with timings("read_s"):
+        sel = select_frames(frames, rig, lidar_ids, opts, progress, should_cancel)
+    skipped = {**(opened.skipped if opened is not None else {}), **sel.skipped}
+    if not sel.frames:
+        why = ", ".join(f"{k}: {v}" for k, v in skipped.items()) or "the source yielded no frames"
+        raise InsufficientDataError(f"no usable frames ({sel.seen} read; skipped {why})")
+    warnings = list(sel.warnings)
+    if skipped:
+        warnings.append("skipped frames: " + ", ".join(f"{k} {v}" for k, v in sorted(skipped.items())))
+
+    results, artifacts = [], []
+    for lid in lidar_ids:
+        res, arts = _calibrate_lidar(run, sel.frames, lid)
+        results.append(res)
+        artifacts += arts
+    timings.add("total_s", time.perf_counter() - t_start)
+    run.say("done", 1.0)
+    return CalibrationResult(rig_name=rig.name, lidars=results, model=run.lm.info, timings_s=timings.rounded(),
+                             frames_total=sel.seen, warnings=warnings, artifacts=artifacts)
+
+
+def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarResult, list[str]]:
+    rig, opts, timings = run.rig, run.opts, run.timings
+    warnings: list[str] = []
+    with timings("preprocess_s"):
+        inputs = prepare(run.lm, rig, frames, lid, opts.seed)
+    if not inputs:
+        raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
+    prior = rig.base_T(lid)
+    diag_idx = spread_indices(len(inputs), opts.per_camera_frames)
+    edges: list[EdgeFrame] = []
+    contours: dict[int, LidarEdges] = {}
+    if opts.edge_align:
+        with timings("edge_align_s"):
+            edges, contours = _edge_inputs(run, inputs, lid, warnings)
+
+    # with edge alignment, each camera's own estimate comes from the edges, not from per-camera network passes
+    net = _network(run, inputs, diag_idx, per_camera=opts.per_camera and not edges, stage="inference")
+    with timings("aggregate_s"):
+        agg = aggregate_frames(net.final, opts)
+    warnings += agg.warnings
+    pose, uncertainty = agg.pose, agg.uncertainty
+
+    outcome: EdgeOutcome | None = None
+    if edges:
+        run.check_cancel("before edge alignment")
+        with timings("edge_align_s"):
+            outcome = edge_stage(rig, edges, pose, prior, opts)
+        run.say("edge_align", 1.0)
+        if outcome is None:
+            warnings.append("edge alignment skipped: too few LiDAR edge samples project into the images")
+        elif outcome.report.applied:
+            pose, uncertainty = outcome.pose, outcome.uncertainty or uncertainty
+        else:
+            warnings.append("edge alignment " + outcome.report.reason)
+    applied = outcome is not None and outcome.report.applied
+    own, focal = (outcome.own, outcome.focal) if applied and opts.per_camera else ({}, {})
+    if opts.per_camera and edges and not applied:
+        # the edges did not give a trusted solution: each camera's own estimate comes from the network after all
+        sub = _network(run, [inputs[i] for i in diag_idx], list(range(len(diag_idx))), per_camera=True,
+                       stage="per_camera")
+        net.per_camera = {diag_idx[k]: v for k, v in sub.per_camera.items()}
+    if not own:
+        own = own_estimates(net.per_camera, inputs, [c.id for c in rig.cameras])
+
+    with timings("diagnostics_s"):
+        for i in diag_idx:
+            if i not in contours:
+                contours[i] = lidar_edges(inputs[i].frame.clouds[lid].points)
+        cams = [camera_diagnostics(run.lm, rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id), opts,
+                                   focal.get(c.id), contours) for c in rig.cameras]
+        flag_relative(cams, opts)
+
+    artifacts: list[str] = []
+    if opts.overlays and run.artifacts_dir is not None:
+        from calibbev.overlays import write_overlays
+
+        with timings("overlays_s"):
+            names = write_overlays(run.artifacts_dir, rig, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior,
+                                   pose)
+        for c in cams:
+            c.overlay = names.get(c.camera_id)
+        artifacts = sorted(names.values())
+        run.say("overlays", 1.0)
+    return _lidar_result(lid, pose, prior, uncertainty, agg.used, agg.rejected, cams,
+                         outcome.report if outcome is not None else None, warnings, opts), artifacts
+
+
+def _edge_inputs(run: _Run, inputs: list[FrameInput], lid: str, warnings: list[str]
+                 ) -> tuple[list[EdgeFrame], dict[int, LidarEdges]]:
+    """The edge frames (image edge maps and LiDAR contour samples), and the contours by input index, which the edge
+    score reuses; no edge frames when the sweeps have too few contour samples."""
+    opts = run.opts
+    idx = spread_indices(len(inputs), opts.edge_frames)
+    frames = edge_frames(run.rig, inputs, idx, lid)
+    contours = {i: ef.samples for i, ef in zip(idx, frames, strict=True)}
+    n_samples = sum(len(ef.samples) for ef in frames)
+    if n_samples < opts.edge_min_samples:
+        warnings.append(f"edge alignment skipped: {n_samples} LiDAR edge samples in {len(frames)} frames "
+                        f"(need {opts.edge_min_samples}; a ring-scanning LiDAR is needed)")
+        return [], contours
+    return frames, contours
+
+
+def _network(run: _Run, inputs: list[FrameInput], diag_idx: list[int], *, per_camera: bool, stage: str
+             ) -> NetworkEstimates:
+    """The network over ``inputs``; the fused pass's time goes to ``inference_s``, the per-camera passes' to
+    ``per_camera_s``."""
+    t = time.perf_counter()
+    explicit = run.opts.refine and run.lm.explicit_trained
+    net = run_network(run.lm, [x.sample for x in inputs], iterations=run.opts.refine_iterations if explicit else 0,
+                      diagnose=set(diag_idx), per_camera=per_camera, should_cancel=run.should_cancel,
+                      progress=run.progress, stage=stage)
+    run.timings.add("inference_s" if stage == "inference" else "per_camera_s",
+                    time.perf_counter() - t - (net.per_camera_s if stage == "inference" else 0.0))
+    if stage == "inference":
+        run.timings.add("per_camera_s", net.per_camera_s)
+    return net
+
+
+def _lidar_result(lid: str, pose: np.ndarray, prior: np.ndarray, uncertainty: Uncertainty, used: int, rejected: int,
+                  cams: list, edge_report: object, warnings: list[str], opts: CalibrationOptions) -> LidarResult:
+    """The LiDAR's result: the estimate, its change against the prior (drift above the thresholds)."""
+    rot_prior, trans_prior = residuals(pose[None], prior)
+    m, tr, q = pose_fields(pose)
+    return LidarResult(
+        lidar_id=lid, rig_T_lidar=m, translation=tr, rotation=q, uncertainty=uncertainty,
+        prior_rig_T_lidar=prior.tolist(),
+        delta_from_prior=RotTrans(rot_deg=float(rot_prior[0]), trans_m=float(trans_prior[0])),
+        drift=bool(rot_prior[0] > opts.drift_rot_deg or trans_prior[0] > opts.drift_trans_m),
+        frames_used=used, frames_rejected=rejected, cameras=cams, edge_alignment=edge_report, warnings=warnings)
+
+
+def apply_result(rig: Rig, result: CalibrationResult) -> Rig:
+    """The rig with every calibrated LiDAR moved to its estimate (``source = "calibrated"``)."""
+    out = rig
+    for r in result.lidars:
+        out = out.with_sensor_pose(r.lidar_id, np.array(r.rig_T_lidar), source="calibrated")
+    return out
+
+
+class CalibBEVEngine:
+    """The real :class:`~calibbev.engine.contract.Engine`: the CalibBEV network plus the stages above."""
+
+    def load_model(self, checkpoint: str | Path | None = None, runtime: InferenceSettings | None = None
+                   ) -> LoadedModel:
+        return load_model(checkpoint, runtime)
+
+    def calibrate(self, rig: Rig | None, source: McapSource | FolderSource, options: CalibrationOptions, *,
+                  model: ModelHandle, progress: Progress | None = None, should_cancel: ShouldCancel | None = None,
+                  artifacts_dir: str | Path | None = None) -> CalibrationResult:
+        if not isinstance(model, LoadedModel):
+            raise BadInputError(f"CalibBEVEngine.calibrate needs a model from its load_model, got "
+                                f"{type(model).__name__}")
+        return calibrate(rig, source, options, model=model, progress=progress, should_cancel=should_cancel,
+                         artifacts_dir=artifacts_dir)

@@ -1,0 +1,72 @@
+"""What a calibration is asked to compute (:class:`CalibrationOptions`) and how the network runs
+(:class:`InferenceSettings`).
+
+The two are separate on purpose. ``CalibrationOptions`` is the job: which LiDARs, how many frames, which stages and
+thresholds; the service stores it with the job (``service.schemas.jobs`` derives its request fields from it) and the
+result is a function of it. ``InferenceSettings`` is the machine: device, arithmetic and batch size; it belongs to the
+loaded model (:func:`calibbev.engine.load_model`), so a GPU worker and a CPU worker run the same job options.
+
+The time window is neither: it is part of the frame source (:mod:`calibbev.engine.sources`), applied once, in log time.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import ConfigDict, Field, field_validator
+
+from calibbev.config_model import ConfigModel
+
+Precision = Literal["auto", "fp32", "bf16"]
+
+
+class CalibrationOptions(ConfigModel):
+    """Every option of :func:`calibbev.engine.calibrate`, with its default (the service and the CLI use these)."""
+
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    lidar_ids: list[str] | None = Field(None, min_length=1, max_length=16,
+                                        description="LiDARs to calibrate (default: every LiDAR of the rig)")
+    max_frames: int = Field(50, ge=1, le=100_000, description="frames to use at most, spread evenly over the log")
+    refine: bool = Field(True, description="run the fine (explicit) stage after the coarse one")
+    # explicit steps; 1 = the two-stage network (docs/RESULTS.md has the measurement behind the default)
+    refine_iterations: int = Field(1, ge=1, le=10)
+    min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
+    per_camera: bool = True  # estimate each camera alone (diagnostics)
+    per_camera_frames: int = Field(8, ge=1)  # frames used for the per-camera estimates and image scores
+    # Edge alignment (calibbev.edge_align): polish the network's aggregate so LiDAR edges land on image edges, and
+    # estimate each camera's own pose the same way (instead of the network's per-camera passes)
+    edge_align: bool = True
+    edge_frames: int = Field(10, ge=1)  # frames spread over the selection that the edge alignment uses
+    edge_min_samples: int = Field(500, ge=0)  # fewer LiDAR edge samples in view: the network's estimate stands
+    edge_max_change_deg: float = Field(8.0, gt=0)  # a solution farther from the network's is not a polish
+    edge_max_change_m: float = Field(0.75, gt=0)
+    edge_agree_deg: float = Field(0.25, ge=0)  # the solutions from two starts must agree to this, or not applied
+    edge_agree_m: float = Field(0.03, ge=0)
+    suspect_rot_deg: float = Field(1.5, gt=0)  # a camera whose own estimate is farther from the fused one: suspect
+    suspect_trans_m: float = Field(0.25, gt=0)
+    suspect_focal_frac: float = Field(0.02, gt=0)  # ... or whose own edge alignment scales its focal length more
+    min_camera_points: int = Field(50, ge=0)  # fewer points in view than this: insufficient_data
+    drift_rot_deg: float = Field(0.5, ge=0)  # change against the prior that counts as drift
+    drift_trans_m: float = Field(0.05, ge=0)
+    bootstrap: int = Field(200, ge=0, le=10_000)  # bootstrap resamples for the uncertainty interval (0 = none)
+    overlays: bool = True  # write before/after overlay PNGs (when the caller gives an artifacts folder)
+    seed: int = Field(0, ge=0)  # point sampling and bootstrap
+
+    @field_validator("lidar_ids")
+    @classmethod
+    def _unique(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and len(set(v)) != len(v):
+            raise ValueError(f"LiDAR ids repeat: {v}")
+        return v
+
+
+class InferenceSettings(ConfigModel):
+    """How the network runs: a property of the loaded model, not of a job."""
+
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    device: str = Field("cpu", min_length=1)  # torch device: cpu, cuda, cuda:1, ...
+    # "auto": bf16 autocast where the device has native bf16 units (calibbev.model.optimize.fast_bf16), else fp32
+    precision: Precision = "auto"
+    batch_size: int = Field(4, ge=1, le=256)  # frames per network pass

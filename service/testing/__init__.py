@@ -1,1 +1,0 @@
-"""Test support shipped with the service: an engine double with the engine's contract."""
