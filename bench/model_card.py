@@ -4,7 +4,9 @@ ablation checkpoints, on held-out synthetic scenes. Writes a JSON file and print
     python bench/model_card.py --checkpoint calibbev/weights/calibbev-lite.pt --frames 120 --out card.json \\
         [--ablation "implicit only=runs/noclip/implicit.pt" --ablation "+ CLIP=runs/main/implicit.pt"]
 
-The numbers in docs/MODEL_CARD.md were produced by this script with the command given there.
+The numbers in docs/MODEL_CARD.md were produced by this script with the command given there. Evaluation runs
+through the engine's own inference path (``calibbev.evaluate`` -> ``calibbev.engine.run_network``); the JSON records
+the arithmetic it used on the host (``auto``: bf16 where the CPU has native bf16 units, else fp32).
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ def main() -> None:
         res = evaluate_checkpoint(ckpt, args.data, proto, frames=args.frames, seed=args.seed,
                                   cache_dir=args.cache_dir, progress=lambda m: print(m, file=sys.stderr),
                                   max_cameras=cams)
+        # the engine's inference path (calibbev.engine.run_network): say with which arithmetic it ran here
+        out["inference"] = {"path": "calibbev.engine.run_network (load_model: BatchNorm folded, channels-last)",
+                            "precision": res["meta"]["precision"], "batch_size": res["meta"]["batch_size"]}
         return json_summary(res)
 
     for proto in PROTOCOLS:

@@ -149,8 +149,8 @@ def evaluation_samples(checkpoint: str | Path, data: str, protocol: str, frames:
     blob = load_checkpoint(checkpoint)
     cfg = config_from_checkpoint(blob)
     cfg.data = data
-    cfg.synthetic.val_frames = frames
-    cfg.synthetic.seed = seed
+    # the checkpoint's synthetic options, but not its training machine's cache folder: frames go to ``cache_dir``
+    cfg.synthetic = cfg.synthetic.replace(val_frames=frames, seed=seed, cache_dir=None)
     lm = load_model(checkpoint, runtime)
     ds = open_frames(data, "test", synthetic=cfg.synthetic, cache_dir=cache_dir, progress=progress,
                      max_frames=frames)

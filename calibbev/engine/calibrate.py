@@ -41,7 +41,15 @@ from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, frames_of
 from calibbev.errors import BadInputError, CancelledError, InsufficientDataError, NotFoundError
-from calibbev.results import CalibrationResult, LidarResult, RotTrans, Uncertainty, pose_fields
+from calibbev.results import (
+    CalibrationResult,
+    CameraDiagnostics,
+    EdgeAlignment,
+    LidarResult,
+    RotTrans,
+    Uncertainty,
+    pose_fields,
+)
 from calibbev.rig import Rig
 
 
@@ -142,79 +150,92 @@ def calibrate(
 
 
 def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarResult, list[str]]:
-    rig, opts, timings = run.rig, run.opts, run.timings
+    """The stages for one LiDAR; returns its result and the overlay files written."""
     warnings: list[str] = []
-    with timings("preprocess_s"):
-        inputs = prepare(run.lm, rig, frames, lid, opts.seed)
+    with run.timings("preprocess_s"):
+        inputs = prepare(run.lm, run.rig, frames, lid, run.opts.seed)
     if not inputs:
         raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
-    prior = rig.base_T(lid)
-    diag_idx = spread_indices(len(inputs), opts.per_camera_frames)
-    edges: list[EdgeFrame] = []
-    contours: dict[int, LidarEdges] = {}
-    if opts.edge_align:
-        with timings("edge_align_s"):
-            edges, contours = _edge_inputs(run, inputs, lid, warnings)
-
+    prior = run.rig.base_T(lid)
+    diag_idx = spread_indices(len(inputs), run.opts.per_camera_frames)
+    edges, contours = _edge_inputs(run, inputs, lid, warnings)
     # with edge alignment, each camera's own estimate comes from the edges, not from per-camera network passes
-    net = _network(run, inputs, diag_idx, per_camera=opts.per_camera and not edges, stage="inference")
-    with timings("aggregate_s"):
-        agg = aggregate_frames(net.final, opts)
+    net = _network(run, inputs, diag_idx, per_camera=run.opts.per_camera and not edges, stage="inference")
+    with run.timings("aggregate_s"):
+        agg = aggregate_frames(net.final, run.opts)
     warnings += agg.warnings
-    pose, uncertainty = agg.pose, agg.uncertainty
-
-    outcome: EdgeOutcome | None = None
-    if edges:
-        run.check_cancel("before edge alignment")
-        with timings("edge_align_s"):
-            outcome = edge_stage(rig, edges, pose, prior, opts)
-        run.say("edge_align", 1.0)
-        if outcome is None:
-            warnings.append("edge alignment skipped: too few LiDAR edge samples project into the images")
-        elif outcome.report.applied:
-            pose, uncertainty = outcome.pose, outcome.uncertainty or uncertainty
-        else:
-            warnings.append("edge alignment " + outcome.report.reason)
-    applied = outcome is not None and outcome.report.applied
-    own, focal = (outcome.own, outcome.focal) if applied and opts.per_camera else ({}, {})
-    if opts.per_camera and edges and not applied:
-        # the edges did not give a trusted solution: each camera's own estimate comes from the network after all
-        sub = _network(run, [inputs[i] for i in diag_idx], list(range(len(diag_idx))), per_camera=True,
-                       stage="per_camera")
-        net.per_camera = {diag_idx[k]: v for k, v in sub.per_camera.items()}
-    if not own:
-        own = own_estimates(net.per_camera, inputs, [c.id for c in rig.cameras])
-
-    with timings("diagnostics_s"):
+    pose, uncertainty, outcome = _edge_polish(run, edges, agg.pose, agg.uncertainty, prior, warnings)
+    own, focal = _own_estimates(run, inputs, diag_idx, net, bool(edges), outcome)
+    with run.timings("diagnostics_s"):
         for i in diag_idx:
             if i not in contours:
                 contours[i] = lidar_edges(inputs[i].frame.clouds[lid].points)
-        cams = [camera_diagnostics(run.lm, rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id), opts,
-                                   focal.get(c.id), contours) for c in rig.cameras]
-        flag_relative(cams, opts)
-
-    artifacts: list[str] = []
-    if opts.overlays and run.artifacts_dir is not None:
-        from calibbev.overlays import write_overlays
-
-        with timings("overlays_s"):
-            names = write_overlays(run.artifacts_dir, rig, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior,
-                                   pose)
-        for c in cams:
-            c.overlay = names.get(c.camera_id)
-        artifacts = sorted(names.values())
-        run.say("overlays", 1.0)
+        cams = [camera_diagnostics(run.lm, run.rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id),
+                                   run.opts, focal.get(c.id), contours) for c in run.rig.cameras]
+        flag_relative(cams, run.opts)
+    artifacts = _overlays(run, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior, pose, cams)
     return _lidar_result(lid, pose, prior, uncertainty, agg.used, agg.rejected, cams,
-                         outcome.report if outcome is not None else None, warnings, opts), artifacts
+                         outcome.report if outcome is not None else None, warnings, run.opts), artifacts
+
+
+def _edge_polish(run: _Run, edges: list[EdgeFrame], pose: np.ndarray, uncertainty: Uncertainty, prior: np.ndarray,
+                 warnings: list[str]) -> tuple[np.ndarray, Uncertainty, EdgeOutcome | None]:
+    """The edge stage on the network's aggregate: its pose and uncertainty when applied, else the network's."""
+    if not edges:
+        return pose, uncertainty, None
+    run.check_cancel("before edge alignment")
+    with run.timings("edge_align_s"):
+        outcome = edge_stage(run.rig, edges, pose, prior, run.opts)
+    run.say("edge_align", 1.0)
+    if outcome is None:
+        warnings.append("edge alignment skipped: too few LiDAR edge samples project into the images")
+    elif outcome.report.applied:
+        return outcome.pose, outcome.uncertainty or uncertainty, outcome
+    else:
+        warnings.append("edge alignment " + outcome.report.reason)
+    return pose, uncertainty, outcome
+
+
+def _own_estimates(run: _Run, inputs: list[FrameInput], diag_idx: list[int], net: NetworkEstimates,
+                   had_edges: bool, outcome: EdgeOutcome | None) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Each camera's own estimate (and focal scale): from the edge stage when it was applied, else from per-camera
+    network passes (run now if the fused pass skipped them because edges were expected)."""
+    if not run.opts.per_camera:
+        return {}, {}
+    if outcome is not None and outcome.report.applied and outcome.own:
+        return outcome.own, outcome.focal
+    if had_edges:  # the edges did not give a trusted solution: the network's per-camera passes after all
+        sub = _network(run, [inputs[i] for i in diag_idx], list(range(len(diag_idx))), per_camera=True,
+                       stage="per_camera")
+        net.per_camera = {diag_idx[k]: v for k, v in sub.per_camera.items()}
+    return own_estimates(net.per_camera, inputs, [c.id for c in run.rig.cameras]), {}
+
+
+def _overlays(run: _Run, frame: Frame, lid: str, prior: np.ndarray, pose: np.ndarray,
+              cams: list[CameraDiagnostics]) -> list[str]:
+    """Before/after overlays of one frame (when asked and given a folder); sets each camera's ``overlay``."""
+    if not run.opts.overlays or run.artifacts_dir is None:
+        return []
+    from calibbev.overlays import write_overlays
+
+    with run.timings("overlays_s"):
+        names = write_overlays(run.artifacts_dir, run.rig, frame, lid, prior, pose)
+    for c in cams:
+        c.overlay = names.get(c.camera_id)
+    run.say("overlays", 1.0)
+    return sorted(names.values())
 
 
 def _edge_inputs(run: _Run, inputs: list[FrameInput], lid: str, warnings: list[str]
                  ) -> tuple[list[EdgeFrame], dict[int, LidarEdges]]:
     """The edge frames (image edge maps and LiDAR contour samples), and the contours by input index, which the edge
-    score reuses; no edge frames when the sweeps have too few contour samples."""
+    score reuses; no edge frames when the stage is off or the sweeps have too few contour samples."""
     opts = run.opts
-    idx = spread_indices(len(inputs), opts.edge_frames)
-    frames = edge_frames(run.rig, inputs, idx, lid)
+    if not opts.edge_align:
+        return [], {}
+    with run.timings("edge_align_s"):
+        idx = spread_indices(len(inputs), opts.edge_frames)
+        frames = edge_frames(run.rig, inputs, idx, lid)
     contours = {i: ef.samples for i, ef in zip(idx, frames, strict=True)}
     n_samples = sum(len(ef.samples) for ef in frames)
     if n_samples < opts.edge_min_samples:
@@ -241,7 +262,8 @@ def _network(run: _Run, inputs: list[FrameInput], diag_idx: list[int], *, per_ca
 
 
 def _lidar_result(lid: str, pose: np.ndarray, prior: np.ndarray, uncertainty: Uncertainty, used: int, rejected: int,
-                  cams: list, edge_report: object, warnings: list[str], opts: CalibrationOptions) -> LidarResult:
+                  cams: list[CameraDiagnostics], edge_report: EdgeAlignment | None, warnings: list[str],
+                  opts: CalibrationOptions) -> LidarResult:
     """The LiDAR's result: the estimate, its change against the prior (drift above the thresholds)."""
     rot_prior, trans_prior = residuals(pose[None], prior)
     m, tr, q = pose_fields(pose)

@@ -151,9 +151,11 @@ def test_model_export_writes_half_weights_that_load(tiny_setup, tmp_path, capsys
     from calibbev.engine import InferenceSettings
     from calibbev.evaluate import evaluation_samples, predict, predict_iterations
 
-    rig_path, cache = tiny_setup
-    lm, samples, meta = evaluation_samples(out, f"synthetic:{rig_path}", "drift", 3, cache_dir=cache,
+    rig_path, _ = tiny_setup
+    # the checkpoint names its training cache folder; evaluation renders its frames where it is told instead
+    lm, samples, meta = evaluation_samples(out, f"synthetic:{rig_path}", "drift", 3, cache_dir=tmp_path / "eval",
                                            runtime=InferenceSettings(precision="fp32", batch_size=2))
+    assert any(p.is_file() for p in (tmp_path / "eval").rglob("*"))
     # evaluation runs the model as the engine loads it: BatchNorm folded into the convolutions, fp32 as asked
     assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in lm.model.modules())
     assert (lm.precision, lm.batch_size, meta["stage"]) == ("fp32", 2, "explicit")
