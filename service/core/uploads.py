@@ -199,7 +199,8 @@ class UploadStore:
     def list(self, limit: int, cursor: str | None = None) -> UploadList:
         q = select(UploadRow).where(UploadRow.status == "ready")
         with self.db.read() as s:
-            rows, next_cursor = keyset_page(s, q, UploadRow.id, direction="desc", limit=limit, cursor=cursor)
+            rows, next_cursor = keyset_page(s, q, UploadRow.id, direction="desc", limit=limit, cursor=cursor,
+                                            id_prefix="upl")
         return UploadList(items=[_to_public(r) for r in rows], next_cursor=next_cursor)
 
     def delete(self, upload_id: str) -> None:

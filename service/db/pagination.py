@@ -26,13 +26,15 @@ CURSOR_KEYS: dict[str, str] = {"asc": "after", "desc": "before"}
 
 
 def keyset_page(session: Session, query: Select[Any], id_column: InstrumentedAttribute[str], *,
-                direction: Direction, limit: int, cursor: str | None) -> tuple[list[Any], str | None]:
+                direction: Direction, limit: int, cursor: str | None,
+                id_prefix: str | None = None) -> tuple[list[Any], str | None]:
     """Run one page of ``query`` in ``session``: ``(rows, next_cursor)``.
 
     ``query`` selects ORM entities with any filters of the caller already applied, and no ``ORDER BY`` or ``LIMIT``
     (this function adds the keyset condition, the order by ``id_column`` and the limit). ``id_column`` is the entity's
     unique, string id attribute (e.g. ``JobRow.id``). An empty or absent ``cursor`` is the first page.
-    ``next_cursor`` is None on the last page.
+    ``next_cursor`` is None on the last page. With ``id_prefix`` (generated ids such as ``job_...``), a cursor whose
+    id has another prefix (another list's cursor) is refused too.
     """
     if direction not in CURSOR_KEYS:
         raise ValueError(f"direction must be 'asc' or 'desc', not {direction!r}")
@@ -40,7 +42,7 @@ def keyset_page(session: Session, query: Select[Any], id_column: InstrumentedAtt
     ascending = direction == "asc"
     if cursor:
         last = decode_cursor(cursor).get(key)
-        if not isinstance(last, str):
+        if not isinstance(last, str) or (id_prefix is not None and not last.startswith(id_prefix + "_")):
             raise BadInputError(BAD_CURSOR)
         query = query.where(id_column > last if ascending else id_column < last)
     query = query.order_by(id_column if ascending else id_column.desc()).limit(limit + 1)

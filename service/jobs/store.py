@@ -144,7 +144,7 @@ class JobStore:
         if rig_id is not None:
             q = q.where(JobRow.rig_id == rig_id)
         with self.db.read() as s:
-            return keyset_page(s, q, JobRow.id, direction="desc", limit=limit, cursor=cursor)
+            return keyset_page(s, q, JobRow.id, direction="desc", limit=limit, cursor=cursor, id_prefix="job")
 
     def cancel(self, job_id: str) -> JobRow:
         """Queued: cancelled now. Running: ``cancel_requested`` (the worker stops between batches). Cancelled: no-op.

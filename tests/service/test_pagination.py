@@ -162,6 +162,8 @@ def test_api_refuses_forged_cursors(client, path: str, cursor: str):
     ("/v1/rigs", {"before": "job_01JF3Q1M8T0ZC6Y2V4N7R9K5PB"}),  # a job list's cursor on the rig list
     ("/v1/uploads", {"after": "rig_01jf3q1m8t0zc6y2v4n7r9k5pb"}),  # a rig list's cursor on the upload list
     ("/v1/calibration-jobs", {"after": "rig_01jf3q1m8t0zc6y2v4n7r9k5pb"}),  # ... and on the job list
+    ("/v1/calibration-jobs", {"before": "upl_01JF3Q1M8T0ZC6Y2V4N7R9K5PB"}),  # an upload cursor on the job list
+    ("/v1/uploads", {"before": "job_01JF3Q1M8T0ZC6Y2V4N7R9K5PB"}),  # a job cursor on the upload list
 ])
 def test_api_refuses_another_lists_cursor(client, path: str, foreign: dict[str, str]):
     h.assert_problem(client.get(path, params={"cursor": encode_cursor(foreign)}), 422, "bad-input")
