@@ -424,6 +424,32 @@ class EdgeProblem:
         return _solve(st, a_T_lidar, cfg)
 
 
+    def view_costs(self, a_T_lidar: np.ndarray, reference: np.ndarray, tau: float = 3.0, min_depth: float = 0.5,
+                   focal_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Mean robust cost per view ``(V,)`` at ``a_T_lidar`` (with the views' focal lengths scaled by
+        ``focal_scale``), and the sample count per view ``(V,)``.
+
+        Each view's samples are those in view at ``reference`` (the same set for every pose scored against that
+        reference, so costs of different poses compare pairwise); a sample a pose moves out of view costs 1, the
+        cost of a sample on no edge. Views with no sample in view at ``reference`` get cost 1 and count 0.
+        """
+        st = self._stack
+        st.use = None
+        st._set(np.ones(len(st.all_p), bool))
+        st.scale = 1.0
+        inside_ref = st.evaluate(np.asarray(reference, np.float64), tau, min_depth, False)[2]
+        st.scale = float(focal_scale)
+        try:
+            rho = st.evaluate(np.asarray(a_T_lidar, np.float64), tau, min_depth, False)[0]
+        finally:
+            st.scale = 1.0
+        n_views = len(st.views)
+        counts = np.bincount(st.view, weights=inside_ref.astype(np.float64), minlength=n_views)
+        sums = np.bincount(st.view, weights=np.where(inside_ref, rho, 0.0), minlength=n_views)
+        costs = np.where(counts > 0, sums / np.maximum(counts, 1), 1.0)
+        return costs, counts.astype(np.int64)
+
+
 def align(views: Sequence[View], a_T_lidar: np.ndarray, cfg: AlignConfig = AlignConfig()) -> AlignResult:
     """Refine ``a_T_lidar`` (4x4) against ``views`` (see the module doc). At each scale a step is kept only when it
     lowers the robust cost. With ``cfg.starts_deg``, six more starts rotated about each axis of ``a``; the result is

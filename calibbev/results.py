@@ -14,7 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from calibbev.geometry import matrix_to_quat
 
-CameraStatus = Literal["ok", "suspect", "insufficient_data"]
+CameraStatus = Literal["ok", "suspect", "inconclusive", "insufficient_data"]
+Verdict = Literal["calibrated", "confirmed", "inconclusive"]
 Matrix4 = list[list[float]]
 
 
@@ -57,7 +58,50 @@ class Uncertainty(_Model):
     trans_m: float = Field(description="the same for the translation (m)")
     bootstrap: Interval | None = Field(None, description="bootstrap interval of the network aggregate (None when the "
                                                          "result is the edge-aligned pose)")
-    method: Literal["frame_spread", "jackknife"] = "frame_spread"
+    method: Literal["frame_spread", "jackknife", "evidence"] = "frame_spread"
+    bound_rot_deg: float | None = Field(None, description="how far from the truth the result may be, as far as the "
+                                                          "data can tell (deg): the jackknife spread, how much the "
+                                                          "solution depends on its start, and how far the candidates "
+                                                          "the held-out frames cannot tell apart lie (docs/RESULTS.md)")
+    bound_trans_m: float | None = Field(None, description="the same for the translation (m)")
+
+
+class CandidateScore(_Model):
+    """One candidate pose and how it scored on held-out frames against the prior."""
+
+    name: str = Field(description="prior, network, or an edge-alignment solution named by its start")
+    rig_T_lidar: Matrix4
+    from_prior: RotTrans = Field(description="its distance from the prior")
+    held_out_cost: float = Field(description="sample-weighted mean robust edge cost on held-out views (0 = every "
+                                             "sample on an image edge, 1 = none)")
+    gain: float = Field(description="relative held-out improvement over the prior (0.05 = 5 % lower cost)")
+    p_value: float = Field(description="one-sided sign-flip p-value over frames of 'better than the prior'")
+
+
+class CameraEvidence(_Model):
+    camera_id: str
+    views: int = Field(description="frames in which this camera was scored")
+    samples: int = Field(description="LiDAR edge samples in view, summed over those frames")
+    prior_cost: float | None = Field(None, description="held-out cost of the prior in this camera")
+    result_cost: float | None = Field(None, description="held-out cost of the result in this camera")
+
+
+class Evidence(_Model):
+    """What the verdict rests on (docs/RESULTS.md, "Decision by evidence")."""
+
+    objective: Literal["edges"] = "edges"
+    tau_px: float = Field(description="scale of the robust edge cost the candidates are scored with")
+    folds: int = Field(description="groups of frames held out in turn")
+    frames: int = Field(description="frames with at least one scored view")
+    views: int = Field(description="(frame, camera) pairs scored")
+    samples: int = Field(description="LiDAR edge samples in view at the prior, summed over the views")
+    alpha: float = Field(description="p-value at or below which a candidate counts as better than the prior")
+    min_gain: float = Field(description="relative improvement a candidate needs besides")
+    prior_cost: float
+    result_cost: float
+    p_value: float | None = Field(None, description="the result's p-value against the prior (None: the prior)")
+    candidates: list[CandidateScore] = Field(default_factory=list)
+    cameras: list[CameraEvidence] = Field(default_factory=list)
 
 
 class EdgeAlignment(_Model):
@@ -105,6 +149,14 @@ class LidarResult(_Model):
     frames_used: int
     frames_rejected: int
     cameras: list[CameraDiagnostics]
+    verdict: Verdict | None = Field(None, description="calibrated: moved, and the held-out evidence says the new pose "
+                                                      "is better; confirmed: the prior is returned and the data "
+                                                      "support it; inconclusive: the data cannot decide, the prior "
+                                                      "is returned unchanged (None only in results written before "
+                                                      "schema 2)")
+    verdict_reason: str = Field("", description="the verdict in words, with what was missing when inconclusive")
+    evidence: Evidence | None = Field(None, description="None when there was nothing to score (no edge samples)")
+    network_rig_T_lidar: Matrix4 | None = Field(None, description="the network's aggregate (a candidate)")
     edge_alignment: EdgeAlignment | None = None
     warnings: list[str] = Field(default_factory=list)
 
@@ -119,7 +171,7 @@ class ModelInfo(_Model):
 
 
 class CalibrationResult(_Model):
-    schema_version: Literal[1] = 1
+    schema_version: Literal[1, 2] = 2
     rig_name: str
     lidars: list[LidarResult]
     model: ModelInfo
@@ -141,3 +193,24 @@ def pose_fields(T: np.ndarray) -> tuple[Matrix4, Vec3, Quat]:
     w, x, y, z = (float(v) for v in matrix_to_quat(T[:3, :3]))
     t = T[:3, 3]
     return T.tolist(), Vec3(x=float(t[0]), y=float(t[1]), z=float(t[2])), Quat(qw=w, qx=x, qy=y, qz=z)
+
+
+def result_json_schema() -> dict:
+    """The JSON Schema of :class:`CalibrationResult` (committed as ``docs/schemas/calibration-result.schema.json``;
+    ``python -m calibbev.results`` rewrites it, and a test fails when it is stale)."""
+    schema = CalibrationResult.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["$id"] = "https://calibbev.dev/schemas/calibration-result.schema.json"
+    return schema
+
+
+if __name__ == "__main__":  # pragma: no cover - a maintenance command
+    import json
+    import sys
+    from pathlib import Path
+
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).resolve().parents[1] / "docs" / "schemas" / \
+        "calibration-result.schema.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result_json_schema(), indent=2) + "\n")
+    print(out)

@@ -87,14 +87,12 @@ def run(args: argparse.Namespace) -> int:
     (out / "result.json").write_text(result.model_dump_json(indent=2) + "\n")
     con = Console(width=140)
     for lr in result.lidars:
-        d_prior = lr.delta_from_prior
-        unc = "jackknife s.e." if lr.uncertainty.method == "jackknife" else "spread"
-        ea = lr.edge_alignment
-        edges = "network only" if ea is None else ("edge-aligned" if ea.applied else "edge alignment declined")
-        t = Table(title=f"{lr.lidar_id}: Δ prior {d_prior.rot_deg:.3f}° / {d_prior.trans_m:.3f} m"
-                        f"{'  DRIFT' if lr.drift else ''}; {unc} {lr.uncertainty.rot_deg:.3f}° / "
-                        f"{lr.uncertainty.trans_m:.3f} m; frames {lr.frames_used} used, {lr.frames_rejected} "
-                        f"rejected; {edges}")
+        d_prior, u = lr.delta_from_prior, lr.uncertainty
+        bound = (f"; within {u.bound_rot_deg:.2f}° / {u.bound_trans_m:.3f} m" if u.bound_rot_deg is not None
+                 else "; no bound (nothing scored the estimate)")
+        t = Table(title=f"{lr.lidar_id}: {(lr.verdict or '').upper()}  Δ prior {d_prior.rot_deg:.3f}° / "
+                        f"{d_prior.trans_m:.3f} m{'  DRIFT' if lr.drift else ''}{bound}; frames {lr.frames_used} "
+                        f"used, {lr.frames_rejected} rejected", caption=lr.verdict_reason)
         for col in ("camera", "status", "pts in view", "coverage", "edge", "feature", "focal", "disagreement"):
             t.add_column(col)
         for c in lr.cameras:
@@ -105,8 +103,8 @@ def run(args: argparse.Namespace) -> int:
                       "" if c.focal_scale is None else f"{c.focal_scale:.3f}", d)
         con.print(t)
         for c in lr.cameras:
-            if c.status == "suspect":
-                print(f"suspect {c.camera_id}: {c.message}", file=sys.stderr)
+            if c.status in ("suspect", "inconclusive"):
+                print(f"{c.status} {c.camera_id}: {c.message}", file=sys.stderr)
     for w in result.warnings + [f"{lr.lidar_id}: {w}" for lr in result.lidars for w in lr.warnings]:
         print(f"warning: {w}", file=sys.stderr)
     print(f"result: {out / 'result.json'} ({len(result.artifacts)} overlays in {out / 'overlays'})")

@@ -24,6 +24,10 @@ Formats
     the data must hold exactly that many points. ``VIEWPOINT`` is ignored (PCL does not apply it to the points either).
 * Non-finite points (NaN/inf in x, y, z or intensity): ``on_nonfinite="error"`` (the default, for uploads) refuses
   the file; ``"drop"`` removes them and reports how many in :attr:`DecodedCloud.n_nonfinite`.
+* Extra per-point fields: :func:`decode_pcd_fields` returns every named field of a ``.pcd`` (``ring``,
+  ``timestamp``, ...) in its declared type, and :func:`decode_pcd_with_fields` the cloud above together with those
+  fields, aligned point for point after non-finite points are dropped. :func:`decode_npz_array` reads one numeric
+  array of a NumPy ``.npz`` archive (``allow_pickle=False``, sizes checked before inflating).
 
 Frame folders
 -------------
@@ -566,6 +570,149 @@ def read_cloud(
     return decode_cloud_bytes(_read_bytes(path, limits), str(path), point_fields, on_nonfinite, limits)
 
 
+# -- PCD fields and .npz arrays (for dataset readers that need more than x, y, z, intensity) ---------------------------
+
+
+def decode_pcd_fields(data: bytes, name: str, limits: DecodeLimits = DEFAULT_LIMITS) -> dict[str, np.ndarray]:
+    """Every named field of a PCL ``.pcd`` file (ascii, binary or binary_compressed), with the header checks of
+    :func:`decode_pcd_bytes`.
+
+    Returns ``{field name (lower case): array}``, in the file's field order: ``(P,)`` for ``COUNT 1`` and
+    ``(P, COUNT)`` otherwise, in the field's declared type (``F 4`` -> float32, ``U 2`` -> uint16, ...; ascii values
+    are cast to it). Padding fields (``_``) and repeated names are left out. Values are returned as stored:
+    nothing is dropped for being non-finite (see :func:`decode_pcd_with_fields`).
+    """
+    if len(data) > limits.max_bytes:
+        raise LimitExceededError(f"{name}: {len(data)} bytes, the limit is {limits.max_bytes}")
+    if not data:
+        raise CorruptFileError(f"{name}: empty file")
+    h = _parse_pcd_header(data, name)
+    _check_points(h.points, name, limits)
+    lower = [f.lower() for f in h.fields]
+    names: list[str] = []
+    for k, f in enumerate(lower):
+        names.append(f if f not in names and f != "_" else f"_pad{k}")
+    dtypes = [np.dtype("<" + _PCD_TYPES[(t, s)]) for t, s in zip(h.types, h.sizes, strict=True)]
+    body = data[h.data_offset :]
+    n = h.points
+    if h.data == "ascii":
+        raw = _pcd_ascii(body, h, name)
+    elif h.data == "binary":
+        formats = [(dt, (c,)) if c > 1 else dt for dt, c in zip(dtypes, h.counts, strict=True)]
+        point_dtype = np.dtype({"names": names, "formats": formats})
+        need = n * point_dtype.itemsize
+        if len(body) != need:
+            raise CorruptFileError(f"{name}: PCD header says {n} points ({need} bytes of binary data) but the file "
+                                   f"holds {len(body)} bytes")
+        rec = np.frombuffer(body, dtype=point_dtype, count=n)
+        raw = {f: rec[f] for f in names}
+    else:
+        raw = _pcd_compressed(body, h, names, name)
+    out: dict[str, np.ndarray] = {}
+    for key, dt, c in zip(names, dtypes, h.counts, strict=True):
+        if key.startswith("_pad"):
+            continue
+        arr = np.asarray(raw[key]).reshape(n, c)
+        out[key] = np.array(arr[:, 0] if c == 1 else arr, dtype=dt)  # a copy that owns its memory
+    return out
+
+
+def decode_pcd_with_fields(
+    data: bytes, name: str, on_nonfinite: NonFinite = "error", limits: DecodeLimits = DEFAULT_LIMITS
+) -> tuple[DecodedCloud, dict[str, np.ndarray]]:
+    """:func:`decode_pcd_bytes`' cloud and :func:`decode_pcd_fields`' fields from one decoding, aligned: a point
+    dropped from the cloud for a non-finite x, y, z or intensity (``on_nonfinite="drop"``) is dropped from every
+    field too, so ``fields[k][i]`` belongs to ``cloud.points[i]``. The cloud is the one :func:`decode_pcd_bytes`
+    returns for the same bytes (same intensity field, same checks)."""
+    fields = decode_pcd_fields(data, name, limits)
+    for axis in ("x", "y", "z"):
+        if axis not in fields:
+            raise CorruptFileError(f"{name}: PCD has no {axis!r} field (FIELDS {' '.join(fields)})")
+    h = _parse_pcd_header(data, name)
+    fmt = f"pcd-{h.data}"
+    n = h.points
+    if n == 0:
+        return _finish_cloud(np.zeros((0, 4)), name, fmt, on_nonfinite), fields
+    inten_name = next((c for c in _INTENSITY_NAMES if c in fields), None)
+    cols = [np.asarray(fields[a], dtype=np.float64).reshape(n, -1)[:, 0] for a in ("x", "y", "z")]
+    cols.append(np.asarray(fields[inten_name], dtype=np.float64).reshape(n, -1)[:, 0] if inten_name
+                else np.zeros(n))
+    xyzi = np.stack(cols, axis=1)
+    keep = np.isfinite(xyzi.astype(np.float32)).all(axis=1)  # the test _finish_cloud applies
+    cloud = _finish_cloud(xyzi, name, fmt, on_nonfinite)
+    if cloud.n_nonfinite:
+        fields = {k: v[keep] for k, v in fields.items()}
+    return cloud, fields
+
+
+def read_pcd_with_fields(
+    path: str | Path, on_nonfinite: NonFinite = "error", limits: DecodeLimits = DEFAULT_LIMITS
+) -> tuple[DecodedCloud, dict[str, np.ndarray]]:
+    """:func:`decode_pcd_with_fields` of a file; :class:`NotFoundError` if it is missing."""
+    return decode_pcd_with_fields(_read_bytes(path, limits), str(path), on_nonfinite, limits)
+
+
+def decode_npz_array(data: bytes, name: str, key: str, limits: DecodeLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """The numeric array ``key`` of a NumPy ``.npz`` archive (``np.savez`` / ``np.savez_compressed``).
+
+    The archive is read with :mod:`zipfile` and the member with ``allow_pickle=False``: object, pickled and
+    structured arrays are refused (:class:`UnsupportedFormatError`). The member's uncompressed size is checked
+    against ``limits.max_bytes`` before it is inflated, and its header against the data it holds. The shape is not
+    checked here (the caller knows what it expects). A broken archive or member is a :class:`CorruptFileError`.
+    """
+    import zipfile
+    import zlib
+
+    if len(data) > limits.max_bytes:
+        raise LimitExceededError(f"{name}: {len(data)} bytes, the limit is {limits.max_bytes}")
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, ValueError, EOFError) as exc:
+        raise CorruptFileError(f"{name}: not a valid .npz (zip) archive ({exc})") from None
+    with zf:
+        member = f"{key}.npy"
+        names = zf.namelist()
+        if member not in names:
+            have = ", ".join(n.removesuffix(".npy") for n in names) or "none"
+            raise CorruptFileError(f"{name}: .npz has no array {key!r} (arrays: {have})")
+        info = zf.getinfo(member)
+        if info.file_size > limits.max_bytes:
+            raise LimitExceededError(f"{name}: array {key!r} is {info.file_size} bytes uncompressed, the limit is "
+                                     f"{limits.max_bytes}")
+        try:
+            raw = zf.read(member)
+        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError) as exc:
+            raise CorruptFileError(f"{name}: array {key!r} does not inflate ({exc})") from None
+    where = f"{name}[{key}]"
+    buf = io.BytesIO(raw)
+    try:
+        version = np.lib.format.read_magic(buf)
+        if version == (1, 0):
+            shape, _fortran, dtype = np.lib.format.read_array_header_1_0(buf)
+        else:
+            shape, _fortran, dtype = np.lib.format.read_array_header_2_0(buf)
+    except Exception as exc:  # numpy raises ValueError/EOFError/SyntaxError for bad headers
+        raise CorruptFileError(f"{where}: not a valid .npy array ({exc})") from None
+    if dtype.hasobject or dtype.names is not None:
+        raise UnsupportedFormatError(f"{where}: arrays of dtype {dtype} are refused (object/pickled or structured)")
+    if dtype.kind not in "fiub":
+        raise UnsupportedFormatError(f"{where}: dtype {dtype} is not numeric")
+    expected = int(np.prod(shape)) * dtype.itemsize
+    if len(raw) - buf.tell() != expected:
+        raise CorruptFileError(f"{where}: header says {shape} {dtype} ({expected} bytes of data) but the member "
+                               f"holds {len(raw) - buf.tell()}")
+    buf.seek(0)
+    try:
+        return np.load(buf, allow_pickle=False)
+    except Exception as exc:
+        raise CorruptFileError(f"{where}: does not load ({exc})") from None
+
+
+def read_npz_array(path: str | Path, key: str, limits: DecodeLimits = DEFAULT_LIMITS) -> np.ndarray:
+    """:func:`decode_npz_array` of a file; :class:`NotFoundError` if it is missing."""
+    return decode_npz_array(_read_bytes(path, limits), str(path), key, limits)
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # A folder of frames
 # ----------------------------------------------------------------------------------------------------------------------
@@ -786,3 +933,31 @@ class FolderFrameSource:
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self._frames)):
             yield self.load(i)
+
+
+def write_frame_folder(root: str | Path, frames: Iterator[Frame] | list[Frame]) -> Path:
+    """Write ``frames`` as a frame folder that :class:`FolderFrameSource` reads back: images as PNG (lossless) and
+    clouds as float32 ``.bin`` (x, y, z, intensity) under generated names, listed with their sensor ids, frame
+    indices, stamps and SHA-256 in ``manifest.json`` (any sensor id works, ``/`` included). ``root`` must not exist
+    or be empty; returns it."""
+    out = Path(root)
+    if out.exists() and any(out.iterdir()):
+        raise BadInputError(f"{out} is not empty: a frame folder is written into a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    entries: list[FrameManifestEntry] = []
+    for f in frames:
+        items: list[tuple[str, int, str, bytes]] = []
+        for cid, img in f.images.items():
+            ok, png = cv2.imencode(".png", np.ascontiguousarray(img.image[:, :, ::-1]))
+            if not ok:
+                raise BadInputError(f"frame {f.index}: camera {cid!r} image could not be encoded as PNG")
+            items.append((cid, img.stamp_ns, ".png", png.tobytes()))
+        for lid, sweep in f.clouds.items():
+            items.append((lid, sweep.stamp_ns, ".bin", sweep.points.astype("<f4").tobytes()))
+        for sid, stamp, ext, data in items:
+            name = f"{len(entries):06d}{ext}"
+            (out / name).write_bytes(data)
+            entries.append(FrameManifestEntry(file=name, sensor_id=sid, frame_index=f.index, stamp_ns=stamp,
+                                              sha256=hashlib.sha256(data).hexdigest(), bytes=len(data)))
+    (out / MANIFEST_NAME).write_text(FrameManifest(point_fields=4, files=entries).model_dump_json(indent=1))
+    return out

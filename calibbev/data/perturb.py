@@ -106,3 +106,16 @@ def perturb_extrinsic(rig_T_lidar: np.ndarray, P_vol: np.ndarray, vol_T_rig: np.
 def correction_in_rig(P_vol: np.ndarray, vol_T_rig: np.ndarray) -> np.ndarray:
     """The ground-truth correction in the rig frame, ``Δ_rig`` with ``rig_T_lidar_gt = Δ_rig @ rig_T_lidar_init``."""
     return se3_inverse(vol_T_rig) @ se3_inverse(P_vol) @ vol_T_rig
+
+
+def offset_pose(rot_deg: float, trans_m: float, rng: np.random.Generator) -> np.ndarray:
+    """A rigid offset ``(4, 4)`` of exactly ``rot_deg`` degrees about a uniformly random axis and ``trans_m`` metres
+    in a uniformly random direction: ``prior = truth @ offset_pose(...)`` is a prior that far from the truth (the
+    real-data and decision benchmarks use it)."""
+    from calibbev.geometry import axis_angle_to_matrix, make_se3
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    return make_se3(np.asarray(axis_angle_to_matrix(axis * np.radians(rot_deg))), direction * trans_m)

@@ -12,7 +12,19 @@ spec                               frames
                                    object layout (train = ``training``, val/test = ``testing``)
 ``nuscenes:ROOT[:VERSION]``        nuScenes keyframes (default ``v1.0-trainval``; train/val/test splits)
 ``mcap:LOG[:GT_RIG_JSON]``         a log; the ground truth is ``GT_RIG_JSON``, else the rig embedded in the log
+``kitti_raw:DRIVE``                one KITTI raw drive (``DRIVE/velodyne_points``; the colour cameras
+                                   ``image_02`` and, when present, ``image_03``; calib files in ``DRIVE`` or its
+                                   parent), :class:`~calibbev.data.kitti_raw.KittiRawSource`
+``dgp:PATH``                       a DGP scene folder or scene JSON (:class:`~calibbev.data.dgp.DgpSceneSource`),
+                                   or a dataset (a ``scene_dataset*.json`` or the folder holding one): all the
+                                   scenes it lists, in order (:class:`~calibbev.data.dgp.DgpDatasetSource`)
+``opencalib:ROOT``                 every OpenCalib ``lidar2camera`` sample under ``ROOT``
+                                   (:class:`~calibbev.data.opencalib.OpenCalibSource`)
 =================================  ==========================================================================
+
+``kitti_raw``, ``dgp`` and ``opencalib`` are small real-data sets for benchmarks: each is **one split**, so
+``train``, ``val`` and ``test`` all open the same frames (do not train and evaluate on one of them and call it
+held out).
 
 Every opened spec is a :class:`FrameDataset`: ``len(ds)``, ``ds[i] -> Frame`` (random access, for shuffling) with
 ``frame.gt_rig`` set, and ``ds.rig`` (a representative rig).
@@ -35,7 +47,9 @@ from calibbev.rig import Rig
 DEFAULT_SYNTHETIC_RIG = Path(__file__).resolve().parents[2] / "rigs" / "synthetic_surround6.json"
 VAL_SEED_OFFSET = 1_000_003
 Split = Literal["train", "val", "test"]
-KINDS = ("synthetic", "kitti", "nuscenes", "mcap")
+KINDS = ("synthetic", "kitti", "nuscenes", "mcap", "kitti_raw", "dgp", "opencalib")
+#: Kinds whose data is one split: every split name opens the same frames.
+ONE_SPLIT_KINDS = ("kitti_raw", "dgp", "opencalib")
 
 
 class FrameDataset(Protocol):
@@ -49,7 +63,7 @@ class FrameDataset(Protocol):
 @dataclass(frozen=True)
 class DataSpec:
     kind: str
-    path: str | None = None  # rig JSON (synthetic), dataset root (kitti, nuscenes), log (mcap)
+    path: str | None = None  # rig JSON (synthetic), dataset root (kitti, nuscenes, kitti_raw, dgp, opencalib), log
     extra: str | None = None  # nuScenes version, or the mcap ground-truth rig
 
     def __str__(self) -> str:
@@ -59,8 +73,8 @@ class DataSpec:
 def parse_data_spec(text: str) -> DataSpec:
     """Parse ``kind[:path[:extra]]`` (see the module docstring); errors name the accepted forms."""
     if not isinstance(text, str) or not text.strip():
-        raise BadInputError("empty data spec; expected synthetic[:RIG_JSON], kitti:ROOT, nuscenes:ROOT[:VERSION] "
-                            "or mcap:LOG[:GT_RIG_JSON]")
+        raise BadInputError("empty data spec; expected synthetic[:RIG_JSON], kitti:ROOT, nuscenes:ROOT[:VERSION], "
+                            "mcap:LOG[:GT_RIG_JSON], kitti_raw:DRIVE, dgp:PATH or opencalib:ROOT")
     kind, _, rest = text.strip().partition(":")
     if kind not in KINDS:
         raise BadInputError(f"unknown data source {kind!r} in {text!r}; expected one of {', '.join(KINDS)}")
@@ -68,8 +82,8 @@ def parse_data_spec(text: str) -> DataSpec:
         return DataSpec("synthetic", rest or None)
     if not rest:
         raise BadInputError(f"data spec {text!r} needs a path: {kind}:PATH")
-    if kind == "kitti":
-        return DataSpec("kitti", rest)
+    if kind in ("kitti", *ONE_SPLIT_KINDS):
+        return DataSpec(kind, rest)
     head, sep, tail = rest.rpartition(":")
     if kind == "nuscenes":
         if sep and tail.startswith("v1.0"):
@@ -243,6 +257,8 @@ def open_frames(spec: DataSpec | str, split: Split, *, synthetic: SyntheticOptio
         if version.endswith("mini"):
             ns_split = {"train": "mini_train", "val": "mini_val", "test": "mini_val"}[split]
         return _WithGroundTruth(NuScenesSource(path, version=version, split=ns_split))
+    if spec.kind in ONE_SPLIT_KINDS:
+        return _one_split_frames(spec.kind, path)
     # mcap
     from calibbev.data.mcap_frames import McapFrameSource
     from calibbev.data.mcap_log import read_rig_metadata
@@ -257,6 +273,22 @@ def open_frames(spec: DataSpec | str, split: Split, *, synthetic: SyntheticOptio
         if max_frames and len(frames) >= max_frames:
             break
     return InMemoryFrames(frames, gt)
+
+
+def _one_split_frames(kind: str, path: Path) -> FrameDataset:
+    """The frames of a one-split real-data set (``kitti_raw``, ``dgp``, ``opencalib``), whatever the split."""
+    if kind == "kitti_raw":
+        from calibbev.data.kitti_raw import KittiRawSource
+
+        cams = [c for c in ("image_02", "image_03") if (path / c / "data").is_dir()] or ["image_02"]
+        return _WithGroundTruth(KittiRawSource(path, cameras=cams))
+    if kind == "dgp":
+        from calibbev.data.dgp import open_dgp
+
+        return _WithGroundTruth(open_dgp(path))
+    from calibbev.data.opencalib import OpenCalibSource
+
+    return _WithGroundTruth(OpenCalibSource(path))
 
 
 __all__ = ["DataSpec", "FrameDataset", "SyntheticOptions", "open_frames", "parse_data_spec"]

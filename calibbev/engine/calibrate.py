@@ -26,7 +26,7 @@ from calibbev.edge_align import LidarEdges, lidar_edges
 from calibbev.engine.aggregation import aggregate_frames, own_estimates
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
 from calibbev.engine.contract import ModelHandle
-from calibbev.engine.edges import EdgeFrame, EdgeOutcome, edge_frames, edge_stage
+from calibbev.engine.edges import EdgeFrame, EdgeOutcome, edge_frames, edge_stage, no_evidence
 from calibbev.engine.inference import (
     FrameInput,
     LoadedModel,
@@ -44,7 +44,6 @@ from calibbev.errors import BadInputError, CancelledError, InsufficientDataError
 from calibbev.results import (
     CalibrationResult,
     CameraDiagnostics,
-    EdgeAlignment,
     LidarResult,
     RotTrans,
     Uncertainty,
@@ -164,51 +163,53 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
     with run.timings("aggregate_s"):
         agg = aggregate_frames(net.final, run.opts)
     warnings += agg.warnings
-    pose, uncertainty, outcome = _edge_polish(run, edges, agg.pose, agg.uncertainty, prior, warnings)
-    own, focal = _own_estimates(run, inputs, diag_idx, net, bool(edges), outcome)
+    outcome = _decide(run, edges, agg.pose, prior)
+    if outcome.verdict == "inconclusive":
+        warnings.append(outcome.reason)
+    pose = outcome.pose
+    own = _own_estimates(run, inputs, diag_idx, net, bool(edges), outcome)
     with run.timings("diagnostics_s"):
         for i in diag_idx:
             if i not in contours:
                 contours[i] = lidar_edges(inputs[i].frame.clouds[lid].points)
         cams = [camera_diagnostics(run.lm, run.rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id),
-                                   run.opts, focal.get(c.id), contours) for c in run.rig.cameras]
+                                   run.opts, outcome.cameras.get(c.id), contours) for c in run.rig.cameras]
         flag_relative(cams, run.opts)
     artifacts = _overlays(run, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior, pose, cams)
-    return _lidar_result(lid, pose, prior, uncertainty, agg.used, agg.rejected, cams,
-                         outcome.report if outcome is not None else None, warnings, run.opts), artifacts
+    uncertainty = outcome.uncertainty or agg.uncertainty
+    return _lidar_result(lid, pose, prior, uncertainty, agg.used, agg.rejected, cams, outcome, agg.pose, warnings,
+                         run.opts), artifacts
 
 
-def _edge_polish(run: _Run, edges: list[EdgeFrame], pose: np.ndarray, uncertainty: Uncertainty, prior: np.ndarray,
-                 warnings: list[str]) -> tuple[np.ndarray, Uncertainty, EdgeOutcome | None]:
-    """The edge stage on the network's aggregate: its pose and uncertainty when applied, else the network's."""
+def _decide(run: _Run, edges: list[EdgeFrame], pose_net: np.ndarray, prior: np.ndarray) -> EdgeOutcome:
+    """The verdict: the candidates scored on held-out frames by the edge objective (calibbev.engine.edges); without
+    edge frames nothing can be scored, and the prior stands."""
+    if not run.opts.edge_align:
+        return no_evidence(prior, "inconclusive: edge alignment is off, so nothing scores the network's estimate "
+                                  "against the images; the prior is kept")
     if not edges:
-        return pose, uncertainty, None
+        return no_evidence(prior, "inconclusive: too few LiDAR edge samples to score any pose against the images; "
+                                  "the prior is kept")
     run.check_cancel("before edge alignment")
     with run.timings("edge_align_s"):
-        outcome = edge_stage(run.rig, edges, pose, prior, run.opts)
+        outcome = edge_stage(run.rig, edges, pose_net, prior, run.opts)
     run.say("edge_align", 1.0)
-    if outcome is None:
-        warnings.append("edge alignment skipped: too few LiDAR edge samples project into the images")
-    elif outcome.report.applied:
-        return outcome.pose, outcome.uncertainty or uncertainty, outcome
-    else:
-        warnings.append("edge alignment " + outcome.report.reason)
-    return pose, uncertainty, outcome
+    return outcome
 
 
 def _own_estimates(run: _Run, inputs: list[FrameInput], diag_idx: list[int], net: NetworkEstimates,
-                   had_edges: bool, outcome: EdgeOutcome | None) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    """Each camera's own estimate (and focal scale): from the edge stage when it was applied, else from per-camera
-    network passes (run now if the fused pass skipped them because edges were expected)."""
+                   had_edges: bool, outcome: EdgeOutcome) -> dict[str, np.ndarray]:
+    """Each camera's own estimate: from the edge stage when it solved the cameras, else from per-camera network
+    passes (run now if the fused pass skipped them because edges were expected)."""
     if not run.opts.per_camera:
-        return {}, {}
-    if outcome is not None and outcome.report.applied and outcome.own:
-        return outcome.own, outcome.focal
-    if had_edges:  # the edges did not give a trusted solution: the network's per-camera passes after all
+        return {}
+    if outcome.cameras:
+        return outcome.own
+    if had_edges:  # the edge stage could not solve the cameras: the network's per-camera passes after all
         sub = _network(run, [inputs[i] for i in diag_idx], list(range(len(diag_idx))), per_camera=True,
                        stage="per_camera")
         net.per_camera = {diag_idx[k]: v for k, v in sub.per_camera.items()}
-    return own_estimates(net.per_camera, inputs, [c.id for c in run.rig.cameras]), {}
+    return own_estimates(net.per_camera, inputs, [c.id for c in run.rig.cameras])
 
 
 def _overlays(run: _Run, frame: Frame, lid: str, prior: np.ndarray, pose: np.ndarray,
@@ -262,17 +263,20 @@ def _network(run: _Run, inputs: list[FrameInput], diag_idx: list[int], *, per_ca
 
 
 def _lidar_result(lid: str, pose: np.ndarray, prior: np.ndarray, uncertainty: Uncertainty, used: int, rejected: int,
-                  cams: list[CameraDiagnostics], edge_report: EdgeAlignment | None, warnings: list[str],
+                  cams: list[CameraDiagnostics], outcome: EdgeOutcome, pose_net: np.ndarray, warnings: list[str],
                   opts: CalibrationOptions) -> LidarResult:
-    """The LiDAR's result: the estimate, its change against the prior (drift above the thresholds)."""
+    """The LiDAR's result: the estimate, its verdict and evidence, its change against the prior (drift only when
+    calibrated, above the thresholds)."""
     rot_prior, trans_prior = residuals(pose[None], prior)
     m, tr, q = pose_fields(pose)
+    moved = bool(rot_prior[0] > opts.drift_rot_deg or trans_prior[0] > opts.drift_trans_m)
     return LidarResult(
         lidar_id=lid, rig_T_lidar=m, translation=tr, rotation=q, uncertainty=uncertainty,
         prior_rig_T_lidar=prior.tolist(),
         delta_from_prior=RotTrans(rot_deg=float(rot_prior[0]), trans_m=float(trans_prior[0])),
-        drift=bool(rot_prior[0] > opts.drift_rot_deg or trans_prior[0] > opts.drift_trans_m),
-        frames_used=used, frames_rejected=rejected, cameras=cams, edge_alignment=edge_report, warnings=warnings)
+        drift=outcome.verdict == "calibrated" and moved, frames_used=used, frames_rejected=rejected, cameras=cams,
+        verdict=outcome.verdict, verdict_reason=outcome.reason, evidence=outcome.evidence,
+        network_rig_T_lidar=pose_net.tolist(), edge_alignment=outcome.report, warnings=warnings)
 
 
 def apply_result(rig: Rig, result: CalibrationResult) -> Rig:

@@ -14,6 +14,7 @@ from calibbev.aggregate import residuals
 from calibbev.data.preprocess import undistort
 from calibbev.diagnostics import edge_score, feature_score, projection_stats
 from calibbev.edge_align import LidarEdges
+from calibbev.engine.edges import CameraCall
 from calibbev.engine.inference import FrameInput, LoadedModel
 from calibbev.engine.options import CalibrationOptions
 from calibbev.geometry import se3_inverse, transform_points
@@ -23,8 +24,11 @@ from calibbev.rig import Rig
 
 def camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[FrameInput], diag_idx: list[int],
                         feats: dict[int, tuple[torch.Tensor, torch.Tensor]], cid: str, lid: str, pose: np.ndarray,
-                        own: np.ndarray | None, opts: CalibrationOptions, focal: float | None,
+                        own: np.ndarray | None, opts: CalibrationOptions, call: CameraCall | None,
                         lidar_edges_of: dict[int, LidarEdges]) -> CameraDiagnostics:
+    """One camera's diagnostics. ``own`` is its own estimate (from ``call``, the edge stage's judgement, or from the
+    network's per-camera passes); only the edge stage's held-out evidence can make a camera ``suspect``."""
+    focal = call.focal_scale if call is not None else None
     cam = rig.sensor(cid)
     intr = cam.intrinsics
     assert intr is not None
@@ -70,18 +74,15 @@ def camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[FrameInput], diag
             if frames_with else "no frame has an image from this camera")
     elif disagreement is None:
         status, msg = "ok", "no per-camera estimate was computed"
-    elif focal is not None and abs(focal - 1.0) > opts.suspect_focal_frac:
-        status, msg = "suspect", (
-            f"this camera's image edges line up with the LiDAR only with its focal length scaled by {focal:.3f} "
-            f"(limit ±{opts.suspect_focal_frac:.0%}; its own estimate is {disagreement.rot_deg:.2f}° from the fused "
-            "one): check its intrinsics")
-    elif disagreement.rot_deg > opts.suspect_rot_deg or disagreement.trans_m > opts.suspect_trans_m:
-        status, msg = "suspect", (
-            f"this camera alone puts the LiDAR {disagreement.rot_deg:.2f}° / {disagreement.trans_m:.3f} m away from "
-            f"the fused estimate (limits {opts.suspect_rot_deg}° / {opts.suspect_trans_m} m): check its extrinsic "
-            "and intrinsics")
+    elif call is not None and call.status != "ok":  # the edge stage's held-out evidence decided
+        status, msg = call.status, call.message
+    elif call is None and (disagreement.rot_deg > opts.suspect_rot_deg or disagreement.trans_m > opts.suspect_trans_m):
+        status, msg = "inconclusive", (
+            f"the network alone puts the LiDAR {disagreement.rot_deg:.2f}° / {disagreement.trans_m:.3f} m away from "
+            "the result for this camera, but there is no image evidence to confirm it (no edge alignment): not "
+            "flagged")
     else:
-        status, msg = "ok", (f"agrees with the fused estimate within {disagreement.rot_deg:.2f}° / "
+        status, msg = "ok", (f"agrees with the result within {disagreement.rot_deg:.2f}° / "
                              f"{disagreement.trans_m:.3f} m")
     return CameraDiagnostics(
         camera_id=cid, cam_T_lidar=cam_T_lidar.tolist(), status=status, message=msg, points_in_view=points,
@@ -91,7 +92,8 @@ def camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[FrameInput], diag
 
 
 def flag_relative(cams: list[CameraDiagnostics], opts: CalibrationOptions) -> None:
-    """A camera whose image edges line up far worse than the others' under the same estimate is suspect too."""
+    """A camera whose image edges line up far worse than the others' under the same estimate is marked
+    ``inconclusive`` (a score, not a held-out test: it is worth a look, not a verdict)."""
     scored = [c for c in cams if c.edge_score is not None and c.status == "ok"]
     if len(scored) < 3:
         return
@@ -99,6 +101,7 @@ def flag_relative(cams: list[CameraDiagnostics], opts: CalibrationOptions) -> No
         others = [o.edge_score for o in scored if o is not c]
         ref = float(np.median(others))  # type: ignore[arg-type]
         if ref > 1.2 and c.edge_score is not None and c.edge_score < 1.0 + 0.25 * (ref - 1.0):
-            c.status = "suspect"
-            c.message = (f"LiDAR depth edges do not line up with this camera's image edges (edge score "
-                         f"{c.edge_score:.2f} vs {ref:.2f} for the other cameras): check its extrinsic and intrinsics")
+            c.status = "inconclusive"
+            c.message = (f"LiDAR depth edges line up with this camera's image edges far worse than with the others' "
+                         f"(edge score {c.edge_score:.2f} vs {ref:.2f}) although its own estimate agrees: worth a "
+                         "look at its image and intrinsics")

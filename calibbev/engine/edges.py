@@ -1,27 +1,62 @@
-"""The edge-alignment stage: LiDAR edges on image edges (:mod:`calibbev.edge_align`), after the network.
+"""The decision stage: candidate poses scored on held-out frames by the edge objective, a verdict per LiDAR, and each
+camera's own estimate (docs/RESULTS.md, "Decision by evidence").
 
-:func:`edge_stage` polishes the network's aggregate with all cameras and the edge frames at once, from two starts (the
-network's estimate and the prior, or the network's estimate moved by 3° / 0.15 m), and trusts the objective only when
-both land on the same solution and that solution is within ``edge_max_change_deg`` / ``_m`` of the network's. Then
-each camera alone is solved for its rotation and a focal-length scale, started from the fused solution; suspects are
-left out of a final fused solve, and a delete-a-group jackknife over frames gives the uncertainty. docs/RESULTS.md
-("Edge alignment") has the rules and their measurements.
+1. Edge alignment (:mod:`calibbev.edge_align`) solves for the LiDAR pose from several starts: the network's aggregate,
+   the prior, and (when the two are close) the network's estimate moved by 3° / 0.15 m. Solutions that agree within
+   ``edge_agree_deg`` / ``_m`` are one candidate.
+2. The candidates (the prior, the network's aggregate, each distinct edge solution) are scored on held-out frames
+   (:mod:`calibbev.engine.evidence`) and compared with the prior by a paired sign-flip test over frames.
+3. The verdict: ``calibrated`` when the best candidate that moved is significantly better than the prior and no other
+   candidate far from it is as good (the objective would then be multi-modal); ``confirmed`` when nothing beats the
+   prior and the solution started at the prior stays at the prior (it is an optimum of the objective); otherwise
+   ``inconclusive``, and the prior is returned unchanged with the reason.
+4. Each camera alone is solved for its rotation and a focal-length scale from the result; a camera is ``suspect``
+   only when its own solution is far from the result *and* better on its held-out frames, ``inconclusive`` when it
+   is far but the evidence is not significant or too thin. With suspects, steps 1-3 run again without them.
+5. The uncertainty: the delete-a-group jackknife over the held-out refits, plus how far the candidates the evidence
+   cannot tell apart lie, as a bound.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
 from calibbev.aggregate import residuals
 from calibbev.data.preprocess import undistort
-from calibbev.edge_align import AlignConfig, AlignResult, EdgeMap, EdgeProblem, LidarEdges, View, edge_map, lidar_edges
+from calibbev.edge_align import (
+    AlignConfig,
+    AlignResult,
+    EdgeMap,
+    EdgeProblem,
+    LidarEdges,
+    View,
+    edge_map,
+    lidar_edges,
+)
+from calibbev.engine.evidence import (
+    HOLDOUT_FIT_CAMERA,
+    Candidate,
+    compare,
+    folds_of,
+    jackknife,
+    profile_bound,
+    score_fitted,
+    score_fixed,
+)
 from calibbev.engine.inference import FrameInput
 from calibbev.engine.options import CalibrationOptions
-from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
-from calibbev.results import EdgeAlignment, RotTrans, Uncertainty
+from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
+from calibbev.results import (
+    CameraEvidence,
+    CandidateScore,
+    EdgeAlignment,
+    Evidence,
+    RotTrans,
+    Uncertainty,
+    Verdict,
+)
 from calibbev.rig import Rig
 
 # The fused solve: coarse to fine, rotation first at the coarse scales (its basin reaches ~6° / 0.3 m on the simulator,
@@ -29,11 +64,10 @@ from calibbev.rig import Rig
 # its focal lengths (wrong intrinsics), a shorter schedule, and, when its local solution moved, six more starts ±5°
 # (a wrong camera is usually farther off than the basin).
 _FUSED = AlignConfig(taus_px=(48.0, 24.0, 12.0, 6.0, 3.0, 1.5), rotation_first_px=24.0)
-_REFIT = AlignConfig(taus_px=(6.0, 3.0, 1.5))
-_JACKKNIFE = AlignConfig(taus_px=(1.5,), iterations=6)
 _CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True, focal=True)
 _CAMERA_SEARCH = _CAMERA.replace(starts_deg=5.0)
 _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
+_MIN_CAMERA_SAMPLES = 50  # fewer edge samples of a camera alone: its own estimate is not computed
 
 
 @dataclass
@@ -43,12 +77,37 @@ class EdgeFrame:
 
 
 @dataclass
+class CameraCall:
+    """A camera's own estimate and what its held-out evidence says about it."""
+
+    rig_T_lidar: np.ndarray  # 4, 4 from this camera alone
+    focal_scale: float
+    status: str  # "ok" | "suspect" | "inconclusive"
+    message: str
+
+
+@dataclass
 class EdgeOutcome:
-    pose: np.ndarray  # the rig_T_lidar the result reports
-    report: EdgeAlignment
-    own: dict[str, np.ndarray]  # camera id -> rig_T_lidar from that camera alone
-    uncertainty: Uncertainty | None  # jackknife, when applied
-    focal: dict[str, float] = field(default_factory=dict)  # camera id -> focal-length scale its own solution needs
+    verdict: Verdict
+    reason: str
+    pose: np.ndarray  # the rig_T_lidar the result reports (the prior unless calibrated)
+    uncertainty: Uncertainty | None
+    evidence: Evidence | None
+    report: EdgeAlignment | None
+    cameras: dict[str, CameraCall] = field(default_factory=dict)
+
+    @property
+    def own(self) -> dict[str, np.ndarray]:
+        return {c: k.rig_T_lidar for c, k in self.cameras.items()}
+
+    @property
+    def focal(self) -> dict[str, float]:
+        return {c: k.focal_scale for c, k in self.cameras.items()}
+
+
+def no_evidence(prior: np.ndarray, why: str) -> EdgeOutcome:
+    """Nothing to score: the prior stands, inconclusive."""
+    return EdgeOutcome("inconclusive", why, prior, None, None, None)
 
 
 def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str) -> list[EdgeFrame]:
@@ -79,108 +138,325 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], alone: bool = Fal
     return out, frame_of
 
 
-def _jackknife(problem: EdgeProblem, frame_of: list[int], use: np.ndarray, pose: np.ndarray, groups: int = 5
-               ) -> Uncertainty | None:
-    """Standard error of the fused solution by the delete-a-group jackknife over frames (rotation deg, m)."""
-    n_frames = len(set(frame_of))
-    g = min(groups, n_frames)
-    if g < 3:
-        return None
-    fr = np.asarray(frame_of)
-    dev = []
-    for k in range(g):
-        r = problem.solve(pose, _JACKKNIFE, use=use & (fr % g != k))
-        rel = se3_inverse(pose) @ r.a_T_lidar
-        dev.append(np.r_[np.degrees(matrix_to_axis_angle(rel[:3, :3])), r.a_T_lidar[:3, 3] - pose[:3, 3]])
-    d = np.array(dev)
-    var = (g - 1) / g * ((d - d.mean(0)) ** 2).sum(0)
-    return Uncertainty(rot_deg=float(np.sqrt(var[:3].sum())), trans_m=float(np.sqrt(var[3:].sum())),
-                       bootstrap=None, method="jackknife")
+def _n(k: int, noun: str) -> str:
+    return f"{k} {noun}" + ("" if k == 1 else "s")
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    r, t = residuals(a[None], b)
+    return float(r[0]), float(t[0])
+
+
+def _far(a: np.ndarray, b: np.ndarray, deg: float, m: float) -> bool:
+    r, t = _dist(a, b)
+    return r > deg or t > m
 
 
 def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: np.ndarray,
-                opts: CalibrationOptions) -> EdgeOutcome | None:
-    """Fused edge alignment from two starts (trusted only when they agree), each camera alone, suspects left out of
-    a final solve, and the jackknife. None when there are too few edge samples in view."""
+               opts: CalibrationOptions) -> EdgeOutcome:
+    """Candidates, their held-out evidence and the verdict (see the module docstring). When cameras turn out
+    suspect against the first decision's pose, the decision is made again without them (at least two cameras
+    must remain)."""
     cams = [c.id for c in rig.cameras]
-    views, frame_of = _views(rig, frames, cams)
+    first = _decide(rig, frames, cams, pose_net, prior, opts)
+    if isinstance(first, EdgeOutcome):
+        return first
+    calls = _camera_calls(rig, frames, first.pose, opts)
+    suspects = [cid for cid, k in calls.items() if k.status == "suspect"]
+    if len(suspects) > len(calls) / 2:  # most cameras disagree: the fused estimate is in doubt, not the cameras
+        for cid in suspects:
+            calls[cid] = CameraCall(calls[cid].rig_T_lidar, calls[cid].focal_scale, "inconclusive",
+                                    calls[cid].message.replace(": check its extrinsic and intrinsics", "") +
+                                    f", as do {len(suspects) - 1} of the other {len(calls) - 1} cameras: the "
+                                    "fused estimate, not this camera, is in doubt")
+        what = "the prior" if first.chosen is first.prior else first.chosen.name
+        note = (f"{len(suspects)} of {len(calls)} cameras alone disagree with {what} on held-out frames: the fused "
+                "estimate is in doubt")
+        first = first.demoted(first.reason + f"; moreover {note}" if first.verdict == "inconclusive" else
+                              f"inconclusive: {note}; the prior is kept", prior)
+        return first.outcome(frames, pose_net, calls, [])
+    good = [c for c in cams if c not in suspects]
+    decision, excluded = first, []
+    if suspects and len(good) >= 2:
+        second = _decide(rig, frames, good, pose_net, prior, opts)
+        if not isinstance(second, EdgeOutcome):
+            decision, excluded = second, suspects
+    return decision.outcome(frames, pose_net, calls, excluded)
+
+
+@dataclass
+class _Decision:
+    """One decision over a set of cameras' views (see :func:`_decide`)."""
+
+    verdict: Verdict
+    reason: str
+    chosen: Candidate
+    uncertainty: Uncertainty
+    evidence: Evidence
+    best: tuple[str, AlignResult]  # the lowest-cost edge solution and its start
+    cost_start: float  # robust cost at the network's estimate
+    prior: Candidate  # the prior as a candidate (its held-out costs)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.chosen.pose
+
+    def demoted(self, reason: str, prior: np.ndarray) -> _Decision:
+        """The same evidence with the prior kept and the verdict inconclusive; the bound reaches the pose that was
+        rejected."""
+        r, t = _dist(self.chosen.pose, prior)
+        u = self.uncertainty
+        unc = u.model_copy(update={"bound_rot_deg": max(u.bound_rot_deg or 0.0, r),
+                                   "bound_trans_m": max(u.bound_trans_m or 0.0, t)})
+        ev = self.evidence.model_copy(update={"result_cost": self.evidence.prior_cost, "p_value": None})
+        return _Decision("inconclusive", reason, self.prior, unc, ev, self.best, self.cost_start, self.prior)
+
+    def outcome(self, frames: list[EdgeFrame], pose_net: np.ndarray, calls: dict[str, CameraCall],
+                excluded: list[str]) -> EdgeOutcome:
+        start, sol = self.best
+        d = _dist(self.pose, pose_net)
+        report = EdgeAlignment(
+            applied=self.verdict == "calibrated" and self.chosen.fitted, reason=self.reason,
+            start="prior" if start == "the prior" else "network", network_rig_T_lidar=pose_net.tolist(),
+            change_from_network=RotTrans(rot_deg=d[0], trans_m=d[1]), frames=len(frames), samples=sol.samples,
+            inliers=sol.inliers, cost_start=self.cost_start, cost=float(sol.cost), excluded_cameras=excluded)
+        reason = self.reason + (f" (without the suspect camera(s) {', '.join(excluded)})" if excluded else "")
+        return EdgeOutcome(self.verdict, reason, self.pose, self.uncertainty, self.evidence, report, calls)
+
+
+def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.ndarray, prior: np.ndarray,
+            opts: CalibrationOptions) -> _Decision | EdgeOutcome:
+    """The decision on the views of ``cams``, or an inconclusive outcome when there is too little to score."""
+    views, frame_list = _views(rig, frames, cams)
     if not views:
-        return None
+        return no_evidence(prior, "inconclusive: no LiDAR edge sample projects into any image")
+    frame_of = np.asarray(frame_list)
     problem = EdgeProblem(views)
-    # Two starts: the network's estimate, and the prior (or, when the two are close, the network's estimate moved by
-    # 3° / 0.15 m). The objective is trusted only when both land on the same solution: on the simulator they do from
-    # anywhere inside the basin, while on an ambiguous scene (one camera, texture-rich images, motion) they do not.
-    d_rot, d_trans = residuals(prior[None], pose_net)
-    second: Literal["network", "prior"] = "prior"
-    start_b = prior
-    if d_rot[0] <= 0.5 and d_trans[0] <= 0.05:
-        second, start_b = "network", pose_net @ make_se3(euler_zyx_to_matrix(np.radians([3.0, 0.0, 0.0])),
-                                                         np.array([0.15, 0.0, 0.0]))
-    sol_a = problem.solve(pose_net, _FUSED)
-    sol_b = problem.solve(start_b, _FUSED)
-    cost_at_network = sol_a.cost_start
-    best, start = (sol_a, "network") if sol_a.cost <= sol_b.cost else (sol_b, second)
-    gap_rot, gap_trans = residuals(sol_a.a_T_lidar[None], sol_b.a_T_lidar)
-    agree = gap_rot[0] <= opts.edge_agree_deg and gap_trans[0] <= opts.edge_agree_m
-    if best.samples < opts.edge_min_samples:
-        return None
+    tau = opts.evidence_tau_px
+    _, counts = problem.view_costs(prior, prior, tau)
+    scored_frames = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0})
+    samples = int(counts.sum())
+    if scored_frames < opts.evidence_min_frames or samples < opts.edge_min_samples:
+        return no_evidence(prior, f"inconclusive: {_n(scored_frames, 'frame')} with {samples} LiDAR edge samples in "
+                                  f"view (need {opts.evidence_min_frames} frames and {opts.edge_min_samples} samples): "
+                                  "too little to tell a better pose from the prior")
+    fold = folds_of(frame_of, min(opts.evidence_folds, scored_frames))
 
-    def report(final_pose: np.ndarray, final: AlignResult, applied: bool, reason: str,
-               excluded: list[str]) -> EdgeAlignment:
-        rot_c, trans_c = residuals(final_pose[None], pose_net)
-        return EdgeAlignment(
-            applied=applied, reason=reason, start=start, network_rig_T_lidar=pose_net.tolist(),
-            change_from_network=RotTrans(rot_deg=float(rot_c[0]), trans_m=float(trans_c[0])), frames=len(frames),
-            samples=final.samples, inliers=final.inliers, cost_start=float(cost_at_network), cost=float(final.cost),
-            excluded_cameras=excluded)
+    # 1. edge solutions from several starts; solutions that agree are one candidate (the lower cost kept)
+    starts = [("the network", pose_net), ("the prior", prior)]
+    if not _far(prior, pose_net, 0.5, 0.05):
+        starts.append(("the network moved by 3° / 0.15 m",
+                       pose_net @ make_se3(euler_zyx_to_matrix(np.radians([3.0, 0.0, 0.0])), np.array([0.15, 0, 0]))))
+    sols = [(name, problem.solve(start, _FUSED)) for name, start in starts]
+    from_prior = next(r for name, r in sols if name == "the prior")
+    # the rotation alone from the prior: where the views pin the translation down poorly (one camera, a narrow
+    # field of view), a rotation can still be well determined
+    rot_only = problem.solve(prior, _FUSED.replace(rotation_only=True))
+    distinct: list[tuple[str, AlignResult]] = []
+    for name, r in sorted(sols, key=lambda x: x[1].cost):
+        if all(_far(r.a_T_lidar, o.a_T_lidar, opts.edge_agree_deg, opts.edge_agree_m) for _, o in distinct):
+            distinct.append((name, r))
+    gap = max((_dist(a.a_T_lidar, b.a_T_lidar) for _, a in sols for _, b in sols
+               if not _far(a.a_T_lidar, b.a_T_lidar, opts.edge_agree_deg, opts.edge_agree_m)),
+              default=(0.0, 0.0))
 
-    if not agree:
-        why = (f"not applied: the solutions from two starts are {gap_rot[0]:.2f}° / {gap_trans[0]:.3f} m apart "
-               f"(limits {opts.edge_agree_deg}° / {opts.edge_agree_m} m): the edge objective has no single optimum "
-               "here (too few cameras or frames, images whose edges are mostly texture, or motion)")
-        return EdgeOutcome(pose_net, report(best.a_T_lidar, best, False, why, []), {}, None)
-    pose = best.a_T_lidar
+    # 2. candidates scored on held-out frames
+    cands: list[Candidate] = [score_fixed(problem, "prior", prior, prior, tau),
+                              score_fixed(problem, "network", pose_net, prior, tau)]
+    cands += [score_fitted(problem, f"edges from {name}", r.a_T_lidar, prior, tau, fold) for name, r in distinct]
+    cands.append(score_fitted(problem, "edges from the prior, rotation only", rot_only.a_T_lidar, prior, tau, fold,
+                              rotation_only=True))
+    base = cands[0]
+    vs_prior = {c.name: compare(base.costs, c.costs, counts, frame_of) for c in cands[1:]}
+    moved = {c.name: _far(c.pose, prior, opts.same_pose_deg, opts.same_pose_m) for c in cands[1:]}
+    better = [c for c in cands[1:] if moved[c.name] and vs_prior[c.name].better(opts.evidence_alpha,
+                                                                               opts.evidence_min_gain)]
 
-    # each camera alone: its own rotation and focal-length scale, started from the fused solution
-    own: dict[str, np.ndarray] = {}
-    focal: dict[str, float] = {}
-    for cid in cams:
-        mine = _views(rig, frames, [cid], alone=True)[0]
+    def not_beaten_by(winner: Candidate) -> list[Candidate]:
+        """Candidates (other than ``winner``) that ``winner`` is not significantly better than."""
+        return [c for c in cands if c is not winner and not compare(c.costs, winner.costs, counts, frame_of)
+                .better(opts.evidence_alpha, opts.evidence_min_gain)]
+
+    def profile(c: Candidate) -> tuple[float, float]:
+        if c.bound is None:
+            c.bound = profile_bound(problem, c.pose, c.costs, prior, counts, frame_of, tau, opts.evidence_alpha,
+                                    opts.evidence_min_gain, translation=not c.rotation_only)
+        return c.bound
+
+    def determined(c: Candidate) -> bool:
+        r, t = profile(c)
+        return r <= opts.max_bound_deg and t <= opts.max_bound_m
+
+    # 3. the verdict
+    verdict: Verdict
+    pinned = [c for c in better if determined(c)]
+    if better and not pinned:
+        best = min(better, key=lambda c: float(np.sum(counts * c.costs)))
+        r, t = profile(best)
+        verdict, chosen = "inconclusive", base
+        reason = (f"inconclusive: {best.name} beats the prior on held-out frames (edge cost "
+                  f"{100 * vs_prior[best.name].gain:.1f} % lower), but the data pin it down only to {r:.2f}° / "
+                  f"{t:.3f} m (limits {opts.max_bound_deg}° / {opts.max_bound_m} m): not enough to move the rig; "
+                  "the prior is kept")
+    elif better:
+        best = min(pinned, key=lambda c: float(np.sum(counts * c.costs)))
+        rivals = [c for c in not_beaten_by(best) if c.name != "prior" and (c in pinned or not c.fitted)
+                  and _far(c.pose, best.pose, opts.edge_agree_deg, opts.edge_agree_m)]
+        if rivals:
+            r = rivals[0]
+            d = _dist(r.pose, best.pose)
+            verdict, chosen = "inconclusive", base
+            reason = (f"inconclusive: {best.name} and {r.name} both beat the prior on held-out frames but lie "
+                      f"{d[0]:.2f}° / {d[1]:.3f} m apart and the frames cannot tell them apart (the objective has "
+                      "more than one optimum here); the prior is kept")
+        else:
+            verdict, chosen = "calibrated", best
+            c = vs_prior[best.name]
+            d = _dist(best.pose, prior)
+            reason = (f"calibrated: {best.name} is {d[0]:.2f}° / {d[1]:.3f} m from the prior and lowers the held-out "
+                      f"edge cost by {100 * c.gain:.1f} % (sign-flip p = {c.p_value:.4f} over {c.frames} frames; "
+                      f"threshold {opts.evidence_alpha})")
+    elif not _far(from_prior.a_T_lidar, prior, opts.edge_agree_deg, opts.edge_agree_m) and not determined(base):
+        verdict, chosen = "inconclusive", base
+        r, t = profile(base)
+        reason = (f"inconclusive: no candidate beats the prior on held-out frames and edge alignment stays at the "
+                  f"prior, but the data pin the pose down only to {r:.2f}° / {t:.3f} m (limits "
+                  f"{opts.max_bound_deg}° / {opts.max_bound_m} m): a prior that far off would look the same; the "
+                  "prior is kept")
+    elif not _far(from_prior.a_T_lidar, prior, opts.edge_agree_deg, opts.edge_agree_m):
+        verdict, chosen = "confirmed", base
+        d = _dist(from_prior.a_T_lidar, prior)
+        r, t = profile(base)
+        reason = (f"confirmed: no candidate beats the prior on held-out frames, edge alignment started at the prior "
+                  f"stays within {d[0]:.2f}° / {d[1]:.3f} m of it, and the data pin the pose down to {r:.2f}° / "
+                  f"{t:.3f} m ({scored_frames} frames, {samples} samples)")
+    else:
+        verdict, chosen = "inconclusive", base
+        d = _dist(from_prior.a_T_lidar, prior)
+        reason = (f"inconclusive: edge alignment started at the prior moves {d[0]:.2f}° / {d[1]:.3f} m, but no "
+                  "candidate is significantly better than the prior on held-out frames: the objective is too flat "
+                  "or too noisy here to decide; the prior is kept")
+
+    fitted = chosen if chosen.fitted else next((c for c in cands if c.fitted and c.name == "edges from the prior"),
+                                               None)
+    unc = _uncertainty(verdict, chosen.pose, prior, fitted, not_beaten_by(chosen), gap, profile(chosen))
+    if chosen.rotation_only:  # it claims nothing about the translation, which stays the prior's
+        unc = unc.model_copy(update={"bound_trans_m": None})
+    evidence = _evidence(cands, chosen, vs_prior, counts, frame_of, views, prior, scored_frames, samples, fold, opts)
+    return _Decision(verdict, reason, chosen, unc, evidence, distinct[0], float(sols[0][1].cost_start), base)
+
+
+def _uncertainty(verdict: str, pose: np.ndarray, prior: np.ndarray, fitted: Candidate | None,
+                 alternatives: list[Candidate], gap: tuple[float, float], profile: tuple[float, float]
+                 ) -> Uncertainty:
+    """Jackknife s.e. of the fitted candidate; a bound that takes the largest of: twice the s.e. combined with how
+    far the start-dependence (``gap``) and the candidates the evidence cannot exclude reach, and how far the result
+    can move before the held-out evidence says it got worse (``profile``)."""
+    se_r, se_t = jackknife(fitted.pose, fitted.fold_poses) if fitted is not None else (float("nan"), float("nan"))
+    se_r, se_t = (0.0 if np.isnan(se_r) else se_r), (0.0 if np.isnan(se_t) else se_t)
+    reach = [_dist(c.pose, pose) for c in alternatives]
+    alt_r = max((r for r, _ in reach), default=0.0)
+    alt_t = max((t for _, t in reach), default=0.0)
+    if verdict == "confirmed" and fitted is not None:  # how far the optimum next to the prior lies
+        alt_r, alt_t = max(alt_r, _dist(fitted.pose, prior)[0]), max(alt_t, _dist(fitted.pose, prior)[1])
+    return Uncertainty(rot_deg=se_r, trans_m=se_t, bootstrap=None, method="evidence",
+                       bound_rot_deg=max(float(np.hypot(2 * se_r, max(gap[0], alt_r))), profile[0]),
+                       bound_trans_m=max(float(np.hypot(2 * se_t, max(gap[1], alt_t))), profile[1]))
+
+
+def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts: np.ndarray, frame_of: np.ndarray,
+              views: list[View], prior: np.ndarray, frames: int, samples: int, fold: np.ndarray,
+              opts: CalibrationOptions) -> Evidence:
+    w = counts.astype(np.float64)
+
+    def mean_cost(c: np.ndarray, sel: np.ndarray | None = None) -> float:
+        m = w if sel is None else w * sel
+        return float(np.sum(m * c) / max(np.sum(m), 1e-12))
+
+    base = cands[0]
+    scores = [CandidateScore(name=c.name, rig_T_lidar=c.pose.tolist(),
+                             from_prior=RotTrans(rot_deg=_dist(c.pose, prior)[0], trans_m=_dist(c.pose, prior)[1]),
+                             held_out_cost=mean_cost(c.costs),
+                             gain=0.0 if c is base else vs_prior[c.name].gain,
+                             p_value=1.0 if c is base else vs_prior[c.name].p_value) for c in cands]
+    per_cam = []
+    for cid in dict.fromkeys(v.camera_id for v in views):
+        sel = np.array([v.camera_id == cid for v in views], np.float64)
+        n = int(np.sum(counts * sel))
+        per_cam.append(CameraEvidence(camera_id=cid, views=int(np.sum((counts > 0) & (sel > 0))), samples=n,
+                                      prior_cost=mean_cost(base.costs, sel) if n else None,
+                                      result_cost=mean_cost(chosen.costs, sel) if n else None))
+    return Evidence(tau_px=opts.evidence_tau_px, folds=int(fold.max()) + 1, frames=frames,
+                    views=int(np.sum(counts > 0)), samples=samples, alpha=opts.evidence_alpha,
+                    min_gain=opts.evidence_min_gain, prior_cost=mean_cost(base.costs),
+                    result_cost=mean_cost(chosen.costs),
+                    p_value=None if chosen is base else vs_prior[chosen.name].p_value, candidates=scores,
+                    cameras=per_cam)
+
+
+def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions
+                  ) -> dict[str, CameraCall]:
+    """Each camera alone (rotation and focal scale, from ``pose``), judged on its own held-out frames."""
+    out: dict[str, CameraCall] = {}
+    for cid in (c.id for c in rig.cameras):
+        mine, frame_list = _views(rig, frames, [cid], alone=True)
         if not mine:
             continue
         rig_T_cam = rig.base_T(cid)
-        s = se3_inverse(rig_T_cam) @ pose
-        cam_problem = EdgeProblem(mine)
-        r = cam_problem.solve(s, _CAMERA)
-        if r.samples < 50:
+        start = se3_inverse(rig_T_cam) @ pose
+        problem = EdgeProblem(mine)
+        r = problem.solve(start, _CAMERA)
+        if r.samples < _MIN_CAMERA_SAMPLES:
             continue
-        if residuals((rig_T_cam @ r.a_T_lidar)[None], pose)[0][0] > _SEARCH_GATE_DEG:
-            r2 = cam_problem.solve(s, _CAMERA_SEARCH)
+        if _dist(rig_T_cam @ r.a_T_lidar, pose)[0] > _SEARCH_GATE_DEG:
+            r2 = problem.solve(start, _CAMERA_SEARCH)
             r = r2 if r2.cost < r.cost else r
-        own[cid] = rig_T_cam @ r.a_T_lidar
-        focal[cid] = r.focal_scale
+        own = rig_T_cam @ r.a_T_lidar
+        d_rot, d_trans = _dist(own, pose)
+        far = d_rot > opts.suspect_rot_deg or d_trans > opts.suspect_trans_m or \
+            abs(r.focal_scale - 1.0) > opts.suspect_focal_frac
+        if not far:
+            out[cid] = CameraCall(own, r.focal_scale, "ok", "")
+            continue
+        frame_of = np.asarray(frame_list)
+        _, counts = problem.view_costs(start, start, opts.evidence_tau_px)
+        n_frames = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0})
+        what = (f"its focal length scaled by {r.focal_scale:.3f}" if abs(r.focal_scale - 1.0) > opts.suspect_focal_frac
+                else f"the LiDAR {d_rot:.2f}° / {d_trans:.3f} m away from the result")
+        if n_frames < opts.evidence_min_frames:
+            out[cid] = CameraCall(own, r.focal_scale, "inconclusive",
+                                  f"alone, this camera's edges prefer {what}, but {n_frames} frames are too few to "
+                                  "tell whether it is wrong")
+            continue
+        fold = folds_of(frame_of, min(opts.evidence_folds, n_frames))
+        ref = score_fixed(problem, "result", start, start, opts.evidence_tau_px)
+        mine_c = _score_camera(problem, r.a_T_lidar, start, fold, opts)
+        c = compare(ref.costs, mine_c.costs, counts, frame_of)
+        if c.better(opts.camera_alpha, opts.evidence_min_gain):
+            out[cid] = CameraCall(own, r.focal_scale, "suspect",
+                                  f"alone, this camera's edges line up only with {what} (held-out edge cost "
+                                  f"{100 * c.gain:.1f} % lower, p = {c.p_value:.3f} over {c.frames} frames): check "
+                                  "its extrinsic and intrinsics")
+        else:
+            out[cid] = CameraCall(own, r.focal_scale, "inconclusive",
+                                  f"alone, this camera's edges prefer {what}, but on held-out frames that is not "
+                                  f"significantly better (gain {100 * c.gain:.1f} %, p = {c.p_value:.3f}); not "
+                                  "flagged")
+    return out
 
-    suspects = []
-    for cid, T in own.items():
-        rr, tt = residuals(T[None], pose)
-        if rr[0] > opts.suspect_rot_deg or tt[0] > opts.suspect_trans_m or \
-                abs(focal[cid] - 1.0) > opts.suspect_focal_frac:
-            suspects.append(cid)
-    good = [c for c in cams if c not in suspects]
-    excluded = suspects if len(good) >= 2 else []
-    use = np.ones(len(views), bool)
-    final = best
-    if excluded:
-        use = np.array([v.camera_id in good for v in views])
-        final = problem.solve(pose, _REFIT, use=use)
-        pose = final.a_T_lidar
-    rot_c, trans_c = residuals(pose[None], pose_net)
-    if rot_c[0] > opts.edge_max_change_deg or trans_c[0] > opts.edge_max_change_m:
-        why = (f"not applied: the edge solution is {rot_c[0]:.2f}° / {trans_c[0]:.3f} m from the network's "
-               f"estimate (limits {opts.edge_max_change_deg}° / {opts.edge_max_change_m} m): too far for a polish")
-        return EdgeOutcome(pose_net, report(pose, final, False, why, excluded), {}, None)
-    why = (f"LiDAR edges on image edges: mean robust cost {cost_at_network:.3f} at the network's estimate, "
-           f"{final.cost:.3f} after ({final.inliers} of {final.samples} samples within 1.5 px of an edge); "
-           f"the two starts agree to {gap_rot[0]:.3f}° / {gap_trans[0]:.4f} m")
-    return EdgeOutcome(pose, report(pose, final, True, why, excluded), own,
-                        _jackknife(problem, frame_of, use, pose), focal)
+
+def _score_camera(problem: EdgeProblem, own: np.ndarray, reference: np.ndarray, fold: np.ndarray,
+                  opts: CalibrationOptions) -> Candidate:
+    """A camera's own solution (rotation and focal scale) scored on its held-out frames, with the focal scale each
+    refit found applied to the held-out views."""
+    costs = np.ones(len(fold))
+    refits = []
+    for k in np.unique(fold):
+        train = fold != k
+        if not train.any():
+            continue
+        fit = problem.solve(own, HOLDOUT_FIT_CAMERA, use=train)
+        held = problem.view_costs(fit.a_T_lidar, reference, opts.evidence_tau_px, focal_scale=fit.focal_scale)[0]
+        costs[~train] = held[~train]
+        refits.append(fit.a_T_lidar)
+    return Candidate("own", own, costs, refits)

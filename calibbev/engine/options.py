@@ -34,15 +34,22 @@ class CalibrationOptions(ConfigModel):
     min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     per_camera_frames: int = Field(8, ge=1)  # frames used for the per-camera estimates and image scores
-    # Edge alignment (calibbev.edge_align): polish the network's aggregate so LiDAR edges land on image edges, and
-    # estimate each camera's own pose the same way (instead of the network's per-camera passes)
-    edge_align: bool = True
-    edge_frames: int = Field(10, ge=1)  # frames spread over the selection that the edge alignment uses
-    edge_min_samples: int = Field(500, ge=0)  # fewer LiDAR edge samples in view: the network's estimate stands
-    edge_max_change_deg: float = Field(8.0, gt=0)  # a solution farther from the network's is not a polish
-    edge_max_change_m: float = Field(0.75, gt=0)
-    edge_agree_deg: float = Field(0.25, ge=0)  # the solutions from two starts must agree to this, or not applied
+    # Edge alignment (calibbev.edge_align) and the decision by evidence (calibbev.engine.edges, docs/RESULTS.md)
+    edge_align: bool = True  # off: nothing scores the candidates, the prior is returned (inconclusive)
+    edge_frames: int = Field(10, ge=1)  # frames spread over the selection that the edge alignment and evidence use
+    edge_min_samples: int = Field(500, ge=0)  # fewer LiDAR edge samples in view: inconclusive
+    edge_agree_deg: float = Field(0.25, ge=0)  # edge solutions closer than this are one candidate
     edge_agree_m: float = Field(0.03, ge=0)
+    evidence_tau_px: float = Field(3.0, gt=0)  # scale of the robust edge cost the candidates are scored with
+    evidence_folds: int = Field(5, ge=2, le=20)  # groups of frames held out in turn
+    evidence_min_frames: int = Field(7, ge=2)  # fewer scored frames: inconclusive (2^-n is the smallest p-value)
+    evidence_alpha: float = Field(0.01, gt=0, lt=1)  # a candidate beats the prior at or below this p-value ...
+    evidence_min_gain: float = Field(0.02, ge=0)  # ... and with at least this relative held-out cost improvement
+    max_bound_deg: float = Field(1.0, gt=0)  # a better candidate moves the rig only if the data pin it down to this
+    max_bound_m: float = Field(0.10, gt=0)  # ... and this (its profile bound; docs/RESULTS.md)
+    same_pose_deg: float = Field(0.05, ge=0)  # a candidate this close to the prior is the prior
+    same_pose_m: float = Field(0.005, ge=0)
+    camera_alpha: float = Field(0.05, gt=0, lt=1)  # a camera is suspect at or below this p-value (and far)
     suspect_rot_deg: float = Field(1.5, gt=0)  # a camera whose own estimate is farther from the fused one: suspect
     suspect_trans_m: float = Field(0.25, gt=0)
     suspect_focal_frac: float = Field(0.02, gt=0)  # ... or whose own edge alignment scales its focal length more

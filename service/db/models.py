@@ -127,6 +127,8 @@ class JobRow(Base):
     upload_id: Mapped[str | None] = mapped_column(ForeignKey("uploads.id", ondelete="SET NULL"), index=True)
     options: Mapped[dict[str, Any]]
     result: Mapped[dict[str, Any] | None] = mapped_column(deferred=True)
+    # per LiDAR: verdict, drift, change from the prior and bound (from the result, small enough for every poll)
+    summary: Mapped[list[Any] | None]
     artifacts: Mapped[list[Any]] = mapped_column(default=list)
     created_by: Mapped[str | None] = mapped_column(String(64))
     idempotency_scope: Mapped[str | None] = mapped_column(String(64))

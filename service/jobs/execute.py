@@ -263,7 +263,9 @@ def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) ->
         result = runner.engine.calibrate(rig, source, options, model=model, progress=progress,
                                          should_cancel=should_cancel, artifacts_dir=out)
         result_d, artifacts = _check_result(result, out)
-        ok = store.succeed(job_id, owner, result_d, artifacts)
+        from service.schemas.jobs import summarise
+
+        ok = store.succeed(job_id, owner, result_d, artifacts, summarise(result_d))
         state = "succeeded" if ok else "lost"
         log.info("job %s %s in %.2f s (attempt %d)", job_id, state, time.perf_counter() - t0, job.attempts)
         return state

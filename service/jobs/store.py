@@ -235,9 +235,10 @@ class JobStore:
             return s.execute(update(JobRow).where(self._owned(job_id, owner)).values(
                 stage=stage[:32], progress=min(1.0, max(0.0, float(progress))), updated_at=now)).rowcount == 1
 
-    def succeed(self, job_id: str, owner: str, result: dict[str, Any], artifacts: list[str]) -> bool:
+    def succeed(self, job_id: str, owner: str, result: dict[str, Any], artifacts: list[str],
+                summary: list[dict[str, Any]] | None = None) -> bool:
         return self._finish(job_id, owner, state="succeeded", stage="done", progress=1.0, result=result,
-                            artifacts=artifacts, error=None)
+                            artifacts=artifacts, error=None, summary=summary)
 
     def mark_cancelled(self, job_id: str, owner: str) -> bool:
         return self._finish(job_id, owner, state="cancelled", stage="cancelled", error=None)
@@ -274,7 +275,7 @@ class JobStore:
 
     def _finish(self, job_id: str, owner: str, *, state: str, stage: str, error: dict[str, Any] | None,
                 progress: float | None = None, result: dict[str, Any] | None = None,
-                artifacts: list[str] | None = None) -> bool:
+                artifacts: list[str] | None = None, summary: list[dict[str, Any]] | None = None) -> bool:
         now = utcnow()
         with self.db.write() as s:
             started = s.scalar(select(JobRow.started_at).where(JobRow.id == job_id))
@@ -287,6 +288,8 @@ class JobStore:
                 values["result"] = result
             if artifacts is not None:
                 values["artifacts"] = artifacts
+            if summary is not None:
+                values["summary"] = summary
             return s.execute(update(JobRow).where(self._owned(job_id, owner)).values(**values)).rowcount == 1
 
     # ------------------------------------------------------------------------------------------------------------------

@@ -51,7 +51,7 @@ def to_public(row: Any) -> JobPublic:
         heartbeat_at=row.heartbeat_at, duration_s=row.duration_s, source=row.source,  # type: ignore[arg-type]
         rig_id=row.rig_id, rig_version=row.rig_version, rig_name=row.rig_name,
         upload_id=row.upload_id, options=row.options, error=row.error, notes=[str(n) for n in row.notes or []],
-        artifacts=arts,
+        artifacts=arts, summary=row.summary if done else None,
         links=JobLinks(self=base, result=f"{base}/result" if done else None,
                        cancel=f"{base}:cancel" if row.state in ("queued", "running") else None,
                        artifacts=[f"{base}/artifacts/{a}" for a in arts]))

@@ -15,6 +15,7 @@ from calibbev.data.mcap_decode import McapLimits
 from calibbev.data.mcap_sync import SyncOptions
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.sources import FolderSource, McapSource, TimeWindow
+from calibbev.results import RotTrans, Verdict
 from calibbev.rig import Rig
 from service.schemas.common import Problem, StrictModel, Version
 from service.schemas.rigs import RigId
@@ -116,6 +117,32 @@ def stored_options(source: str, options: dict[str, Any]) -> JobOptions | FramesJ
     return cls.model_validate({k: v for k, v in data.items() if k in cls.model_fields})
 
 
+class LidarSummary(BaseModel):
+    """One LiDAR of a finished job at a glance (the result has the rest)."""
+
+    lidar_id: str
+    verdict: Verdict | None = Field(None, description="calibrated | confirmed | inconclusive (docs/RESULTS.md)")
+    drift: bool
+    delta_from_prior: RotTrans
+    bound: RotTrans | None = Field(None, description="how far from the truth the result may be, as far as the data "
+                                                     "can tell")
+    suspect_cameras: list[str] = Field(default_factory=list)
+
+
+def summarise(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The job's summary from its result (JSON form), one entry per LiDAR."""
+    out = []
+    for lr in result.get("lidars", []):
+        u = lr.get("uncertainty") or {}
+        bound = None if u.get("bound_rot_deg") is None else {"rot_deg": u["bound_rot_deg"],
+                                                               "trans_m": u["bound_trans_m"]}
+        out.append(LidarSummary(lidar_id=lr["lidar_id"], verdict=lr.get("verdict"), drift=lr["drift"],
+                                delta_from_prior=lr["delta_from_prior"], bound=bound,
+                                suspect_cameras=[c["camera_id"] for c in lr.get("cameras", [])
+                                                 if c.get("status") == "suspect"]).model_dump(mode="json"))
+    return out
+
+
 class JobLinks(BaseModel):
     self: str
     result: str | None = None
@@ -146,6 +173,8 @@ class JobPublic(BaseModel):
     error: Problem | None = None
     notes: list[str] = Field(default_factory=list, description="what happened to earlier attempts")
     artifacts: list[str] = Field(default_factory=list)
+    summary: list[LidarSummary] | None = Field(None, description="per LiDAR, once the job has succeeded: verdict, "
+                                                                 "drift, change from the prior, bound, suspects")
     links: JobLinks
 
 

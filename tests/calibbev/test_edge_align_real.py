@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from calibbev import geometry as g
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.diagnostics import edge_score
 from calibbev.edge_align import lidar_edges
@@ -42,17 +43,17 @@ def test_lidar_edges_are_found_and_line_up_with_the_images_at_the_true_calibrati
 
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason=f"the shipped checkpoint {DEFAULT_CHECKPOINT} is absent")
-def test_the_engine_declines_an_edge_solution_its_two_starts_disagree_on(nusc):
+def test_one_keyframe_is_too_little_evidence_and_keeps_the_prior(nusc):
+    """One sweep cannot tell a better pose from the prior (the paired test needs frames): inconclusive, the prior
+    returned unchanged, no drift, whatever the network says (25-48° off here: it was trained on simulation only)."""
     from calibbev.engine import CalibrationOptions, calibrate
 
     rig, lid, pts, images = nusc
     frame = Frame(timestamp_ns=0, images={k: CameraImage(v, 0) for k, v in images.items()},
                   clouds={lid: LidarSweep(pts, 0)}, index=0)
     lr = calibrate(rig, [frame], options=CalibrationOptions(overlays=False, min_points_in_view=10)).lidars[0]
-    ea = lr.edge_alignment
-    assert ea is not None and ea.samples > 0
-    print(f"nuScenes: network {ea.change_from_network}, edge stage applied={ea.applied}: {ea.reason}")
-    # The shipped network starts 25-48° off here (simulation only), far outside the stage's basin: the starts cannot
-    # agree. (A checkpoint that starts inside the basin changes this; then assert the accuracy instead.)
-    assert not ea.applied and "two starts" in ea.reason
-    np.testing.assert_allclose(np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar), atol=1e-12)
+    net = np.array(lr.network_rig_T_lidar)
+    print(f"nuScenes: network {g.rotation_geodesic_deg(net, rig.base_T(lid)):.1f}° off; {lr.verdict_reason}")
+    assert lr.verdict == "inconclusive" and "1 frame with" in lr.verdict_reason and not lr.drift
+    np.testing.assert_array_equal(np.array(lr.rig_T_lidar), rig.base_T(lid))
+    assert all(c.status != "suspect" for c in lr.cameras)

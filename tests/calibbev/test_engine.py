@@ -4,6 +4,7 @@ selection, failure modes, cancellation, CLI. Accuracy targets with the shipped m
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -47,7 +48,7 @@ def test_result_is_consistent_and_complete(rig, frames, model, tmp_path):
     assert [c.camera_id for c in lr.cameras] == [c.id for c in rig.cameras]
     for c in lr.cameras:
         np.testing.assert_allclose(np.array(c.cam_T_lidar), np.linalg.inv(rig.base_T(c.camera_id)) @ T, atol=1e-9)
-        assert c.points_in_view > 1000 and 0 < c.coverage <= 1 and c.status in ("ok", "suspect")
+        assert c.points_in_view > 1000 and 0 < c.coverage <= 1 and c.status in ("ok", "inconclusive")
         assert c.overlay and (tmp_path / c.overlay).stat().st_size > 1000
         assert c.disagreement is not None and c.estimate_rig_T_lidar is not None
     rot, trans = g.rotation_geodesic_deg(T, rig.base_T("lidar_top")), np.linalg.norm(T[:3, 3] - rig.base_T(
@@ -168,51 +169,117 @@ def test_unknown_precision_is_refused(model):
         model.with_runtime(precision="fp16")
 
 
-def test_edge_alignment_is_reported_and_consistent(rig, frames, model):
-    res = calibrate(rig, frames[:4], options=FAST, model=model)
+EIGHT = CalibrationOptions(max_frames=8, per_camera_frames=2, bootstrap=10, overlays=False)
+
+
+def _err(T: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    return float(g.rotation_geodesic_deg(T, ref)), float(np.linalg.norm(T[:3, 3] - ref[:3, 3]))
+
+
+def _perturbed(rig: Rig, deg: float, m: float) -> Rig:
+    delta = g.make_se3(np.asarray(g.euler_zyx_to_matrix(np.radians([deg, -deg / 2, deg / 3]))), np.array([m, -m, m]))
+    return rig.with_sensor_pose("lidar_top", rig.base_T("lidar_top") @ delta, "prior")
+
+
+@pytest.fixture(scope="module")
+def from_truth(rig, frames, model):
+    return calibrate(rig, frames, EIGHT, model=model)
+
+
+@pytest.fixture(scope="module")
+def from_drift(rig, frames, model):
+    prior = _perturbed(rig, 1.5, 0.06)
+    return prior, calibrate(prior, frames, EIGHT, model=model)
+
+
+def test_the_true_rig_is_never_reported_as_drifted(rig, from_truth):
+    (lr,) = from_truth.lidars
+    T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
+    assert not lr.drift
+    if lr.verdict == "calibrated":  # allowed only to within what a calibration is good for
+        r, t = _err(T, truth)
+        assert r <= 0.4 and t <= 0.05, (r, t, lr.verdict_reason)
+    else:
+        assert lr.verdict in ("confirmed", "inconclusive") and np.array_equal(T, truth), lr.verdict_reason
+    assert lr.verdict_reason.startswith(lr.verdict)
+
+
+def test_a_drifted_prior_is_calibrated_closer_to_the_truth(rig, from_drift):
+    prior, res = from_drift
     (lr,) = res.lidars
+    assert lr.verdict == "calibrated", lr.verdict_reason
+    T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
+    e, e_prior = _err(T, truth), _err(prior.base_T("lidar_top"), truth)
+    assert e[0] < e_prior[0] and e[1] < e_prior[1], (e, e_prior)
+    assert lr.drift and lr.delta_from_prior.rot_deg > 0.5
+    ev = lr.evidence
+    assert ev is not None and ev.p_value is not None and ev.p_value <= ev.alpha
+    assert ev.result_cost < ev.prior_cost * (1 - ev.min_gain)
+    u = lr.uncertainty
+    assert u.method == "evidence" and u.bound_rot_deg >= 2 * u.rot_deg - 1e-12 and u.bound_trans_m > 0
+    assert e[0] <= u.bound_rot_deg and e[1] <= u.bound_trans_m  # the stated bound covers the true error here
     ea = lr.edge_alignment
-    assert ea is not None and ea.frames == 4 and ea.samples > 0 and 0 <= ea.inliers <= ea.samples
-    # simulated frames: both starts land on one solution, so the stage is applied and replaces the network's
-    # per-camera passes
-    assert ea.applied, ea.reason
-    assert res.timings_s["edge_align_s"] > 0 and res.timings_s["per_camera_s"] == 0
-    T, net = np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar)
-    assert ea.cost <= ea.cost_start
-    assert lr.uncertainty.method == "jackknife" and lr.uncertainty.bootstrap is None
-    rot = g.rotation_geodesic_deg(T, net)
-    assert ea.change_from_network.rot_deg == pytest.approx(rot, abs=1e-6)
-    assert ea.change_from_network.trans_m == pytest.approx(np.linalg.norm(T[:3, 3] - net[:3, 3]), abs=1e-9)
+    assert ea is not None and ea.applied and res.timings_s["edge_align_s"] > 0
+    assert res.timings_s["per_camera_s"] == 0  # each camera's own estimate came from the edges
     for c in lr.cameras:  # each camera's own estimate is a rotation about that camera (rotation-only solve)
         own = np.array(c.estimate_rig_T_lidar)
         cam = rig.base_T(c.camera_id)
-        assert np.allclose(np.linalg.inv(cam) @ own, np.linalg.inv(cam) @ T, atol=0.2) or c.status == "suspect"
-        np.testing.assert_allclose((np.linalg.inv(cam) @ own)[:3, 3], (np.linalg.inv(cam) @ T)[:3, 3],
-                                   atol=1e-9)
+        np.testing.assert_allclose((np.linalg.inv(cam) @ own)[:3, 3], (np.linalg.inv(cam) @ T)[:3, 3], atol=1e-9)
 
 
-def test_edge_alignment_declines_when_its_starts_disagree(rig, frames, model):
-    """No two solves agree to 0: the stage must decline, keep the network's pose and estimate each camera with the
-    network instead."""
-    opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, edge_agree_deg=0.0, edge_agree_m=0.0)
-    res = calibrate(rig, frames[:4], options=opts, model=model)
+def test_the_evidence_is_consistent(rig, from_drift):
+    prior, res = from_drift
     (lr,) = res.lidars
-    ea = lr.edge_alignment
-    assert ea is not None and not ea.applied and "two starts" in ea.reason
-    np.testing.assert_allclose(np.array(lr.rig_T_lidar), np.array(ea.network_rig_T_lidar), atol=1e-12)
-    assert lr.uncertainty.method == "frame_spread" and any("not applied" in w for w in lr.warnings)
-    assert res.timings_s["per_camera_s"] > 0
-    assert all(c.estimate_rig_T_lidar is not None for c in lr.cameras)
+    ev = lr.evidence
+    names = [c.name for c in ev.candidates]
+    assert names[:2] == ["prior", "network"] and any(n.startswith("edges from") for n in names)
+    base = ev.candidates[0]
+    assert (base.gain, base.p_value, base.from_prior.rot_deg) == (0.0, 1.0, 0.0)
+    assert base.held_out_cost == pytest.approx(ev.prior_cost)
+    np.testing.assert_allclose(np.array(ev.candidates[1].rig_T_lidar), np.array(lr.network_rig_T_lidar))
+    chosen = min(ev.candidates[1:], key=lambda c: c.held_out_cost)
+    assert ev.result_cost == pytest.approx(chosen.held_out_cost)
+    for c in ev.candidates:  # a candidate's distance from the prior is what its pose says
+        assert c.from_prior.rot_deg == pytest.approx(
+            g.rotation_geodesic_deg(np.array(c.rig_T_lidar), prior.base_T("lidar_top")), abs=1e-6)
+        assert 0 <= c.p_value <= 1 and 0 <= c.held_out_cost <= 1
+    assert sum(c.views for c in ev.cameras) == ev.views and sum(c.samples for c in ev.cameras) == ev.samples
+    assert ev.frames == 8 and ev.folds == 5 and ev.views <= 8 * len(rig.cameras)
 
 
-def test_without_edge_alignment_the_network_estimates_each_camera(rig, frames, model):
+def test_too_few_frames_are_inconclusive_and_keep_the_prior(rig, frames, model):
+    prior = _perturbed(rig, 1.5, 0.06)
+    res = calibrate(prior, frames[:4], FAST, model=model)
+    (lr,) = res.lidars
+    assert lr.verdict == "inconclusive" and "4 frames" in lr.verdict_reason and lr.evidence is None
+    np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"))
+    assert not lr.drift and lr.delta_from_prior.rot_deg == 0.0
+    assert lr.network_rig_T_lidar is not None and any(w.startswith("inconclusive") for w in lr.warnings)
+    assert all(c.status != "suspect" for c in lr.cameras)  # no held-out evidence, no suspect
+
+
+def test_solutions_that_cannot_be_told_apart_are_inconclusive(rig, frames, model):
+    """With no tolerance for agreement, the solutions from different starts are distinct candidates that beat the
+    prior equally: the objective looks multi-modal, so the prior is kept."""
+    prior = _perturbed(rig, 1.5, 0.06)
+    opts = EIGHT.replace(edge_agree_deg=0.0, edge_agree_m=0.0)
+    (lr,) = calibrate(prior, frames, opts, model=model).lidars
+    assert lr.verdict == "inconclusive" and "cannot tell them apart" in lr.verdict_reason, lr.verdict_reason
+    np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"))
+    assert not lr.drift
+
+
+def test_without_edge_alignment_the_prior_stands_and_the_network_estimates_each_camera(rig, frames, model):
+    prior = _perturbed(rig, 1.5, 0.06)
     opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, edge_align=False)
-    res = calibrate(rig, frames[:4], options=opts, model=model)
+    res = calibrate(prior, frames[:4], options=opts, model=model)
     (lr,) = res.lidars
+    assert lr.verdict == "inconclusive" and "edge alignment is off" in lr.verdict_reason
+    np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"))
     assert lr.edge_alignment is None and lr.uncertainty.method == "frame_spread"
     assert lr.uncertainty.bootstrap is not None
     assert res.timings_s["per_camera_s"] > 0 and "edge_align_s" not in res.timings_s
-    assert all(c.estimate_rig_T_lidar is not None for c in lr.cameras)
+    assert all(c.estimate_rig_T_lidar is not None and c.status != "suspect" for c in lr.cameras)
 
 
 def test_a_sweep_without_rings_skips_edge_alignment_with_a_warning(rig, frames, model):
@@ -226,6 +293,22 @@ def test_a_sweep_without_rings_skips_edge_alignment_with_a_warning(rig, frames, 
                            clouds={"lidar_top": LidarSweep(pts, f.timestamp_ns)}))
     res = calibrate(rig, odd, options=FAST, model=model)
     (lr,) = res.lidars
-    assert lr.edge_alignment is None
+    assert lr.edge_alignment is None and lr.verdict == "inconclusive"
     assert any("edge alignment skipped" in w and "ring-scanning" in w for w in lr.warnings)
     assert lr.uncertainty.method == "frame_spread"
+
+
+def test_results_validate_against_the_committed_json_schema(from_drift, from_truth):
+    import jsonschema
+
+    from calibbev.results import result_json_schema
+
+    path = Path(__file__).resolve().parents[2] / "docs" / "schemas" / "calibration-result.schema.json"
+    committed = json.loads(path.read_text())
+    assert committed == result_json_schema(), "stale: run `python -m calibbev.results`"
+    for res in (from_drift[1], from_truth):
+        jsonschema.validate(json.loads(res.model_dump_json()), committed)
+    bad = json.loads(from_truth.model_dump_json())
+    bad["lidars"][0]["verdict"] = "probably"
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, committed)

@@ -39,8 +39,8 @@ def test_kitti_frames_calibrate_end_to_end(real_data, rigs_dir, tmp_path):
     assert (out / "overlays" / cam["overlay"]).stat().st_size > 10_000
     gt = Rig.load(rig_path).base_T("velodyne")
     est = np.array(lr["rig_T_lidar"])
-    ea = lr["edge_alignment"]
-    assert ea is not None and ea["samples"] > 0  # KITTI's stored scan order gives LiDAR edges
-    print(f"KITTI (real, model trained on simulation only): RRE {float(g.rre_i2p(est, gt)):.2f}° "
-          f"RTE {float(g.rte_i2p(est, gt)):.3f} m; camera status {cam['status']}; edge alignment "
-          f"{'applied' if ea['applied'] else 'declined'}: {ea['reason']}")
+    print(f"KITTI (real, 5 frames): {lr['verdict_reason']}; the network's estimate "
+          f"{float(g.rre_i2p(np.array(lr['network_rig_T_lidar']), gt)):.2f}° off")
+    # five frames are too few for the paired test (2^-5 > 0.01): the dataset's calibration is kept, and said so
+    assert lr["verdict"] == "inconclusive" and "5 frames" in lr["verdict_reason"] and not lr["drift"]
+    np.testing.assert_array_equal(est, gt)

@@ -162,3 +162,19 @@ def test_an_mcap_data_spec_reads_the_log_with_its_ground_truth(lagging_log, rig,
     bare = write_log(tmp_path / "bare.mcap", rig, [], embed_rig=False)
     with pytest.raises(BadInputError, match="no ground-truth rig"):
         open_frames(f"mcap:{bare}", "test")
+
+
+def test_a_written_frame_folder_reads_back_the_same_frames(tmp_path, rig, frames):
+    from calibbev.data.files import write_frame_folder
+
+    folder = write_frame_folder(tmp_path / "f", frames)
+    got = list(open_source(FolderSource(path=folder), rig))
+    assert [f.index for f in got] == [f.index for f in frames]
+    for a, b in zip(got, frames, strict=True):
+        assert a.timestamp_ns == b.timestamp_ns and set(a.images) == set(b.images)
+        np.testing.assert_array_equal(a.clouds["lidar_top"].points, b.clouds["lidar_top"].points)
+        for cid in b.images:
+            np.testing.assert_array_equal(a.images[cid].image, b.images[cid].image)
+            assert a.images[cid].stamp_ns == b.images[cid].stamp_ns
+    with pytest.raises(BadInputError, match="not empty"):
+        write_frame_folder(folder, frames)

@@ -53,7 +53,8 @@ def _drift_run(model, truth, frames, edge_align=True):
                                                               edge_align=edge_align), model=model)
     lr = res.lidars[0]
     gt = truth.base_T("lidar_top")
-    est = np.array(lr.rig_T_lidar)
+    # without edge alignment nothing scores the network's estimate: the prior stands and the aggregate is reported
+    est = np.array(lr.rig_T_lidar if edge_align else lr.network_rig_T_lidar)
     err = float(g.rre_i2p(est, gt)), float(g.rte_i2p(est, gt))
     prior_err = float(g.rre_i2p(prior.base_T("lidar_top"), gt)), float(g.rte_i2p(prior.base_T("lidar_top"), gt))
     # the per-frame estimates the aggregate is made of
@@ -79,7 +80,9 @@ def test_drift_log_aggregate_beats_single_frames_and_the_prior(model, truth, fra
         drift_run if edge_align else _drift_run(model, truth, frames, edge_align=False))
     assert rre < med_rre and rte < med_rte
     assert rre < prior_rre and rte < prior_rte
-    assert lr.drift  # the prior was moved by a drift perturbation (3.7° / 0.2 m here)
+    # the prior was moved by a drift perturbation (3.7° / 0.2 m here): only evidence may say so
+    assert lr.verdict == ("calibrated" if edge_align else "inconclusive"), lr.verdict_reason
+    assert lr.drift == edge_align
     assert (lr.edge_alignment is not None and lr.edge_alignment.applied) == edge_align
 
 
@@ -101,9 +104,12 @@ def test_only_the_camera_with_a_wrong_extrinsic_is_suspect(model, truth, frames,
            res.lidars[0].cameras})
     assert status[bad] == "suspect"
     assert all(s == "ok" for c, s in status.items() if c != bad)
-    # the fused estimate is not pulled off by the wrong camera, which is left out of the final solve
+    # the decision is made again without the wrong camera, so it is not pulled off by it: the true LiDAR prior is
+    # confirmed (or calibrated to within the target below)
     lr = res.lidars[0]
+    assert lr.verdict in ("confirmed", "calibrated"), lr.verdict_reason
     assert lr.edge_alignment is not None and lr.edge_alignment.excluded_cameras == [bad]
+    assert "without the suspect camera(s)" in lr.verdict_reason
     rot, trans = g.rre_i2p(np.array(lr.rig_T_lidar), truth.base_T("lidar_top")), \
         g.rte_i2p(np.array(lr.rig_T_lidar), truth.base_T("lidar_top"))
     assert rot < 0.2 and trans < 0.02
@@ -122,3 +128,19 @@ def test_only_the_camera_with_wrong_intrinsics_is_suspect(model, truth, frames):
     assert cams[bad].status == "suspect" and "intrinsics" in cams[bad].message
     assert cams[bad].focal_scale == pytest.approx(1 / 1.04, abs=0.01)
     assert all(d.status == "ok" and abs(d.focal_scale - 1) < 0.01 for c, d in cams.items() if c != bad)
+
+
+@pytest.mark.slow
+def test_the_true_rig_is_confirmed_and_never_drifts(model, truth, frames):
+    """Issue 14, on the simulator: from the true rig the verdict is confirmed (or calibrated to within 0.4° /
+    0.05 m), never drift; the stated bound covers the (zero) error."""
+    lr = calibrate(truth, frames[:20], CalibrationOptions(max_frames=20, overlays=False), model=model).lidars[0]
+    print(lr.verdict_reason, lr.uncertainty)
+    assert not lr.drift
+    T = np.array(lr.rig_T_lidar)
+    if lr.verdict == "calibrated":
+        assert g.rotation_geodesic_deg(T, truth.base_T("lidar_top")) <= 0.4
+    else:
+        assert lr.verdict == "confirmed", lr.verdict_reason
+        np.testing.assert_array_equal(T, truth.base_T("lidar_top"))
+    assert lr.uncertainty.bound_rot_deg is not None and lr.uncertainty.bound_rot_deg < 1.0

@@ -49,9 +49,13 @@ def _print_result(res: m.CalibrationResult) -> None:
     print(f"rig {res.rig_name}: {len(res.lidars)} LiDAR(s), model {res.model.id} ({res.model.preset}), "
           f"{res.frames_total} frames read")
     for lid in res.lidars:
-        t, d = lid.translation, lid.delta_from_prior
-        print(f"  {lid.lidar_id}: t = ({t.x:+.4f}, {t.y:+.4f}, {t.z:+.4f}) m, change vs prior {d.rot_deg:.3f} deg / "
-              f"{d.trans_m:.4f} m{'  DRIFT' if lid.drift else ''}; {lid.frames_used} frames used")
+        t, d, b = lid.translation, lid.delta_from_prior, lid.bound
+        bound = f"; within {b.rot_deg:.2f} deg / {b.trans_m:.3f} m" if b is not None else ""
+        print(f"  {lid.lidar_id}: {(lid.verdict or 'no verdict').upper()}: t = ({t.x:+.4f}, {t.y:+.4f}, {t.z:+.4f}) m, "
+              f"change vs prior {d.rot_deg:.3f} deg / {d.trans_m:.4f} m{'  DRIFT' if lid.drift else ''}{bound}; "
+              f"{lid.frames_used} frames used")
+        if lid.verdict_reason:
+            print(f"    {lid.verdict_reason}")
         for cam in lid.cameras:
             print(f"    {cam.camera_id:<20} {cam.status:<17} {cam.points_in_view:>7} pts  coverage {cam.coverage:.2f}")
     for w in res.warnings:

@@ -12,6 +12,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 FINAL_STATES = ("succeeded", "failed", "cancelled")
+#: calibrated: moved, and the held-out evidence says the new pose is better; confirmed: the prior is returned and the
+#: data support it; inconclusive: the data cannot decide, the prior is returned unchanged
+Verdict = Literal["calibrated", "confirmed", "inconclusive"]
 
 
 class _Model(BaseModel):
@@ -96,6 +99,20 @@ class JobLinks(_Model):
     artifacts: list[str] = Field(default_factory=list)
 
 
+class RotTrans(_Model):
+    rot_deg: float
+    trans_m: float
+
+
+class LidarSummary(_Model):
+    lidar_id: str
+    verdict: Verdict | None = None
+    drift: bool
+    delta_from_prior: RotTrans
+    bound: RotTrans | None = None
+    suspect_cameras: list[str] = Field(default_factory=list)
+
+
 class Job(_Model):
     id: str
     state: JobState
@@ -119,6 +136,7 @@ class Job(_Model):
     error: dict[str, Any] | None = None
     notes: list[str] = Field(default_factory=list)
     artifacts: list[str] = Field(default_factory=list)
+    summary: list[LidarSummary] | None = None
     links: JobLinks
 
     @property
@@ -142,11 +160,6 @@ class Quat(_Model):
     qx: float
     qy: float
     qz: float
-
-
-class RotTrans(_Model):
-    rot_deg: float
-    trans_m: float
 
 
 class CameraDiagnostics(_Model):
@@ -174,7 +187,19 @@ class LidarResult(_Model):
     frames_used: int
     frames_rejected: int
     cameras: list[CameraDiagnostics]
+    verdict: Verdict | None = None  # None only from servers older than result schema 2
+    verdict_reason: str = ""
+    evidence: dict[str, Any] | None = None
+    network_rig_T_lidar: list[list[float]] | None = None
     warnings: list[str] = Field(default_factory=list)
+
+    @property
+    def bound(self) -> RotTrans | None:
+        """How far from the truth the result may be, as far as the data can tell (None when not stated)."""
+        u = self.uncertainty
+        if u.get("bound_rot_deg") is None:
+            return None
+        return RotTrans(rot_deg=u["bound_rot_deg"], trans_m=u["bound_trans_m"])
 
 
 class ModelInfo(_Model):

@@ -73,3 +73,17 @@ def test_mix_weights_select_protocols():
         sample_perturbations("mix", 3, seed=0, mix_weights={"drift": 0.0})
     with pytest.raises(BadInputError, match="unknown perturbation protocol"):
         sample_perturbations("mix", 3, seed=0, mix_weights={"wobble": 1.0})
+
+
+def test_offset_pose_has_exactly_the_asked_size_in_random_directions():
+    from calibbev.data.perturb import offset_pose
+    from calibbev.geometry import rotation_geodesic_deg
+
+    rng = np.random.default_rng(0)
+    offsets = [offset_pose(2.0, 0.1, rng) for _ in range(50)]
+    for T in offsets:
+        assert rotation_geodesic_deg(T, np.eye(4)) == pytest.approx(2.0, abs=1e-9)
+        assert np.linalg.norm(T[:3, 3]) == pytest.approx(0.1, abs=1e-12)
+    directions = np.array([T[:3, 3] for T in offsets]) / 0.1
+    assert np.linalg.norm(directions.mean(0)) < 0.4  # spread over the sphere, not one direction
+    np.testing.assert_allclose(offset_pose(0.0, 0.0, rng), np.eye(4), atol=1e-12)

@@ -44,7 +44,7 @@ def test_overlay_draws_every_point_in_view(full_rig):
     xyz = rng.uniform([-30, -30, -2], [30, 30, 3], size=(3000, 3))
     T = full_rig.T("cam_front", "lidar_top")
     img = np.zeros((320, 640, 3), np.uint8)
-    out, n = overlay_points(img, cam.intrinsics.K, T, xyz, max_depth_m=40.0)
+    out, n = overlay_points(img, cam.intrinsics.K, T, xyz, max_depth_m=40.0, radius=0)  # single pixels
     uv, z, front = project_points(cam.intrinsics.K, T, xyz)
     c, r = np.round(uv[:, 0]), np.round(uv[:, 1])
     inside = front & (c >= 0) & (c < 640) & (r >= 0) & (r < 320)
@@ -55,6 +55,10 @@ def test_overlay_draws_every_point_in_view(full_rig):
     want = cv2.applyColorMap(np.array([[np.uint8(min(255, z[k] / 40 * 255))]]), cv2.COLORMAP_TURBO)[0, 0, ::-1]
     np.testing.assert_array_equal(px, want)
     assert (out.sum(axis=2) > 0).sum() <= n
+    # by default a dot's radius follows the image (1 px at 640x320: a 5 px plus), the nearest point on top
+    big, n2 = overlay_points(img, cam.intrinsics.K, T, xyz, max_depth_m=40.0)
+    assert n2 == n and n < (big.sum(axis=2) > 0).sum() <= 5 * n
+    np.testing.assert_array_equal(big[int(r[k]), int(c[k])], want)
 
 
 def test_preview_png(tmp_path, full_rig):

@@ -1,0 +1,136 @@
+"""Decision by evidence on the simulator: verdicts, errors and stated bounds for the true rig and perturbed priors.
+
+    python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
+
+Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
+ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
+k° / k·0.05 m (rotation and translation in random directions, seeded), with the default ``CalibrationOptions``.
+Reported per perturbation: verdict counts; wrong moves (a ``calibrated`` result farther from the truth than the
+prior, or, from the true rig, farther than 0.4° / 0.05 m); errors of the prior and of the result; and how often the
+stated bound covers the true error (docs/RESULTS.md, "Decision by evidence").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def perturb(rig, lidar: str, deg: float, rng: np.random.Generator):
+    """The rig with the LiDAR moved by ``deg``° and ``deg * 0.05`` m in random directions (``deg`` 0: the rig)."""
+    from calibbev.data.perturb import offset_pose
+
+    if deg == 0:
+        return rig
+    return rig.with_sensor_pose(lidar, rig.base_T(lidar) @ offset_pose(deg, deg * 0.05, rng), "prior")
+
+
+def err(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    from calibbev.aggregate import residuals
+
+    r, t = residuals(a[None], b)
+    return float(r[0]), float(t[0])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=500)
+    ap.add_argument("--perturb", default="0,1,2,5", help="prior perturbations in degrees (k° and k*0.05 m)")
+    ap.add_argument("--rig", default=str(REPO / "rigs" / "synthetic_surround6.json"))
+    ap.add_argument("--out")
+    args = ap.parse_args()
+
+    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.rig import Rig
+    from calibbev.sim.simulate import simulate
+
+    truth = Rig.load(args.rig)
+    lid = truth.lidars[0].id
+    model = load_model()
+    opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4)
+    levels = [float(x) for x in args.perturb.split(",")]
+    runs = []
+    for i in range(args.logs):
+        seed = args.seed + i
+        t0 = time.perf_counter()
+        frames = list(simulate(truth, args.frames, seed=seed))
+        t_sim = time.perf_counter() - t0
+        for deg in levels:
+            prior = perturb(truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
+            t0 = time.perf_counter()
+            res = calibrate(prior, frames, opts, model=model).lidars[0]
+            gt = truth.base_T(lid)
+            e_res = err(np.array(res.rig_T_lidar), gt)
+            e_prior = err(prior.base_T(lid), gt)
+            u = res.uncertainty
+            run = {"seed": seed, "perturb_deg": deg, "verdict": res.verdict, "drift": res.drift,
+                   "error_rot_deg": e_res[0], "error_trans_m": e_res[1], "prior_rot_deg": e_prior[0],
+                   "prior_trans_m": e_prior[1], "bound_rot_deg": u.bound_rot_deg, "bound_trans_m": u.bound_trans_m,
+                   "p_value": res.evidence.p_value if res.evidence else None,
+                   "gain": (res.evidence.prior_cost - res.evidence.result_cost) / res.evidence.prior_cost
+                   if res.evidence else None,
+                   "reason": res.verdict_reason, "seconds": time.perf_counter() - t0, "sim_seconds": t_sim,
+                   "suspects": [c.camera_id for c in res.cameras if c.status == "suspect"]}
+            runs.append(run)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
+                              if k != "reason"}), file=sys.stderr, flush=True)
+    print(table(runs, levels))
+    if args.out:
+        Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
+
+
+def wrong(r: dict) -> bool:
+    """A confidently wrong result: ``calibrated`` farther from the truth than the prior (from the true rig: farther
+    than 0.4° / 0.05 m), or ``confirmed`` for a prior more than 0.4° / 0.05 m off."""
+    if r["verdict"] == "confirmed":
+        return r["prior_rot_deg"] > 0.4 or r["prior_trans_m"] > 0.05
+    if r["verdict"] != "calibrated":
+        return False
+    if r["perturb_deg"] == 0:
+        return r["error_rot_deg"] > 0.4 or r["error_trans_m"] > 0.05
+    return r["error_rot_deg"] > r["prior_rot_deg"] + 1e-9 or r["error_trans_m"] > r["prior_trans_m"] + 1e-9
+
+
+def covered(r: dict) -> bool | None:
+    """Whether the stated bound holds the true error (a rotation-only result states no translation bound)."""
+    if r["bound_rot_deg"] is None:
+        return None
+    return r["error_rot_deg"] <= r["bound_rot_deg"] and (r["bound_trans_m"] is None
+                                                         or r["error_trans_m"] <= r["bound_trans_m"])
+
+
+def table(runs: list[dict], levels: list[float]) -> str:
+    rows = ["| prior | logs | calibrated | confirmed | inconclusive | wrong moves | drift flagged | prior error "
+            "(median) | result error (median) | calibrated error (max) | bound covers | s per log |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for deg in levels:
+        rs = [r for r in runs if r["perturb_deg"] == deg]
+        n = {v: sum(r["verdict"] == v for r in rs) for v in ("calibrated", "confirmed", "inconclusive")}
+        cal = [r for r in rs if r["verdict"] == "calibrated"]
+        cov = [c for c in (covered(r) for r in rs) if c is not None]
+
+        def med(key: str, sub: list[dict]) -> float:
+            return float(np.median([r[key] for r in sub])) if sub else float("nan")
+
+        worst = (f"{max(r['error_rot_deg'] for r in cal):.3f}° / {max(r['error_trans_m'] for r in cal):.4f} m"
+                 if cal else "-")
+        rows.append(
+            f"| {'true rig' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | {n['calibrated']} | "
+            f"{n['confirmed']} | {n['inconclusive']} | {sum(wrong(r) for r in rs)} | {sum(r['drift'] for r in rs)} | "
+            f"{med('prior_rot_deg', rs):.2f}° / {med('prior_trans_m', rs):.3f} m | "
+            f"{med('error_rot_deg', rs):.3f}° / {med('error_trans_m', rs):.4f} m | {worst} | "
+            f"{sum(cov)}/{len(cov)} | {med('seconds', rs):.1f} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    main()
