@@ -40,7 +40,7 @@ from calibbev.engine.inference import (
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, frames_of
-from calibbev.errors import BadInputError, CancelledError, InsufficientDataError, NotFoundError
+from calibbev.errors import BadInputError, CancelledError, ConflictError, InsufficientDataError, NotFoundError
 from calibbev.results import (
     CalibrationResult,
     CameraDiagnostics,
@@ -280,10 +280,22 @@ def _lidar_result(lid: str, pose: np.ndarray, prior: np.ndarray, uncertainty: Un
 
 
 def apply_result(rig: Rig, result: CalibrationResult) -> Rig:
-    """The rig with every calibrated LiDAR moved to its estimate (``source = "calibrated"``)."""
+    """The rig with every LiDAR whose verdict is ``calibrated`` moved to its estimate (``source = "calibrated"``);
+    confirmed and inconclusive LiDARs keep their pose and source. (Results of schema 1 carry no verdict: their
+    estimates are applied as before.) :class:`NotFoundError` for a LiDAR the rig does not have,
+    :class:`ConflictError` when no LiDAR was calibrated: there is nothing to apply."""
     out = rig
+    moved = []
     for r in result.lidars:
-        out = out.with_sensor_pose(r.lidar_id, np.array(r.rig_T_lidar), source="calibrated")
+        if r.lidar_id not in rig.sensor_ids or rig.sensor(r.lidar_id).type != "lidar":
+            raise NotFoundError(f"the result calibrated LiDAR {r.lidar_id!r}, which rig {rig.name!r} does not have")
+        if r.verdict in ("calibrated", None):
+            out = out.with_sensor_pose(r.lidar_id, np.array(r.rig_T_lidar), source="calibrated")
+            moved.append(r.lidar_id)
+    if not moved:
+        verdicts = ", ".join(f"{r.lidar_id}: {r.verdict}" for r in result.lidars)
+        raise ConflictError(f"no LiDAR of the result was calibrated ({verdicts}): there is nothing to apply; the "
+                            "prior stands")
     return out
 
 

@@ -7,7 +7,6 @@ import inspect
 import json
 from typing import Any
 
-import numpy as np
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 
@@ -174,17 +173,16 @@ class RigRegistry:
 
     def apply_result(self, rig_id: str, job_id: str, result: dict[str, Any], *, created_by: str | None = None
                      ) -> RigPublic:
-        """A new version of ``rig_id`` whose LiDAR poses are the job's estimates (source ``calibrated``)."""
+        """A new version of ``rig_id`` whose calibrated LiDARs take the job's estimates (``calibbev.engine.
+        apply_result``: confirmed and inconclusive ones keep their pose; 409 when none was calibrated)."""
+        from calibbev.engine.calibrate import apply_result
         from calibbev.results import CalibrationResult
 
-        res = CalibrationResult.model_validate(result)
         rig, base = self.load(rig_id)
-        for lid in res.lidars:
-            sensor = next((s for s in rig.lidars if s.id == lid.lidar_id), None)
-            if sensor is None:
-                raise ConflictError(f"job {job_id} calibrated LiDAR {lid.lidar_id!r}, which rig {rig_id!r} "
-                                    f"(version {base}) does not have")
-            rig = rig.with_sensor_pose(lid.lidar_id, np.asarray(lid.rig_T_lidar, dtype=np.float64), "calibrated")
+        try:
+            rig = apply_result(rig, CalibrationResult.model_validate(result))
+        except NotFoundError as exc:  # the job's LiDAR is not in this rig: the request conflicts with the rig
+            raise ConflictError(f"job {job_id}: {exc.message} (version {base})") from None
         return self.add_version(rig_id, rig, source="job", source_job_id=job_id, base_version=base,
                                 created_by=created_by)
 

@@ -13,7 +13,7 @@ from calibbev import geometry as g
 from calibbev.cli import main
 from calibbev.data.frame import LidarSweep
 from calibbev.engine import CalibrationOptions, apply_result, calibrate, load_model, select_frames
-from calibbev.errors import BadInputError, CancelledError, InsufficientDataError, NotFoundError
+from calibbev.errors import BadInputError, CancelledError, ConflictError, InsufficientDataError, NotFoundError
 from calibbev.rig import Rig
 from calibbev.sim.simulate import simulate
 
@@ -60,11 +60,23 @@ def test_result_is_consistent_and_complete(rig, frames, model, tmp_path):
     assert stages[-1] == ("done", 1.0) and {"inference", "edge_align"} <= {s for s, _ in stages}
     assert {"read_s", "inference_s", "total_s"} <= set(res.timings_s)
     json.loads(res.model_dump_json())  # serialisable
-    # applying the result moves only the LiDAR
-    new = apply_result(rig, res)
+    # four frames are too few to decide: nothing to apply
+    assert lr.verdict == "inconclusive"
+    with pytest.raises(ConflictError, match="nothing to apply"):
+        apply_result(rig, res)
+
+
+def test_applying_a_calibrated_result_moves_only_that_lidar(rig, from_drift):
+    prior, res = from_drift
+    new = apply_result(prior, res)
+    T = np.array(res.lidars[0].rig_T_lidar)
     np.testing.assert_allclose(new.base_T("lidar_top"), T, atol=1e-9)
-    np.testing.assert_allclose(new.base_T("cam_front"), rig.base_T("cam_front"), atol=1e-12)
+    np.testing.assert_allclose(new.base_T("cam_front"), prior.base_T("cam_front"), atol=1e-12)
     assert new.sensor("lidar_top").extrinsic.source == "calibrated"
+    other = Rig.parse({**json.loads(rig.to_json()), "sensors": [s for s in json.loads(rig.to_json())["sensors"]
+                                                                if s["id"] != "lidar_top"]})
+    with pytest.raises(NotFoundError, match="lidar_top"):
+        apply_result(other, res)
 
 
 def test_selection_spreads_frames(rig, frames):
@@ -138,10 +150,11 @@ def test_calibrate_and_export_cli(rig, frames, tiny_rig_path, tiny_checkpoint, t
     assert (out / "overlays" / "overlays_lidar_top.png").is_file()
     assert "cam_back_left" in capsys.readouterr().out
     exported = tmp_path / "rig.json"
+    # three frames cannot decide: the result keeps the prior and there is nothing to export
+    assert res["lidars"][0]["verdict"] == "inconclusive"
     assert main(["export", "--result", str(out / "result.json"), "--rig", str(tiny_rig_path), "--format",
-                 "calibbev", "--out", str(exported)]) == 0
-    np.testing.assert_allclose(Rig.load(exported).base_T("lidar_top"), np.array(res["lidars"][0]["rig_T_lidar"]),
-                               atol=1e-9)
+                 "calibbev", "--out", str(exported)]) == 2
+    assert "nothing to apply" in capsys.readouterr().err and not exported.exists()
     assert main([*args[:-1], "--lidar", "nope", "--no-progress"]) == 2
     assert "not a LiDAR" in capsys.readouterr().err
 
@@ -312,3 +325,14 @@ def test_results_validate_against_the_committed_json_schema(from_drift, from_tru
     bad["lidars"][0]["verdict"] = "probably"
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, committed)
+
+
+def test_exporting_a_calibrated_result(tmp_path, from_drift, capsys):
+    prior, res = from_drift
+    (tmp_path / "result.json").write_text(res.model_dump_json())
+    prior.save(tmp_path / "prior.json")
+    exported = tmp_path / "rig.json"
+    assert main(["export", "--result", str(tmp_path / "result.json"), "--rig", str(tmp_path / "prior.json"),
+                 "--format", "calibbev", "--out", str(exported)]) == 0
+    np.testing.assert_allclose(Rig.load(exported).base_T("lidar_top"), np.array(res.lidars[0].rig_T_lidar),
+                               atol=1e-9)

@@ -46,7 +46,8 @@ def test_sync_client_full_flow(client: Client, sim_log: Path, rig, tmp_path: Pat
     assert client.get_upload(up.id).sha256 == up.sha256
     assert client.inspect_upload(up.id).sync["frames_synced"] == 3
 
-    r = client.create_rig(rig.to_dict(), "client-rig")
+    prior = h.perturbed(rig, "lidar_top", 2.0, 0.10)  # a drifted prior: the job has a LiDAR to calibrate
+    r = client.create_rig(prior.to_dict(), "client-rig")
     assert (r.rig_id, r.version) == ("client-rig", 1)
     assert "client-rig" in [x.id for x in client.iter_rigs(page_size=1)]
     job = client.create_job(upload_id=up.id, rig_id="client-rig", max_frames=3, idempotency_key="c-1")
@@ -62,6 +63,9 @@ def test_sync_client_full_flow(client: Client, sim_log: Path, rig, tmp_path: Pat
     res = client.get_result(job.id)
     lid = res.lidar("lidar_top")
     assert lid.frames_used + lid.frames_rejected == 3 and {c.overlay for c in lid.cameras} <= set(res.artifacts)
+    assert lid.verdict in ("calibrated", "confirmed", "inconclusive") and lid.verdict_reason.startswith(lid.verdict)
+    assert done.summary is not None and done.summary[0].verdict == lid.verdict
+    assert (lid.bound is None) == (lid.uncertainty.get("bound_rot_deg") is None)
     out = client.download_artifact(job.id, res.artifacts[0], tmp_path)
     assert out.read_bytes().startswith(b"\x89PNG")
     assert job.id in [j.id for j in client.list_jobs(rig_id="client-rig").items]

@@ -206,10 +206,15 @@ def _calibrate(engine: DoubleEngine, rig: Rig | None, source: Any, options: Cali
                                           message="engine double: no alignment was estimated",
                                           points_in_view=int(n), coverage=len(cells) / 64.0, overlay=overlay))
         d = _delta(est, prior)
+        moved = d.rot_deg > 1e-9 or d.trans_m > 1e-12
+        verdict = "calibrated" if moved else "confirmed"
         lidars.append(LidarResult(lidar_id=lid, rig_T_lidar=T, translation=t, rotation=q,
-                                  uncertainty=Uncertainty(rot_deg=0.0, trans_m=0.0), prior_rig_T_lidar=prior.tolist(),
-                                  delta_from_prior=d, drift=d.rot_deg > 0.5 or d.trans_m > 0.05,
-                                  frames_used=len(used), frames_rejected=total - len(used), cameras=cams))
+                                  uncertainty=Uncertainty(rot_deg=0.0, trans_m=0.0, bound_rot_deg=0.0,
+                                                          bound_trans_m=0.0), prior_rig_T_lidar=prior.tolist(),
+                                  delta_from_prior=d, drift=moved and (d.rot_deg > 0.5 or d.trans_m > 0.05),
+                                  frames_used=len(used), frames_rejected=total - len(used), cameras=cams,
+                                  verdict=verdict, verdict_reason=f"{verdict}: the engine double reports the log's "
+                                  "ground truth (or the prior), not an estimate"))
     say("done", 1.0)
     info = model.info if model is not None else engine.load_model().info
     return CalibrationResult(rig_name=rig.name, lidars=lidars, model=info, frames_total=total,

@@ -56,6 +56,13 @@ def test_life_cycle_from_an_upload(env, upload_id, rig, prior):
     assert lid.delta_from_prior.rot_deg == pytest.approx(d_rot, abs=1e-3)
     assert lid.delta_from_prior.trans_m == pytest.approx(d_trans, abs=1e-4)
     assert lid.frames_used + lid.frames_rejected == 3 and len(lid.cameras) == 6
+    # the job document summarises each LiDAR's verdict from the stored result (and the list carries it too)
+    (summary,) = done["summary"]
+    assert summary["lidar_id"] == "lidar_top" and summary["verdict"] == lid.verdict and lid.verdict is not None
+    assert summary["drift"] == lid.drift and summary["delta_from_prior"]["rot_deg"] == lid.delta_from_prior.rot_deg
+    assert summary["suspect_cameras"] == [c.camera_id for c in lid.cameras if c.status == "suspect"]
+    listed = next(j for j in client.get("/v1/calibration-jobs").json()["items"] if j["id"] == job["id"])
+    assert listed["summary"] == done["summary"]
 
     # artifacts: exactly the listed files, served as PNGs of the camera size
     assert sorted(done["artifacts"]) == sorted(res.artifacts)
@@ -306,3 +313,17 @@ def test_bad_multipart_fields(env, rig, fields, code):
     h.assert_problem(client.post("/v1/calibration-jobs:frames", data=data, files=files), 422, code)
     h.assert_problem(client.post("/v1/calibration-jobs:frames", data={"rig": rig.to_json()}), 422,
                      "validation-error")  # no files at all
+
+
+@h.needs_double
+def test_a_result_without_a_calibrated_lidar_cannot_be_applied(env, upload_id, rig):
+    """From the true rig the double confirms the prior: applying that job's result has nothing to apply (409) and
+    creates no version."""
+    client, _ = env
+    client.post("/v1/rigs", json={"id": "truth", "rig": rig.to_dict()})
+    job = submit(client, upload_id=upload_id, rig_id="truth", max_frames=2).json()
+    done = h.wait_job(client, job["id"])
+    assert done["summary"][0]["verdict"] == "confirmed" and not done["summary"][0]["drift"]
+    body = h.assert_problem(client.post("/v1/rigs/truth:apply", params={"job_id": job["id"]}), 409, "conflict")
+    assert "nothing to apply" in body["detail"]
+    assert client.get("/v1/rigs/truth").json()["version"] == 1
