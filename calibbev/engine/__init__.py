@@ -10,7 +10,7 @@ One module per stage of the data path (docs/ARCHITECTURE.md, "Engine"):
 ``inference``               :func:`load_model`, preprocessing, :func:`run_network` (the one batched network pass,
                             also used by :mod:`calibbev.evaluate`)
 ``aggregation``             one pose from the per-frame estimates, its spread and bootstrap interval
-``edges``                   the edge-alignment stage (two starts, per camera, jackknife)
+``edges``, ``evidence``      the decision: candidates scored on held-out frames, the verdict, each camera alone
 ``cameras``                 per-camera diagnostics and status
 ``calibrate``               :func:`calibrate`, the stages in order; :class:`CalibBEVEngine`
 ``contract``                the :class:`Engine` protocol the service's job runner receives by injection

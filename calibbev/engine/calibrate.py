@@ -4,10 +4,11 @@
 2. :mod:`~calibbev.engine.selection` skips unusable frames and keeps at most ``max_frames`` spread evenly;
 3. :mod:`~calibbev.engine.inference` preprocesses them and runs the network in batches (coarse, then explicit);
 4. :mod:`~calibbev.engine.aggregation` makes one pose of the per-frame estimates, with its spread;
-5. :mod:`~calibbev.engine.edges` polishes it by edge alignment, when both of its starts agree, and solves each
-   camera alone;
+5. :mod:`~calibbev.engine.edges` decides by evidence: the prior, that pose and the edge-alignment solutions are
+   scored on held-out frames (:mod:`~calibbev.engine.evidence`), and the verdict (calibrated, confirmed,
+   inconclusive) says which is returned; each camera is solved alone and judged on its own held-out frames;
 6. :mod:`~calibbev.engine.cameras` gives every camera its diagnostics and status;
-7. the drift against the prior, and the before/after overlays (:mod:`calibbev.overlays`).
+7. the drift against the prior (only when calibrated), and the before/after overlays (:mod:`calibbev.overlays`).
 """
 
 from __future__ import annotations
