@@ -27,7 +27,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="network arithmetic: auto = bf16 where the device has native bf16 units (docs/RESULTS.md)")
-    p.add_argument("--tolerance-ms", type=float, default=50.0, help="image-to-sweep sync tolerance (--log)")
+    p.add_argument("--tolerance-ms", type=float, default=None,
+                   help="fixed image-to-sweep sync tolerance (--log); default: pair by the sweep timing of the log")
     p.add_argument("--point-fields", type=int, choices=(4, 5), default=4,
                    help="float32 values per point in .bin clouds (--frames; 4 KITTI, 5 nuScenes)")
     p.add_argument("--no-progress", action="store_true")
@@ -58,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     window = TimeWindow(start_ns=args.start_ns, end_ns=args.end_ns)
     if args.log:
         spec: McapSource | FolderSource = McapSource(
-            path=args.log, window=window, sync=SyncOptions(tolerance_ns=int(args.tolerance_ms * 1e6)))
+            path=args.log, window=window, sync=SyncOptions(
+                tolerance_ns=None if args.tolerance_ms is None else int(args.tolerance_ms * 1e6)))
     else:
         if rig is None:
             raise BadInputError("--frames needs --rig")

@@ -18,9 +18,13 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="MCAP file")
     p.add_argument("--rig", help="rig JSON; default: the rig embedded in the log, else one drafted from it")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
-    p.add_argument("--tolerance-ms", type=float, default=50.0, help="sync tolerance in ms (default 50)")
+    p.add_argument("--tolerance-ms", type=float, default=None,
+                   help="fixed sync tolerance in ms (default: pair by the sweep timing estimated from the log)")
+    p.add_argument("--sweep-stamp", choices=("auto", "start", "end", "middle"), default="auto",
+                   help="what a sweep's stamp marks (default auto: per-point times, else log times, else end)")
     p.add_argument("--reference-lidar", help="LiDAR sensor id to sync on (default: the rig's first LiDAR)")
-    p.add_argument("--allow-partial", action="store_true", help="count frames that lack some cameras as synced")
+    p.add_argument("--all-cameras", action="store_true",
+                   help="count only frames that have every camera as synced (default: a frame keeps its cameras)")
     p.add_argument("--max-frames", type=int, help="stop the sync after this many frames")
     p.add_argument("--decode", action="store_true",
                    help="also decode every synced image and cloud (slower; finds corrupt pixel data)")
@@ -51,9 +55,9 @@ def _sync_info(log: Any, rig_path: str | None) -> tuple[Any, str | None, list[st
     return rig, "drafted", notes
 
 
-def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float = 50.0,
-                reference_lidar: str | None = None, allow_partial: bool = False, max_frames: int | None = None,
-                decode: bool = False) -> dict[str, Any]:
+def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float | None = None,
+                reference_lidar: str | None = None, allow_partial: bool = True, max_frames: int | None = None,
+                decode: bool = False, sweep_stamp: str = "auto") -> dict[str, Any]:
     """The ``--json`` document: ``topics``, ``start_ns``, ``end_ns``, ``sensors_matched``, ``frames_synced``,
     ``skipped`` plus ``summary_present``, ``warnings``, ``notes``, ``rig_source``, ``inventory`` and ``sync``."""
     import warnings as _warnings
@@ -70,8 +74,9 @@ def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float =
         if rig is not None and not rig.lidars:
             notes.append(f"rig {rig.name!r} has no LiDAR: nothing to synchronise on")
         elif rig is not None:
-            opt = SyncOptions(tolerance_ns=round(tolerance_ms * 1e6), reference_lidar=reference_lidar,
-                              allow_partial=allow_partial, max_frames=max_frames, attach_gt_rig=False)
+            opt = SyncOptions(tolerance_ns=None if tolerance_ms is None else round(tolerance_ms * 1e6),
+                              reference_lidar=reference_lidar, allow_partial=allow_partial, max_frames=max_frames,
+                              attach_gt_rig=False, sweep_stamp=sweep_stamp)
             if decode:
                 for _ in iter_frames(log, rig, opt):
                     pass
@@ -101,6 +106,17 @@ def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float =
     return doc
 
 
+def _timing_words(sync: dict[str, Any]) -> str:
+    """How images were paired with sweeps, in words."""
+    t = sync.get("timing") or {}
+    if t.get("stamp_marks") == "fixed" or t.get("period_ms") is None:
+        why = "" if t.get("stamp_marks_source") != "unknown_period" else " (one sweep: no period to estimate)"
+        return f"nearest stamp within {t.get('window_ms', 0):g} ms{why}"
+    return (f"sweep period {t['period_ms']:g} ms, stamp marks the sweep's {t['stamp_marks']} "
+            f"({t['stamp_marks_source'].replace('_', ' ')}), each sensor within {t['window_ms']:g} ms of its "
+            f"expected offset")
+
+
 def _print_tables(doc: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -122,21 +138,22 @@ def _print_tables(doc: dict[str, Any]) -> None:
         con.print(f"frames synced: 0 (no rig: {'; '.join(doc['notes']) or 'none given'})")
     else:
         s = Table(title=f"sync on {sync['reference_lidar']} (rig {doc['rig_name']!r}, {doc['rig_source']}), "
-                        f"tolerance {sync['tolerance_ns'] / 1e6:g} ms")
-        for col in ("sensor", "topic", "matched by", "messages", "mean |dt| ms", "max |dt| ms", "missing"):
+                        f"{_timing_words(sync)}")
+        for col in ("sensor", "topic", "matched by", "messages", "offset ms (median)", "spread ms", "max |dt| ms",
+                    "missing"):
             s.add_column(col)
         offs = sync["offsets_ms"]
         for sid, m in sync["sensors_matched"].items():
             o = offs.get(sid, {})
-            s.add_row(sid, m["topic"], m["by"], str(m["messages"]), str(o.get("mean", "")), str(o.get("max", "")),
-                      str(sync["missing"].get(sid, "")))
+            s.add_row(sid, m["topic"], m["by"], str(m["messages"]), str(o.get("median", "")),
+                      str(o.get("spread", "")), str(o.get("max", "")), str(sync["missing"].get(sid, "")))
         for sid, why in sync["sensors_unmatched"].items():
             if sid not in sync["sensors_matched"]:
-                s.add_row(sid, "-", "unmatched", "0", "", "", why)
+                s.add_row(sid, "-", "unmatched", "0", "", "", "", why)
         con.print(s)
         con.print(f"frames synced: [bold]{sync['frames_synced']}[/bold] of {sync['sweeps_seen']} sweeps "
                   f"({sync['sweeps_skipped']} skipped)")
-        for group in ("sweeps", "images"):
+        for group in ("sweeps", "images", "cameras"):
             for reason, n in sync["skipped"][group].items():
                 con.print(f"  skipped {group[:-1]}: {reason} x{n}")
         for n in doc["notes"]:
@@ -148,7 +165,8 @@ def _print_tables(doc: dict[str, Any]) -> None:
 @command("inspect", "print an MCAP log's topics and how its sensors synchronise", _configure)
 def run(args: argparse.Namespace) -> int:
     doc = inspect_log(args.log, args.rig, tolerance_ms=args.tolerance_ms, reference_lidar=args.reference_lidar,
-                      allow_partial=args.allow_partial, max_frames=args.max_frames, decode=args.decode)
+                      allow_partial=not args.all_cameras, sweep_stamp=args.sweep_stamp, max_frames=args.max_frames,
+                      decode=args.decode)
     if args.json:
         print(json.dumps(doc, indent=2))
     else:

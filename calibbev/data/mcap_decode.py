@@ -216,6 +216,49 @@ def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, 
     return out, n_nonfinite, n_origin
 
 
+#: Per-point time fields of common drivers (Ouster ``t``, Velodyne ``time``, Hesai ``timestamp``, Livox
+#: ``offset_time``), relative to the sweep stamp or absolute, in seconds (floats) or ns / µs (integers).
+TIME_NAMES = ("t", "time", "timestamp", "time_stamp", "offset_time")
+
+
+def point_time_span(data: bytes | bytearray | memoryview, layout: CloudLayout, stamp_ns: int
+                    ) -> tuple[float, float] | None:
+    """``(first, last)`` point time of a sweep relative to its stamp (ns), from its per-point time field, or None
+    when the cloud has none (or the field's values cannot be read as a sweep's times).
+
+    Units are inferred from the values: floats are seconds (absolute when larger than 10^6 s, i.e. epoch times);
+    integers are ns, or µs when their range is too short to be a sweep in ns; integers beyond 10^15 are absolute ns.
+    """
+    by_name = {f.name: f for f in layout.fields}
+    f = next((by_name[n] for n in TIME_NAMES if n in by_name), None)
+    n = layout.n_points
+    if f is None or n == 0:
+        return None
+    try:
+        dt = np.dtype((">" if layout.big_endian else "<") + f.dtype)
+    except TypeError:
+        return None
+    step, width, height = int(layout.point_step), int(layout.width), int(layout.height)
+    row_step = int(layout.row_step) or width * step
+    if step <= 0 or f.offset < 0 or f.offset + dt.itemsize > step or row_step < width * step or \
+            len(data) < (height - 1) * row_step + width * step:
+        return None
+    col = np.ndarray((height, width), dtype=dt, buffer=data, offset=f.offset, strides=(row_step, step))
+    v = col.astype(np.float64).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return None
+    lo, hi = float(v.min()), float(v.max())
+    if dt.kind == "f":
+        if abs(hi) > 1e6:  # absolute seconds
+            return (lo * 1e9 - stamp_ns, hi * 1e9 - stamp_ns)
+        return (lo * 1e9, hi * 1e9)
+    if abs(hi) > 1e15:  # absolute ns
+        return (lo - stamp_ns, hi - stamp_ns)
+    scale = 1e3 if 0 < hi - lo < 2e6 else 1.0  # a sweep shorter than 2 ms in ns is a sweep in µs
+    return (lo * scale, hi * scale)
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # Raw and compressed images
 # ----------------------------------------------------------------------------------------------------------------------
@@ -352,6 +395,10 @@ class CloudMessage:
     @property
     def n_points_raw(self) -> int:
         return self.layout.n_points
+
+    def time_span(self) -> tuple[float, float] | None:
+        """First and last per-point time relative to the stamp (ns), or None (:func:`point_time_span`)."""
+        return point_time_span(self.data, self.layout, self.stamp_ns)
 
     def points(self, drop_origin: bool = True) -> np.ndarray:
         """``(P, 4) float32`` x, y, z, intensity in ``frame_id`` (the Foxglove pose applied); invalid points dropped
@@ -765,8 +812,28 @@ def message_stamp(decoded: Decoded, log_time_ns: int, source: Literal["header", 
 
 
 __all__ = [
-    "DEFAULT_LIMITS", "FOXGLOVE_NUMERIC_TYPES", "ROS_POINTFIELD_TYPES", "CameraInfoMessage", "CloudLayout",
-    "CloudMessage", "Decoded", "ImageMessage", "McapLimits", "MessageDecodeError", "MessageDecoder", "PointField",
-    "StampedTransform", "TransformsMessage", "compressed_image_size", "compressed_image_to_rgb", "kind_of",
-    "message_stamp", "normalise_schema_name", "raw_image_to_rgb", "stamp_to_ns", "unpack_points",
+    "DEFAULT_LIMITS",
+    "FOXGLOVE_NUMERIC_TYPES",
+    "ROS_POINTFIELD_TYPES",
+    "TIME_NAMES",
+    "CameraInfoMessage",
+    "CloudLayout",
+    "CloudMessage",
+    "Decoded",
+    "ImageMessage",
+    "McapLimits",
+    "MessageDecodeError",
+    "MessageDecoder",
+    "PointField",
+    "StampedTransform",
+    "TransformsMessage",
+    "compressed_image_size",
+    "compressed_image_to_rgb",
+    "kind_of",
+    "message_stamp",
+    "normalise_schema_name",
+    "point_time_span",
+    "raw_image_to_rgb",
+    "stamp_to_ns",
+    "unpack_points",
 ]

@@ -30,6 +30,7 @@ from calibbev.data.mcap_decode import (
     MessageDecoder,
     kind_of,
     message_stamp,
+    point_time_span,
 )
 from calibbev.data.mcap_log import McapLog, _parse_rig_metadata, _PassState, open_log
 from calibbev.data.mcap_rig import draft_rig_from_log
@@ -37,6 +38,8 @@ from calibbev.data.mcap_sync import Entry, StreamSynchronizer, SyncedSet, SyncOp
 from calibbev.data.mcap_write import RIG_METADATA_NAME
 from calibbev.errors import BadInputError, CalibBEVError, CorruptFileError, UnsupportedFormatError
 from calibbev.rig import Rig
+
+_CONTEXT_NS = 2_000_000_000  # read-ahead around a log-time window when the sync tolerance is not fixed
 
 # ----------------------------------------------------------------------------------------------------------------------
 # The frame pass: sensor matching + synchroniser + materialisation
@@ -167,7 +170,9 @@ class _FramePass:
 
     def _frames(self, state: _PassState) -> Iterator[Frame | None]:
         opt, rep = self.opt, self.report
-        tol = opt.tolerance_ns
+        # context read around a window's edges: the tolerance, or (timing estimated from the log) a margin that holds
+        # a sensor firing a period away plus the matching window for LiDARs down to about 1 Hz
+        tol = opt.tolerance_ns if opt.tolerance_ns is not None else _CONTEXT_NS
         start = None if opt.start_ns is None else opt.start_ns - tol
         end = None if opt.end_ns is None else opt.end_ns + tol
         for schema, ch, msg in self.log._iter_records(state, self._wanted_topics(), start, end, opt.strict):
@@ -253,7 +258,11 @@ class _FramePass:
                 return []
         stamp, source = message_stamp(d, log_time, opt.stamp_source)
         rep.stamp_sources[source] += 1
-        return self.sync.add(b.sensor, Entry(stamp, log_time, d))
+        entry = Entry(stamp, log_time, d)
+        if b.sensor == self.ref and self.sync.timing is None and isinstance(d, CloudMessage):
+            span = point_time_span(d.data, d.layout, stamp)  # where the sweep begins, for the timing model
+            entry.span_start_ns = None if span is None else span[0]
+        return self.sync.add(b.sensor, entry)
 
     def _emit(self, synced: SyncedSet) -> Frame | bool | None:
         """Frame for a completed set (None in dry-run mode), or False when the set had to be skipped."""

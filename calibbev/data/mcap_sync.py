@@ -5,13 +5,20 @@ The algorithm (one pass, messages in file order, stamps per message):
 * Every sweep of the *reference* LiDAR opens a pending frame. Images (and sweeps of the other LiDARs) go into a
   per-sensor buffer sorted by stamp.
 * A pending sweep at stamp ``t`` completes when every camera and every other LiDAR has delivered a message stamped
-  after ``t + tolerance`` (nothing nearer can come any more, assuming per-topic stamps increase), or the sensor is
-  known to have ended, or the stream ends. Two safety valves bound the wait whatever the clocks do: more than
+  after its matching window (below: nothing nearer can come any more, assuming per-topic stamps increase), or the
+  sensor is known to have ended, or the stream ends. Two safety valves bound the wait whatever the clocks do: more than
   ``max_pending_sweeps`` pending, or the sweep's log time more than ``max_latency_ns`` behind the newest log time read.
-* On completion each sensor contributes the buffered message nearest to ``t`` with ``|dt| <= tolerance`` (ties: the
-  earlier one). A sweep lacking a required camera is skipped (``no_image:<cam>``); optional cameras are counted as
-  missing.
-* Buffers are pruned below ``min(oldest pending stamp, newest reference stamp) - tolerance``: no future sweep can use
+* Pairing follows the rig's sweep timing (:mod:`calibbev.data.sweep_timing`). By default (``tolerance_ns=None``)
+  the first ``warmup_sweeps`` sweeps are held until the LiDAR's period and every sensor's phase are known; each sweep
+  then takes, per sensor, the message nearest to ``t + expected offset`` within half a period (so a camera firing
+  anywhere in the sweep, up to a period before or after its stamp, pairs with the sweep that covers it, and each
+  message can pair with one sweep only). With an explicit ``tolerance_ns`` it takes the message nearest to ``t``
+  within that tolerance, as a plain nearest-stamp match. Ties go to the earlier message.
+* A frame lacking a camera keeps the others (counted per camera in ``missing`` and in ``skipped['cameras']``), unless
+  the camera is required (``required_cameras``, or every camera with ``allow_partial=False``): then the sweep is
+  skipped (``no_image:<cam>``).
+* Buffers are pruned below ``min(oldest pending stamp, newest reference stamp)`` plus the sensor's expected offset
+  minus the window: no future sweep can use
   those messages. Each pruned message that no frame used is counted as ``not_nearest:<id>`` (it was within tolerance
   of a sweep, but another message was nearer) or ``outside_window:<id>`` (no sweep within tolerance). A buffer also
   holds at most ``max_buffered`` messages (``buffer_overflow:<id>``), e.g. while the reference LiDAR has not started.
@@ -28,21 +35,29 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import Field, ValidationInfo, field_validator
 
 from calibbev.config_model import ConfigModel
+from calibbev.data.sweep_timing import StampConvention, SweepTiming, estimate_timing, fixed_timing
 from calibbev.errors import BadInputError
 
+#: Window of a nearest-stamp match when no sweep period can be estimated (a log with a single sweep).
 DEFAULT_TOLERANCE_NS = 50_000_000
 
 
 class SyncOptions(ConfigModel):
     """Options of :func:`calibbev.data.mcap_frames.iter_frames` (and ``sync``, ``McapFrameSource``)."""
 
-    tolerance_ns: int = Field(DEFAULT_TOLERANCE_NS, ge=0)  # max |image stamp - sweep stamp| (and other LiDARs' sweeps)
+    # None (default): pair by the sweep timing estimated from the log (period, stamp convention, per-camera phase);
+    # a number: plain nearest-stamp match, max |image stamp - sweep stamp| (and other LiDARs' sweeps)
+    tolerance_ns: int | None = Field(None, ge=0)
+    # what a sweep's stamp marks, for the timing model: 'auto' = from per-point times, else log times, else 'end'
+    sweep_stamp: StampConvention = "auto"
+    warmup_sweeps: int = Field(5, ge=2)  # sweeps held to estimate the sweep period and each sensor's phase
     reference_lidar: str | None = None  # sensor id; default: the rig's first LiDAR
-    required_cameras: tuple[str, ...] | None = None  # default: all cameras (or none when allow_partial)
-    allow_partial: bool = False  # emit frames lacking cameras that are not required (counted in `missing`)
+    required_cameras: tuple[str, ...] | None = None  # default: none (or all cameras when allow_partial is False)
+    allow_partial: bool = True  # emit frames lacking cameras that are not required (counted in `missing`)
     start_ns: int | None = None  # window on MCAP log time, inclusive (reference sweeps logged before are ignored)
     end_ns: int | None = None  # window on MCAP log time, exclusive; not before start_ns
     max_frames: int | None = Field(None, ge=0)  # stop after this many frames
@@ -65,13 +80,17 @@ class SyncOptions(ConfigModel):
         return value
 
 
+_MAX_OFFSETS = 100_000  # offsets kept per sensor for the report's statistics
+
+
 @dataclass
 class SyncReport:
     """What a synchronisation pass did. ``skipped['sweeps']`` / ``skipped['images']`` count reasons such as
     ``no_image:<cam>``, ``decode_error:<topic>``, ``not_nearest:<id>``, ``outside_window:<id>``."""
 
     reference_lidar: str | None = None
-    tolerance_ns: int = DEFAULT_TOLERANCE_NS
+    tolerance_ns: int | None = None  # the option as given (None: from the sweep timing)
+    timing: SweepTiming | None = None  # the model pairing used (period, stamp convention, expected offsets)
     frames_synced: int = 0
     sweeps_seen: int = 0
     sweeps_skipped: int = 0
@@ -85,7 +104,7 @@ class SyncReport:
     errors: list[str] = field(default_factory=list)  # first few error messages
     stamp_sources: Counter = field(default_factory=Counter)  # 'header' / 'log_time' -> messages
     points_dropped: Counter = field(default_factory=Counter)  # 'nonfinite' / 'origin' -> points
-    offsets: dict[str, list[float]] = field(default_factory=dict)  # sensor -> [n, sum |dt| ns, max |dt| ns]
+    offsets: dict[str, list[int]] = field(default_factory=dict)  # sensor -> matched stamp - sweep stamp (ns), capped
     warnings: list[str] = field(default_factory=list)
     complete: bool = True  # False when the log was damaged and only part of it could be read
     stopped: str = "end"  # 'end', 'max_frames' or 'corruption'
@@ -96,20 +115,33 @@ class SyncReport:
             self.errors.append(message)
 
     def add_offset(self, sensor: str, dt_ns: int) -> None:
-        o = self.offsets.setdefault(sensor, [0, 0.0, 0.0])
-        o[0] += 1
-        o[1] += abs(dt_ns)
-        o[2] = max(o[2], abs(dt_ns))
+        o = self.offsets.setdefault(sensor, [])
+        if len(o) < _MAX_OFFSETS:
+            o.append(int(dt_ns))
+
+    def offset_stats(self) -> dict[str, dict[str, float]]:
+        """Per sensor: median, spread (half the 16-84 % range), mean |dt| and max |dt| of matched offsets, in ms."""
+        out = {}
+        for k, v in sorted(self.offsets.items()):
+            if v:
+                a = np.asarray(v, np.float64) / 1e6
+                lo, med, hi = np.percentile(a, [16, 50, 84])
+                out[k] = {"median": round(float(med), 3), "spread": round(float(hi - lo) / 2, 3),
+                          "mean": round(float(np.mean(np.abs(a))), 3), "max": round(float(np.max(np.abs(a))), 3),
+                          "n": len(v)}
+        return out
 
     @property
     def skipped(self) -> dict[str, dict[str, int]]:
         return {"sweeps": dict(sorted(self.skipped_sweeps.items())),
-                "images": dict(sorted(self.skipped_images.items()))}
+                "images": dict(sorted(self.skipped_images.items())),
+                "cameras": {f"missing:{k}": n for k, n in sorted(self.missing.items())}}
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "reference_lidar": self.reference_lidar,
             "tolerance_ns": self.tolerance_ns,
+            "timing": None if self.timing is None else self.timing.to_dict(),
             "frames_synced": self.frames_synced,
             "sweeps_seen": self.sweeps_seen,
             "sweeps_skipped": self.sweeps_skipped,
@@ -122,8 +154,7 @@ class SyncReport:
             "errors": list(self.errors),
             "stamp_sources": dict(self.stamp_sources),
             "points_dropped": dict(self.points_dropped),
-            "offsets_ms": {k: {"mean": round(v[1] / v[0] / 1e6, 3), "max": round(v[2] / 1e6, 3)}
-                           for k, v in sorted(self.offsets.items()) if v[0]},
+            "offsets_ms": self.offset_stats(),
             "warnings": list(self.warnings),
             "complete": self.complete,
             "stopped": self.stopped,
@@ -137,6 +168,7 @@ class Entry:
     stamp_ns: int
     log_time_ns: int
     payload: Any
+    span_start_ns: float | None = None  # a sweep's first point time relative to its stamp, when the cloud has times
     used: bool = False
     candidate: bool = False
     nearest_of_skipped: bool = False  # the nearest message of a sweep that was skipped for lack of another sensor
@@ -170,7 +202,10 @@ class StreamSynchronizer:
             self.required = set(options.required_cameras)
         else:
             self.required = set() if options.allow_partial else set(self.cameras)
-        self.tol = int(options.tolerance_ns)
+        # the pairing model: fixed now for an explicit tolerance, estimated from the first sweeps otherwise
+        self.timing: SweepTiming | None = (fixed_timing(options.tolerance_ns) if options.tolerance_ns is not None
+                                           else None)
+        report.timing = self.timing
         self.pending: list[tuple[int, int, Entry]] = []  # (stamp, seq, entry), sorted
         self._seq = 0
         self.buffers: dict[str, list[Entry]] = {s: [] for s in [*self.cameras, *self.others]}
@@ -214,8 +249,35 @@ class StreamSynchronizer:
 
     # -- internals -----------------------------------------------------------------------------------------------------
 
+    def _expected(self, sensor: str) -> int:
+        # integer ns: stamps near 1.7e18 ns lose sub-microsecond precision as floats
+        return round(self.timing.expected(sensor)) if self.timing is not None else 0
+
+    def _window(self) -> int:
+        return self.timing.window_ns if self.timing is not None else DEFAULT_TOLERANCE_NS
+
     def _ready(self, stamp: int, sensor: str) -> bool:
-        return sensor in self.ended or self.latest.get(sensor, -(2**62)) > stamp + self.tol
+        return sensor in self.ended or (self.latest.get(sensor, -(2**62))
+                                        > stamp + self._expected(sensor) + self._window())
+
+    def _warm(self) -> bool:
+        """Enough sweeps and messages to estimate the timing (each sensor has delivered past the held sweeps)."""
+        if len(self.pending) < self.opt.warmup_sweeps:
+            return False
+        last = self.pending[-1][0]
+        return all(s in self.ended or self.latest.get(s, -(2**62)) > last for s in self.buffers)
+
+    def _estimate_timing(self) -> None:
+        sweeps = [e for _, _, e in self.pending]
+        stamps = [e.stamp_ns for e in sweeps]
+        spans = [e.span_start_ns for e in sweeps if e.span_start_ns is not None]
+        lat = np.array([e.log_time_ns - e.stamp_ns for e in sweeps], np.float64)
+        latency = float(np.median(lat)) if lat.size and np.any(lat != 0) else None
+        self.timing = estimate_timing(
+            stamps, {s: [e.stamp_ns for e in buf] for s, buf in self.buffers.items() if buf}, self.cameras,
+            convention=self.opt.sweep_stamp, point_span_ns=float(np.median(spans)) if spans else None,
+            log_latency_ns=latency, fallback_tolerance_ns=DEFAULT_TOLERANCE_NS)
+        self.report.timing = self.timing
 
     def _drain(self, final: bool) -> list[SyncedSet]:
         out: list[SyncedSet] = []
@@ -223,6 +285,10 @@ class StreamSynchronizer:
             stamp, _, entry = self.pending[0]
             force = (final or len(self.pending) > self.opt.max_pending_sweeps
                      or self.now - entry.log_time_ns > self.opt.max_latency_ns)
+            if self.timing is None:
+                if not force and not self._warm():
+                    break
+                self._estimate_timing()
             if not force and not all(self._ready(stamp, s) for s in self.buffers):
                 break
             self.pending.pop(0)
@@ -234,13 +300,20 @@ class StreamSynchronizer:
 
     def _nearest(self, sensor: str, stamp: int) -> Entry | None:
         best: Entry | None = None
-        best_dt = self.tol + 1
+        win = self._window()
+        period_mode = self.timing is not None and self.timing.period_ns is not None
+        target = stamp + self._expected(sensor)
+        best_dt = win + 1
         for e in self.buffers[sensor]:
-            dt = abs(e.stamp_ns - stamp)
-            if dt <= self.tol:
+            if e.used and period_mode:  # with a timing model a message pairs with one sweep only
+                continue
+            dt = abs(e.stamp_ns - target)
+            if dt <= win:
                 e.candidate = True
                 if dt < best_dt:
                     best, best_dt = e, dt
+        if best is not None and self.timing is not None:
+            self.timing.observe(sensor, best.stamp_ns - stamp)
         return best
 
     def _complete(self, sweep: Entry) -> SyncedSet | None:
@@ -261,11 +334,11 @@ class StreamSynchronizer:
         return SyncedSet(sweep, images, clouds, missing)
 
     def _prune(self) -> None:
-        if self.last_ref is None:
+        if self.last_ref is None or self.timing is None:
             return
-        horizon = min(self.pending[0][0], self.last_ref) if self.pending else self.last_ref
-        horizon -= self.tol
+        base = min(self.pending[0][0], self.last_ref) if self.pending else self.last_ref
         for sensor, buf in self.buffers.items():
+            horizon = base + self._expected(sensor) - self._window()
             n = 0
             while n < len(buf) and buf[n].stamp_ns < horizon:
                 self._discard(sensor, buf[n])

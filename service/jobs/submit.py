@@ -94,7 +94,7 @@ class JobService:
         elif max_frames > limit:
             raise BadInputError(f"max_frames: {max_frames} is over this server's limit of {limit} "
                                 "(CALIBBEV_MAX_FRAMES_PER_JOB)")
-        if isinstance(opts, JobOptions) and opts.tolerance_ns > MAX_TOLERANCE_NS:
+        if isinstance(opts, JobOptions) and opts.tolerance_ns is not None and opts.tolerance_ns > MAX_TOLERANCE_NS:
             raise BadInputError(f"tolerance_ns: {opts.tolerance_ns} is over this server's limit of "
                                 f"{MAX_TOLERANCE_NS} ns")
         return {**opts.model_dump(mode="json"), "max_frames": max_frames}

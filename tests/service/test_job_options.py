@@ -30,7 +30,7 @@ def test_request_fields_are_the_library_fields(model):
 def test_null_means_the_default_and_limits_still_hold():
     j = JobCreate.model_validate({"upload_id": "upl_x", "rig_id": "r", "max_frames": None, "tolerance_ns": None,
                                   "refine": None, "start_ns": None})
-    assert (j.max_frames, j.tolerance_ns, j.refine, j.start_ns) == (50, 50_000_000, True, None)
+    assert (j.max_frames, j.tolerance_ns, j.refine, j.start_ns) == (50, None, True, None)  # None: sweep timing
     assert "max_frames" not in j.model_fields_set  # so the server's own cap applies
     for bad in ({"max_frames": 0}, {"max_frames": 100_001}, {"tolerance_ns": -1}, {"start_ns": 5, "end_ns": 5},
                 {"lidar_ids": []}, {"surprise": 1}):

@@ -10,7 +10,7 @@ from calibbev.data.files import DEFAULT_LIMITS as FILE_LIMITS
 from calibbev.data.files import DecodeLimits
 from calibbev.data.mcap_decode import DEFAULT_LIMITS as MCAP_LIMITS
 from calibbev.data.mcap_decode import McapLimits
-from calibbev.data.mcap_sync import DEFAULT_TOLERANCE_NS, SyncOptions
+from calibbev.data.mcap_sync import SyncOptions
 from calibbev.errors import BadInputError
 
 
@@ -18,7 +18,8 @@ def test_sync_options_defaults_and_json_form():
     o = SyncOptions()
     assert isinstance(o, ConfigModel)
     assert (o.tolerance_ns, o.required_cameras, o.stamp_source, o.max_pending_sweeps, o.max_buffered) == (
-        DEFAULT_TOLERANCE_NS, None, "header", 16, 64)
+        None, None, "header", 16, 64)  # None: pairing by the sweep timing estimated from the log
+    assert (o.allow_partial, o.sweep_stamp, o.warmup_sweeps) == (True, "auto", 5)
     p = SyncOptions(required_cameras=["cam_a", "cam_b"], start_ns=10, end_ns=20, max_frames=0)
     assert p.required_cameras == ("cam_a", "cam_b")  # a list is accepted and stored as a tuple
     assert p.to_dict()["required_cameras"] == ["cam_a", "cam_b"]

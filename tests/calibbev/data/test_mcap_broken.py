@@ -283,7 +283,7 @@ def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
                                 log_time=t)
         w.finish()
     log = open_log(q)
-    got = list(iter_frames(log, rig))
+    got = list(iter_frames(log, rig, SyncOptions(allow_partial=False)))  # every camera required
     assert len(got) == 1
     rep = log.sync_report
     topic = rig.cameras[0].topic
@@ -292,3 +292,6 @@ def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
     got = list(iter_frames(log, rig, SyncOptions(required_cameras=[c.id for c in rig.cameras[1:]])))
     assert len(got) == 2 and rig.cameras[0].id not in got[1].images
     assert log.sync_report.missing == {rig.cameras[0].id: 1}
+    got = list(iter_frames(log, rig))  # by default the frame keeps its readable cameras
+    assert len(got) == 2 and sorted(got[1].images) == sorted(c.id for c in rig.cameras[1:])
+    assert log.sync_report.decode_errors == {topic: 1}

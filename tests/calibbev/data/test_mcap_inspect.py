@@ -32,7 +32,7 @@ def _json(capsys, *argv):
 def test_json_document(capsys, setup):
     _, rig, frames, path, rig_path = setup
     for extra in ([], ["--rig", rig_path], ["--decode"]):
-        rc, doc, _ = _json(capsys, path, *extra)
+        rc, doc, _ = _json(capsys, path, *extra, "--all-cameras")
         assert rc == 0
         assert {"topics", "start_ns", "end_ns", "sensors_matched", "frames_synced", "skipped"} <= set(doc)
         topics = {t["name"]: t for t in doc["topics"]}
@@ -49,8 +49,14 @@ def test_json_document(capsys, setup):
         assert doc["sensors_matched"]["lidar_top"] == {"topic": "/lidar_top/points", "by": "topic", "messages": 5}
         assert doc["summary_present"] is True and doc["warnings"] == [] and doc["complete"] is True
         assert doc["rig_source"] == ("file" if extra[:1] == ["--rig"] else "embedded")
-    rc, doc, _ = _json(capsys, path, "--allow-partial", "--max-frames", "3")
+    rc, doc, _ = _json(capsys, path, "--max-frames", "3")  # by default a frame keeps the cameras it has
     assert rc == 0 and doc["frames_synced"] == 3 and doc["sync"]["missing"] == {rig.cameras[1].id: 1}
+    assert doc["skipped"]["cameras"] == {f"missing:{rig.cameras[1].id}": 1}
+    timing = doc["sync"]["timing"]  # the sweep period and each camera's offset to the sweep
+    assert timing["period_ms"] == pytest.approx(100.0) and timing["stamp_marks"] == "middle"  # all near the stamp
+    for k, c in enumerate(rig.cameras):  # make_frames stamps camera k k ms after its sweep
+        assert doc["sync"]["offsets_ms"][c.id]["median"] == pytest.approx(k, abs=0.01)
+        assert doc["sync"]["offsets_ms"][c.id]["spread"] == pytest.approx(0.0, abs=0.01)
 
 
 def test_no_rig_reports_inventory_only(capsys, setup, tmp_path):
@@ -84,6 +90,10 @@ def test_tables_are_readable(capsys, setup):
     assert main(["inspect", str(path)]) == 0
     out = capsys.readouterr().out
     assert rig.cameras[0].topic in out and "foxglove.RawImage" in out
+    assert "frames synced: 5 of 5 sweeps" in out and f"missing:{rig.cameras[1].id} x1" in out
+    assert "sweep period 100 ms" in out and "offset ms (median)" in out
+    assert main(["inspect", str(path), "--all-cameras"]) == 0
+    out = capsys.readouterr().out
     assert "frames synced: 4 of 5 sweeps" in out and f"no_image:{rig.cameras[1].id} x1" in out
 
 
@@ -99,7 +109,7 @@ def test_broken_files_exit_non_zero_with_the_reason(capsys, setup, tmp_path):
     start, length = chunk_offsets(path)[-2]
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:start + length // 2])
-    rc, doc, err = _json(capsys, cut)
+    rc, doc, err = _json(capsys, cut, "--all-cameras")
     assert rc == 1 and "damaged" in err and "truncated" in err
     assert doc["summary_present"] is False and doc["complete"] is False
     assert any("salvaged" in w for w in doc["warnings"])

@@ -80,7 +80,7 @@ def test_matches_brute_force_with_jitter_and_drops(seed):
 def test_required_cameras_skip_sweeps_and_name_the_camera():
     sweeps = [T0, T0 + 100 * MS, T0 + 200 * MS]
     images = {"cam_a": [T0 + 1 * MS, T0 + 101 * MS, T0 + 201 * MS], "cam_b": [T0 + 2 * MS, T0 + 202 * MS]}
-    out, rep, _ = run_sync(interleave(sweeps, images), ["cam_a", "cam_b"], SyncOptions())
+    out, rep, _ = run_sync(interleave(sweeps, images), ["cam_a", "cam_b"], SyncOptions(allow_partial=False))
     assert [t for t, _ in out] == [T0, T0 + 200 * MS]
     assert rep.sweeps_skipped == 1 and rep.skipped_sweeps == {"no_image:cam_b": 1}
     assert rep.skipped_images == {"sweep_skipped:cam_a": 1}
@@ -93,8 +93,11 @@ def test_required_cameras_skip_sweeps_and_name_the_camera():
 @pytest.mark.parametrize("dt_ms,matched", [(49.999999, True), (50, True), (50.000001, False), (-50, True)])
 def test_tolerance_boundary_is_inclusive(dt_ms, matched):
     dt = round(dt_ms * MS)
-    out, rep, _ = run_sync([("lidar", T0, T0), ("cam_a", T0 + dt, T0 + dt)], ["cam_a"], SyncOptions())
+    # a single sweep: no period to estimate, so the default is a nearest-stamp match within 50 ms
+    out, rep, _ = run_sync([("lidar", T0, T0), ("cam_a", T0 + dt, T0 + dt)], ["cam_a"],
+                           SyncOptions(allow_partial=False))
     assert bool(out) == matched
+    assert rep.timing is not None and rep.timing.convention_source == "unknown_period"
     if not matched:
         assert rep.skipped_sweeps == {"no_image:cam_a": 1} and rep.skipped_images == {"outside_window:cam_a": 1}
 
@@ -130,7 +133,9 @@ def test_silent_camera_is_bounded_by_pending_and_latency_limits():
     out, _, peak = run_sync(msgs, ["cam_a", "cam_b"], opt)
     assert len(out) == 100 and peak <= 6
     out, _, peak = run_sync(msgs, ["cam_a", "cam_b"], SyncOptions(allow_partial=True), ended=["cam_b"])
-    assert len(out) == 100 and peak <= 3
+    assert len(out) == 100 and peak <= SyncOptions().warmup_sweeps + 1  # the timing model's warm-up holds 5 sweeps
+    out, _, peak = run_sync(msgs, ["cam_a", "cam_b"], SyncOptions(tolerance_ns=50 * MS), ended=["cam_b"])
+    assert len(out) == 100 and peak <= 3  # a fixed tolerance needs no warm-up
 
 
 def test_buffers_bounded_before_the_reference_lidar_starts():
@@ -182,7 +187,7 @@ def test_log_with_jitter_and_dropped_images(tmp_path, rig):
         for f in out_frames:
             w.write_frame(f)
     log = open_log(path)
-    got = list(iter_frames(log, rig, SyncOptions(tolerance_ns=40 * MS)))
+    got = list(iter_frames(log, rig, SyncOptions(tolerance_ns=40 * MS, allow_partial=False)))
     bad = {3, 7, 8, 10}
     assert [f.timestamp_ns for f in got] == [f.timestamp_ns for i, f in enumerate(frames) if i not in bad]
     for g in got:
@@ -205,7 +210,7 @@ def test_log_with_jitter_and_dropped_images(tmp_path, rig):
     assert log.sync_report.missing == {cams[1]: 1, cams[2]: 2, cams[0]: 1}
     assert sorted(partial[3].images) == sorted(set(cams) - {cams[1]})
 
-    dry = sync(log, rig, SyncOptions(tolerance_ns=40 * MS))
+    dry = sync(log, rig, SyncOptions(tolerance_ns=40 * MS, allow_partial=False))
     assert dry.frames_synced == 8 and dry.skipped == rep.skipped
     assert log.sync_report is dry  # the dry run's report is also the log's latest
 
@@ -266,13 +271,18 @@ def test_unmatched_and_mismatched_sensors_are_reported(tmp_path, rig, rigs_dir):
 
     other = Rig.parse(d)
     log = open_log(path)
-    assert list(iter_frames(log, other)) == []
+    kept = list(iter_frames(log, other))  # by default a frame lacking cameras keeps the others
+    unmatched = {d["sensors"][0]["id"], d["sensors"][1]["id"]}
+    assert len(kept) == 2 and all(not unmatched & set(f.images) and len(f.images) == len(rig.cameras) - 2
+                                  for f in kept)
+    assert log.sync_report.skipped["cameras"] == {f"missing:{c}": 2 for c in sorted(unmatched)}
+    assert list(iter_frames(log, other, SyncOptions(allow_partial=False))) == []
     rep = log.sync_report
     assert "carries sensor_msgs/msg/CameraInfo" in rep.sensors_unmatched[d["sensors"][0]["id"]]
     assert "/no/such/topic is not in the log" in rep.sensors_unmatched[d["sensors"][1]["id"]]
     assert rep.skipped_sweeps[f"no_image:{d['sensors'][0]['id']}"] == 2
     small = small_rig(rigs_dir, width=32, height=24, n_cameras=3)  # wrong image size
-    assert list(iter_frames(log, small)) == []
+    assert list(iter_frames(log, small, SyncOptions(allow_partial=False))) == []
     assert log.sync_report.skipped_images[f"size_mismatch:{small.cameras[0].id}"] == 2
 
 
