@@ -17,10 +17,24 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+def hd_rig(rig, width: int = 1920, height: int = 1080):
+    """The rig with every camera at ``width x height``: focal lengths and principal point scaled by the width ratio,
+    the principal point's row moved by half the extra height (the horizontal field of view is kept)."""
+    d = rig.to_dict()
+    for s in d["sensors"]:
+        intr = s.get("intrinsics")
+        if s["type"] == "camera" and intr:
+            k = width / intr["width"]
+            intr.update(fx=intr["fx"] * k, fy=intr["fy"] * k, cx=intr["cx"] * k,
+                        cy=intr["cy"] * k + (height - intr["height"] * k) / 2, width=width, height=height)
+    return type(rig).parse(d)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--rig", default=str(REPO / "rigs" / "synthetic_surround6.json"))
+    ap.add_argument("--hd", action="store_true", help="the rig's cameras at 1920x1080 (intrinsics scaled; JPEG)")
     ap.add_argument("--checkpoint")
     ap.add_argument("--seed", type=int, default=123)
     ap.add_argument("--no-per-camera", action="store_true")
@@ -46,10 +60,12 @@ def main() -> None:
     from calibbev.sim.simulate import simulate
 
     rig = Rig.load(args.rig)
+    if args.hd:
+        rig = hd_rig(rig)
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "drive.mcap"
         t = time.perf_counter()
-        write_log(log, rig, simulate(rig, args.frames, args.seed))
+        write_log(log, rig, simulate(rig, args.frames, args.seed), image_format="jpeg" if args.hd else "raw")
         mb = log.stat().st_size / 1e6
         print(f"simulated {args.frames} frames into {mb:.0f} MB in {time.perf_counter() - t:.0f} s")
         runtime = InferenceSettings(**{k: getattr(args, k) for k in ("precision", "batch_size")

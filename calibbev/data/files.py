@@ -185,8 +185,12 @@ def _check_image_limits(w: int, h: int, name: str, limits: DecodeLimits) -> None
         )
 
 
-def decode_image_bytes(data: bytes, name: str, limits: DecodeLimits = DEFAULT_LIMITS) -> np.ndarray:
-    """Decode a PNG/JPEG file's bytes into ``(H, W, 3) uint8`` RGB (see the module docstring for the checks)."""
+def decode_image_bytes(data: bytes, name: str, limits: DecodeLimits = DEFAULT_LIMITS, reduce: int = 1
+                       ) -> np.ndarray:
+    """Decode a PNG/JPEG file's bytes into ``(H, W, 3) uint8`` RGB (see the module docstring for the checks),
+    reduced by ``reduce`` (1, 2, 4, 8: :mod:`calibbev.data.image_scale`; JPEG reduces while decoding)."""
+    from calibbev.data.image_scale import _REDUCED_FLAGS, reduce_image, reduced_size
+
     if len(data) > limits.max_bytes:
         raise LimitExceededError(f"{name}: {len(data)} bytes, the limit is {limits.max_bytes}")
     if not data:
@@ -198,11 +202,19 @@ def decode_image_bytes(data: bytes, name: str, limits: DecodeLimits = DEFAULT_LI
             raise CorruptFileError(f"{name}: PNG is truncated (no IEND chunk at the end)")
     elif data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
         raise CorruptFileError(f"{name}: JPEG is truncated (no end-of-image marker)")
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if reduce != 1 and reduce not in _REDUCED_FLAGS:
+        raise BadInputError(f"image reduction must be 1, 2, 4 or 8, got {reduce}")
+    jpeg_reduce = reduce if reduce > 1 and not data.startswith(_PNG_MAGIC) else 1
+    flag = _REDUCED_FLAGS[jpeg_reduce] if jpeg_reduce > 1 else cv2.IMREAD_COLOR
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise CorruptFileError(f"{name}: image data does not decode")
-    if bgr.shape[:2] != (h, w):
-        raise CorruptFileError(f"{name}: decoded {bgr.shape[1]}x{bgr.shape[0]}, the header says {w}x{h}")
+    want_w, want_h = reduced_size(w, h, jpeg_reduce)
+    if bgr.shape[:2] != (want_h, want_w):
+        raise CorruptFileError(f"{name}: decoded {bgr.shape[1]}x{bgr.shape[0]}, the header says {w}x{h}"
+                               + (f" (expected {want_w}x{want_h} at 1/{jpeg_reduce})" if jpeg_reduce > 1 else ""))
+    if reduce > 1 and jpeg_reduce == 1:
+        bgr = reduce_image(bgr, reduce)
     if bgr.dtype != np.uint8:  # IMREAD_COLOR already converts 16-bit to 8-bit; keep the guarantee explicit
         bgr = cv2.convertScaleAbs(bgr)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -834,6 +846,7 @@ class FolderFrameSource:
         self.point_fields = point_fields
         self.on_nonfinite: NonFinite = on_nonfinite
         self.limits = limits
+        self.image_reduce: dict[str, int] = {}  # camera id -> decode reduction (set by the engine)
         kinds = {s.id: s.type for s in rig.sensors}
         manifest = self.root / MANIFEST_NAME
         if manifest.is_file():
@@ -913,7 +926,8 @@ class FolderFrameSource:
                 raise CorruptFileError(f"{ff.path}: its SHA-256 is not the manifest's: the file changed after it was "
                                        "stored")
             if ff.path.suffix.lower() in IMAGE_EXTENSIONS:
-                images[sid] = CameraImage(decode_image_bytes(data, str(ff.path), self.limits), ff.stamp_ns)
+                images[sid] = CameraImage(decode_image_bytes(data, str(ff.path), self.limits,
+                                                             self.image_reduce.get(sid, 1)), ff.stamp_ns)
             else:
                 dc = decode_cloud_bytes(data, str(ff.path), self.point_fields, self.on_nonfinite, self.limits)
                 clouds[sid] = LidarSweep(dc.points, ff.stamp_ns)
@@ -927,8 +941,17 @@ class FolderFrameSource:
             index=self._indices[position],
             meta={"files": {sid: ff.path.name for sid, ff in files.items()}, "nonfinite_dropped": dropped},
         )
-        frame.check_against(self.rig)
+        frame.check_against(self._check_rig())
         return frame
+
+    def _check_rig(self) -> Rig:
+        """The rig the decoded frames match: the rig at the decode reductions (cached per reductions)."""
+        key = tuple(sorted(self.image_reduce.items()))
+        if getattr(self, "_checked", (None, None))[0] != key:
+            from calibbev.data.image_scale import working_rig
+
+            self._checked = (key, working_rig(self.rig, self.image_reduce))
+        return self._checked[1]
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self._frames)):

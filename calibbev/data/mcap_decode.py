@@ -345,21 +345,27 @@ def compressed_image_size(data: bytes | bytearray | memoryview) -> tuple[int, in
 
 
 def compressed_image_to_rgb(data: bytes | bytearray | memoryview, fmt: str, *, topic: str = "",
-                            limits: McapLimits = DEFAULT_LIMITS) -> np.ndarray:
-    """JPEG / PNG bytes -> ``(H, W, 3) uint8`` RGB with ``cv2.imdecode`` (BGR converted to RGB).
+                            limits: McapLimits = DEFAULT_LIMITS, reduce: int = 1) -> np.ndarray:
+    """JPEG / PNG bytes -> ``(H, W, 3) uint8`` RGB with ``cv2.imdecode`` (BGR converted to RGB), reduced by
+    ``reduce`` (1, 2, 4, 8; JPEG while decoding, see :mod:`calibbev.data.image_scale`).
 
     The dimensions are checked against ``limits`` from the file header before decoding.
     """
     import cv2
+
+    from calibbev.data.image_scale import decode_reduced, reduced_size
 
     where = f"compressed image on {topic or '?'}"
     size = compressed_image_size(data)
     if size is not None:
         check_image_size(size[0], size[1], topic, limits)
     buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    img = decode_reduced(buf, reduce) if buf.size else None
     if img is None:
         raise MessageDecodeError(f"{where}: cv2.imdecode could not decode {len(data)} bytes (format {fmt!r})")
+    if size is not None and reduce > 1 and (img.shape[1], img.shape[0]) != reduced_size(size[0], size[1], reduce):
+        raise MessageDecodeError(f"{where}: decoded at 1/{reduce} as {img.shape[1]}x{img.shape[0]}, expected "
+                                 f"{reduced_size(size[0], size[1], reduce)} from its {size[0]}x{size[1]} header")
     check_image_size(img.shape[1], img.shape[0], topic, limits)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
@@ -427,12 +433,14 @@ class ImageMessage:
     step: int = 0
     big_endian: bool = False
 
-    def to_rgb(self, limits: McapLimits = DEFAULT_LIMITS) -> np.ndarray:
-        """``(H, W, 3) uint8`` RGB."""
+    def to_rgb(self, limits: McapLimits = DEFAULT_LIMITS, reduce: int = 1) -> np.ndarray:
+        """``(H, W, 3) uint8`` RGB, reduced by ``reduce`` (:mod:`calibbev.data.image_scale`)."""
         if self.compressed:
-            return compressed_image_to_rgb(self.data, self.encoding, topic=self.topic, limits=limits)
-        return raw_image_to_rgb(self.data, self.width, self.height, self.encoding, self.step, self.big_endian,
-                                topic=self.topic)
+            return compressed_image_to_rgb(self.data, self.encoding, topic=self.topic, limits=limits, reduce=reduce)
+        from calibbev.data.image_scale import reduce_image
+
+        return reduce_image(raw_image_to_rgb(self.data, self.width, self.height, self.encoding, self.step,
+                                             self.big_endian, topic=self.topic), reduce)
 
 
 @dataclass

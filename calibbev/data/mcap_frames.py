@@ -15,12 +15,13 @@ Reading, limits and damage handling are :class:`~calibbev.data.mcap_log.McapLog`
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.data.image_scale import reduced_size
 from calibbev.data.mcap_decode import (
     CloudMessage,
     Decoded,
@@ -55,7 +56,8 @@ class _Binding:
 
 
 class _FramePass:
-    def __init__(self, log: McapLog, rig: Rig, opt: SyncOptions, materialize: bool) -> None:
+    def __init__(self, log: McapLog, rig: Rig, opt: SyncOptions, materialize: bool,
+                 image_reduce: Mapping[str, int] | None = None) -> None:
         if not rig.lidars:
             raise BadInputError(f"rig {rig.name!r} has no LiDAR: frames are synchronised on a LiDAR sweep")
         ref = opt.reference_lidar or rig.lidars[0].id
@@ -64,6 +66,7 @@ class _FramePass:
                                 f"(LiDARs: {', '.join(s.id for s in rig.lidars)})")
         self.log, self.rig, self.opt, self.materialize = log, rig, opt, materialize
         self.ref = ref
+        self.reduce = dict(image_reduce or {})  # camera id -> decode reduction (calibbev.data.image_scale)
         self.report = SyncReport(reference_lidar=ref, tolerance_ns=opt.tolerance_ns)
         log.sync_report = self.report
         self.decoder = MessageDecoder(log.limits)
@@ -300,8 +303,9 @@ class _FramePass:
                 missing.append(lid)
         required = self.sync.required
         for cam, e in synced.images.items():
+            r = self.reduce.get(cam, 1)
             try:
-                rgb = e.payload.to_rgb(self.log.limits)
+                rgb = e.payload.to_rgb(self.log.limits, reduce=r)
             except MessageDecodeError as exc:
                 if cam in required:
                     return self._skip(f"decode_error:{e.payload.topic}", exc)
@@ -310,7 +314,7 @@ class _FramePass:
                 continue
             intr = self.rig.sensor(cam).intrinsics
             assert intr is not None
-            if (rgb.shape[1], rgb.shape[0]) != (intr.width, intr.height):
+            if (rgb.shape[1], rgb.shape[0]) != reduced_size(intr.width, intr.height, r):
                 if cam in required:
                     return self._skip(f"size_mismatch:{cam}", None)
                 missing.append(cam)
@@ -389,10 +393,15 @@ class _FramePass:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def iter_frames(log: McapLog, rig: Rig, options: SyncOptions | None = None) -> Iterator[Frame]:
+def iter_frames(log: McapLog, rig: Rig, options: SyncOptions | None = None,
+                image_reduce: Mapping[str, int] | None = None) -> Iterator[Frame]:
     """Frames of ``rig`` synchronised on its reference LiDAR, yielded as they complete (see
-    :mod:`calibbev.data.mcap_sync`). ``log.sync_report`` holds the report (updated while iterating)."""
-    for frame in _FramePass(log, rig, options or SyncOptions(), materialize=True).run():
+    :mod:`calibbev.data.mcap_sync`). ``log.sync_report`` holds the report (updated while iterating).
+
+    ``image_reduce`` (camera id -> 1, 2, 4 or 8) decodes those cameras' images at that reduction
+    (:mod:`calibbev.data.image_scale`): the frames then match the rig reduced by
+    :func:`calibbev.data.image_scale.working_rig`."""
+    for frame in _FramePass(log, rig, options or SyncOptions(), materialize=True, image_reduce=image_reduce).run():
         assert frame is not None
         yield frame
 
@@ -418,9 +427,10 @@ class McapFrameSource:
         self.log = open_log(path, limits)
         self.rig: Rig = rig or self.log.embedded_rig() or draft_rig_from_log(self.log)
         self.options = options or SyncOptions()
+        self.image_reduce: dict[str, int] = {}  # camera id -> decode reduction (set by the engine)
 
     def __iter__(self) -> Iterator[Frame]:
-        return iter_frames(self.log, self.rig, self.options)
+        return iter_frames(self.log, self.rig, self.options, self.image_reduce)
 
     @property
     def sync_report(self) -> SyncReport | None:

@@ -40,7 +40,7 @@ from calibbev.engine.inference import (
 )
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
-from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, frames_of
+from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, at_working_resolution, frames_of
 from calibbev.errors import BadInputError, CancelledError, ConflictError, InsufficientDataError, NotFoundError
 from calibbev.results import (
     CalibrationResult,
@@ -118,6 +118,7 @@ def calibrate(
     rig, frames, opened = frames_of(source, rig)
     if not isinstance(rig, Rig):
         raise BadInputError(f"calibrate needs a Rig, got {type(rig).__name__}")
+    rig, frames = at_working_resolution(rig, frames, opened, opts.max_image_width)
     if not rig.cameras:
         raise InsufficientDataError(f"rig {rig.name!r} has no cameras")
     lidar_ids = opts.lidar_ids or [s.id for s in rig.lidars]

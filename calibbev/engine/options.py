@@ -31,6 +31,9 @@ class CalibrationOptions(ConfigModel):
     refine: bool = Field(True, description="run the fine (explicit) stage after the coarse one")
     # explicit steps; 1 = the two-stage network (docs/RESULTS.md has the measurement behind the default)
     refine_iterations: int = Field(1, ge=1, le=10)
+    # cameras wider than this are decoded and processed at a power-of-two reduction (1/2, 1/4, 1/8) with exactly
+    # scaled intrinsics (calibbev.data.image_scale); pixel quantities (evidence_tau_px, overlays) are at that size
+    max_image_width: int | None = Field(1280, ge=64)
     min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     per_camera_frames: int = Field(8, ge=1)  # frames used for the per-camera estimates and image scores

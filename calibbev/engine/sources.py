@@ -117,6 +117,10 @@ class OpenedSource:
     def sync_report(self) -> Any:
         return getattr(self._frames, "sync_report", None)
 
+    def decode_reduced(self, reductions: dict[str, int]) -> None:
+        """Decode each camera's images at its reduction from now on (:mod:`calibbev.data.image_scale`)."""
+        self._frames.image_reduce = dict(reductions)
+
 
 def open_source(spec: McapSource | FolderSource, rig: Rig | None = None) -> OpenedSource:
     """Open ``spec`` for ``rig`` (the prior; for an MCAP log it defaults to the rig embedded in or drafted from the
@@ -137,6 +141,29 @@ def open_source(spec: McapSource | FolderSource, rig: Rig | None = None) -> Open
                                 limits=spec.limits)
         return OpenedSource(spec, rig, src)
     raise BadInputError(f"not a frame source spec: {type(spec).__name__}")
+
+
+def at_working_resolution(rig: Rig, frames: Iterable[Frame], opened: OpenedSource | None, max_width: int | None
+                          ) -> tuple[Rig, Iterable[Frame]]:
+    """The rig and frames at the working resolution: cameras wider than ``max_width`` reduced by a power of two
+    (:func:`calibbev.data.image_scale.reduction_for`). An opened source decodes at that size (JPEG reduces while
+    decoding); frames given in memory are block-averaged. The extrinsics are untouched, so a result at the working
+    resolution is the result."""
+    from calibbev.data.image_scale import reduce_image, reductions_for, working_rig
+
+    red = reductions_for(rig, max_width)
+    if all(r == 1 for r in red.values()):
+        return rig, frames
+    if opened is not None:
+        opened.decode_reduced(red)
+        return working_rig(rig, red), frames
+
+    def reduced() -> Iterator[Frame]:
+        for f in frames:
+            imgs = {c: type(im)(reduce_image(im.image, red.get(c, 1)), im.stamp_ns) for c, im in f.images.items()}
+            yield Frame(f.timestamp_ns, imgs, f.clouds, gt_rig=f.gt_rig, index=f.index, meta=f.meta)
+
+    return working_rig(rig, red), reduced()
 
 
 def frames_of(source: McapSource | FolderSource | OpenedSource | Iterable[Frame], rig: Rig | None
