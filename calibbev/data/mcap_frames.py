@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from calibbev.data.ego_motion import META_KEY, PoseTrack, base_motion
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.data.image_scale import reduced_size
 from calibbev.data.mcap_decode import (
@@ -29,6 +30,7 @@ from calibbev.data.mcap_decode import (
     McapLimits,
     MessageDecodeError,
     MessageDecoder,
+    TransformsMessage,
     kind_of,
     message_stamp,
     point_time_span,
@@ -80,6 +82,10 @@ class _FramePass:
                 self.by_topic[s.topic] = s.id
         self.by_frame = {s.frame_id: s.id for s in rig.sensors}
         self.bindings: dict[int, _Binding | None] = {}  # channel id -> binding (None = ignored)
+        self.tf_channels: set[int] = set()  # dynamic transform channels: odometry (calibbev.data.ego_motion)
+        self.track = PoseTrack()  # fixed_T_base from /tf, while materialising
+        self.tf_parent: str | None = None  # the fixed frame the odometry is in (the first parent of the base seen)
+        self.rig_frames = {rig.base_frame, *(s.frame_id for s in rig.sensors)}
         self.bound: dict[str, str] = {}  # sensor id -> topic
         self.pending_frame_check: set[int] = set()  # channels waiting for a first message to compare frame ids
         self.topic_issue: dict[str, str] = {}
@@ -95,6 +101,10 @@ class _FramePass:
         """Bind a channel whose topic is a sensor's ``topic`` (a topic match replaces an earlier frame_id match);
         image/cloud channels of other topics wait for their first message's frame_id."""
         kind = kind_of(schema.name) if schema is not None else None
+        if kind == "tf" and ch.topic != "/tf_static" and self.materialize:
+            self.tf_channels.add(ch.id)
+            self.bindings[ch.id] = None
+            return
         sid = self.by_topic.get(ch.topic)
         if sid is not None:
             want = "image" if self.sensor_kind[sid] == "camera" else "cloud"
@@ -156,7 +166,7 @@ class _FramePass:
         if s is None:
             return None
         return {ch.topic for cid, ch in s.channels.items()
-                if self.bindings.get(cid) is not None or cid in self.pending_frame_check}
+                if self.bindings.get(cid) is not None or cid in self.pending_frame_check or cid in self.tf_channels}
 
     def run(self) -> Iterator[Frame | None]:
         opt = self.opt
@@ -185,6 +195,9 @@ class _FramePass:
                     if cid not in self.bindings:
                         self._bind_channel(state.schemas.get(c.schema_id), c)
             b = self.bindings[ch.id]
+            if ch.id in self.tf_channels:
+                self._odometry(schema, ch, msg)
+                continue
             if b is None and ch.id not in self.pending_frame_check:
                 continue
             try:
@@ -230,6 +243,25 @@ class _FramePass:
             frame = self._emit(synced)
             if frame is not False:
                 yield frame
+
+    def _odometry(self, schema: Any, ch: Any, msg: Any) -> None:
+        """Feed ``fixed_T_base`` samples of a dynamic transform message to the pose track (a transform whose child is
+        the rig's base frame and whose parent is not a frame of the rig; the first such parent is the fixed frame)."""
+        try:
+            d = self.decoder.decode(schema, ch, msg)
+        except (UnsupportedFormatError, MessageDecodeError) as exc:
+            self.report.note_error(ch.topic, exc.message)
+            return
+        if not isinstance(d, TransformsMessage):
+            return
+        for tf in d.transforms:
+            if tf.child != self.rig.base_frame or tf.parent in self.rig_frames:
+                continue
+            if self.tf_parent is None:
+                self.tf_parent = tf.parent
+            if tf.parent == self.tf_parent:
+                self.track.add(tf.stamp_ns or d.stamp_ns or msg.log_time, tf.parent_T_child)
+                self.report.odometry_samples += 1
 
     def _load_gt(self, md: dict[str, str] | None) -> None:
         """Attach the embedded rig as ground truth; a broken one is reported, not fatal (the caller has a rig)."""
@@ -322,6 +354,10 @@ class _FramePass:
             images[cam] = CameraImage(rgb, e.stamp_ns)
         if self.rig.cameras and not images:
             return self._skip("no_images", None)
+        motion = base_motion(self.track, synced.sweep.stamp_ns, {c: im.stamp_ns for c, im in images.items()})
+        if motion:
+            rep.frames_with_motion += 1
+        self.track.prune_before(synced.sweep.stamp_ns - 2_000_000_000)
         for m in missing:
             rep.missing[m] += 1
         self._offsets(synced)
@@ -330,7 +366,8 @@ class _FramePass:
             meta={"source": str(self.log.path), "log_time_ns": synced.sweep.log_time_ns,
                   "offsets_ns": {c: e.stamp_ns - synced.sweep.stamp_ns for c, e in synced.images.items()
                                  if c in images},
-                  "topics": {s: self.bound.get(s) for s in [*clouds, *images]}},
+                  "topics": {s: self.bound.get(s) for s in [*clouds, *images]},
+                  **({META_KEY: {c: m.tolist() for c, m in motion.items()}} if motion else {})},
         )
         rep.frames_synced += 1
         self.frames += 1

@@ -106,6 +106,8 @@ class SyncReport:
     points_dropped: Counter = field(default_factory=Counter)  # 'nonfinite' / 'origin' -> points
     offsets: dict[str, list[int]] = field(default_factory=dict)  # sensor -> matched stamp - sweep stamp (ns), capped
     warnings: list[str] = field(default_factory=list)
+    odometry_samples: int = 0  # fixed_T_base samples read from /tf (calibbev.data.ego_motion)
+    frames_with_motion: int = 0  # frames whose cameras got the rig's motion from the sweep to their capture
     complete: bool = True  # False when the log was damaged and only part of it could be read
     stopped: str = "end"  # 'end', 'max_frames' or 'corruption'
 
@@ -156,6 +158,8 @@ class SyncReport:
             "points_dropped": dict(self.points_dropped),
             "offsets_ms": self.offset_stats(),
             "warnings": list(self.warnings),
+            "odometry_samples": self.odometry_samples,
+            "frames_with_motion": self.frames_with_motion,
             "complete": self.complete,
             "stopped": self.stopped,
         }

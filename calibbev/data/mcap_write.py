@@ -143,6 +143,22 @@ def _transforms(rig: Rig) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
     return out
 
 
+def _frame_poses(frame: Frame) -> list[tuple[int, np.ndarray]]:
+    """``(stamp, world_T_rig)`` a frame knows: at its sweep (meta ``world_T_rig``) and at each camera's capture (meta
+    ``camera_world_T_rig``: one 4x4 for all cameras, or camera id -> 4x4)."""
+    meta = frame.meta or {}
+    if "world_T_rig" not in meta:
+        return []
+    out = {int(frame.timestamp_ns): np.asarray(meta["world_T_rig"], np.float64)}
+    cams = meta.get("camera_world_T_rig")
+    if cams is not None:
+        per = cams if isinstance(cams, dict) else {c: cams for c in frame.images}
+        for c, T in per.items():
+            if c in frame.images:
+                out[int(frame.images[c].stamp_ns)] = np.asarray(T, np.float64)
+    return sorted(out.items())
+
+
 def _camera_info_values(sensor: Sensor) -> tuple[str, list[float], list[float], list[float]]:
     """``(distortion_model, D, K (9), P (12))`` as ROS writes them. An undistorted camera is written as ``plumb_bob``
     with five zeros, which is what ROS drivers publish for a rectified image."""
@@ -207,11 +223,14 @@ class _Ros2Backend:
         return {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame_id}
 
     def tf_static(self, topic: str, rig: Rig, stamp_ns: int) -> None:
+        self.tf(topic, _transforms(rig), stamp_ns)
+
+    def tf(self, topic: str, items: list[tuple[str, str, np.ndarray, np.ndarray]], stamp_ns: int) -> None:
         transforms = [
             {"header": self._header(stamp_ns, parent), "child_frame_id": child,
              "transform": {"translation": {"x": t[0], "y": t[1], "z": t[2]},
                            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}}
-            for parent, child, t, q in _transforms(rig)
+            for parent, child, t, q in items
         ]
         self._write(topic, "tf2_msgs/msg/TFMessage", {"transforms": transforms}, stamp_ns)
 
@@ -262,12 +281,12 @@ class _FoxgloveBase:
         sec, nsec = _split_ns(stamp_ns)
         return {"sec": sec, "nsec": nsec}
 
-    def _tf_dict(self, rig: Rig, stamp_ns: int) -> dict:
+    def _tf_dict(self, items: list[tuple[str, str, np.ndarray, np.ndarray]], stamp_ns: int) -> dict:
         return {"transforms": [
             {"timestamp": self._ts(stamp_ns), "parent_frame_id": parent, "child_frame_id": child,
              "translation": {"x": t[0], "y": t[1], "z": t[2]},
              "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
-            for parent, child, t, q in _transforms(rig)
+            for parent, child, t, q in items
         ]}
 
     def _calib_dict(self, sensor: Sensor, stamp_ns: int) -> dict:
@@ -341,7 +360,10 @@ class _ProtobufBackend(_FoxgloveBase):
         self.w.write_message(topic, msg, log_time=t, publish_time=t)
 
     def tf_static(self, topic: str, rig: Rig, stamp_ns: int) -> None:
-        self._write(topic, "foxglove.FrameTransforms", self._tf_dict(rig, stamp_ns), stamp_ns)
+        self.tf(topic, _transforms(rig), stamp_ns)
+
+    def tf(self, topic: str, items: list[tuple[str, str, np.ndarray, np.ndarray]], stamp_ns: int) -> None:
+        self._write(topic, "foxglove.FrameTransforms", self._tf_dict(items, stamp_ns), stamp_ns)
 
     def camera_info(self, topic: str, sensor: Sensor, stamp_ns: int) -> None:
         self._write(topic, "foxglove.CameraCalibration", self._calib_dict(sensor, stamp_ns), stamp_ns)
@@ -432,6 +454,7 @@ class _JsonBackend(_FoxgloveBase):
         self.w.add_message(self.channel_ids[topic], log_time=t, data=data, publish_time=t)
 
     tf_static = _ProtobufBackend.tf_static
+    tf = _ProtobufBackend.tf
     camera_info = _ProtobufBackend.camera_info
     image = _ProtobufBackend.image
     cloud = _ProtobufBackend.cloud
@@ -470,7 +493,8 @@ class McapLogWriter:
 
     def __init__(self, path: str | Path, rig: Rig, *, encoding: Encoding = "ros2", compression: Compression = "zstd",
                  image_format: ImageFormat = "raw", jpeg_quality: int = 95, chunk_size: int = 4 * 1024 * 1024,
-                 embed_rig: bool = True, gt_rig: Rig | None = None, log_delay_ns: int = 0) -> None:
+                 embed_rig: bool = True, gt_rig: Rig | None = None, log_delay_ns: int = 0,
+                 odometry_frame: str | None = None) -> None:
         if encoding not in ENCODINGS:
             raise BadInputError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
         if image_format not in IMAGE_FORMATS:
@@ -483,6 +507,12 @@ class McapLogWriter:
         self.image_format = image_format
         self.jpeg_quality = jpeg_quality
         self._embed = (gt_rig or rig) if embed_rig else None
+        # with a fixed frame name (e.g. "odom"), frames that carry their poses (the simulator's meta "world_T_rig",
+        # and "camera_world_T_rig" per camera when cameras fire at other instants) are written as /tf odometry
+        rig_frames = {rig.base_frame, *(s.frame_id for s in rig.sensors)}
+        if odometry_frame is not None and (not odometry_frame or odometry_frame in rig_frames):
+            raise BadInputError(f"odometry_frame {odometry_frame!r} must be a fixed frame outside the rig")
+        self.odometry_frame = odometry_frame
         topics: dict[str, str] = {}
         for s in rig.sensors:
             names = [image_topic(s, image_format), camera_info_topic(s)] if s.type == "camera" else [cloud_topic(s)]
@@ -524,10 +554,16 @@ class McapLogWriter:
             if stamp < 0 or stamp + self._backend.log_delay_ns < 0:
                 raise BadInputError(f"frame {frame.index}: negative stamp or log time ({stamp}, log delay "
                                     f"{self._backend.log_delay_ns} ns)")
+        if self.odometry_frame is not None:
+            for stamp, pose in _frame_poses(frame):
+                items.append((stamp, -1, "", pose))
         items.sort(key=lambda it: (it[0], it[1], it[2]))
         if not self._started:
             self._start(items[0][0])
         for stamp, kind, sid, obj in items:
+            if kind == -1:
+                self._write_odometry(obj, stamp)
+                continue
             s = self.rig.sensor(sid)
             if kind == 0:
                 pts = obj.points
@@ -539,6 +575,14 @@ class McapLogWriter:
                                     self.image_format, self.jpeg_quality)
                 self._backend.camera_info(camera_info_topic(s), s, stamp)
         self.frames_written += 1
+
+    def _write_odometry(self, world_T_base: np.ndarray, stamp_ns: int) -> None:
+        from calibbev.geometry import matrix_to_quat
+
+        assert self.odometry_frame is not None
+        w, x, y, z = np.asarray(matrix_to_quat(world_T_base[:3, :3]), np.float64)
+        self._backend.tf("/tf", [(self.odometry_frame, self.rig.base_frame, world_T_base[:3, 3].copy(),
+                                  np.array([x, y, z, w]))], stamp_ns)
 
     def write_metadata(self, name: str, data: dict[str, str]) -> None:
         """An extra MCAP metadata record (string keys and values)."""
@@ -568,7 +612,7 @@ class McapLogWriter:
 def write_log(path: str | Path, rig: Rig, frames: Iterable[Frame], *, encoding: Encoding = "ros2",
               compression: Compression = "zstd", image_format: ImageFormat = "raw", jpeg_quality: int = 95,
               chunk_size: int = 4 * 1024 * 1024, embed_rig: bool = True, gt_rig: Rig | None = None,
-              log_delay_ns: int = 0) -> Path:
+              log_delay_ns: int = 0, odometry_frame: str | None = None) -> Path:
     """Write ``frames`` of ``rig`` to ``path`` (see :class:`McapLogWriter`); returns the path.
 
     ``embed_rig`` stores ``gt_rig`` (or ``rig`` when ``gt_rig`` is None) as the ``calibbev.rig`` metadata record;
@@ -576,7 +620,7 @@ def write_log(path: str | Path, rig: Rig, frames: Iterable[Frame], *, encoding: 
     """
     with McapLogWriter(path, rig, encoding=encoding, compression=compression, image_format=image_format,
                        jpeg_quality=jpeg_quality, chunk_size=chunk_size, embed_rig=embed_rig, gt_rig=gt_rig,
-                       log_delay_ns=log_delay_ns) as w:
+                       log_delay_ns=log_delay_ns, odometry_frame=odometry_frame) as w:
         for f in frames:
             w.write_frame(f)
     return Path(path)

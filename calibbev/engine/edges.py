@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibbev.aggregate import residuals
+from calibbev.data.ego_motion import motion_of
 from calibbev.data.preprocess import undistort
 from calibbev.edge_align import (
     AlignConfig,
@@ -74,6 +75,9 @@ _MIN_CAMERA_SAMPLES = 50  # fewer edge samples of a camera alone: its own estima
 class EdgeFrame:
     samples: LidarEdges
     maps: dict[str, EdgeMap]  # camera id -> its image's edge map (undistorted image, so the rig's K applies)
+    # camera id -> base(t_c)_T_base(t_s), the rig's motion from the sweep to the camera's capture (odometry,
+    # calibbev.data.ego_motion); cameras without it are taken as captured at the sweep
+    motion: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -120,6 +124,7 @@ def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str) ->
             assert intr is not None
             maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image)
         out.append(EdgeFrame(lidar_edges(f.clouds[lid].points), maps))
+        out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
     return out
 
 
@@ -132,7 +137,12 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], alone: bool = Fal
             if cid in ef.maps and len(ef.samples):
                 intr = rig.sensor(cid).intrinsics
                 assert intr is not None
-                c_T_a = np.eye(4) if alone else se3_inverse(rig.base_T(cid))
+                c_T_base = se3_inverse(rig.base_T(cid))
+                M = ef.motion.get(cid)  # points from the sweep's instant to the camera's (ego-motion)
+                if alone:  # c_T_base M base_T_lidar = (c_T_base M base_T_c) c_T_lidar
+                    c_T_a = np.eye(4) if M is None else c_T_base @ M @ rig.base_T(cid)
+                else:
+                    c_T_a = c_T_base if M is None else c_T_base @ M
                 out.append(View(c_T_a, intr.K, ef.maps[cid], ef.samples, cid))
                 frame_of.append(k)
     return out, frame_of

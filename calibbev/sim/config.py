@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import ConfigDict, Field, field_validator, model_validator
@@ -102,6 +102,10 @@ class SimConfig(ConfigModel):
     frame_rate_hz: float = Field(10.0, ge=0.1, le=1000.0)  # frames (LiDAR sweeps) per second
     start_time_ns: int = 1_700_000_000_000_000_000  # stamp of frame 0 (ns since the epoch)
     camera_offset_ns: int = 0  # camera stamp = LiDAR stamp + this; cameras are rendered at their own stamp
+    # 'stamp': every camera fires at the sweep stamp (+ camera_offset_ns); 'azimuth': each camera fires as the
+    # LiDAR's beam passes its optical axis during a sweep that ends at the stamp (from the seam behind the rig,
+    # counter-clockwise), i.e. up to one sweep period before the stamp, as on surround rigs with triggered cameras
+    camera_trigger: Literal["stamp", "azimuth"] = "stamp"
     # --- ego motion -------------------------------------------------------------------------------------------------
     speed_mps: tuple[float, float] = (5.0, 12.0)  # range of the ego's mean speed (drawn per scene), 0 < lo <= hi <= 40
     # --- cameras ----------------------------------------------------------------------------------------------------

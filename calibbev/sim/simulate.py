@@ -26,12 +26,14 @@ def render_frame(
     scene: Scene, rig: Rig, world_T_rig: np.ndarray, *, time_s: float = 0.0, config: SimConfig | None = None,
     index: int = 0, stamp_ns: int | None = None, camera_world_T_rig: np.ndarray | None = None,
     camera_time_s: float | None = None, camera_stamp_ns: int | None = None,
+    camera_at: dict[str, tuple[np.ndarray, float, int]] | None = None,
 ) -> Frame:
     """Render every camera and LiDAR of ``rig`` at pose ``world_T_rig`` (4x4) in ``scene``.
 
     The measurement noise is drawn from generators seeded by ``(scene.seed, index, sensor)``, so the same call
     gives bit-identical output. Cameras may be captured at another instant than the LiDARs: pass
-    ``camera_world_T_rig`` / ``camera_time_s`` / ``camera_stamp_ns`` (default: the LiDAR's).
+    ``camera_world_T_rig`` / ``camera_time_s`` / ``camera_stamp_ns`` (default: the LiDAR's), or per camera
+    ``camera_at = {camera id: (world_T_rig, time_s, stamp_ns)}``.
 
     Returns:
         A :class:`Frame` with ``gt_rig = rig`` and ``meta`` holding ``scene_seed``, ``world_T_rig`` (4x4 nested list),
@@ -55,10 +57,11 @@ def render_frame(
         gain = float(math.exp(rng.normal(0.0, cfg.exposure_jitter))) if cfg.exposure_jitter > 0 else 1.0
         wb = tuple(np.clip(1.0 + rng.normal(0.0, cfg.white_balance_jitter, 3), 0.8, 1.25)) \
             if cfg.white_balance_jitter > 0 else (1.0, 1.0, 1.0)
-        out = render_camera(scene, cam.intrinsics, cam_pose @ rig.base_T(cam.id), time_s=cam_time,
+        pose_c, time_c, stamp_c = (camera_at or {}).get(cam.id, (cam_pose, cam_time, cam_stamp))
+        out = render_camera(scene, cam.intrinsics, np.asarray(pose_c, np.float64) @ rig.base_T(cam.id), time_s=time_c,
                             far_m=cfg.camera_far_m, rng=rng, noise_std=cfg.image_noise_std, exposure=gain,
                             white_balance=wb, cam_id=cam.id)  # type: ignore[arg-type]
-        images[cam.id] = CameraImage(out.image, int(cam_stamp))
+        images[cam.id] = CameraImage(out.image, int(stamp_c))
         exposure[cam.id] = gain
         if cfg.keep_depth:
             depth[cam.id] = out.depth
@@ -75,11 +78,27 @@ def render_frame(
         "source": "calibbev.sim", "scene_seed": int(scene.seed), "time_s": float(time_s),
         "world_T_rig": world_T_rig.tolist(), "exposure": exposure,
     }
-    if camera_world_T_rig is not None:
+    if camera_at:
+        meta["camera_world_T_rig"] = {c: np.asarray(p[0], np.float64).tolist() for c, p in camera_at.items()}
+    elif camera_world_T_rig is not None:
         meta["camera_world_T_rig"] = cam_pose.tolist()
     if cfg.keep_depth:
         meta["depth"] = depth
     return Frame(timestamp_ns=int(stamp_ns), images=images, clouds=clouds, gt_rig=rig, index=index, meta=meta)
+
+
+def trigger_offsets_ns(rig: Rig, cfg: SimConfig) -> dict[str, int]:
+    """Each camera's stamp minus the sweep's with ``camera_trigger='azimuth'``: the sweep lasts one frame period and
+    ends at the stamp; the beam starts behind the rig (azimuth 180°) and turns counter-clockwise, and a camera fires
+    when it passes the azimuth of its optical axis (plus ``camera_offset_ns``)."""
+    period_ns = round(1e9 / cfg.frame_rate_hz)
+    out = {}
+    for cam in rig.cameras:
+        axis = rig.base_T(cam.id)[:3, 2]  # optical axis in the rig frame
+        az = math.atan2(axis[1], axis[0])
+        frac = ((az - math.pi) % (2 * math.pi)) / (2 * math.pi)  # share of the sweep done when the beam is there
+        out[cam.id] = round(-period_ns + frac * period_ns) + cfg.camera_offset_ns
+    return out
 
 
 def check_rig(rig: Rig) -> None:
@@ -116,7 +135,10 @@ def _drive(scene: StreetScene, rig: Rig, n_frames: int, cfg: SimConfig) -> Itera
         t = i / cfg.frame_rate_hz
         stamp = cfg.start_time_ns + round(i * 1e9 / cfg.frame_rate_hz)
         kw: dict[str, Any] = {}
-        if cfg.camera_offset_ns:
+        if cfg.camera_trigger == "azimuth":
+            offs = trigger_offsets_ns(rig, cfg)
+            kw = {"camera_at": {c: (traj.pose(t + o * 1e-9), t + o * 1e-9, stamp + o) for c, o in offs.items()}}
+        elif cfg.camera_offset_ns:
             tc = t + cfg.camera_offset_ns * 1e-9
             kw = {"camera_world_T_rig": traj.pose(tc), "camera_time_s": tc,
                   "camera_stamp_ns": stamp + cfg.camera_offset_ns}
