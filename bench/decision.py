@@ -1,6 +1,7 @@
 """Decision by evidence on the simulator: verdicts, errors and stated bounds for the true rig and perturbed priors.
 
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
+        [--motion none|uncompensated|odometry]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -8,6 +9,11 @@ k° / k·0.05 m (rotation and translation in random directions, seeded), with th
 Reported per perturbation: verdict counts; wrong moves (a ``calibrated`` result farther from the truth than the
 prior, or, from the true rig, farther than 0.4° / 0.05 m); errors of the prior and of the result; and how often the
 stated bound covers the true error (docs/RESULTS.md, "Decision by evidence").
+
+With ``--motion`` the cameras fire as the LiDAR's beam passes them (``SimConfig(camera_trigger="azimuth")``: up to
+one sweep period before the sweep's stamp, while the rig drives at 5-12 m/s), and each log is written to MCAP (JPEG)
+and calibrated from it with the default sync: ``uncompensated`` without odometry, ``odometry`` with ``/tf`` from the
+simulator's poses, which the engine uses to move each camera's view to the sweep's instant.
 """
 
 from __future__ import annotations
@@ -47,10 +53,17 @@ def main() -> None:
     ap.add_argument("--perturb", default="0,1,2,5", help="prior perturbations in degrees (k° and k*0.05 m)")
     ap.add_argument("--rig", default=str(REPO / "rigs" / "synthetic_surround6.json"))
     ap.add_argument("--out")
+    ap.add_argument("--motion", choices=("none", "uncompensated", "odometry"), default="none",
+                    help="cameras fire as the beam passes them (up to a sweep before its stamp) while the rig moves; "
+                         "the log is written to MCAP without or with /tf odometry and calibrated from it")
     args = ap.parse_args()
 
-    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    import tempfile
+
+    from calibbev.data.mcap_write import write_log
+    from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
     from calibbev.rig import Rig
+    from calibbev.sim.config import SimConfig
     from calibbev.sim.simulate import simulate
 
     truth = Rig.load(args.rig)
@@ -59,15 +72,21 @@ def main() -> None:
     opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4)
     levels = [float(x) for x in args.perturb.split(",")]
     runs = []
+    tmp = tempfile.TemporaryDirectory(prefix="calibbev-decision-")
     for i in range(args.logs):
         seed = args.seed + i
         t0 = time.perf_counter()
-        frames = list(simulate(truth, args.frames, seed=seed))
+        cfg = SimConfig(camera_trigger="azimuth") if args.motion != "none" else SimConfig()
+        frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
+        source = frames
+        if args.motion != "none":
+            source = McapSource(path=write_log(Path(tmp.name) / f"drive{seed}.mcap", truth, frames, image_format="jpeg",
+                                               odometry_frame="odom" if args.motion == "odometry" else None))
         t_sim = time.perf_counter() - t0
         for deg in levels:
             prior = perturb(truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
             t0 = time.perf_counter()
-            res = calibrate(prior, frames, opts, model=model).lidars[0]
+            res = calibrate(prior, source, opts, model=model).lidars[0]
             gt = truth.base_T(lid)
             e_res = err(np.array(res.rig_T_lidar), gt)
             e_prior = err(prior.base_T(lid), gt)
@@ -83,6 +102,7 @@ def main() -> None:
             runs.append(run)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
                               if k != "reason"}), file=sys.stderr, flush=True)
+    tmp.cleanup()
     print(table(runs, levels))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
