@@ -12,8 +12,9 @@ stated bound covers the true error (docs/RESULTS.md, "Decision by evidence").
 
 With ``--motion`` the cameras fire as the LiDAR's beam passes them (``SimConfig(camera_trigger="azimuth")``: up to
 one sweep period before the sweep's stamp, while the rig drives at 5-12 m/s), and each log is written to MCAP (JPEG)
-and calibrated from it with the default sync: ``uncompensated`` without odometry, ``odometry`` with ``/tf`` from the
-simulator's poses, which the engine uses to move each camera's view to the sweep's instant.
+and calibrated from it with the default sync: ``uncompensated`` without odometry and ``ego_motion="off"``,
+``registration`` without odometry (the engine registers each edge frame's sweep to the one before), ``odometry``
+with ``/tf`` from the simulator's poses; the engine moves each camera's view to the sweep's instant.
 """
 
 from __future__ import annotations
@@ -53,9 +54,10 @@ def main() -> None:
     ap.add_argument("--perturb", default="0,1,2,5", help="prior perturbations in degrees (k° and k*0.05 m)")
     ap.add_argument("--rig", default=str(REPO / "rigs" / "synthetic_surround6.json"))
     ap.add_argument("--out")
-    ap.add_argument("--motion", choices=("none", "uncompensated", "odometry"), default="none",
+    ap.add_argument("--motion", choices=("none", "uncompensated", "registration", "odometry"), default="none",
                     help="cameras fire as the beam passes them (up to a sweep before its stamp) while the rig moves; "
-                         "the log is written to MCAP without or with /tf odometry and calibrated from it")
+                         "the log is written to MCAP and calibrated from it: with ego_motion off, from registering "
+                         "sweeps (no odometry), or with /tf odometry")
     args = ap.parse_args()
 
     import tempfile
@@ -69,7 +71,8 @@ def main() -> None:
     truth = Rig.load(args.rig)
     lid = truth.lidars[0].id
     model = load_model()
-    opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4)
+    opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4,
+                              ego_motion="off" if args.motion == "uncompensated" else "auto")
     levels = [float(x) for x in args.perturb.split(",")]
     runs = []
     tmp = tempfile.TemporaryDirectory(prefix="calibbev-decision-")

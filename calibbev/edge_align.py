@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import ConfigDict, Field, field_validator
 
 from calibbev.config_model import ConfigModel
-from calibbev.errors import BadInputError
+from calibbev.errors import BadInputError, ShapeError
 
 # ----------------------------------------------------------------------------------------------------------------------
 # LiDAR edges
@@ -58,39 +58,148 @@ class EdgeConfig(ConfigModel):
     same_surface_rel: float = Field(0.05, ge=0)  # ... between returns whose ranges agree to this share
     min_range_m: float = Field(1.0, ge=0)  # returns nearer than this are not used
     max_intensity_samples: int = Field(800, ge=0)  # at most this many intensity-edge samples per sweep (strided)
+    # rings by elevation clustering per azimuth sector (_sector_rings)
+    sector_points: int = Field(600, ge=50)  # about this many returns per azimuth sector
+    max_plateau_slope: float = Field(0.25, gt=0)  # a ring scan: the count of elevation gaps above a threshold is
+    #                                               this flat (log change over 0.4 decades of the threshold)
+    track_tol: float = Field(0.35, gt=0, lt=0.5)  # a cluster continues a ring within this share of the ring spacing
+    track_tol_max_deg: float = Field(1.0, gt=0)  # ... and within this
+    # the sensor's origin when the cloud is not in the sensor's frame (estimate_origin)
+    origin_search: bool = True  # estimate it when no ring forms about the cloud's origin
+    origin_search_points: int = Field(12000, ge=1000)  # a strided subset of this many returns scores each candidate
+    origin_box_m: float = Field(2.5, gt=0)  # search within this (x, y) of the ground rings' axis
+    # the non-ring fallback: a spherical range image
+    range_image_deg: float = Field(0.2, gt=0)  # its row height and z-buffer cell
+    range_image_gap_deg: float = Field(1.0, gt=0)  # row neighbours at most this far apart in azimuth
 
 
 @dataclass
 class LidarEdges:
-    """Edge samples of one sweep in the LiDAR frame: ``xyz (N, 3)`` float64 and ``kind (N,)`` (0 = range jump,
-    1 = intensity jump)."""
+    """Edge samples of one sweep in the cloud's frame: ``xyz (N, 3)`` float64 and ``kind (N,)`` (0 = range jump,
+    1 = intensity jump); how its neighbours were found (``method``: ``ring_field``, ``elevation_histogram``,
+    ``sector_clusters``, ``scan_rows``, ``firing_columns``, ``range_image``; "" when the sweep was too small), the
+    number of rings (0 for the range image) and the viewpoint the geometry was computed about (``origin (3,)``, the
+    sensor's position in the cloud's frame: given, estimated, or the cloud's origin)."""
 
     xyz: np.ndarray
     kind: np.ndarray
+    method: str = ""
+    rings: int = 0
+    origin: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
 
 
-def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(order, ring)``: indices of the points sorted by ring then azimuth, and each sorted point's ring label.
+@dataclass
+class RingScan:
+    """Rings of a sweep (:func:`find_rings`): ``order`` (indices of the points used, sorted by ring then azimuth),
+    ``ring`` (each sorted point's ring label), the ``method`` that found them, the ``origin (3,)`` their geometry is
+    about (in the cloud's frame) and ``rings`` (how many labels)."""
 
-    Rings are runs of occupied bins in the histogram of elevation angles, so the stored point order does not matter.
-    Where the elevations do not form clean rings (KITTI's HDL-64: its per-laser corrections smear them), the stored
-    order is used when it is a scan order: almost every point then follows an azimuth neighbour of its own ring
-    (:func:`_scan_rows`), or a firing order of columns (:func:`_firing_columns`). None when none holds (a
-    non-scanning sweep, or a shuffled unclean one).
+    order: np.ndarray
+    ring: np.ndarray
+    method: str
+    origin: np.ndarray
+    rings: int
+
+
+#: methods whose rings come from clustering directions: two lasers can share a cluster where their beams' own origins
+#: differ (KITTI's HDL-64E at near range), so a range jump counts only where the near surface continues.
+_CLUSTERED = ("sector_clusters", "range_image")
+_METHOD_NAMES = {"_elevation_rings": "elevation_histogram", "_sector_rings": "sector_clusters",
+                 "_scan_rows": "scan_rows", "_firing_columns": "firing_columns"}
+
+
+def _angles(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Elevation (deg) and azimuth (rad) of points relative to the viewpoint."""
+    return np.degrees(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))), np.arctan2(rel[:, 1], rel[:, 0])
+
+
+def ring_order(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig(), ring: np.ndarray | None = None,
+               origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(order, ring)``: indices of the points sorted by ring then azimuth, and each sorted point's ring label; None
+    when no ring is found (see :func:`find_rings`)."""
+    scan = find_rings(np.asarray(xyz, np.float64), cfg, ring, origin)
+    return None if scan is None else (scan.order, scan.ring)
+
+
+def find_rings(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig(), ring: np.ndarray | None = None,
+               origin: np.ndarray | None = None) -> RingScan | None:
+    """The rings of a sweep ``xyz (P, 3)`` (cloud frame), in this order of preference:
+
+    1. ``ring``, the per-point ring / laser index of the cloud (PointCloud2 ``ring``...), unless its rings are not
+       rings (their azimuth neighbours are not mostly level: a field of zeros, a field of something else);
+    2. runs of occupied bins in the histogram of elevation angles (:func:`_elevation_rings`: clean rings, the
+       stored order does not matter);
+    3. elevation clusters per azimuth sector, tracked from sector to sector (:func:`_sector_rings`: non-uniform
+       beam spacing, per-laser smear that varies with azimuth, tilted mounts, points in any order);
+    4. the stored order as scan rows (:func:`_scan_rows`) or firing columns (:func:`_firing_columns`);
+    5. when ``origin`` is not given and none of these hold about the cloud's origin: 2 and 3 again about the
+       sensor's origin estimated by :func:`estimate_origin` (a cloud published in a vehicle frame).
+
+    Elevations and azimuths are about ``origin (3,)`` (the sensor's position in the cloud's frame; the cloud's
+    origin when None). None when no ring is found (a sweep that is no ring scan).
     """
-    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))  # elevation and azimuth, once for all
-    az = np.arctan2(xyz[:, 1], xyz[:, 0])
-    for method in (_elevation_rings, _scan_rows, _firing_columns):
-        rings = method(xyz, el, az, cfg)
-        if rings is not None:
-            return rings
+    xyz = np.asarray(xyz, np.float64)
+    o = np.zeros(3) if origin is None else np.asarray(origin, np.float64).reshape(3)
+    rel = xyz - o
+    el, az = _angles(rel)
+    if ring is not None:
+        found = _ring_field(rel, el, az, cfg, np.asarray(ring))
+        if found is not None:
+            return RingScan(*found, "ring_field", o, len(np.unique(found[1])))
+    for method in (_elevation_rings, _sector_rings, _scan_rows, _firing_columns):
+        found = method(rel, el, az, cfg)
+        if found is not None:
+            return RingScan(*found, _METHOD_NAMES[method.__name__], o, _count_rings(found[1]))
+    if origin is None and cfg.origin_search and len(xyz) >= 1000:
+        est = estimate_origin(xyz, cfg)
+        if est is not None:
+            rel = xyz - est
+            el, az = _angles(rel)
+            for method in (_elevation_rings, _sector_rings):
+                found = method(rel, el, az, cfg)
+                if found is not None:
+                    return RingScan(*found, _METHOD_NAMES[method.__name__], est, _count_rings(found[1]))
     return None
 
 
-def _firing_columns(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+def _count_rings(ring: np.ndarray) -> int:
+    """Labels holding at least an eighth of a typical ring's points (a ring broken by a gap counts once per piece,
+    noise labels not at all)."""
+    if not len(ring):
+        return 0
+    _, counts = np.unique(ring, return_counts=True)
+    return int((counts >= max(3.0, float(np.median(counts[counts >= np.percentile(counts, 50)])) / 8)).sum())
+
+
+def _level_share(rel: np.ndarray, el: np.ndarray, ring: np.ndarray) -> float:
+    """Share of consecutive same-ring points (in ring-then-azimuth order) whose step is mostly in azimuth."""
+    same = ring[1:] == ring[:-1]
+    if not same.any():
+        return 0.0
+    d = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    step = np.degrees(np.arccos(np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)))
+    level = np.abs(np.diff(el)) <= 0.5 * step + 0.02
+    return float(level[same].mean())
+
+
+def _ring_field(rel: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig, ring: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The cloud's own ring index, each ring sorted by azimuth (returns within ``min_range_m`` left out). Refused
+    when fewer than half of the azimuth neighbours are level (not a ring index)."""
+    idx = np.flatnonzero(np.linalg.norm(rel, axis=1) > cfg.min_range_m)
+    if len(idx) < 10:
+        return None
+    order = idx[np.lexsort((az[idx], ring[idx]))]
+    lab = ring[order].astype(np.int64)
+    if len(np.unique(lab)) < 2 or _level_share(rel[order], el[order], lab) < 0.5:
+        return None
+    return order, lab
+
+
+def _firing_columns(rel: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
                     ) -> tuple[np.ndarray, np.ndarray] | None:
     """The stored order as firing columns: ``n`` lasers fire in turn, so point ``i`` is laser ``i mod n`` (nuScenes'
     HDL-32E sweeps, stored column by column, with per-laser elevations too smeared for the histogram). Accepted for
@@ -106,23 +215,24 @@ def _firing_columns(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeCo
     return None
 
 
-def _scan_rows(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+def _scan_rows(rel: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
                ) -> tuple[np.ndarray, np.ndarray] | None:
     """The stored order as rows: consecutive points are neighbours when they are less than 0.5° apart and the step
     is mostly in azimuth; a row breaks elsewhere. Accepted when at least ``min_ring_share`` of the steps are
     neighbour steps."""
-    d = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+    d = rel / np.linalg.norm(rel, axis=1, keepdims=True)
     step = np.degrees(np.arccos(np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)))
     d_el = np.abs(np.diff(el))
     neighbour = (step < 0.5) & (d_el <= 0.5 * step + 0.02)
     if neighbour.mean() < cfg.min_ring_share:
         return None
-    return np.arange(len(xyz)), np.r_[0, np.cumsum(~neighbour)]
+    return np.arange(len(rel)), np.r_[0, np.cumsum(~neighbour)]
 
 
-def _elevation_rings(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+def _elevation_rings(rel: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
                      ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Rings as runs of occupied bins in the histogram of elevation angles (see :func:`ring_order`)."""
+    """Rings as runs of occupied bins in the histogram of elevation angles: accepted when no run is wider than
+    ``max_ring_width_deg``, there are at most ``max_rings`` and they hold ``min_ring_share`` of the points."""
     bins = np.floor((el - el.min()) / cfg.ring_bin_deg).astype(np.int64)
     counts = np.bincount(bins)
     occupied = counts >= max(3, int(2e-4 * len(el)))
@@ -139,32 +249,370 @@ def _elevation_rings(xyz: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeC
     return order, ring[order]
 
 
-def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdges:
-    """Edge samples (see the module doc) of a sweep ``points (P, >=3)`` (x, y, z[, intensity]) in the LiDAR frame."""
+def _plateau_gap(gaps: np.ndarray, n_sectors: int, window: int = 4) -> tuple[float, float, float]:
+    """``(threshold, slope, height)`` from the elevation gaps between consecutive returns of the azimuth sectors.
+
+    In a ring scan, gaps within a ring are tiny and gaps between rings are a ring spacing (0.1°-6°), so the count of
+    gaps larger than ``x`` per sector stays near ``rings - 1`` over a range of ``x``: a plateau. On a log grid of
+    ``x`` (0.001°-6°) the flattest stretch of 0.4 decades (``slope``: the log ratio of the counts at its ends) where
+    inter-ring gaps are the minority gives the threshold (its lower end: a ring split in two costs a neighbour
+    pair, two rings merged give false jumps) and ``height`` (gaps per sector above it). A sweep with no such
+    plateau (no ring scan) has a slope well above 0.3 everywhere."""
+    x = 10.0 ** np.arange(-3.0, 0.81, 0.1)
+    srt = np.sort(gaps)
+    c = (len(srt) - np.searchsorted(srt, x, side="right")) / n_sectors
+    lo, hi = c[:-window], c[window:]
+    valid = (lo <= 0.5 * len(gaps) / n_sectors) & (hi >= 1.0)
+    if not valid.any():
+        return 0.0, math.inf, 0.0
+    slope = np.where(valid, np.log(np.maximum(lo, 1e-9) / np.maximum(hi, 1e-9)), np.inf)
+    k = int(np.argmin(slope))
+    return float(x[k]), float(slope[k]), float(c[k])
+
+
+def _sector_rings(rel: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConfig
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rings as elevation clusters per azimuth sector, tracked from sector to sector.
+
+    Returns beyond ``min_range_m`` are split into azimuth sectors of about ``sector_points`` returns; in each, the
+    sorted elevations break into clusters where a gap exceeds the threshold of :func:`_plateau_gap` (adapted to the
+    sweep: 0.001° for exact rings, a few hundredths of a degree for KITTI's smeared ones). Clusters are linked into
+    rings sector by sector, starting from the sector with the most clusters: a cluster continues the nearest ring
+    seen in the last eighth of a turn when it is within ``track_tol`` of the spacing to the neighbouring rings and
+    clusters (at most ``track_tol_max_deg``), else it starts a ring. A ring's elevation may thus drift along the
+    turn (per-laser smear, a tilted mount, motion) as long as it drifts less than ``track_tol`` of the spacing per
+    sector. Accepted when the plateau's slope is at most ``max_plateau_slope``, it has at most ``max_rings`` rings,
+    ``min_ring_share`` of the returns are in rings and as many azimuth neighbours are level."""
+    idx = np.flatnonzero(np.linalg.norm(rel, axis=1) > cfg.min_range_m)
+    n = len(idx)
+    if n < 200:
+        return None
+    n_sec = int(np.clip(n // cfg.sector_points, 36, 720))
+    e_all, a_all = el[idx], az[idx]
+    sec_all = np.minimum(((a_all + np.pi) / (2 * np.pi) * n_sec).astype(np.int64), n_sec - 1)
+    srt = np.lexsort((e_all, sec_all))
+    e, s = e_all[srt], sec_all[srt]
+    same = s[1:] == s[:-1]
+    gap = np.diff(e)
+    tau, slope, height = _plateau_gap(gap[same], n_sec)
+    if slope > cfg.max_plateau_slope or height + 1 > cfg.max_rings:
+        return None
+    brk = np.r_[True, ~same | (gap > tau)]
+    cid = np.cumsum(brk) - 1  # cluster of each sorted return
+    cnt = np.bincount(cid)
+    cen = np.bincount(cid, weights=e) / cnt
+    label = _track(cen, s[brk], cnt, n_sec, cfg)[cid]
+    sizes = np.bincount(label)
+    keep = sizes[label] >= 3
+    if keep.mean() < cfg.min_ring_share:
+        return None
+    s0 = int(np.argmax(np.bincount(s[brk], minlength=n_sec)))  # rings start where tracking started
+    a_rel = np.mod(a_all[srt] - (-np.pi + 2 * np.pi * s0 / n_sec), 2 * np.pi)
+    k = np.flatnonzero(keep)
+    o = k[np.lexsort((a_rel[k], label[k]))]
+    order, ring = idx[srt[o]], label[o]
+    if _level_share(rel[order], el[order], ring) < cfg.min_ring_share:
+        return None
+    return order, ring
+
+
+def _track(cen: np.ndarray, csec: np.ndarray, cnt: np.ndarray, n_sec: int, cfg: EdgeConfig) -> np.ndarray:
+    """Ring label of each cluster (centre elevation ``cen``, sector ``csec``, sorted by sector then elevation); see
+    :func:`_sector_rings`."""
+    start = np.searchsorted(csec, np.arange(n_sec + 1))
+    s0 = int(np.argmax(np.diff(start)))
+    label = np.full(len(cen), -1, np.int64)
+    tr_el = np.zeros(0)
+    tr_last = np.zeros(0, np.int64)
+    stale = max(2, n_sec // 8)
+    for step in range(n_sec):
+        k = (s0 + step) % n_sec
+        a, b = start[k], start[k + 1]
+        if a == b:
+            continue
+        c = cen[a:b]
+        lab = np.full(b - a, -1, np.int64)
+        active = np.flatnonzero(step - tr_last <= stale)
+        if len(active):
+            srt = np.argsort(tr_el[active])
+            act, ae = active[srt], tr_el[active][srt]
+            sp_t = _spacing(ae)
+            j = np.searchsorted(ae, c).clip(1, len(ae)) - 1
+            j2 = np.minimum(j + 1, len(ae) - 1)
+            near = np.where(np.abs(c - ae[j2]) < np.abs(c - ae[j]), j2, j)
+            tol = np.minimum(cfg.track_tol * np.minimum(sp_t[near], _spacing(c)), cfg.track_tol_max_deg)
+            ok = np.abs(c - ae[near]) < tol
+            lab[ok] = act[near[ok]]
+        new = lab < 0
+        if new.any():
+            m = int(new.sum())
+            lab[new] = np.arange(len(tr_el), len(tr_el) + m)
+            tr_el = np.r_[tr_el, c[new]]
+            tr_last = np.r_[tr_last, np.full(m, step)]
+        w = cnt[a:b].astype(np.float64)
+        ws = np.bincount(lab, weights=w, minlength=len(tr_el))
+        hit = ws > 0
+        tr_el[hit] = np.bincount(lab, weights=c * w, minlength=len(tr_el))[hit] / ws[hit]
+        tr_last[hit] = step
+        label[a:b] = lab
+    return label
+
+
+def _spacing(v: np.ndarray) -> np.ndarray:
+    """Distance of each value of a sorted array to its nearest neighbour (inf when alone)."""
+    sp = np.full(len(v), np.inf)
+    if len(v) > 1:
+        d = np.diff(v)
+        sp[:-1] = d
+        sp[1:] = np.minimum(sp[1:], d)
+    return sp
+
+
+# -- the sensor's origin -----------------------------------------------------------------------------------------------
+
+
+def _ringness(xyz: np.ndarray, o: np.ndarray, n_sec: int = 18, share: float = 0.7) -> float:
+    """How ring-like the elevations about ``o`` are: over azimuth sectors, the sum of the smallest ``share`` of the
+    elevation gaps between consecutive returns over the sum of all (0 for exact rings; about a half for directions
+    with no structure). Smallest at the sensor's origin: elsewhere a ring's elevation varies with range."""
+    el, az = _angles(xyz - o)
+    sec = np.minimum(((az + np.pi) / (2 * np.pi) * n_sec).astype(np.int64), n_sec - 1)
+    srt = np.lexsort((el, sec))
+    e, s = el[srt], sec[srt]
+    g = np.diff(e)[s[1:] == s[:-1]]
+    k = int(share * len(g))
+    if k < 1 or g.sum() <= 0:
+        return 1.0
+    return float(np.partition(g, k)[:k].sum() / g.sum())
+
+
+def _ground_axis(xyz: np.ndarray, reach: float = 25.0, cell: float = 0.25) -> np.ndarray | None:
+    """``(x, y)`` of a spinning LiDAR's axis from its rings on the ground: rings are circles about the axis, so the
+    tangent of each short ring arc (a 0.25 m cell of near-ground returns whose points lie on a line) is
+    perpendicular to the direction of the axis. Pairs of arcs vote for the intersection of their normals (the mode
+    of the votes), refined by iteratively reweighted least squares. None without enough arcs."""
+    near = np.hypot(xyz[:, 0], xyz[:, 1]) < reach
+    if near.sum() < 100:
+        return None
+    z = xyz[near, 2]
+    zg = float(np.percentile(z, 20))
+    g = xyz[near][np.abs(z - zg) < 0.3, :2]
+    if len(g) < 100:
+        return None
+    ij = np.floor(g / cell).astype(np.int64)
+    _, inv, cnt = np.unique(ij[:, 0] * 1_000_003 + ij[:, 1], return_inverse=True, return_counts=True)
+    mx, my = np.bincount(inv, g[:, 0]) / cnt, np.bincount(inv, g[:, 1]) / cnt
+    dx, dy = g[:, 0] - mx[inv], g[:, 1] - my[inv]
+    cxx, cyy, cxy = (np.bincount(inv, v) / cnt for v in (dx * dx, dy * dy, dx * dy))
+    half_tr, det = (cxx + cyy) / 2, cxx * cyy - cxy ** 2
+    disc = np.sqrt(np.maximum(half_tr ** 2 - det, 0.0))
+    l1, l2 = half_tr + disc, half_tr - disc
+    line = (cnt >= 4) & (l1 > 8.0 * np.maximum(l2, 1e-12))
+    tx, ty = np.where(np.abs(cxy) > 1e-12, cxy, l1 - cyy), np.where(np.abs(cxy) > 1e-12, l1 - cxx, cxy)
+    norm = np.maximum(np.hypot(tx, ty), 1e-12)
+    P, T = np.c_[mx, my][line], (np.c_[tx, ty] / norm[:, None])[line]
+    if len(P) < 20:
+        return None
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(0, len(P), 4000), rng.integers(0, len(P), 4000)
+    det2 = T[i, 0] * T[j, 1] - T[i, 1] * T[j, 0]  # normal lines T·s = T·P
+    ok = np.abs(det2) > math.sin(math.radians(20))
+    bi, bj, det2 = (T[i] * P[i]).sum(1)[ok], (T[j] * P[j]).sum(1)[ok], det2[ok]
+    i, j = i[ok], j[ok]
+    sx = (bi * T[j, 1] - T[i, 1] * bj) / det2
+    sy = (T[i, 0] * bj - bi * T[j, 0]) / det2
+    H, xe, ye = np.histogram2d(sx, sy, bins=int(2 * reach / 0.5), range=[[-reach, reach], [-reach, reach]])
+    if H.sum() < 20:
+        return None
+    a, b = np.unravel_index(int(np.argmax(cv2.GaussianBlur(H.astype(np.float32), (0, 0), 1.0))), H.shape)
+    s = np.array([(xe[a] + xe[a + 1]) / 2, (ye[b] + ye[b + 1]) / 2])
+    for _ in range(10):
+        res = ((s - P) * T).sum(1)
+        w = 1.0 / (1.0 + (res / 0.1) ** 2)
+        M = np.einsum("ni,nj,n->ij", T, T, w) + 1e-9 * np.eye(2)
+        s = np.linalg.solve(M, np.einsum("ni,n->i", T, (T * P).sum(1) * w))
+    return s if np.all(np.isfinite(s)) else None
+
+
+def _descend(f, o: np.ndarray, steps: Sequence[float], lo: np.ndarray, hi: np.ndarray, axes: Sequence[int]
+             ) -> tuple[np.ndarray, float]:
+    """Coordinate descent of ``f`` from ``o`` within the box ``[lo, hi]``, one step size after the other."""
+    best = f(o)
+    for step in steps:
+        improved = True
+        while improved:
+            improved = False
+            for ax in axes:
+                for sign in (-1.0, 1.0):
+                    c = o.copy()
+                    c[ax] += sign * step
+                    if np.any(c < lo) or np.any(c > hi):
+                        continue
+                    v = f(c)
+                    if v < best - 1e-7:
+                        o, best, improved = c, v, True
+    return o, best
+
+
+def estimate_origin(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> np.ndarray | None:
+    """The position ``(3,)`` of a spinning LiDAR in the frame of its cloud ``xyz (P, 3)``, for a cloud published in
+    another frame than the sensor's (a vehicle frame with its origin on the ground); None when no point makes the
+    returns more ring-like than the cloud's origin does.
+
+    The axis ``(x, y)`` comes from the rings on the ground (:func:`_ground_axis`), refined by making the near-ground
+    returns most ring-like (:func:`_ringness`, which for ground rings does not depend on the height); the height is
+    then the most ring-like of 0.3-4 m above the ground (walls and objects at varying range tell it), and all three
+    are polished together. The search stays within ``origin_box_m`` of the axis estimate. Its limits: it needs ground
+    rings within 25 m (not a sensor in a tunnel, pointing at the sky, or indoors with no floor in view), a mount
+    whose spin axis is about vertical in the cloud's frame (rotation is not estimated), and it costs about half a
+    second per sweep (only sweeps whose rings do not form about their origin pay it).
+    """
+    xyz = np.asarray(xyz, np.float64)
+    xyz = xyz[np.isfinite(xyz).all(1)]
+    axis = _ground_axis(xyz)
+    if axis is None:
+        return None
+    sub = xyz[:: max(1, len(xyz) // cfg.origin_search_points)]
+    near = np.hypot(sub[:, 0] - axis[0], sub[:, 1] - axis[1]) < 25.0
+    if near.sum() < 100:
+        return None
+    zg = float(np.percentile(sub[near, 2], 20))
+    ground = sub[near & (np.abs(sub[:, 2] - zg) < 0.3)]
+    if len(ground) < 100:
+        return None
+    box = cfg.origin_box_m
+    o = np.array([axis[0], axis[1], zg + 1.5])
+    o, _ = _descend(lambda c: _ringness(ground, c), o, (0.4, 0.2, 0.1, 0.05),
+                    np.r_[axis - box, -np.inf], np.r_[axis + box, np.inf], (0, 1))
+    heights = zg + np.arange(0.3, 4.01, 0.2)
+    scores = [_ringness(sub, np.array([o[0], o[1], h])) for h in heights]
+    o[2] = heights[int(np.argmin(scores))]
+    o, best = _descend(lambda c: _ringness(sub, c), o, (0.1, 0.05, 0.025), o - 0.5, o + 0.5, (0, 1, 2))
+    at_zero = _ringness(sub, np.zeros(3))
+    return o if best < 0.5 * at_zero else None
+
+
+def _hidden_share(xyz: np.ndarray, o: np.ndarray, cfg: EdgeConfig, cell_deg: float = 0.3) -> float:
+    """Share of returns that lie behind a nearer return in the same direction (a cell of ``cell_deg``) as seen from
+    ``o``: near zero from where the returns were measured, large from a viewpoint on the ground or off to a side."""
+    rel = xyz - o
+    r = np.linalg.norm(rel, axis=1)
+    el, az = _angles(rel)
+    key = np.floor((el + 90.0) / cell_deg).astype(np.int64) * 100_000 + np.floor(
+        (np.degrees(az) + 180.0) / cell_deg).astype(np.int64)
+    _, inv = np.unique(key, return_inverse=True)
+    nearest = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(nearest, inv, r)
+    return float(np.mean(r > nearest[inv] * (1 + cfg.jump_rel) + cfg.jump_abs_m))
+
+
+def _viewpoint(xyz: np.ndarray, cfg: EdgeConfig) -> np.ndarray:
+    """A viewpoint for a cloud that is no ring scan (merged scanners, a vehicle frame): over a few candidate
+    ``(x, y)`` (the cloud's origin, the ground rings' axis) and heights of 0.5-4 m above the ground, the lowest
+    height whose share of hidden returns (:func:`_hidden_share`) is within 15 % of the best at that ``(x, y)``,
+    at the ``(x, y)`` with the fewest; the cloud's origin when there is no ground to stand on."""
+    sub = xyz[:: max(1, len(xyz) // cfg.origin_search_points)]
+    near = np.hypot(sub[:, 0], sub[:, 1]) < 25.0
+    if near.sum() < 100:
+        return np.zeros(3)
+    zg = float(np.percentile(sub[near, 2], 20))
+    seeds = [np.zeros(2)]
+    axis = _ground_axis(sub)
+    if axis is not None and np.hypot(*axis) < 25.0:
+        seeds.append(axis)
+    best = (math.inf, np.zeros(3))
+    for xy in seeds:
+        heights = zg + np.arange(0.5, 4.01, 0.5)
+        h = np.array([_hidden_share(sub, np.array([xy[0], xy[1], z]), cfg) for z in heights])
+        k = int(np.flatnonzero(h <= 1.15 * h.min())[0])
+        if h.min() < best[0]:
+            best = (float(h.min()), np.array([xy[0], xy[1], heights[k]]))
+    return best[1]
+
+
+# -- edge samples ------------------------------------------------------------------------------------------------------
+
+
+def _check_ring(ring: np.ndarray | None, n: int) -> np.ndarray | None:
+    """A per-point ring index as ``(P,) int64``; ShapeError / BadInputError when it cannot be one."""
+    if ring is None:
+        return None
+    ring = np.asarray(ring)
+    if ring.ndim != 1 or len(ring) != n:
+        raise ShapeError(f"ring must be one index per point, shape ({n},), got {ring.shape}")
+    if ring.dtype.kind == "f":
+        if not np.isfinite(ring).all() or np.any(ring != np.round(ring)):
+            raise BadInputError("ring must hold whole numbers (a laser index per point)")
+    elif ring.dtype.kind not in "iu":
+        raise BadInputError(f"ring must be an integer array (a laser index per point), got dtype {ring.dtype}")
+    if n and ring.min() < 0:
+        raise BadInputError(f"ring indices must be >= 0, got {ring.min()}")
+    return ring.astype(np.int64)
+
+
+def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig(), ring: np.ndarray | None = None,
+                origin: np.ndarray | None = None) -> LidarEdges:
+    """Edge samples (see the module doc) of a sweep ``points (P, >=3)`` (x, y, z[, intensity]), in the cloud's frame.
+
+    ``ring (P,)``: the cloud's per-point ring / laser index, when it has one. ``origin (3,)``: the sensor's position
+    in the cloud's frame when that is not the sensor's own (estimated when needed and not given, see
+    :func:`find_rings`). Rings come from :func:`find_rings`; a sweep without rings (merged scanners, a raster
+    scanner) falls back to a spherical range image about the viewpoint (:func:`_range_image_edges`).
+    """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise BadInputError(f"lidar_edges needs points of shape (P, >=3), got {points.shape}")
+    ring = _check_ring(ring, len(points))
+    if origin is not None:
+        origin = np.asarray(origin, np.float64)
+        if origin.shape != (3,) or not np.isfinite(origin).all():
+            raise BadInputError(f"origin must be a finite (3,) position, got {origin.tolist()}")
     xyz = points[:, :3].astype(np.float64)
     r = np.linalg.norm(xyz, axis=1)
     ok = np.isfinite(r) & (r > 1e-6)  # rings are found on every return (a firing order needs them all) ...
-    xyz, r = xyz[ok], r[ok]
+    if origin is not None:
+        ok &= np.linalg.norm(xyz - origin, axis=1) > 1e-6
+    xyz = xyz[ok]
     inten = points[ok, 3].astype(np.float64) if points.shape[1] > 3 else None
-    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8))
+    ring = None if ring is None else ring[ok]
+    o = np.zeros(3) if origin is None else origin
+    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8), origin=o)
     if len(xyz) < 10:
         return empty
-    ro = ring_order(xyz, cfg)
-    if ro is None:
-        return empty
-    order, ring = ro
+    scan = find_rings(xyz, cfg, ring, origin)
+    if scan is None:
+        return _range_image_edges(xyz, inten, cfg, o if origin is not None else _viewpoint(xyz, cfg))
+    o = scan.origin
+    rel = xyz - o
+    r = np.linalg.norm(rel, axis=1)
+    order, lab = scan.order, scan.ring
     far = r[order] > cfg.min_range_m  # ... edges only on the returns beyond min_range_m
-    order, ring = order[far], ring[far]
-    xyz, r = xyz[order], r[order]
-    d = xyz / r[:, None]
+    order, lab = order[far], lab[far]
+    out, kinds = _sequence_edges(rel[order], r[order], lab, None if inten is None else inten[order], cfg,
+                                 continuity=scan.method in _CLUSTERED, plane=False)
+    if not out:
+        return LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8), scan.method, scan.rings, o)
+    xyz_e = np.concatenate(out)
+    kind = np.concatenate(kinds)
+    return LidarEdges(xyz_e + o, kind, scan.method, scan.rings, o)
+
+
+def _sequence_edges(rel: np.ndarray, r: np.ndarray, ring: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfig,
+                    continuity: bool, plane: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Range-jump and intensity-edge samples (relative to the viewpoint) between consecutive returns of one ring
+    (``rel``, ``r``, ``ring`` in ring-then-azimuth order), as lists of arrays and their kinds (empty lists when no
+    two returns share a ring).
+
+    ``continuity``: a jump counts only where the near surface goes on (the near return's other neighbour is no jump
+    away), which rejects interleaved rings and single stray returns. ``plane``: neighbours whose elevations differ
+    (range-image rows) are no jump when the far return lies on the horizontal plane of the near one (the ground,
+    seen at grazing angles)."""
+    d = rel / r[:, None]
     cos = np.einsum("ij,ij->i", d[:-1], d[1:]).clip(-1.0, 1.0)
     step = np.arccos(cos)
     same_ring = ring[:-1] == ring[1:]
     if not same_ring.any():
-        return empty
+        return [], []
     max_step = cfg.neighbour_steps * float(np.median(step[same_ring]))
     nb = same_ring & (step <= max_step)
     a, b = np.flatnonzero(nb), np.flatnonzero(nb) + 1
@@ -173,21 +621,80 @@ def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> LidarEdge
     # range jumps: the near return is on the contour; the sample goes halfway to the far ray, at the near range
     a_near = rb - ra > np.maximum(cfg.jump_abs_m, cfg.jump_rel * ra)
     b_near = ra - rb > np.maximum(cfg.jump_abs_m, cfg.jump_rel * rb)
+    if plane:  # the far return on the near one's horizontal plane (below the viewpoint): the ground, no contour
+        za, zb = rel[a, 2], rel[b, 2]
+        below = (za < 0) & (zb < 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a_flat = below & (np.abs(rb * (1 - za / zb)) <= np.maximum(cfg.jump_abs_m, cfg.jump_rel * ra))
+            b_flat = below & (np.abs(ra * (1 - zb / za)) <= np.maximum(cfg.jump_abs_m, cfg.jump_rel * rb))
+        a_near &= ~a_flat
+        b_near &= ~b_flat
+    if continuity:
+        jump = np.zeros(len(r) - 1, bool)
+        jump[a] = a_near | b_near
+        smooth = np.r_[nb & ~jump, False]  # smooth[k]: k and k + 1 are neighbours on one surface
+        a_near &= np.r_[False, smooth][a]  # the near return a continues towards a - 1
+        b_near &= smooth[np.minimum(b, len(smooth) - 1)]  # the near return b continues towards b + 1
     for near, i, j, rn in ((a_near, a, b, ra), (b_near, b, a, rb)):
         m = d[i[near]] + d[j[near]]
         m /= np.linalg.norm(m, axis=1, keepdims=True)
         out.append(m * rn[near, None])
         kinds.append(np.zeros(int(near.sum()), np.uint8))
     if inten is not None:
-        inten = inten[order]
         li = np.log(np.maximum(inten, 0.0) + 1e-2 * max(float(np.percentile(inten, 99)), 1e-6))
         surface = np.abs(ra - rb) < cfg.same_surface_rel * np.minimum(ra, rb)
         tex = np.flatnonzero(surface & (np.abs(li[a] - li[b]) > math.log(cfg.intensity_ratio)))
         if len(tex) > cfg.max_intensity_samples:  # lane paint gives many; a strided subset keeps their spread
             tex = tex[np.linspace(0, len(tex) - 1, cfg.max_intensity_samples).round().astype(np.int64)]
-        out.append(0.5 * (xyz[a[tex]] + xyz[b[tex]]))
+        out.append(0.5 * (rel[a[tex]] + rel[b[tex]]))
         kinds.append(np.ones(len(tex), np.uint8))
-    return LidarEdges(np.concatenate(out), np.concatenate(kinds))
+    return out, kinds
+
+
+def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfig, o: np.ndarray) -> LidarEdges:
+    """Edge samples of a sweep that is no ring scan, from a spherical range image about the viewpoint ``o``.
+
+    Rows are bands of ``range_image_deg`` of elevation; in each, the nearest return per cell of the same width is
+    kept (a z-buffer: returns hidden from ``o`` behind a nearer one go) and returns are sorted by azimuth, the rows
+    taking the place of rings (neighbours at most ``range_image_gap_deg`` apart). Two grids, offset by half a row,
+    catch the neighbours a row boundary separates (samples found in both count once). Within a row, elevations differ
+    by up to a row: on the ground, seen at a grazing angle, that alone changes the range, so a far return on the near
+    one's horizontal plane is no jump; and a jump counts only where the near surface continues."""
+    rel = xyz - o
+    r = np.linalg.norm(rel, axis=1)
+    far = r > cfg.min_range_m
+    rel, r = rel[far], r[far]
+    inten = None if inten is None else inten[far]
+    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0, np.uint8), "range_image", 0, o)
+    if len(r) < 10:
+        return empty
+    el, az = _angles(rel)
+    az_deg = np.degrees(az)
+    cell = cfg.range_image_deg
+    col = np.floor((az_deg + 180.0) / cell).astype(np.int64)
+    out, kinds = [], []
+    for shift in (0.0, 0.5):
+        row = np.floor((el + 90.0) / cell + shift).astype(np.int64)
+        key = row * (col.max() + 2) + col
+        zb = np.lexsort((r, key))
+        first = np.r_[True, key[zb][1:] != key[zb][:-1]]
+        vis = zb[first]  # the nearest return of each cell
+        order = vis[np.lexsort((az[vis], row[vis]))]
+        o_i, k_i = _sequence_edges(rel[order], r[order], row[order], None if inten is None else inten[order], cfg,
+                                   continuity=True, plane=True)
+        out += o_i
+        kinds += k_i
+    if not out:
+        return empty
+    xyz_e, kind = np.concatenate(out), np.concatenate(kinds)
+    xyz_e, first = np.unique(xyz_e, axis=0, return_index=True)  # a pair both grids found, once
+    kind = kind[first]
+    geo = kind == 0
+    tex = np.flatnonzero(~geo)
+    if len(tex) > cfg.max_intensity_samples:
+        tex = tex[np.linspace(0, len(tex) - 1, cfg.max_intensity_samples).round().astype(np.int64)]
+    keep = np.r_[np.flatnonzero(geo), tex]
+    return LidarEdges(xyz_e[keep] + o, kind[keep], "range_image", 0, o)
 
 
 # ----------------------------------------------------------------------------------------------------------------------

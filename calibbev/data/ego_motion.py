@@ -25,6 +25,8 @@ import numpy as np
 from calibbev.geometry import matrix_to_quat, quat_to_matrix, se3_inverse
 
 META_KEY = "base_motion"
+#: ``frame.meta`` key of the reference LiDAR's previous sweep (a LidarSweep), when the reader has it
+PREVIOUS_SWEEP_KEY = "previous_sweep"
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
@@ -112,4 +114,4 @@ def motion_of(meta: Mapping, camera_id: str) -> np.ndarray | None:
     return None if m is None else np.asarray(m, np.float64)
 
 
-__all__ = ["META_KEY", "PoseTrack", "base_motion", "motion_of"]
+__all__ = ["META_KEY", "PREVIOUS_SWEEP_KEY", "PoseTrack", "base_motion", "motion_of"]

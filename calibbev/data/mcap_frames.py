@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calibbev.data.ego_motion import META_KEY, PoseTrack, base_motion
+from calibbev.data.ego_motion import META_KEY, PREVIOUS_SWEEP_KEY, PoseTrack, base_motion
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.data.image_scale import reduced_size
 from calibbev.data.mcap_decode import (
@@ -94,6 +94,9 @@ class _FramePass:
         self.sync = StreamSynchronizer([s.id for s in rig.cameras], ref, [s.id for s in rig.lidars], opt,
                                        self.report)
         self.frames = 0
+        # the latest reference sweeps by stamp (bounded), so a frame can carry the sweep before it: the engine
+        # registers the two when the log has no odometry (calibbev/engine/motion.py)
+        self.recent_sweeps: dict[int, CloudMessage] = {}
 
     # -- sensor matching -----------------------------------------------------------------------------------------------
 
@@ -294,6 +297,10 @@ class _FramePass:
         stamp, source = message_stamp(d, log_time, opt.stamp_source)
         rep.stamp_sources[source] += 1
         entry = Entry(stamp, log_time, d)
+        if b.sensor == self.ref and self.materialize and isinstance(d, CloudMessage):
+            self.recent_sweeps[stamp] = d
+            while len(self.recent_sweeps) > self.opt.max_pending_sweeps + 4:
+                del self.recent_sweeps[min(self.recent_sweeps)]
         if b.sensor == self.ref and self.sync.timing is None and isinstance(d, CloudMessage):
             span = point_time_span(d.data, d.layout, stamp)  # where the sweep begins, for the timing model
             entry.span_start_ns = None if span is None else span[0]
@@ -361,17 +368,33 @@ class _FramePass:
         for m in missing:
             rep.missing[m] += 1
         self._offsets(synced)
+        previous = self._previous_sweep(synced.sweep.stamp_ns)
         frame = Frame(
             timestamp_ns=synced.sweep.stamp_ns, images=images, clouds=clouds, gt_rig=self.gt_rig, index=self.frames,
             meta={"source": str(self.log.path), "log_time_ns": synced.sweep.log_time_ns,
                   "offsets_ns": {c: e.stamp_ns - synced.sweep.stamp_ns for c, e in synced.images.items()
                                  if c in images},
                   "topics": {s: self.bound.get(s) for s in [*clouds, *images]},
-                  **({META_KEY: {c: m.tolist() for c, m in motion.items()}} if motion else {})},
+                  **({META_KEY: {c: m.tolist() for c, m in motion.items()}} if motion else {}),
+                  **({PREVIOUS_SWEEP_KEY: previous} if previous is not None else {})},
         )
         rep.frames_synced += 1
         self.frames += 1
         return frame
+
+    def _previous_sweep(self, stamp: int) -> LidarSweep | None:
+        """The reference sweep just before ``stamp`` when it is at most 1.5 sweep periods earlier (decoded now; None
+        when there is none, it is farther, or it does not decode)."""
+        earlier = [s for s in self.recent_sweeps if s < stamp]
+        period = self.sync.timing.period_ns if self.sync.timing is not None else None
+        if not earlier or period is None or stamp - max(earlier) > 1.5 * period:
+            return None
+        s = max(earlier)
+        try:
+            pts = self.recent_sweeps[s].points(self.opt.drop_origin_points)
+        except MessageDecodeError:
+            return None
+        return LidarSweep(pts, s) if pts.shape[0] else None
 
     def _offsets(self, synced: SyncedSet) -> None:
         for sid, e in [*synced.images.items(), *synced.clouds.items()]:

@@ -38,6 +38,8 @@ from calibbev.engine.inference import (
     prepare,
     run_network,
 )
+from calibbev.engine.motion import describe as describe_motion
+from calibbev.engine.motion import fill_motion
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, at_working_resolution, frames_of
@@ -238,7 +240,10 @@ def _edge_inputs(run: _Run, inputs: list[FrameInput], lid: str, warnings: list[s
         return [], {}
     with run.timings("edge_align_s"):
         idx = spread_indices(len(inputs), opts.edge_frames)
-        frames = edge_frames(run.rig, inputs, idx, lid)
+        used = fill_motion([inputs[i].frame for i in idx], lid, run.rig.base_T(lid), opts.ego_motion)
+        if (line := describe_motion(used)) is not None:
+            warnings.append(line)
+        frames = edge_frames(run.rig, inputs, idx, lid, use_motion=opts.ego_motion != "off")
     contours = {i: ef.samples for i, ef in zip(idx, frames, strict=True)}
     n_samples = sum(len(ef.samples) for ef in frames)
     if n_samples < opts.edge_min_samples:

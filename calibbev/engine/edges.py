@@ -114,7 +114,8 @@ def no_evidence(prior: np.ndarray, why: str) -> EdgeOutcome:
     return EdgeOutcome("inconclusive", why, prior, None, None, None)
 
 
-def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str) -> list[EdgeFrame]:
+def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str, use_motion: bool = True
+                ) -> list[EdgeFrame]:
     out = []
     for i in idx:
         f = inputs[i].frame
@@ -124,7 +125,8 @@ def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str) ->
             assert intr is not None
             maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image)
         out.append(EdgeFrame(lidar_edges(f.clouds[lid].points), maps))
-        out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
+        if use_motion:
+            out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
     return out
 
 

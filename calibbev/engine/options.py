@@ -34,6 +34,10 @@ class CalibrationOptions(ConfigModel):
     # cameras wider than this are decoded and processed at a power-of-two reduction (1/2, 1/4, 1/8) with exactly
     # scaled intrinsics (calibbev.data.image_scale); pixel quantities (evidence_tau_px, overlays) are at that size
     max_image_width: int | None = Field(1280, ge=64)
+    # the rig's motion between a sweep and each camera's capture (calibbev/engine/motion.py): 'auto' = the log's
+    # odometry, else registering each edge frame's sweep to the previous one; 'odometry' = only from odometry;
+    # 'off' = cameras taken as captured at the sweep
+    ego_motion: Literal["auto", "odometry", "off"] = "auto"
     min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     per_camera_frames: int = Field(8, ge=1)  # frames used for the per-camera estimates and image scores

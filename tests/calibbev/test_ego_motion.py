@@ -137,3 +137,62 @@ def test_motion_makes_the_true_rig_fit_a_moving_log_better():
         errs[name] = math.degrees(math.acos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
     assert costs["with"] < 0.9 * costs["without"], costs
     assert errs["with"] < errs["without"] and errs["with"] < 0.2, errs
+
+
+def test_scaled_motion_is_constant_velocity():
+    from calibbev.engine.motion import scaled_motion
+
+    step = _arc(0.1)  # 1 m and 0.03 rad in 0.1 s
+    np.testing.assert_allclose(scaled_motion(step, 1.0), step, atol=1e-12)
+    np.testing.assert_allclose(scaled_motion(step, 0.0), np.eye(4), atol=1e-12)
+    half = scaled_motion(step, 0.5)
+    np.testing.assert_allclose(half[:3, :3], _arc(0.05)[:3, :3], atol=1e-12)  # the rotation exactly
+    assert np.linalg.norm(half[:3, 3] - _arc(0.05)[:3, 3]) < 0.01  # the translation to first order in the yaw
+    np.testing.assert_allclose(scaled_motion(step, -1.0)[:3, :3], step[:3, :3].T, atol=1e-12)
+
+
+def test_registration_measures_the_motion_when_the_log_has_no_odometry(tmp_path, rig):
+    """Without /tf, the reader hands each frame its previous sweep and the engine registers the two: the motion
+    each camera gets matches the simulator's own poses."""
+    from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
+    from calibbev.engine.motion import fill_motion, frame_motion
+
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5))
+    frames = list(simulate(rig, 4, 5, cfg))
+    got = list(iter_frames(open_log(write_log(tmp_path / "noodom.mcap", rig, frames)), rig))
+    assert PREVIOUS_SWEEP_KEY not in got[0].meta  # the first sweep has none before it
+    for g in got[1:]:
+        assert g.meta[PREVIOUS_SWEEP_KEY].stamp_ns == g.timestamp_ns - 100_000_000
+    pose_at = {f.timestamp_ns: np.array(f.meta["world_T_rig"]) for f in frames}
+    for f in frames:
+        pose_at.update({f.images[c].stamp_ns: np.array(T) for c, T in f.meta["camera_world_T_rig"].items()})
+    L = rig.base_T("lidar_top")
+    for g in got[1:]:
+        motion, source = frame_motion(g, "lidar_top", L)
+        assert source == "registration"
+        for c, M in motion.items():
+            want = se3_inverse(pose_at[g.images[c].stamp_ns]) @ pose_at[g.timestamp_ns]
+            assert np.linalg.norm(M[:3, 3] - want[:3, 3]) < 0.03, (c, M[:3, 3], want[:3, 3])
+            d = M[:3, :3].T @ want[:3, :3]
+            assert math.degrees(math.acos(np.clip((np.trace(d) - 1) / 2, -1, 1))) < 0.1
+    used = fill_motion(got, "lidar_top", L)
+    assert used == {"registration": 3, "no_previous_sweep": 1}
+    assert all(META_KEY in g.meta for g in got[1:])
+    assert fill_motion(got, "lidar_top", L, "off") == {}
+    bare = list(iter_frames(open_log(tmp_path / "noodom.mcap"), rig))
+    assert fill_motion(bare, "lidar_top", L, "odometry") == {"no_odometry": 4}
+
+
+def test_registration_refuses_what_it_cannot_trust(rig):
+    from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
+    from calibbev.data.frame import LidarSweep
+    from calibbev.engine.motion import frame_motion
+
+    cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth")
+    f = list(simulate(rig, 1, 6, cfg))[0]
+    f.meta[PREVIOUS_SWEEP_KEY] = LidarSweep(np.zeros((20, 4), np.float32) + 1, f.timestamp_ns - 100_000_000)
+    assert frame_motion(f, "lidar_top", rig.base_T("lidar_top")) == ({}, "registration_failed")  # too few points
+    f.meta.pop(PREVIOUS_SWEEP_KEY)
+    assert frame_motion(f, "lidar_top", rig.base_T("lidar_top"))[1] == "no_previous_sweep"
+    at = list(simulate(rig, 1, 6, SimConfig(lidar=SMALL_LIDAR)))[0]  # cameras at the sweep: nothing to do
+    assert frame_motion(at, "lidar_top", rig.base_T("lidar_top")) == ({}, "at_sweep")
