@@ -189,10 +189,10 @@ def test_registration_refuses_what_it_cannot_trust(rig):
     from calibbev.engine.motion import frame_motion
 
     cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth")
-    f = list(simulate(rig, 1, 6, cfg))[0]
+    f = next(iter(simulate(rig, 1, 6, cfg)))
     f.meta[PREVIOUS_SWEEP_KEY] = LidarSweep(np.zeros((20, 4), np.float32) + 1, f.timestamp_ns - 100_000_000)
     assert frame_motion(f, "lidar_top", rig.base_T("lidar_top")) == ({}, "registration_failed")  # too few points
     f.meta.pop(PREVIOUS_SWEEP_KEY)
     assert frame_motion(f, "lidar_top", rig.base_T("lidar_top"))[1] == "no_previous_sweep"
-    at = list(simulate(rig, 1, 6, SimConfig(lidar=SMALL_LIDAR)))[0]  # cameras at the sweep: nothing to do
+    at = next(iter(simulate(rig, 1, 6, SimConfig(lidar=SMALL_LIDAR))))  # cameras at the sweep: nothing to do
     assert frame_motion(at, "lidar_top", rig.base_T("lidar_top")) == ({}, "at_sweep")

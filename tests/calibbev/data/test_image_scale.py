@@ -146,7 +146,7 @@ def test_broken_jpeg_at_reduction_is_a_decode_error(tmp_path, rig_small):
     from calibbev.data.files import decode_image_bytes
     from calibbev.errors import CorruptFileError
 
-    ok, buf = cv2.imencode(".jpg", np.zeros((75, 101, 3), np.uint8))
+    _, buf = cv2.imencode(".jpg", np.zeros((75, 101, 3), np.uint8))
     data = buf.tobytes()
     broken = data[:200] + b"\x00" * 50 + data[-2:]  # a JPEG with its scan data gone
     with pytest.raises(CorruptFileError):
