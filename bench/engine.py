@@ -81,7 +81,7 @@ def main() -> None:
             res = calibrate(rig, McapSource(path=log), opts, model=model, artifacts_dir=Path(tmp) / "overlays")
             runs.append((time.perf_counter() - t, res))
     res = runs[0][1]
-    used = res.lidars[0].frames_used + res.lidars[0].frames_rejected
+    used = res.frames_total  # frames read and synced end to end (the stages work on a spread subset: work_frames)
     print(f"precision {res.model.precision}, batch size {model.batch_size}, per-camera frames "
           f"{opts.per_camera_frames}, edge alignment {opts.edge_align} ({opts.edge_frames} frames)")
     print("\n| frames | wall s | frames/s | threads | per-camera | " + " | ".join(res.timings_s) + " |")

@@ -155,6 +155,10 @@ def calibrate(
 def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarResult, list[str]]:
     """The stages for one LiDAR; returns its result and the overlay files written."""
     warnings: list[str] = []
+    opts = run.opts
+    if opts.work_frames is not None:
+        frames = [frames[i] for i in spread_indices(len(frames), max(opts.work_frames, opts.edge_frames,
+                                                                      opts.per_camera_frames))]
     with run.timings("preprocess_s"):
         inputs = prepare(run.lm, run.rig, frames, lid, run.opts.seed)
     if not inputs:

@@ -31,6 +31,10 @@ class CalibrationOptions(ConfigModel):
     refine: bool = Field(True, description="run the fine (explicit) stage after the coarse one")
     # explicit steps; 1 = the two-stage network (docs/RESULTS.md has the measurement behind the default)
     refine_iterations: int = Field(1, ge=1, le=10)
+    # frames each LiDAR's stages work on, spread over the selected frames (at least edge_frames and
+    # per_camera_frames; None: all): the decision scores edge_frames frames, and the network's estimate over more
+    # frames is only a candidate, so running it on every selected frame of a long HD log buys time, not accuracy
+    work_frames: int | None = Field(16, ge=1)
     # cameras wider than this are decoded and processed at a power-of-two reduction (1/2, 1/4, 1/8) with exactly
     # scaled intrinsics (calibbev.data.image_scale); pixel quantities (evidence_tau_px, overlays) are at that size
     max_image_width: int | None = Field(1280, ge=64)
