@@ -11,7 +11,7 @@ from calibbev.data.mcap_decode import CloudLayout, PointField, point_time_span
 from calibbev.data.mcap_frames import iter_frames, sync
 from calibbev.data.mcap_log import open_log
 from calibbev.data.mcap_sync import Entry, StreamSynchronizer, SyncOptions, SyncReport
-from calibbev.data.mcap_write import McapLogWriter
+from calibbev.data.mcap_write import write_log
 from calibbev.data.sweep_timing import estimate_period, place_group, sensor_phase
 from tests.calibbev.data.mcap_testlib import T0, make_frames, small_rig
 
@@ -133,11 +133,7 @@ def test_an_explicit_tolerance_is_a_nearest_stamp_match():
 def _log(tmp_path, rig, fire_ms, n=8):
     offs = {c.id: fire_ms[k % len(fire_ms)] * MS for k, c in enumerate(rig.cameras)}
     frames = make_frames(rig, n, seed=3, cam_offsets_ns=offs)
-    path = tmp_path / "surround.mcap"
-    with McapLogWriter(path, rig) as w:
-        for f in frames:
-            w.write_frame(f)
-    return path, frames
+    return write_log(tmp_path / "surround.mcap", rig, frames), frames
 
 
 def test_surround_log_syncs_every_frame_by_default(tmp_path, rig):
@@ -165,11 +161,7 @@ def test_frame_lacking_a_camera_keeps_the_others(tmp_path, rig):
     lacking = rig.cameras[1].id
     frames[4] = Frame(frames[4].timestamp_ns, {c: im for c, im in frames[4].images.items() if c != lacking},
                       frames[4].clouds, index=4)
-    path = tmp_path / "p.mcap"
-    with McapLogWriter(path, rig) as w:
-        for f in frames:
-            w.write_frame(f)
-    log = open_log(path)
+    log = open_log(write_log(tmp_path / "p.mcap", rig, frames))
     got = list(iter_frames(log, rig))
     assert len(got) == 8 and lacking not in got[4].images and len(got[4].images) == len(rig.cameras) - 1
     assert log.sync_report.skipped["cameras"] == {f"missing:{lacking}": 1}
