@@ -3,12 +3,22 @@
 The network's estimate is coarse (docs/MODEL_CARD.md); this stage polishes it with a classical, targetless objective
 in the spirit of Levinson & Thrun (RSS 2013), solved as a robust least-squares problem:
 
-- **LiDAR edges** (:func:`lidar_edges`): the sweep is split into rings (clusters of elevation angle) and each ring is
-  sorted by azimuth. Between azimuth neighbours, a range jump marks an occluding contour: the sample is put halfway
-  between the two rays, at the near range, which is where the silhouette lies (unbiased to half a step). An intensity
-  jump on a continuous surface (lane paint on asphalt) marks a texture edge: the sample is the midpoint of the two
-  returns. Only neighbours within a ring are compared: rings are far apart in elevation, so vertical neighbours on
-  the ground would give false "jumps" at every grazing return.
+- **LiDAR edges** (:func:`lidar_edges`): the sweep is split into rings (:func:`find_rings`) and each ring is sorted by
+  azimuth. Between azimuth neighbours, a range jump marks an occluding contour: the sample is put halfway between
+  the two rays, at the near range, which is where the silhouette lies (unbiased to half a step). An intensity jump on
+  a continuous surface (lane paint on asphalt) marks a texture edge: the sample is the midpoint of the two returns.
+  Only neighbours within a ring are compared: rings are far apart in elevation, so vertical neighbours on the
+  ground would give false "jumps" at every grazing return. Rings come, in this order of preference, from the
+  cloud's own ring field (``ring``, ``laser_id``, ``channel``, ``line``; ``LidarSweep.ring`` of
+  :mod:`calibbev.data.frame`), the histogram of elevation angles (clean rings), the stored order (scan rows,
+  firing columns), or elevation clusters per azimuth sector tracked around the turn (non-uniform beam spacing,
+  per-laser smear, any point order, dropped returns). Ring geometry is about the sensor's ``origin`` in the cloud's
+  frame: given, or, for a cloud in another frame (a vehicle frame with its origin on the ground) whose rings do not
+  form about its origin, estimated (:func:`estimate_origin`: the axis from the ground rings, the height that makes
+  the returns most ring-like). A cloud that is no ring scan (merged raster scanners) falls back to a spherical range
+  image about an estimated viewpoint, rows taking the place of rings. Samples are returned in the cloud's frame,
+  with the method, the ring count and the origin used (:class:`LidarEdges`). docs/RESULTS.md, "LiDAR rings from any
+  spinning LiDAR", has the measurements.
 - **Image edges** (:func:`edge_map`): Canny edges, and their Euclidean distance transform ``D`` (pixels) with its
   gradient.
 - **Objective** (:func:`align`): over frames f, cameras c and samples p, minimise
@@ -95,7 +105,7 @@ class LidarEdges:
 class RingScan:
     """Rings of a sweep (:func:`find_rings`): ``order`` (indices of the points used, sorted by ring then azimuth),
     ``ring`` (each sorted point's ring label), the ``method`` that found them, the ``origin (3,)`` their geometry is
-    about (in the cloud's frame) and ``rings`` (how many labels)."""
+    about (in the cloud's frame) and ``rings`` (how many cross a direction, :func:`_count_rings`)."""
 
     order: np.ndarray
     ring: np.ndarray
@@ -129,30 +139,45 @@ def find_rings(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig(), ring: np.ndarray
     """The rings of a sweep ``xyz (P, 3)`` (cloud frame), in this order of preference:
 
     1. ``ring``, the per-point ring / laser index of the cloud (PointCloud2 ``ring``...), unless its rings are not
-       rings (their azimuth neighbours are not mostly level: a field of zeros, a field of something else);
+       rings (their azimuth neighbours are not mostly level: a field of zeros, a field of something else); when
+       ``origin`` is not given and each ring's elevation varies along it by more than 0.3 of the ring spacing, about
+       the origin of :func:`estimate_origin` if the rings are tighter about it;
     2. runs of occupied bins in the histogram of elevation angles (:func:`_elevation_rings`: clean rings, the
        stored order does not matter);
-    3. elevation clusters per azimuth sector, tracked from sector to sector (:func:`_sector_rings`: non-uniform
-       beam spacing, per-laser smear that varies with azimuth, tilted mounts, points in any order);
-    4. the stored order as scan rows (:func:`_scan_rows`) or firing columns (:func:`_firing_columns`);
-    5. when ``origin`` is not given and none of these hold about the cloud's origin: 2 and 3 again about the
+    3. the stored order as scan rows (:func:`_scan_rows`) or firing columns (:func:`_firing_columns`): when it
+       passes their checks it gives each laser exactly (KITTI's rows, nuScenes' columns);
+    4. elevation clusters per azimuth sector, tracked from sector to sector (:func:`_sector_rings`: non-uniform
+       beam spacing, per-laser smear that varies with azimuth, tilted mounts, points in any order, dropped returns);
+    5. when ``origin`` is not given and none of these hold about the cloud's origin: 2 and 4 again about the
        sensor's origin estimated by :func:`estimate_origin` (a cloud published in a vehicle frame).
 
     Elevations and azimuths are about ``origin (3,)`` (the sensor's position in the cloud's frame; the cloud's
     origin when None). None when no ring is found (a sweep that is no ring scan).
     """
     xyz = np.asarray(xyz, np.float64)
+    ring = _check_ring(ring, len(xyz))
     o = np.zeros(3) if origin is None else np.asarray(origin, np.float64).reshape(3)
     rel = xyz - o
     el, az = _angles(rel)
     if ring is not None:
-        found = _ring_field(rel, el, az, cfg, np.asarray(ring))
+        found = _ring_field(rel, el, az, cfg, ring)
         if found is not None:
-            return RingScan(*found, "ring_field", o, len(np.unique(found[1])))
-    for method in (_elevation_rings, _sector_rings, _scan_rows, _firing_columns):
+            if origin is None and cfg.origin_search and len(xyz) >= 1000:
+                spread, spacing = _ring_spread(el[found[0]], az[found[0]], found[1])
+                if spread > 0.3 * spacing:  # each ring's elevation varies: the cloud is not about its sensor
+                    est = estimate_origin(xyz, cfg)
+                    if est is not None:
+                        rel_e = xyz - est
+                        el_e, az_e = _angles(rel_e)
+                        found_e = _ring_field(rel_e, el_e, az_e, cfg, ring)
+                        if found_e is not None and \
+                                _ring_spread(el_e[found_e[0]], az_e[found_e[0]], found_e[1])[0] < 0.5 * spread:
+                            o, el, az, found = est, el_e, az_e, found_e
+            return RingScan(*found, "ring_field", o, _count_rings(az[found[0]], found[1]))
+    for method in _RING_METHODS:
         found = method(rel, el, az, cfg)
         if found is not None:
-            return RingScan(*found, _METHOD_NAMES[method.__name__], o, _count_rings(found[1]))
+            return RingScan(*found, _METHOD_NAMES[method.__name__], o, _count_rings(az[found[0]], found[1]))
     if origin is None and cfg.origin_search and len(xyz) >= 1000:
         est = estimate_origin(xyz, cfg)
         if est is not None:
@@ -161,17 +186,40 @@ def find_rings(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig(), ring: np.ndarray
             for method in (_elevation_rings, _sector_rings):
                 found = method(rel, el, az, cfg)
                 if found is not None:
-                    return RingScan(*found, _METHOD_NAMES[method.__name__], est, _count_rings(found[1]))
+                    return RingScan(*found, _METHOD_NAMES[method.__name__], est,
+                                    _count_rings(az[found[0]], found[1]))
     return None
 
 
-def _count_rings(ring: np.ndarray) -> int:
-    """Labels holding at least an eighth of a typical ring's points (a ring broken by a gap counts once per piece,
-    noise labels not at all)."""
+def _count_rings(az: np.ndarray, ring: np.ndarray) -> int:
+    """Rings crossing a direction: the median, over 5° azimuth sectors, of the ring labels among their returns (the
+    same count whichever method labelled them, however often a ring is broken into pieces)."""
     if not len(ring):
         return 0
-    _, counts = np.unique(ring, return_counts=True)
-    return int((counts >= max(3.0, float(np.median(counts[counts >= np.percentile(counts, 50)])) / 8)).sum())
+    sec = np.floor((az + np.pi) / math.radians(5.0)).astype(np.int64)
+    pairs = np.unique(sec * (int(ring.max()) + 1) + ring)
+    return int(np.median(np.bincount(pairs // (int(ring.max()) + 1))[np.unique(sec)]))
+
+
+def _ring_spread(el: np.ndarray, az: np.ndarray, ring: np.ndarray) -> tuple[float, float]:
+    """``(spread, spacing)`` of labelled rings (deg): the 75th percentile over (ring, 10° of azimuth) groups of the
+    10-90 % elevation range in the group, and the median spacing between the rings' median elevations. About the
+    sensor's origin the spread is a small share of the spacing; about another point a ring's elevation varies with
+    range."""
+    step = max(1, len(el) // 20000)
+    el, az, ring = el[::step], az[::step], ring[::step]
+    group = ring * 36 + np.minimum(((az + np.pi) / (2 * np.pi) * 36).astype(np.int64), 35)
+    srt = np.lexsort((el, group))
+    e, g = el[srt], group[srt]
+    _, first, cnt = np.unique(g, return_index=True, return_counts=True)
+    big = cnt >= 5
+    if not big.any():
+        return 0.0, math.inf
+    first, cnt = first[big], cnt[big]
+    spread = e[first + (0.9 * (cnt - 1)).astype(np.int64)] - e[first + (0.1 * (cnt - 1)).astype(np.int64)]
+    medians = np.sort([np.median(el[ring == k]) for k in np.unique(ring)])
+    spacing = float(np.median(np.diff(medians))) if len(medians) > 1 else math.inf
+    return float(np.percentile(spread, 75)), spacing
 
 
 def _level_share(rel: np.ndarray, el: np.ndarray, ring: np.ndarray) -> float:
@@ -277,11 +325,12 @@ def _sector_rings(rel: np.ndarray, el: np.ndarray, az: np.ndarray, cfg: EdgeConf
     Returns beyond ``min_range_m`` are split into azimuth sectors of about ``sector_points`` returns; in each, the
     sorted elevations break into clusters where a gap exceeds the threshold of :func:`_plateau_gap` (adapted to the
     sweep: 0.001° for exact rings, a few hundredths of a degree for KITTI's smeared ones). Clusters are linked into
-    rings sector by sector, starting from the sector with the most clusters: a cluster continues the nearest ring
-    seen in the last eighth of a turn when it is within ``track_tol`` of the spacing to the neighbouring rings and
-    clusters (at most ``track_tol_max_deg``), else it starts a ring. A ring's elevation may thus drift along the
-    turn (per-laser smear, a tilted mount, motion) as long as it drifts less than ``track_tol`` of the spacing per
-    sector. Accepted when the plateau's slope is at most ``max_plateau_slope``, it has at most ``max_rings`` rings,
+    rings sector by sector, starting from the sector with the most clusters (:func:`_track`): a cluster continues
+    the nearest ring seen in the last two sectors, else the nearest seen in the last eighth of a turn, when it is
+    within ``track_tol`` of that ring's spacing to its neighbours (at most ``track_tol_max_deg``); else it starts a
+    ring. A ring's elevation may thus drift along the turn (per-laser smear, a tilted mount, motion) by less than
+    ``track_tol`` of the spacing per sector, and a ring split in a sector (two clusters close to it) stays one.
+    Accepted when the plateau's slope is at most ``max_plateau_slope``, it has at most ``max_rings`` rings,
     ``min_ring_share`` of the returns are in rings and as many azimuth neighbours are level."""
     idx = np.flatnonzero(np.linalg.norm(rel, axis=1) > cfg.min_range_m)
     n = len(idx)
@@ -332,17 +381,13 @@ def _track(cen: np.ndarray, csec: np.ndarray, cnt: np.ndarray, n_sec: int, cfg: 
             continue
         c = cen[a:b]
         lab = np.full(b - a, -1, np.int64)
-        active = np.flatnonzero(step - tr_last <= stale)
-        if len(active):
-            srt = np.argsort(tr_el[active])
-            act, ae = active[srt], tr_el[active][srt]
-            sp_t = _spacing(ae)
-            j = np.searchsorted(ae, c).clip(1, len(ae)) - 1
-            j2 = np.minimum(j + 1, len(ae) - 1)
-            near = np.where(np.abs(c - ae[j2]) < np.abs(c - ae[j]), j2, j)
-            tol = np.minimum(cfg.track_tol * np.minimum(sp_t[near], _spacing(c)), cfg.track_tol_max_deg)
-            ok = np.abs(c - ae[near]) < tol
-            lab[ok] = act[near[ok]]
+        age = step - tr_last
+        for live in (age <= 2, (age > 2) & (age <= stale)):  # rings seen just now first, then those seen a while ago
+            free = lab < 0
+            cand = np.flatnonzero(live & ~np.isin(np.arange(len(tr_el)), lab))
+            if not free.any() or not len(cand):
+                continue
+            lab[free] = _nearest_ring(c[free], tr_el, cand, _spacing(c)[free], cfg)
         new = lab < 0
         if new.any():
             m = int(new.sum())
@@ -358,6 +403,22 @@ def _track(cen: np.ndarray, csec: np.ndarray, cnt: np.ndarray, n_sec: int, cfg: 
     return label
 
 
+def _nearest_ring(c: np.ndarray, tr_el: np.ndarray, cand: np.ndarray, sp_c: np.ndarray, cfg: EdgeConfig
+                  ) -> np.ndarray:
+    """For clusters at elevations ``c`` (sorted), the ring of ``cand`` (indices into ``tr_el``) each continues, or
+    -1: the nearest one, when nearer than ``track_tol`` of that ring's spacing to its neighbours among ``cand`` (of
+    the clusters' own spacing ``sp_c`` for a lone ring), and than ``track_tol_max_deg``."""
+    srt = np.argsort(tr_el[cand])
+    act, ae = cand[srt], tr_el[cand][srt]
+    sp_t = _spacing(ae)
+    j = np.searchsorted(ae, c).clip(1, len(ae)) - 1
+    j2 = np.minimum(j + 1, len(ae) - 1)
+    near = np.where(np.abs(c - ae[j2]) < np.abs(c - ae[j]), j2, j)
+    sp = np.where(np.isfinite(sp_t[near]), sp_t[near], sp_c)
+    ok = np.abs(c - ae[near]) < np.minimum(cfg.track_tol * sp, cfg.track_tol_max_deg)
+    return np.where(ok, act[near], -1)
+
+
 def _spacing(v: np.ndarray) -> np.ndarray:
     """Distance of each value of a sorted array to its nearest neighbour (inf when alone)."""
     sp = np.full(len(v), np.inf)
@@ -366,6 +427,10 @@ def _spacing(v: np.ndarray) -> np.ndarray:
         sp[:-1] = d
         sp[1:] = np.minimum(sp[1:], d)
     return sp
+
+
+#: ring methods about a given viewpoint, in order of preference (see :func:`find_rings`)
+_RING_METHODS = (_elevation_rings, _scan_rows, _firing_columns, _sector_rings)
 
 
 # -- the sensor's origin -----------------------------------------------------------------------------------------------
@@ -456,8 +521,8 @@ def _descend(f, o: np.ndarray, steps: Sequence[float], lo: np.ndarray, hi: np.nd
 
 def estimate_origin(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> np.ndarray | None:
     """The position ``(3,)`` of a spinning LiDAR in the frame of its cloud ``xyz (P, 3)``, for a cloud published in
-    another frame than the sensor's (a vehicle frame with its origin on the ground); None when no point makes the
-    returns more ring-like than the cloud's origin does.
+    another frame than the sensor's (a vehicle frame with its origin on the ground); None when the search finds no
+    ring-like viewpoint. Whether rings do form about it is for the caller to check (:func:`find_rings` does).
 
     The axis ``(x, y)`` comes from the rings on the ground (:func:`_ground_axis`), refined by making the near-ground
     returns most ring-like (:func:`_ringness`, which for ground rings does not depend on the height); the height is
@@ -488,8 +553,7 @@ def estimate_origin(xyz: np.ndarray, cfg: EdgeConfig = EdgeConfig()) -> np.ndarr
     scores = [_ringness(sub, np.array([o[0], o[1], h])) for h in heights]
     o[2] = heights[int(np.argmin(scores))]
     o, best = _descend(lambda c: _ringness(sub, c), o, (0.1, 0.05, 0.025), o - 0.5, o + 0.5, (0, 1, 2))
-    at_zero = _ringness(sub, np.zeros(3))
-    return o if best < 0.5 * at_zero else None
+    return o if best < 0.3 else None
 
 
 def _hidden_share(xyz: np.ndarray, o: np.ndarray, cfg: EdgeConfig, cell_deg: float = 0.3) -> float:
@@ -509,8 +573,12 @@ def _hidden_share(xyz: np.ndarray, o: np.ndarray, cfg: EdgeConfig, cell_deg: flo
 def _viewpoint(xyz: np.ndarray, cfg: EdgeConfig) -> np.ndarray:
     """A viewpoint for a cloud that is no ring scan (merged scanners, a vehicle frame): over a few candidate
     ``(x, y)`` (the cloud's origin, the ground rings' axis) and heights of 0.5-4 m above the ground, the lowest
-    height whose share of hidden returns (:func:`_hidden_share`) is within 15 % of the best at that ``(x, y)``,
-    at the ``(x, y)`` with the fewest; the cloud's origin when there is no ground to stand on."""
+    height whose share of hidden returns (:func:`_hidden_share`) is at most twice the least at that ``(x, y)``
+    (below the scanners, hiding falls steeply with height; above them, slowly: from high up everything is in
+    view), at the ``(x, y)`` with the fewest hidden there. Where even from 0.5 m above the ground hardly a return
+    (1 %) hides another, the scene tells no height and 1.8 m (a roof mount) is taken. The cloud's origin when there
+    is no ground to stand on. A heuristic: merged scanners have no single viewpoint, and the samples are contours
+    as seen from this one."""
     sub = xyz[:: max(1, len(xyz) // cfg.origin_search_points)]
     near = np.hypot(sub[:, 0], sub[:, 1]) < 25.0
     if near.sum() < 100:
@@ -522,11 +590,15 @@ def _viewpoint(xyz: np.ndarray, cfg: EdgeConfig) -> np.ndarray:
         seeds.append(axis)
     best = (math.inf, np.zeros(3))
     for xy in seeds:
-        heights = zg + np.arange(0.5, 4.01, 0.5)
+        heights = zg + np.arange(0.5, 4.01, 0.25)
         h = np.array([_hidden_share(sub, np.array([xy[0], xy[1], z]), cfg) for z in heights])
-        k = int(np.flatnonzero(h <= 1.15 * h.min())[0])
-        if h.min() < best[0]:
-            best = (float(h.min()), np.array([xy[0], xy[1], heights[k]]))
+        if h[0] < 0.01:  # hardly anything hides anything even from low down: no height to tell, a roof mount's
+            z = zg + 1.8
+        else:  # the knee: hiding falls steeply up to the scanners
+            z = heights[int(np.flatnonzero(h <= max(2.0 * h.min(), h.min() + 0.005))[0])]
+        score = _hidden_share(sub, np.array([xy[0], xy[1], z]), cfg)
+        if score < best[0]:
+            best = (score, np.array([xy[0], xy[1], z]))
     return best[1]
 
 
@@ -598,13 +670,15 @@ def lidar_edges(points: np.ndarray, cfg: EdgeConfig = EdgeConfig(), ring: np.nda
 
 
 def _sequence_edges(rel: np.ndarray, r: np.ndarray, ring: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfig,
-                    continuity: bool, plane: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
+                    continuity: bool, plane: bool, both_sides: bool = False
+                    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Range-jump and intensity-edge samples (relative to the viewpoint) between consecutive returns of one ring
     (``rel``, ``r``, ``ring`` in ring-then-azimuth order), as lists of arrays and their kinds (empty lists when no
     two returns share a ring).
 
     ``continuity``: a jump counts only where the near surface goes on (the near return's other neighbour is no jump
-    away), which rejects interleaved rings and single stray returns. ``plane``: neighbours whose elevations differ
+    away), which rejects interleaved rings and single stray returns; with ``both_sides`` the far surface must go on
+    too. ``plane``: neighbours whose elevations differ
     (range-image rows) are no jump when the far return lies on the horizontal plane of the near one (the ground,
     seen at grazing angles)."""
     d = rel / r[:, None]
@@ -633,8 +707,12 @@ def _sequence_edges(rel: np.ndarray, r: np.ndarray, ring: np.ndarray, inten: np.
         jump = np.zeros(len(r) - 1, bool)
         jump[a] = a_near | b_near
         smooth = np.r_[nb & ~jump, False]  # smooth[k]: k and k + 1 are neighbours on one surface
-        a_near &= np.r_[False, smooth][a]  # the near return a continues towards a - 1
-        b_near &= smooth[np.minimum(b, len(smooth) - 1)]  # the near return b continues towards b + 1
+        before = np.r_[False, smooth]  # before[k]: k - 1 and k are
+        a_near &= before[a]  # the near return a continues towards a - 1
+        b_near &= smooth[b]  # the near return b continues towards b + 1
+        if both_sides:  # and the far return goes on beyond it (no lone return seen through a gap)
+            a_near &= smooth[b]
+            b_near &= before[a]
     for near, i, j, rn in ((a_near, a, b, ra), (b_near, b, a, rb)):
         m = d[i[near]] + d[j[near]]
         m /= np.linalg.norm(m, axis=1, keepdims=True)
@@ -651,6 +729,44 @@ def _sequence_edges(rel: np.ndarray, r: np.ndarray, ring: np.ndarray, inten: np.
     return out, kinds
 
 
+def _seen_through(row: np.ndarray, col: np.ndarray, r: np.ndarray, cfg: EdgeConfig, reach: int = 3) -> np.ndarray:
+    """Per return (cell ``row``, ``col`` of the range image, range ``r``): whether it lies a range jump behind
+    returns on both sides of it in its row (within ``reach`` cells left and right): seen through a gap from another
+    viewpoint than the image's, not a surface the image's viewpoint sees. A far return beside a silhouette has the
+    near surface on one side only and stays."""
+    n_col = int(col.max()) + 1 + 2 * reach
+    grid = np.full((int(row.max()) + 1, n_col), np.inf, np.float32)
+    np.minimum.at(grid, (row, col + reach), r.astype(np.float32))
+    grid[:, :reach], grid[:, -reach:] = grid[:, -2 * reach:-reach], grid[:, reach:2 * reach]  # azimuth wraps
+    left = np.full(len(r), np.inf)
+    right = np.full(len(r), np.inf)
+    for k in range(1, reach + 1):
+        left = np.minimum(left, grid[row, col + reach - k])
+        right = np.minimum(right, grid[row, col + reach + k])
+
+    def nearer(near: np.ndarray) -> np.ndarray:
+        return (r - near > np.maximum(cfg.jump_abs_m, cfg.jump_rel * near)) & np.isfinite(near)
+
+    return nearer(left) & nearer(right)
+
+
+#: A range image whose row neighbours continue a surface less often than this is no scan of a scene (a real scene is
+#: mostly surfaces: 0.86 of the neighbour pairs on the DGP clouds; directions and ranges drawn at random: 0.07)
+_MIN_SMOOTH_SHARE = 0.4
+
+
+def _smooth_share(r: np.ndarray, row: np.ndarray, az: np.ndarray, cfg: EdgeConfig) -> float:
+    """Share of row neighbours (cells in azimuth order, at most ``range_image_gap_deg`` apart) whose ranges agree to
+    ``same_surface_rel``."""
+    if len(r) < 2:
+        return 0.0
+    nb = (row[1:] == row[:-1]) & (np.degrees(np.abs(np.diff(az))) <= cfg.range_image_gap_deg)
+    if not nb.any():
+        return 0.0
+    agree = np.abs(np.diff(r)) < cfg.same_surface_rel * np.minimum(r[1:], r[:-1])
+    return float(np.mean(agree[nb]))
+
+
 def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfig, o: np.ndarray) -> LidarEdges:
     """Edge samples of a sweep that is no ring scan, from a spherical range image about the viewpoint ``o``.
 
@@ -659,7 +775,9 @@ def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfi
     taking the place of rings (neighbours at most ``range_image_gap_deg`` apart). Two grids, offset by half a row,
     catch the neighbours a row boundary separates (samples found in both count once). Within a row, elevations differ
     by up to a row: on the ground, seen at a grazing angle, that alone changes the range, so a far return on the near
-    one's horizontal plane is no jump; and a jump counts only where the near surface continues."""
+    one's horizontal plane is no jump. Returns of scanners elsewhere than ``o`` (merged scanners) can lie behind a
+    surface ``o`` sees: those with a nearer surface on both sides in their row are left out (:func:`_seen_through`),
+    and a jump counts only where both the near and the far surface go on."""
     rel = xyz - o
     r = np.linalg.norm(rel, axis=1)
     far = r > cfg.min_range_m
@@ -672,6 +790,9 @@ def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfi
     az_deg = np.degrees(az)
     cell = cfg.range_image_deg
     col = np.floor((az_deg + 180.0) / cell).astype(np.int64)
+    seen = ~_seen_through(np.floor((el - el.min()) / cell).astype(np.int64), col, r, cfg)
+    rel, r, el, az, col = rel[seen], r[seen], el[seen], az[seen], col[seen]
+    inten = None if inten is None else inten[seen]
     out, kinds = [], []
     for shift in (0.0, 0.5):
         row = np.floor((el + 90.0) / cell + shift).astype(np.int64)
@@ -680,8 +801,10 @@ def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfi
         first = np.r_[True, key[zb][1:] != key[zb][:-1]]
         vis = zb[first]  # the nearest return of each cell
         order = vis[np.lexsort((az[vis], row[vis]))]
+        if shift == 0.0 and _smooth_share(r[order], row[order], az[order], cfg) < _MIN_SMOOTH_SHARE:
+            return empty  # neighbours rarely continue a surface: no scan of a scene (noise), no contours to trust
         o_i, k_i = _sequence_edges(rel[order], r[order], row[order], None if inten is None else inten[order], cfg,
-                                   continuity=True, plane=True)
+                                   continuity=True, plane=True, both_sides=True)
         out += o_i
         kinds += k_i
     if not out:

@@ -43,13 +43,17 @@ class CameraImage:
 
 @dataclass
 class LidarSweep:
-    """A point cloud ``(P, 4) float32`` = (x, y, z, intensity) in the LiDAR's own frame, with its stamp (ns).
+    """A point cloud ``(P, 4) float32`` = (x, y, z, intensity) in the LiDAR's own frame, with its stamp (ns), and,
+    when the cloud has one, each point's ring (laser) index ``ring (P,)`` (PointCloud2 ``ring`` / ``laser_id`` ...;
+    :func:`calibbev.edge_align.lidar_edges` uses it to find its rings).
 
-    Non-finite points are not allowed here; readers drop them (and count them) before building a sweep.
+    Non-finite points are not allowed here; readers drop them (and count them) before building a sweep, and drop the
+    same entries of ``ring``.
     """
 
     points: np.ndarray  # P, 4 float32: x, y, z, intensity (LiDAR frame)
     stamp_ns: int
+    ring: np.ndarray | None = None  # P int: ring / laser index per point, or None
 
     def __post_init__(self) -> None:
         p = self.points
@@ -58,6 +62,15 @@ class LidarSweep:
             raise ShapeError(f"points must be a (P, 4) float32 array (x, y, z, intensity), got {got}")
         if not np.isfinite(p).all():
             raise BadInputError("points contain NaN or infinite values")
+        r = self.ring
+        if r is not None:
+            if not isinstance(r, np.ndarray) or r.ndim != 1 or r.shape[0] != p.shape[0]:
+                got = r.shape if isinstance(r, np.ndarray) else type(r).__name__
+                raise ShapeError(f"ring must be a ({p.shape[0]},) array, one index per point, got {got}")
+            if r.dtype.kind not in "iu":
+                raise ShapeError(f"ring must be an integer array (a laser index per point), got dtype {r.dtype}")
+            if r.size and int(r.min()) < 0:
+                raise BadInputError(f"ring indices must be >= 0, got {int(r.min())}")
 
     @property
     def xyz(self) -> np.ndarray:

@@ -116,6 +116,9 @@ _FOXGLOVE_NUMERIC_NAMES = {"UINT8": 1, "INT8": 2, "UINT16": 3, "INT16": 4, "UINT
                            "FLOAT64": 8}
 #: Field names accepted for the intensity channel, in order of preference.
 INTENSITY_NAMES = ("intensity", "reflectivity", "i")
+#: Field names of a per-point ring / laser index (Velodyne, Ouster, Hesai, RoboSense ``ring``; ``laser_id``,
+#: ``channel``; Livox ``line``), in order of preference.
+RING_NAMES = ("ring", "laser_id", "channel", "line")
 
 
 @dataclass(frozen=True)
@@ -147,7 +150,16 @@ class CloudLayout:
 
 def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, topic: str = "",
                   drop_origin: bool = True) -> tuple[np.ndarray, int, int]:
-    """Packed point records -> ``(points (P, 4) float32 = x, y, z, intensity, n_nonfinite, n_origin)``.
+    """Packed point records -> ``(points (P, 4) float32 = x, y, z, intensity, n_nonfinite, n_origin)``
+    (:func:`unpack_points_and_ring` without the ring)."""
+    pts, _, n_nonfinite, n_origin = _unpack(data, layout, topic, drop_origin, with_ring=False)
+    return pts, n_nonfinite, n_origin
+
+
+def unpack_points_and_ring(data: bytes | bytearray | memoryview, layout: CloudLayout, *, topic: str = "",
+                           drop_origin: bool = True) -> tuple[np.ndarray, np.ndarray | None, int, int]:
+    """Packed point records -> ``(points (P, 4) float32 = x, y, z, intensity, ring (P,) int32 or None, n_nonfinite,
+    n_origin)``.
 
     Builds a numpy structured dtype from the field offsets/types/``point_step`` and views ``data`` with explicit row
     and point strides (so padding between fields, after each point and after each row is skipped, organised clouds
@@ -155,7 +167,16 @@ def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, 
     :data:`INTENSITY_NAMES` present (0 when none is). Points with a non-finite coordinate or intensity are dropped
     and counted; so are points exactly at the origin when ``drop_origin`` (the "no return" convention of several
     drivers, e.g. Ouster's organised clouds), counted separately.
+
+    ``ring`` is the first of :data:`RING_NAMES` present, for the same points (those dropped from ``points`` are
+    dropped from it); None when the cloud has none, or when its values are no ring index (negative, fractional or
+    non-finite: the field is then ignored rather than the cloud refused).
     """
+    return _unpack(data, layout, topic, drop_origin, with_ring=True)
+
+
+def _unpack(data: bytes | bytearray | memoryview, layout: CloudLayout, topic: str, drop_origin: bool,
+            with_ring: bool) -> tuple[np.ndarray, np.ndarray | None, int, int]:
     where = f"point cloud on {topic or '?'}"
     by_name = {f.name: f for f in layout.fields}
     missing = [c for c in ("x", "y", "z") if c not in by_name]
@@ -186,7 +207,8 @@ def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, 
         offsets.append(f.offset)
     n = width * height
     if n == 0:
-        return np.zeros((0, 4), np.float32), 0, 0
+        ring_field = next((by_name[k] for k in RING_NAMES if k in by_name), None) if with_ring else None
+        return np.zeros((0, 4), np.float32), None if ring_field is None else np.zeros(0, np.int32), 0, 0
     if row_step < width * step:
         raise MessageDecodeError(f"{where}: row_step {row_step} < width {width} * point_step {step}")
     need = (height - 1) * row_step + width * step
@@ -211,9 +233,32 @@ def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, 
         origin = (out[:, 0] == 0) & (out[:, 1] == 0) & (out[:, 2] == 0)
         n_origin = int(np.count_nonzero(origin & finite))
         keep = finite & ~origin
+    ring = _ring_column(data, layout, by_name, row_step) if with_ring else None
     if n_nonfinite or n_origin:
         out = out[keep]
-    return out, n_nonfinite, n_origin
+        ring = None if ring is None else ring[keep]
+    return out, ring, n_nonfinite, n_origin
+
+
+def _ring_column(data: bytes | bytearray | memoryview, layout: CloudLayout, by_name: dict[str, PointField],
+                 row_step: int) -> np.ndarray | None:
+    """The first :data:`RING_NAMES` field as ``(P,) int32``, or None (no such field, one that does not fit in the
+    record, or values that are no ring index)."""
+    f = next((by_name[k] for k in RING_NAMES if k in by_name), None)
+    if f is None:
+        return None
+    try:
+        dt = np.dtype((">" if layout.big_endian else "<") + f.dtype)
+    except TypeError:
+        return None
+    if dt.kind not in "iuf" or f.offset < 0 or f.offset + dt.itemsize > layout.point_step:
+        return None
+    col = np.ndarray((layout.height, layout.width), dtype=dt, buffer=data, offset=f.offset,
+                     strides=(row_step, layout.point_step)).ravel()
+    v = col.astype(np.float64)
+    if v.size and (not np.isfinite(v).all() or v.min() < 0 or v.max() >= 2**31 or np.any(v != np.round(v))):
+        return None
+    return v.astype(np.int32)
 
 
 #: Per-point time fields of common drivers (Ouster ``t``, Velodyne ``time``, Hesai ``timestamp``, Livox
@@ -409,13 +454,21 @@ class CloudMessage:
     def points(self, drop_origin: bool = True) -> np.ndarray:
         """``(P, 4) float32`` x, y, z, intensity in ``frame_id`` (the Foxglove pose applied); invalid points dropped
         (their counts land in ``n_nonfinite`` / ``n_origin``)."""
-        pts, self.n_nonfinite, self.n_origin = unpack_points(self.data, self.layout, topic=self.topic,
-                                                             drop_origin=drop_origin)
+        return self._decode(drop_origin, with_ring=False)[0]
+
+    def points_and_ring(self, drop_origin: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`points` and the per-point ring index of the same points (``(P,) int32``; None when the cloud has no
+        ring field, see :func:`unpack_points_and_ring`)."""
+        return self._decode(drop_origin, with_ring=True)
+
+    def _decode(self, drop_origin: bool, with_ring: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        pts, ring, self.n_nonfinite, self.n_origin = _unpack(self.data, self.layout, self.topic, drop_origin,
+                                                             with_ring)
         if self.frame_T_cloud is not None and pts.shape[0]:
             T = self.frame_T_cloud
             xyz = pts[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
             pts[:, :3] = xyz.astype(np.float32)
-        return pts
+        return pts, ring
 
 
 @dataclass
@@ -822,6 +875,7 @@ def message_stamp(decoded: Decoded, log_time_ns: int, source: Literal["header", 
 __all__ = [
     "DEFAULT_LIMITS",
     "FOXGLOVE_NUMERIC_TYPES",
+    "RING_NAMES",
     "ROS_POINTFIELD_TYPES",
     "TIME_NAMES",
     "CameraInfoMessage",
@@ -844,4 +898,5 @@ __all__ = [
     "raw_image_to_rgb",
     "stamp_to_ns",
     "unpack_points",
+    "unpack_points_and_ring",
 ]

@@ -321,23 +321,23 @@ class _FramePass:
         images: dict[str, CameraImage] = {}
         missing = list(synced.missing)
         try:
-            pts = sweep.points(self.opt.drop_origin_points)
+            pts, ring = sweep.points_and_ring(self.opt.drop_origin_points)
         except MessageDecodeError as exc:
             return self._skip(f"decode_error:{sweep.topic}", exc)
         self._count_points(sweep)
         if pts.shape[0] == 0:
             return self._skip(f"empty_cloud:{self.ref}", None)
-        clouds[self.ref] = LidarSweep(pts, synced.sweep.stamp_ns)
+        clouds[self.ref] = LidarSweep(pts, synced.sweep.stamp_ns, ring)  # ring: the cloud's ring field, or None
         for lid, e in synced.clouds.items():
             try:
-                p = e.payload.points(self.opt.drop_origin_points)
+                p, ring = e.payload.points_and_ring(self.opt.drop_origin_points)
             except MessageDecodeError as exc:
                 rep.note_error(e.payload.topic, exc.message)
                 missing.append(lid)
                 continue
             self._count_points(e.payload)
             if p.shape[0]:
-                clouds[lid] = LidarSweep(p, e.stamp_ns)
+                clouds[lid] = LidarSweep(p, e.stamp_ns, ring)
             else:
                 missing.append(lid)
         required = self.sync.required

@@ -179,7 +179,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
     with run.timings("diagnostics_s"):
         for i in diag_idx:
             if i not in contours:
-                contours[i] = lidar_edges(inputs[i].frame.clouds[lid].points)
+                contours[i] = lidar_edges(inputs[i].frame.clouds[lid].points, ring=inputs[i].frame.clouds[lid].ring)
         cams = [camera_diagnostics(run.lm, run.rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id),
                                    run.opts, outcome.cameras.get(c.id), contours) for c in run.rig.cameras]
         flag_relative(cams, run.opts)
@@ -252,7 +252,8 @@ def _edge_inputs(run: _Run, inputs: list[FrameInput], lid: str, warnings: list[s
     n_samples = sum(len(ef.samples) for ef in frames)
     if n_samples < opts.edge_min_samples:
         warnings.append(f"edge alignment skipped: {n_samples} LiDAR edge samples in {len(frames)} frames "
-                        f"(need {opts.edge_min_samples}; a ring-scanning LiDAR is needed)")
+                        f"(need {opts.edge_min_samples}: the sweeps show too few depth contours, or no scan structure "
+                        "to find them in)")
         return [], contours
     return frames, contours
 

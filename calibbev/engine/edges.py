@@ -124,7 +124,7 @@ def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str, us
             intr = rig.sensor(cid).intrinsics
             assert intr is not None
             maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image)
-        out.append(EdgeFrame(lidar_edges(f.clouds[lid].points), maps))
+        out.append(EdgeFrame(lidar_edges(f.clouds[lid].points, ring=f.clouds[lid].ring), maps))
         if use_motion:
             out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
     return out

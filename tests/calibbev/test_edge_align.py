@@ -110,8 +110,11 @@ def test_a_scan_ordered_sweep_with_smeared_rings_uses_its_stored_order():
     e = lidar_edges(pts)
     geo = e.xyz[e.kind == 0]
     assert len(geo) > 0 and np.allclose(geo[:, 0], 10.0, atol=0.05)
-    # shuffled, the order is no scan order and the rings are not clean: nothing to work with
-    assert len(lidar_edges(pts[np.random.default_rng(0).permutation(len(pts))])) == 0
+    # shuffled, the order is no scan order and the rings are not clean: the per-sector clustering still finds them,
+    # and the contour samples are still on the box's silhouette against the wall at x = 10
+    e = lidar_edges(pts[np.random.default_rng(0).permutation(len(pts))])
+    geo = e.xyz[e.kind == 0]
+    assert e.method == "sector_clusters" and len(geo) > 0 and np.allclose(geo[:, 0], 10.0, atol=0.05)
 
 
 def test_a_column_major_firing_order_is_recognised():
@@ -132,6 +135,8 @@ def test_a_sweep_without_rings_gives_no_samples():
     pts = np.c_[d * 10.0, np.full(len(d), 0.3)].astype(np.float32)
     assert ring_order(pts[:, :3].astype(np.float64)) is None
     assert len(lidar_edges(pts)) == 0
+    noise = np.c_[d * np.random.default_rng(2).uniform(4, 30, (len(d), 1)), np.full(len(d), 0.3)].astype(np.float32)
+    assert len(lidar_edges(noise)) == 0  # random ranges: the range image's neighbours continue no surface
 
 
 def test_bad_inputs_are_refused():

@@ -307,7 +307,7 @@ def test_a_sweep_without_rings_skips_edge_alignment_with_a_warning(rig, frames, 
     res = calibrate(rig, odd, options=FAST, model=model)
     (lr,) = res.lidars
     assert lr.edge_alignment is None and lr.verdict == "inconclusive"
-    assert any("edge alignment skipped" in w and "ring-scanning" in w for w in lr.warnings)
+    assert any("edge alignment skipped" in w and "depth contours" in w for w in lr.warnings)
     assert lr.uncertainty.method == "frame_spread"
 
 
