@@ -336,3 +336,17 @@ def test_exporting_a_calibrated_result(tmp_path, from_drift, capsys):
                  "--format", "calibbev", "--out", str(exported)]) == 0
     np.testing.assert_allclose(Rig.load(exported).base_T("lidar_top"), np.array(res.lidars[0].rig_T_lidar),
                                atol=1e-9)
+
+
+def test_stages_work_on_a_spread_subset_of_the_selected_frames(rig, frames, model):
+    """work_frames: the network runs on a spread subset (at least the edge and per-camera frames), the selection
+    still reads every frame; None runs it on all of them."""
+    opts = CalibrationOptions(max_frames=8, per_camera_frames=2, edge_frames=3, bootstrap=10, work_frames=4,
+                              edge_align=False)
+    res = calibrate(rig, frames, opts, model=model)
+    (lr,) = res.lidars
+    assert res.frames_total == 8 and lr.frames_used + lr.frames_rejected == 4
+    res = calibrate(rig, frames, opts.replace(work_frames=None), model=model)
+    assert res.lidars[0].frames_used + res.lidars[0].frames_rejected == 8
+    res = calibrate(rig, frames, opts.replace(work_frames=1, edge_frames=5), model=model)  # never below edge_frames
+    assert res.lidars[0].frames_used + res.lidars[0].frames_rejected == 5
