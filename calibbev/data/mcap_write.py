@@ -173,9 +173,23 @@ def _camera_info_values(sensor: Sensor) -> tuple[str, list[float], list[float], 
     return model, D, [float(v) for v in K], [float(v) for v in P]
 
 
-def _cloud_bytes(points: np.ndarray) -> bytes:
+def _cloud_bytes(points: np.ndarray, ring: np.ndarray | None = None) -> bytes:
+    """Packed records: x, y, z, intensity float32 (16 bytes), or with ``ring`` also a uint16 ring index at byte 16
+    (20 bytes, 2 of padding)."""
     pts = np.ascontiguousarray(points, dtype="<f4")  # P, 4: x, y, z, intensity
-    return pts.tobytes()
+    if ring is None:
+        return pts.tobytes()
+    rec = np.zeros(len(pts), np.dtype({"names": ["p", "ring"], "formats": [("<f4", 4), "<u2"], "offsets": [0, 16],
+                                       "itemsize": _RING_STEP}))
+    rec["p"] = pts
+    rec["ring"] = ring
+    return rec.tobytes()
+
+
+def _cloud_layout(ring: np.ndarray | None) -> tuple[int, list[tuple[str, int, str]]]:
+    """``(point_step, [(name, offset, type)])`` of :func:`_cloud_bytes` records; type ``f4`` or ``u2``."""
+    fields = [(name, off, "f4") for name, off in _XYZI_FIELDS]
+    return (16, fields) if ring is None else (_RING_STEP, [*fields, ("ring", 16, "u2")])
 
 
 def _encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int) -> bytes:
@@ -192,6 +206,9 @@ def _encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int) -> byte
 
 
 _XYZI_FIELDS = (("x", 0), ("y", 4), ("z", 8), ("intensity", 12))
+_RING_STEP = 20  # point_step with a uint16 ring index after x, y, z, intensity
+_ROS_TYPES = {"f4": 7, "u2": 4}  # sensor_msgs/PointField datatypes
+_FOXGLOVE_TYPES = {"f4": 7, "u2": 3}  # foxglove PackedElementField.NumericType
 
 # ----------------------------------------------------------------------------------------------------------------------
 # Backends
@@ -256,11 +273,13 @@ class _Ros2Backend:
             msg = {"header": header, "format": image_format, "data": _encode_image(rgb, image_format, jpeg_quality)}
             self._write(topic, "sensor_msgs/msg/CompressedImage", msg, stamp_ns)
 
-    def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int) -> None:
+    def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int,
+              ring: np.ndarray | None = None) -> None:
         n = int(points.shape[0])
-        fields = [{"name": name, "offset": off, "datatype": 7, "count": 1} for name, off in _XYZI_FIELDS]
+        step, layout = _cloud_layout(ring)
+        fields = [{"name": name, "offset": off, "datatype": _ROS_TYPES[t], "count": 1} for name, off, t in layout]
         msg = {"header": self._header(stamp_ns, frame_id), "height": 1, "width": n, "fields": fields,
-               "is_bigendian": False, "point_step": 16, "row_step": 16 * n, "data": _cloud_bytes(points),
+               "is_bigendian": False, "point_step": step, "row_step": step * n, "data": _cloud_bytes(points, ring),
                "is_dense": True}
         self._write(topic, "sensor_msgs/msg/PointCloud2", msg, stamp_ns)
 
@@ -308,13 +327,14 @@ class _FoxgloveBase:
                                             "format": image_format,
                                             "data": _encode_image(rgb, image_format, jpeg_quality)}
 
-    def _cloud_dict(self, frame_id: str, points: np.ndarray, stamp_ns: int) -> dict:
+    def _cloud_dict(self, frame_id: str, points: np.ndarray, stamp_ns: int, ring: np.ndarray | None = None) -> dict:
+        step, layout = _cloud_layout(ring)
         return {"timestamp": self._ts(stamp_ns), "frame_id": frame_id,
                 "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
                          "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                "point_stride": 16,
-                "fields": [{"name": name, "offset": off, "type": 7} for name, off in _XYZI_FIELDS],  # 7 = FLOAT32
-                "data": _cloud_bytes(points)}
+                "point_stride": step,
+                "fields": [{"name": name, "offset": off, "type": _FOXGLOVE_TYPES[t]} for name, off, t in layout],
+                "data": _cloud_bytes(points, ring)}
 
 
 def _pb_classes() -> dict[str, Any]:
@@ -373,8 +393,9 @@ class _ProtobufBackend(_FoxgloveBase):
         schema, d = self._image_dict(frame_id, rgb, stamp_ns, image_format, jpeg_quality)
         self._write(topic, schema, d, stamp_ns)
 
-    def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int) -> None:
-        self._write(topic, "foxglove.PointCloud", self._cloud_dict(frame_id, points, stamp_ns), stamp_ns)
+    def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int,
+              ring: np.ndarray | None = None) -> None:
+        self._write(topic, "foxglove.PointCloud", self._cloud_dict(frame_id, points, stamp_ns, ring), stamp_ns)
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self.w.add_metadata(name, data)
@@ -569,7 +590,7 @@ class McapLogWriter:
                 pts = obj.points
                 if pts.ndim != 2 or pts.shape[1] != 4:
                     raise ShapeError(f"cloud {sid}: points must be (P, 4), got {pts.shape}")
-                self._backend.cloud(cloud_topic(s), s.frame_id, pts, stamp)
+                self._backend.cloud(cloud_topic(s), s.frame_id, pts, stamp, getattr(obj, "ring", None))
             else:
                 self._backend.image(image_topic(s, self.image_format), s.frame_id, obj.image, stamp,
                                     self.image_format, self.jpeg_quality)

@@ -285,3 +285,28 @@ def test_report_is_complete_when_the_consumer_stops_early(tmp_path, rig, frames)
     rep = log.sync_report
     assert rep.frames_synced == 1 and set(rep.sensors_matched) == set(rig.sensor_ids)
     assert rep.sensors_unmatched == {}
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_ring_index_round_trip(tmp_path, rig, encoding):
+    """A sweep's ring index is written as a uint16 ``ring`` field and read back into LidarSweep.ring, exactly, with
+    the points; a sweep without one is written without it."""
+    from calibbev.data.frame import Frame, LidarSweep
+
+    frames = make_frames(rig, 3, seed=4)
+    rings = []
+    for k, f in enumerate(frames):
+        sweep = f.clouds["lidar_top"]
+        ring = (np.arange(len(sweep.points)) % 32).astype(np.uint16) if k != 1 else None
+        rings.append(ring)
+        frames[k] = Frame(f.timestamp_ns, f.images, {"lidar_top": LidarSweep(sweep.points, sweep.stamp_ns, ring)},
+                          index=k)
+    got = list(iter_frames(open_log(write_log(tmp_path / f"r_{encoding}.mcap", rig, frames, encoding=encoding)),
+                           rig))
+    assert len(got) == 3
+    for g, f, ring in zip(got, frames, rings, strict=True):
+        np.testing.assert_array_equal(g.clouds["lidar_top"].points, f.clouds["lidar_top"].points)
+        if ring is None:
+            assert g.clouds["lidar_top"].ring is None
+        else:
+            np.testing.assert_array_equal(g.clouds["lidar_top"].ring, ring)
