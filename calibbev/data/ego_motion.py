@@ -18,15 +18,38 @@ Frames carry the result as ``frame.meta["base_motion"] = {camera id: 4x4 nested 
 from __future__ import annotations
 
 import bisect
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from calibbev.errors import CalibBEVError
 from calibbev.geometry import matrix_to_quat, quat_to_matrix, se3_inverse
 
 META_KEY = "base_motion"
-#: ``frame.meta`` key of the reference LiDAR's previous sweep (a LidarSweep), when the reader has it
+#: ``frame.meta`` key of the reference LiDAR's previous sweep (``stamp_ns`` and ``points``, e.g. a LidarSweep or a
+#: :class:`LazySweep`), when the reader has it
 PREVIOUS_SWEEP_KEY = "previous_sweep"
+
+
+class LazySweep:
+    """A sweep decoded on first use: ``stamp_ns`` now, ``points (P, 4)`` when asked (an empty array when it does not
+    decode). Readers attach the previous sweep this way, so only the frames whose motion is registered pay for it."""
+
+    def __init__(self, stamp_ns: int, load: Callable[[], np.ndarray]) -> None:
+        self.stamp_ns = int(stamp_ns)
+        self._load: Callable[[], np.ndarray] | None = load
+        self._points: np.ndarray | None = None
+
+    @property
+    def points(self) -> np.ndarray:
+        if self._points is None:
+            assert self._load is not None
+            try:
+                self._points = self._load()
+            except CalibBEVError:
+                self._points = np.zeros((0, 4), np.float32)
+            self._load = None
+        return self._points
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
@@ -114,4 +137,4 @@ def motion_of(meta: Mapping, camera_id: str) -> np.ndarray | None:
     return None if m is None else np.asarray(m, np.float64)
 
 
-__all__ = ["META_KEY", "PREVIOUS_SWEEP_KEY", "PoseTrack", "base_motion", "motion_of"]
+__all__ = ["META_KEY", "PREVIOUS_SWEEP_KEY", "LazySweep", "PoseTrack", "base_motion", "motion_of"]

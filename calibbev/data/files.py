@@ -289,11 +289,8 @@ def decode_bin_bytes(
     return _finish_cloud(arr, name, "bin", on_nonfinite)
 
 
-def decode_npy_bytes(
-    data: bytes, name: str, on_nonfinite: NonFinite = "error", limits: DecodeLimits = DEFAULT_LIMITS
-) -> DecodedCloud:
-    """A ``(P, 3)`` or ``(P, >=4)`` float32/float64 ``.npy`` array -> ``(P, 4)``; pickles are refused."""
-    buf = io.BytesIO(data)
+def _npy_header(buf: io.BytesIO, where: str, what: str) -> tuple[tuple[int, ...], np.dtype]:
+    """``(shape, dtype)`` from a ``.npy`` header, leaving ``buf`` at the data (never unpickles)."""
     try:
         version = np.lib.format.read_magic(buf)
         if version == (1, 0):
@@ -301,7 +298,16 @@ def decode_npy_bytes(
         else:
             shape, _fortran, dtype = np.lib.format.read_array_header_2_0(buf)
     except Exception as exc:  # numpy raises ValueError/EOFError/SyntaxError for bad headers
-        raise CorruptFileError(f"{name}: not a valid .npy file ({exc})") from None
+        raise CorruptFileError(f"{where}: not a valid .npy {what} ({exc})") from None
+    return shape, dtype
+
+
+def decode_npy_bytes(
+    data: bytes, name: str, on_nonfinite: NonFinite = "error", limits: DecodeLimits = DEFAULT_LIMITS
+) -> DecodedCloud:
+    """A ``(P, 3)`` or ``(P, >=4)`` float32/float64 ``.npy`` array -> ``(P, 4)``; pickles are refused."""
+    buf = io.BytesIO(data)
+    shape, dtype = _npy_header(buf, name, "file")
     if dtype.hasobject or dtype.names is not None:
         raise UnsupportedFormatError(f"{name}: .npy arrays of dtype {dtype} are refused (object/pickled or "
                                      "structured); save a plain (P, 3) or (P, 4) float32 array")
@@ -697,14 +703,7 @@ def decode_npz_array(data: bytes, name: str, key: str, limits: DecodeLimits = DE
             raise CorruptFileError(f"{name}: array {key!r} does not inflate ({exc})") from None
     where = f"{name}[{key}]"
     buf = io.BytesIO(raw)
-    try:
-        version = np.lib.format.read_magic(buf)
-        if version == (1, 0):
-            shape, _fortran, dtype = np.lib.format.read_array_header_1_0(buf)
-        else:
-            shape, _fortran, dtype = np.lib.format.read_array_header_2_0(buf)
-    except Exception as exc:  # numpy raises ValueError/EOFError/SyntaxError for bad headers
-        raise CorruptFileError(f"{where}: not a valid .npy array ({exc})") from None
+    shape, dtype = _npy_header(buf, where, "array")
     if dtype.hasobject or dtype.names is not None:
         raise UnsupportedFormatError(f"{where}: arrays of dtype {dtype} are refused (object/pickled or structured)")
     if dtype.kind not in "fiub":

@@ -21,30 +21,38 @@ _SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4), "R0_rect": (3
            "Tr_velo_to_cam": (3, 4), "Tr": (3, 4), "Tr_imu_to_velo": (3, 4)}
 
 
-def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
-    """Parse ``KEY: v v v ...`` lines into float64 matrices of the known shapes (unknown keys are kept flat)."""
+def read_calib_file(path: str | Path, shapes: dict[str, tuple[int, ...]] | None = None, *,
+                    text_keys: tuple[str, ...] = (), what: str = "KITTI calib file") -> dict[str, np.ndarray]:
+    """Parse ``KEY: v v v ...`` lines into float64 arrays of the known ``shapes`` (default: the object benchmark's
+    matrices; unknown keys are kept flat; ``text_keys`` are skipped). A missing file is a :class:`NotFoundError`; a
+    malformed line, a non-numeric or non-finite value, or a known key with the wrong number of values a
+    :class:`CorruptFileError` naming ``file:line``."""
+    shapes = _SHAPES if shapes is None else shapes
     p = Path(path)
     if not p.is_file():
-        raise NotFoundError(f"KITTI calib file not found: {p}")
+        raise NotFoundError(f"{what} not found: {p}")
     out: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
         if not line.strip():
             continue
         key, sep, values = line.partition(":")
-        if not sep:
+        key = key.strip()
+        if not sep or not key:
             raise CorruptFileError(f"{p}:{lineno}: expected 'KEY: values', got {line[:60]!r}")
+        if key in text_keys:
+            continue
         try:
             arr = np.array([float(v) for v in values.split()], dtype=np.float64)
         except ValueError:
             raise CorruptFileError(f"{p}:{lineno}: non-numeric value in {key!r}") from None
-        shape = _SHAPES.get(key.strip())
+        shape = shapes.get(key)
         if shape is not None:
-            if arr.size != shape[0] * shape[1]:
-                raise CorruptFileError(f"{p}:{lineno}: {key} has {arr.size} values, expected {shape[0] * shape[1]}")
+            if arr.size != int(np.prod(shape)):
+                raise CorruptFileError(f"{p}:{lineno}: {key} has {arr.size} values, expected {int(np.prod(shape))}")
             arr = arr.reshape(shape)
         if not np.all(np.isfinite(arr)):
             raise CorruptFileError(f"{p}:{lineno}: {key} has non-finite values")
-        out[key.strip()] = arr
+        out[key] = arr
     return out
 
 

@@ -43,7 +43,7 @@ import numpy as np
 
 from calibbev.data.files import DecodeLimits, read_cloud, read_image, read_image_size
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
-from calibbev.data.kitti_calib import rig_from_kitti_calib
+from calibbev.data.kitti_calib import read_calib_file, rig_from_kitti_calib
 from calibbev.errors import (
     BadInputError,
     CorruptFileError,
@@ -90,32 +90,7 @@ def read_raw_calib(path: str | Path) -> dict[str, np.ndarray]:
     :class:`NotFoundError`; a malformed line, a non-numeric or non-finite value, or a known key with the wrong
     number of values a :class:`CorruptFileError` naming ``file:line``.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise NotFoundError(f"KITTI raw calibration file not found: {p}")
-    out: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
-        if not line.strip():
-            continue
-        key, sep, values = line.partition(":")
-        key = key.strip()
-        if not sep or not key:
-            raise CorruptFileError(f"{p}:{lineno}: expected 'KEY: values', got {line[:60]!r}")
-        if key in _TEXT_KEYS:
-            continue
-        try:
-            arr = np.array([float(v) for v in values.split()], dtype=np.float64)
-        except ValueError:
-            raise CorruptFileError(f"{p}:{lineno}: non-numeric value in {key!r}") from None
-        shape = _SHAPES.get(key)
-        if shape is not None:
-            if arr.size != int(np.prod(shape)):
-                raise CorruptFileError(f"{p}:{lineno}: {key} has {arr.size} values, expected {int(np.prod(shape))}")
-            arr = arr.reshape(shape)
-        if not np.all(np.isfinite(arr)):
-            raise CorruptFileError(f"{p}:{lineno}: {key} has non-finite values")
-        out[key] = arr
-    return out
+    return read_calib_file(path, _SHAPES, text_keys=_TEXT_KEYS, what="KITTI raw calibration file")
 
 
 def _require(calib: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:

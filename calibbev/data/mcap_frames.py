@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calibbev.data.ego_motion import META_KEY, PREVIOUS_SWEEP_KEY, PoseTrack, base_motion
+from calibbev.data.ego_motion import META_KEY, PREVIOUS_SWEEP_KEY, LazySweep, PoseTrack, base_motion
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.data.image_scale import reduced_size
 from calibbev.data.mcap_decode import (
@@ -382,19 +382,16 @@ class _FramePass:
         self.frames += 1
         return frame
 
-    def _previous_sweep(self, stamp: int) -> LidarSweep | None:
-        """The reference sweep just before ``stamp`` when it is at most 1.5 sweep periods earlier (decoded now; None
-        when there is none, it is farther, or it does not decode)."""
+    def _previous_sweep(self, stamp: int) -> LazySweep | None:
+        """The reference sweep just before ``stamp`` when it is at most 1.5 sweep periods earlier (decoded when first
+        used; None when there is none or it is farther)."""
         earlier = [s for s in self.recent_sweeps if s < stamp]
         period = self.sync.timing.period_ns if self.sync.timing is not None else None
         if not earlier or period is None or stamp - max(earlier) > 1.5 * period:
             return None
         s = max(earlier)
-        try:
-            pts = self.recent_sweeps[s].points(self.opt.drop_origin_points)
-        except MessageDecodeError:
-            return None
-        return LidarSweep(pts, s) if pts.shape[0] else None
+        msg, drop = self.recent_sweeps[s], self.opt.drop_origin_points
+        return LazySweep(s, lambda: msg.points(drop))
 
     def _offsets(self, synced: SyncedSet) -> None:
         for sid, e in [*synced.images.items(), *synced.clouds.items()]:

@@ -461,14 +461,4 @@ def _score_camera(problem: EdgeProblem, own: np.ndarray, reference: np.ndarray, 
                   opts: CalibrationOptions) -> Candidate:
     """A camera's own solution (rotation and focal scale) scored on its held-out frames, with the focal scale each
     refit found applied to the held-out views."""
-    costs = np.ones(len(fold))
-    refits = []
-    for k in np.unique(fold):
-        train = fold != k
-        if not train.any():
-            continue
-        fit = problem.solve(own, HOLDOUT_FIT_CAMERA, use=train)
-        held = problem.view_costs(fit.a_T_lidar, reference, opts.evidence_tau_px, focal_scale=fit.focal_scale)[0]
-        costs[~train] = held[~train]
-        refits.append(fit.a_T_lidar)
-    return Candidate("own", own, costs, refits)
+    return score_fitted(problem, "own", own, reference, opts.evidence_tau_px, fold, HOLDOUT_FIT_CAMERA)

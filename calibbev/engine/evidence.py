@@ -105,16 +105,18 @@ def score_fitted(problem: EdgeProblem, name: str, pose: np.ndarray, reference: n
                  fold: np.ndarray, cfg: AlignConfig = HOLDOUT_FIT, to_rig: np.ndarray | None = None,
                  rotation_only: bool = False) -> Candidate:
     """A candidate fitted to the objective: per fold, refitted on the other folds (warm start at ``pose``) and
-    scored on the fold's views. ``to_rig`` maps the problem's solved pose into the candidate's frame (a single
-    camera's problem solves ``cam_T_lidar``; its candidate is ``rig_T_cam @ cam_T_lidar``)."""
+    scored on the fold's views (with the focal scale each refit found, when ``cfg`` solves for one). ``to_rig`` maps
+    the problem's solved pose into the candidate's frame (a single camera's problem solves ``cam_T_lidar``; its
+    candidate is ``rig_T_cam @ cam_T_lidar``)."""
     costs = np.ones(len(fold))
     refits = []
     for k in np.unique(fold):
         train = fold != k
         if not train.any():
             continue
-        fit = problem.solve(pose, cfg.replace(rotation_only=True) if rotation_only else cfg, use=train).a_T_lidar
-        held = problem.view_costs(fit, reference, tau)[0]
+        res = problem.solve(pose, cfg.replace(rotation_only=True) if rotation_only else cfg, use=train)
+        fit = res.a_T_lidar
+        held = problem.view_costs(fit, reference, tau, focal_scale=res.focal_scale)[0]  # 1 unless cfg.focal
         costs[~train] = held[~train]
         refits.append(fit if to_rig is None else to_rig @ fit)
     full = pose if to_rig is None else to_rig @ pose
