@@ -9,6 +9,7 @@ it shuts them down in order. Start-up does not wait for the worker to load its m
 from __future__ import annotations
 
 import gc
+import ipaddress
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -22,15 +23,16 @@ from service.core.rigs import RigRegistry
 from service.core.uploads import UploadStore
 from service.core.workers import WorkerRegistry
 from service.db.database import Database
-from service.errors import install_error_handlers
+from service.errors import install_error_handlers, set_private_roots
+from service.ids import new_instance_id
 from service.jobs.dispatch import make_dispatcher
 from service.jobs.execute import EngineFactory
 from service.jobs.local_worker import LocalWorkerSupervisor, Maintenance
 from service.jobs.store import JobStore
 from service.jobs.submit import JobService
 from service.metrics import Metrics, MetricsMiddleware
-from service.middleware import BodyLimitMiddleware
-from service.security import ApiKeyAuth
+from service.middleware import BodyLimitMiddleware, RequestGuardMiddleware
+from service.security import ApiKeyAuth, BindGuard
 from service.settings import Settings, get_settings, is_loopback
 from service.state import Services
 
@@ -56,17 +58,20 @@ def build_services(settings: Settings, engine_factory: EngineFactory | None = No
     """Everything the routes need (no thread or process is started here). ``engine_factory`` builds the engine in
     the embedded worker (None: the real CalibBEV engine)."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    set_private_roots(settings.data_dir)
     db = Database(settings.db_url)
     metrics = Metrics()
     store = JobStore(db, settings.lease_seconds, settings.max_attempts)
-    rigs = RigRegistry(db)
-    uploads = UploadStore(db, settings)
+    rigs = RigRegistry(db, settings)
+    uploads = UploadStore(db, settings, owner=new_instance_id("api"))
     dispatcher = make_dispatcher(settings, store)
     workers = WorkerRegistry(db, stale_after_s=max(3 * settings.heartbeat_interval, 6.0))
     jobs = JobService(settings, store, rigs, uploads, dispatcher)
     metrics.add_job_collector(store.stats)
-    return Services(settings=settings, db=db, auth=ApiKeyAuth(settings), metrics=metrics, rigs=rigs, uploads=uploads,
-                    store=store, jobs=jobs, workers=workers, dispatcher=dispatcher, engine_factory=engine_factory)
+    auth = ApiKeyAuth(settings)
+    return Services(settings=settings, db=db, auth=auth, metrics=metrics, rigs=rigs, uploads=uploads,
+                    store=store, jobs=jobs, workers=workers, dispatcher=dispatcher, engine_factory=engine_factory,
+                    bind_guard=BindGuard(auth))
 
 
 def startup(services: Services) -> None:
@@ -76,14 +81,17 @@ def startup(services: Services) -> None:
                            "127.0.0.1")
     if s.migrate_on_start:
         services.db.migrate()
-    stale = services.uploads.sweep_stale()
-    if stale:
-        log.warning("removed %d uploads left incomplete by an earlier run", stale)
+    reclaimed = services.store.reclaim_dead_owners()
+    if reclaimed:
+        log.warning("reclaimed %d jobs of embedded workers that died with their API process: %s", len(reclaimed),
+                    ", ".join(f"{j} -> {st}" for j, st in reclaimed))
+    services.uploads.sweep_stale()
     if s.uses_embedded_worker:
         services.supervisor = LocalWorkerSupervisor(s, services.store, services.workers, services.engine_factory,
                                                     on_restart=services.metrics.worker_restarts.inc)
         services.supervisor.start()
-    services.maintenance = Maintenance(s, services.store, services.dispatcher, services.workers, services.supervisor)
+    services.maintenance = Maintenance(s, services.store, services.dispatcher, services.workers, services.supervisor,
+                                       uploads=services.uploads, bind_guard=services.bind_guard)
     services.maintenance.start()
     log.info("CalibBEV service %s ready to serve (database %s, queue %s)", __version__,
              services.db.url.render_as_string(hide_password=True), s.queue)
@@ -122,16 +130,22 @@ def create_app(settings: Settings | None = None, *, engine_factory: EngineFactor
                   lifespan=lifespan)
     app.state.services = services
     app.state.auth = services.auth
+    app.state.trusted_proxies = [ipaddress.ip_network(p, strict=False) for p in settings.trusted_proxies]
     install_error_handlers(app)
     include_routes(app)
 
-    def limit_for(method: str, path: str) -> tuple[int, str]:
+    def limit_for(method: str, path: str) -> tuple[int, str, bool]:
+        """(limit, what it is, whether a JSON body is scanned for depth and non-finite numbers)."""
         if path == "/v1/uploads" and method == "POST":
-            return settings.max_upload_bytes, "the upload"
+            return settings.max_upload_bytes, "the upload", False
         if path == "/v1/calibration-jobs:frames":
-            return settings.max_frames_body_bytes, "the multipart body"
-        return settings.max_body_bytes, "the request body"
+            return settings.max_frames_body_bytes, "the multipart body", False
+        return settings.max_body_bytes, "the request body", True
 
-    app.add_middleware(BodyLimitMiddleware, limit_for=limit_for)
+    app.add_middleware(BodyLimitMiddleware, limit_for=limit_for, idle_timeout=settings.upload_idle_timeout_seconds,
+                       max_json_depth=settings.max_json_depth)
     app.add_middleware(MetricsMiddleware, metrics=services.metrics)
+    app.add_middleware(RequestGuardMiddleware, max_url_bytes=settings.max_url_bytes,
+                       max_header_bytes=settings.max_header_bytes,
+                       bind_guard=None if services.auth.enabled else services.bind_guard)
     return app

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import re
 import secrets
+import socket
 import time
+import uuid
 from typing import Any
 
 from calibbev.errors import BadInputError
@@ -54,3 +57,32 @@ def decode_cursor(cursor: str) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise BadInputError(BAD_CURSOR)
     return data
+
+
+def new_instance_id(kind: str = "api") -> str:
+    """The id of one server process: ``<kind>-<host>-<pid>-<random>`` (host and pid tell a sweeper on the same host
+    whether the owner is still running)."""
+    return f"{kind}-{socket.gethostname()[:80]}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def owner_is_dead_here(owner: str | None) -> bool:
+    """True when ``owner`` (an instance id) ran on this host and its process is gone. Unknown forms, other hosts and
+    live (or unprobeable) processes are False: those wait for their heartbeat to go stale."""
+    if not owner:
+        return False
+    parts = owner.rsplit("-", 2)
+    if len(parts) != 3 or not parts[1].isdigit():
+        return False
+    host = parts[0].split("-", 1)[1] if "-" in parts[0] else ""
+    if host != socket.gethostname()[:80]:
+        return False
+    pid = int(parts[1])
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # EPERM: a process of another user has that pid now; treat as alive (the heartbeat decides)
+        return False
+    return False

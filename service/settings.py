@@ -115,6 +115,23 @@ class Settings(BaseSettings):
     max_image_side: int = Field(8192, gt=0, description="image width and height, pixels")
     max_points: int = Field(5_000_000, gt=0, description="points in one cloud")
     page_max: int = Field(200, gt=0, description="largest page size of list endpoints")
+    max_json_depth: int = Field(32, ge=4, le=256, description="nesting depth of any JSON request body (objects and "
+                                                              "arrays), and of a rig's metadata")
+    max_metadata_bytes: int = Field(64 * 1024, gt=0, description="a rig's metadata, as compact JSON")
+    max_url_bytes: int = Field(8192, ge=256, description="request target (path and query); longer: 414")
+    max_header_bytes: int = Field(12 * 1024, ge=1024, description="all request header fields together; more: 431 "
+                                  "(uvicorn's h11 parser answers a head over 16 KiB itself, in plain text)")
+    upload_idle_timeout_seconds: float = Field(60.0, gt=0, description="a request body that sends nothing for this "
+                                               "long is aborted (408) and what it left is removed")
+    # --- faults -------------------------------------------------------------------------------------------------------
+    min_free_bytes: int = Field(512 * MiB, ge=0, description="free space kept on the data dir's disk: /readyz is "
+                                "false below it, and an upload that would go below it is refused (507)")
+    upload_heartbeat_seconds: float = Field(5.0, gt=0, description="how often an API process renews the uploads it "
+                                            "is receiving")
+    upload_stale_seconds: float = Field(60.0, gt=0, description="an upload in progress whose process has not renewed "
+                                        "it this long is removed (its process died)")
+    trusted_proxies: list[str] = Field(default_factory=list, description="JSON list of addresses or networks "
+                                       "(CIDR) of reverse proxies whose X-Forwarded-For names the client")
 
     @field_validator("data_dir")
     @classmethod
@@ -128,6 +145,13 @@ class Settings(BaseSettings):
                              "long job twice")
         if self.heartbeat_seconds is not None and self.heartbeat_seconds >= self.lease_seconds:
             raise ValueError("heartbeat_seconds must be shorter than lease_seconds")
+        if self.upload_stale_seconds <= 2 * self.upload_heartbeat_seconds:
+            raise ValueError("upload_stale_seconds must exceed twice upload_heartbeat_seconds")
+        for p in self.trusted_proxies:
+            try:
+                ipaddress.ip_network(p, strict=False)
+            except ValueError:
+                raise ValueError(f"trusted_proxies: {p!r} is not an IP address or network") from None
         names = [k.name for k in self.api_keys]
         if len(set(names)) != len(names):
             raise ValueError("API key names must be unique")

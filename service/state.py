@@ -14,7 +14,7 @@ from service.jobs.local_worker import LocalWorkerSupervisor, Maintenance
 from service.jobs.store import JobStore
 from service.jobs.submit import JobService
 from service.metrics import Metrics
-from service.security import ApiKeyAuth
+from service.security import ApiKeyAuth, BindGuard
 from service.settings import Settings
 
 
@@ -33,3 +33,4 @@ class Services:
     engine_factory: Any = None  # service.jobs.execute.EngineFactory: what the embedded worker builds
     supervisor: LocalWorkerSupervisor | None = None
     maintenance: Maintenance | None = None
+    bind_guard: BindGuard | None = None

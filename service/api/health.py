@@ -1,4 +1,5 @@
-"""``/healthz`` (the process answers), ``/readyz`` (database, worker, model[, broker]), ``/metrics``."""
+"""``/healthz`` (the process answers), ``/readyz`` (database writable, disk room, listening socket, worker, model
+[, broker]), ``/metrics``."""
 
 from __future__ import annotations
 
@@ -6,11 +7,12 @@ from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from calibbev import __version__
+from service.core.uploads import free_bytes
 from service.deps import ServicesDep
-from service.errors import ForbiddenError, problem_response
+from service.errors import RETRY_AFTER_SECONDS, ForbiddenError, infra_fault, problem_response, public_text
 from service.schemas.common import Problem
 from service.schemas.health import Health, Readiness
-from service.security import API_KEY_HEADER
+from service.security import API_KEY_HEADER, client_of
 from service.state import Services
 
 router = APIRouter(tags=["health"])
@@ -21,12 +23,53 @@ async def healthz() -> Health:
     return Health(status="ok", version=__version__)
 
 
+def _check_database(services: Services) -> str | None:
+    """Why the database cannot take a write now (None: it can). The write is this process's upload heartbeat; a
+    failure is tried once more on fresh connections (a pooled connection may still hold a fault that has cleared)."""
+    for attempt in (1, 2):
+        try:
+            services.uploads.heartbeat()
+            return None
+        except Exception as exc:  # readiness: every failure is "not ready"; the words say which
+            fault = infra_fault(exc)
+            services.db.on_fault(fault)
+            if attempt == 2:
+                return fault.message if fault is not None else "the database does not answer a write"
+    return None
+
+
+def _check_disk(services: Services) -> str | None:
+    """Why the data dir cannot take files now (None: it can): below the free-space floor, or not writable."""
+    s = services.settings
+    try:
+        free = free_bytes(s.data_dir)
+        if free < s.min_free_bytes:
+            return (f"{free} bytes free on the data disk, below the floor of {s.min_free_bytes} "
+                    "(CALIBBEV_MIN_FREE_BYTES)")
+        probe = services.uploads.tmp / f".readyz-{services.uploads.owner}"
+        probe.write_bytes(b"ok")
+        probe.unlink()
+        return None
+    except OSError as exc:
+        fault = infra_fault(exc)
+        return fault.message if fault is not None else f"the data directory cannot be written ({exc.strerror})"
+
+
 def readiness(services: Services) -> Readiness:
     checks: dict[str, bool] = {}
     detail: dict[str, str] = {}
-    checks["database"] = services.db.ping()
-    if not checks["database"]:
-        detail["database"] = "the database does not answer"
+    refused = services.bind_guard.refusal if services.bind_guard is not None else None
+    if refused is not None:
+        checks["listen"] = False
+        detail["listen"] = refused
+    why_db = _check_database(services)
+    checks["database"] = why_db is None
+    why_disk = _check_disk(services)
+    checks["disk"] = why_disk is None
+    if why_disk is not None:
+        detail["disk"] = why_disk
+    if why_db is not None:
+        detail["database"] = why_db
         checks["worker"] = checks["model"] = False
         return Readiness(ready=False, checks=checks, detail=detail)
     sup = services.supervisor
@@ -45,7 +88,8 @@ def readiness(services: Services) -> Readiness:
         detail["worker"] = "no live worker" + (" (the embedded worker is not running)" if sup is not None else "")
     checks["model"] = bool(models and models.loaded)
     if not checks["model"]:
-        detail["model"] = "; ".join(models.errors) if models and models.errors else "no worker has loaded a model yet"
+        detail["model"] = public_text("; ".join(models.errors)) if models and models.errors else \
+            "no worker has loaded a model yet"
     return Readiness(ready=all(checks.values()), checks=checks, detail=detail)
 
 
@@ -58,15 +102,15 @@ async def readyz(request: Request, services: ServicesDep) -> Response | Readines
         return r
     failing = ", ".join(k for k, v in r.checks.items() if not v)
     return problem_response(503, "service-unavailable", f"not ready: {failing}", request.url.path,
-                            checks=r.checks, reasons=r.detail)
+                            headers={"Retry-After": str(RETRY_AFTER_SECONDS)}, checks=r.checks, reasons=r.detail)
 
 
 @router.get("/metrics", operation_id="getMetrics", response_class=Response,
             responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format"}})
 def metrics(request: Request, services: ServicesDep) -> Response:
     if not services.settings.metrics_public:
-        principal = services.auth.authenticate(request.headers.get(API_KEY_HEADER),
-                                               request.client.host if request.client else None)
+        client, untrusted_proxy = client_of(request, request.app.state.trusted_proxies)
+        principal = services.auth.authenticate(request.headers.get(API_KEY_HEADER), client, untrusted_proxy)
         if not principal.has("read"):
             raise ForbiddenError("reading /metrics needs the 'read' scope")
     body, content_type = services.metrics.render()

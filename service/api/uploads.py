@@ -34,10 +34,12 @@ async def create_upload(
         raise UnsupportedMediaTypeError(f"uploads take the raw file as application/octet-stream, got "
                                         f"{content_type or 'no Content-Type'!r}")
     metrics = services.metrics
+    declared = request.headers.get("content-length")
     try:
         up = await uploads.receive(request.stream(), content_type="application/octet-stream", filename=x_filename,
                                    expected_sha256=x_content_sha256, created_by=principal.name,
-                                   on_bytes=metrics.upload_bytes.inc)
+                                   on_bytes=metrics.upload_bytes.inc,
+                                   declared_bytes=int(declared) if declared and declared.isdigit() else None)
     except Exception:
         metrics.uploads.labels("rejected").inc()
         raise

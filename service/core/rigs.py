@@ -37,6 +37,47 @@ def _check_storable(rig: Rig) -> None:
         raise BadInputError("rig.name must not contain NUL characters")
 
 
+def json_depth(value: Any) -> int:
+    """Nesting depth of a JSON-like value (a scalar is 0, ``{}`` / ``[]`` 1), walked without recursion."""
+    deepest = 0
+    stack: list[tuple[Any, int]] = [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            d += 1
+            stack.extend((x, d) for x in v.values())
+        elif isinstance(v, (list, tuple)):
+            d += 1
+            stack.extend((x, d) for x in v)
+        deepest = max(deepest, d)
+    return deepest
+
+
+def check_rig_limits(rig: Rig, settings: Any) -> None:
+    """A rig's free-form ``metadata`` within the server's limits: nesting at most ``max_json_depth``, compact JSON
+    at most ``max_metadata_bytes``, finite numbers only (422, naming the field). Every way a rig comes in (create,
+    update, import, inline job rigs, multipart rigs) passes here before anything stores or serialises it."""
+    limit = settings.max_json_depth
+    depth = json_depth(rig.metadata)
+    if depth > limit:
+        raise BadInputError(f"rig.metadata nests {depth} levels deep, over the limit of {limit} "
+                            "(CALIBBEV_MAX_JSON_DEPTH)",
+                            detail={"errors": [{"field": "rig.metadata", "message": f"nests deeper than {limit}",
+                                                "type": "too_deep"}]})
+    try:
+        size = len(json.dumps(rig.metadata, separators=(",", ":"), allow_nan=False).encode())
+    except ValueError:
+        raise BadInputError("rig.metadata holds a number that is not finite (NaN or infinity)",
+                            detail={"errors": [{"field": "rig.metadata", "message": "non-finite number",
+                                                "type": "finite_number"}]}) from None
+    except (TypeError, RecursionError):
+        raise BadInputError("rig.metadata is not plain JSON data") from None
+    if size > settings.max_metadata_bytes:
+        raise BadInputError(f"rig.metadata is {size} bytes as JSON, over the limit of {settings.max_metadata_bytes} "
+                            "(CALIBBEV_MAX_METADATA_BYTES)",
+                            detail={"errors": [{"field": "rig.metadata", "message": "too large", "type": "too_large"}]})
+
+
 def _version_summary(v: RigVersionRow) -> dict[str, Any]:
     return {"rig_id": v.rig_id, "version": v.version, "name": str(v.rig_json.get("name", "")), "sha256": v.sha256,
             "created_at": v.created_at,
@@ -45,8 +86,15 @@ def _version_summary(v: RigVersionRow) -> dict[str, Any]:
 
 
 class RigRegistry:
-    def __init__(self, db: Database) -> None:
+    def __init__(self, db: Database, settings: Any = None) -> None:
         self.db = db
+        self.settings = settings
+
+    def check(self, rig: Rig) -> None:
+        """The server's input limits on a rig (see :func:`check_rig_limits`; nothing without settings)."""
+        _check_storable(rig)
+        if self.settings is not None:
+            check_rig_limits(rig, self.settings)
 
     # -- reads ---------------------------------------------------------------------------------------------------------
 
@@ -86,7 +134,7 @@ class RigRegistry:
 
     def create(self, rig: Rig, rig_id: str | None = None, *, source: str = "api", created_by: str | None = None
                ) -> RigPublic:
-        _check_storable(rig)
+        self.check(rig)
         rid = rig_id or new_id("rig").lower()
         now = utcnow()
         try:
@@ -105,7 +153,7 @@ class RigRegistry:
                     source_job_id: str | None = None, base_version: int | None = None,
                     created_by: str | None = None) -> RigPublic:
         """A new version (latest + 1). ``expected_version`` makes it conditional (409 if the latest differs)."""
-        _check_storable(rig)
+        self.check(rig)
         now = utcnow()
         try:
             with self.db.write() as s:
@@ -168,6 +216,8 @@ class RigRegistry:
             return import_rig(text, fmt, **opts)
         except UnicodeDecodeError:
             raise BadInputError(f"the {fmt} file is not UTF-8 text") from None
+        except RecursionError:
+            raise BadInputError(f"the {fmt} file nests too deeply to be read") from None
 
     # -- job results ---------------------------------------------------------------------------------------------------
 

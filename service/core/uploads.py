@@ -1,10 +1,17 @@
-"""MCAP uploads: streamed to disk with a size limit and SHA-256, validated, addressed by generated id only.
+"""MCAP uploads: streamed to disk with a size limit and SHA-256, verified, addressed by generated id only.
 
 The body is written to ``<data_dir>/tmp/<id>.part`` as it arrives (never held in memory); chunks are gathered into
 1 MiB blocks and written and hashed in a worker thread, so the event loop never blocks on the disk. Once complete the
-file is opened as MCAP (:func:`calibbev.data.mcap_log.open_log` + ``inventory()``): a truncated or corrupt log, or
-one with no messages, is refused with a 4xx and deleted. Only then is it moved to ``<data_dir>/uploads/<id>.mcap``
-and marked ``ready``.
+whole file is verified (:func:`service.core.mcap_verify.verify_mcap`: every record, chunk CRCs, the summary against
+the data, nothing after the closing magic) and its inventory read (:func:`calibbev.data.mcap_log.open_log`): a
+damaged, truncated or padded log, or one with no messages, is refused with a 4xx naming the problem and deleted. Only
+then is it moved to ``<data_dir>/uploads/<id>.mcap`` and marked ``ready``.
+
+**Ownership.** An upload being received belongs to the API process receiving it (``owner``, the process's instance
+id ``api-<host>-<pid>-<random>``), which renews ``heartbeat_at`` of all its uploads every
+``upload_heartbeat_seconds``. :meth:`UploadStore.sweep_stale` (at start-up and from the maintenance thread) removes
+only the uploads of dead owners: a heartbeat older than ``upload_stale_seconds``, or an owner on this host whose
+process is gone; the uploads other live processes are receiving on the same data dir are left alone.
 """
 
 from __future__ import annotations
@@ -13,28 +20,32 @@ import hashlib
 import logging
 import os
 import re
+import shutil
+import time
 import warnings
 from collections.abc import AsyncIterator
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 import anyio
 from anyio import to_thread
-from sqlalchemy import select
+from sqlalchemy import or_, select, update
 
 from calibbev.errors import BadInputError, ConflictError, CorruptFileError, InsufficientDataError, NotFoundError
 from service.db.database import Database
 from service.db.models import JobRow, UploadRow
 from service.db.pagination import keyset_page
 from service.db.types import utcnow
-from service.errors import PayloadTooLargeError
-from service.ids import is_id, new_id
+from service.errors import InsufficientStorageError, PayloadTooLargeError
+from service.ids import is_id, new_id, new_instance_id, owner_is_dead_here
 from service.schemas.uploads import InventoryPublic, UploadInspection, UploadList, UploadPublic
 from service.settings import Settings
 
 log = logging.getLogger("calibbev.service.uploads")
 
 BLOCK = 1 << 20
+ROOM_CHECK_BYTES = 64 << 20  # free space is checked again every this many bytes received
 _SHA256_RE = re.compile(r"^[0-9a-fA-F]{64}$")
 _UNSAFE = re.compile(r"[\x00-\x1f\x7f/\\]")
 
@@ -52,6 +63,11 @@ def public_inventory(inv: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in inv.items() if k != "path"}
 
 
+def free_bytes(path: Path) -> int:
+    """Free space of the file system holding ``path``, for this process."""
+    return shutil.disk_usage(path).free
+
+
 def _to_public(row: UploadRow) -> UploadPublic:
     inv = InventoryPublic.model_validate(row.inventory) if row.inventory else None
     return UploadPublic(id=row.id, filename=row.filename, content_type=row.content_type, size_bytes=row.size_bytes,
@@ -60,9 +76,10 @@ def _to_public(row: UploadRow) -> UploadPublic:
 
 
 class UploadStore:
-    def __init__(self, db: Database, settings: Settings) -> None:
+    def __init__(self, db: Database, settings: Settings, owner: str | None = None) -> None:
         self.db = db
         self.settings = settings
+        self.owner = owner or new_instance_id()
         self.dir = settings.data_dir / "uploads"
         self.tmp = settings.data_dir / "tmp"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -82,18 +99,34 @@ class UploadStore:
 
     # -- receive -------------------------------------------------------------------------------------------------------
 
+    def check_room(self, more_bytes: int) -> None:
+        """507 when writing ``more_bytes`` would leave less than ``min_free_bytes`` on the data dir's disk."""
+        floor = self.settings.min_free_bytes
+        free = free_bytes(self.settings.data_dir)
+        if free - more_bytes < floor:
+            need = f" for {more_bytes} more bytes" if more_bytes else ""
+            raise InsufficientStorageError(
+                f"the server has no room{need}: {free} bytes free on its data disk, and it keeps at least {floor} "
+                "free (CALIBBEV_MIN_FREE_BYTES); nothing was stored", detail={"free_bytes": free,
+                                                                              "min_free_bytes": floor})
+
     async def receive(self, chunks: AsyncIterator[bytes], *, content_type: str, filename: str | None,
                       expected_sha256: str | None, created_by: str | None,
-                      on_bytes: Any = None) -> UploadPublic:
-        """Stream ``chunks`` to disk, validate, and register the upload. Raises 413 over the limit, 422 for a
-        checksum mismatch or a file that is not a readable MCAP log (the file is deleted in every failure)."""
+                      on_bytes: Any = None, declared_bytes: int | None = None) -> UploadPublic:
+        """Stream ``chunks`` to disk, verify, and register the upload. Raises 413 over the limit, 422 for a
+        checksum mismatch or a file that is not a whole, undamaged MCAP log, 507 when the disk is full or would go
+        below the free-space floor (the file and the row are deleted in every failure)."""
         if expected_sha256 is not None and not _SHA256_RE.match(expected_sha256):
             raise BadInputError("X-Content-SHA256 must be 64 hex digits")
         upload_id = new_id("upl")
         limit = self.settings.max_upload_bytes
         part = self.tmp / f"{upload_id}.part"
+        if declared_bytes is not None:
+            await to_thread.run_sync(self.check_room, declared_bytes)
+        now = utcnow()
         row = UploadRow(id=upload_id, filename=clean_filename(filename), content_type=content_type, size_bytes=0,
-                        status="receiving", created_at=utcnow(), created_by=created_by)
+                        status="receiving", created_at=now, created_by=created_by, owner=self.owner,
+                        heartbeat_at=now)
         await to_thread.run_sync(self._insert, row)
         digest = hashlib.sha256()
         size = 0
@@ -102,6 +135,7 @@ class UploadStore:
             try:
                 block: list[bytes] = []
                 pending = 0
+                next_room_check = ROOM_CHECK_BYTES
                 async for chunk in chunks:
                     if not chunk:
                         continue
@@ -116,6 +150,9 @@ class UploadStore:
                         if on_bytes is not None:
                             on_bytes(pending)
                         block, pending = [], 0
+                        if size >= next_room_check:  # keep the free-space floor for the database and the jobs
+                            await to_thread.run_sync(self.check_room, 0)
+                            next_room_check = size + ROOM_CHECK_BYTES
                 if block:
                     await to_thread.run_sync(_write_block, f, digest, block)
                     if on_bytes is not None:
@@ -150,7 +187,11 @@ class UploadStore:
 
     def _validate(self, path: Path) -> dict[str, Any]:
         from calibbev.data.mcap_log import McapSalvageWarning, open_log
+        from service.core.mcap_verify import verify_mcap
 
+        t0 = time.perf_counter()
+        verify_mcap(path, self.mcap_limits().max_record_bytes)
+        log.debug("verified %s in %.2f s", path.name, time.perf_counter() - t0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", McapSalvageWarning)
             inv = open_log(path, limits=self.mcap_limits()).inventory()
@@ -171,15 +212,52 @@ class UploadStore:
         except Exception as exc:  # cleanup must not mask the original error
             log.warning("could not remove the failed upload %s: %s", upload_id, exc)
 
-    def sweep_stale(self) -> int:
-        """Remove ``receiving`` rows and partial files left by a crash (called at start)."""
+    def heartbeat(self, now: datetime | None = None) -> int:
+        """Renew this process's uploads in progress (a write: ``/readyz`` uses it as its write probe)."""
         with self.db.write() as s:
-            rows = list(s.scalars(select(UploadRow).where(UploadRow.status == "receiving")))
-            for r in rows:
-                s.delete(r)
+            return s.execute(update(UploadRow).where(UploadRow.owner == self.owner,
+                                                     UploadRow.status == "receiving")
+                             .values(heartbeat_at=now or utcnow())).rowcount
+
+    def sweep_stale(self, now: datetime | None = None) -> int:
+        """Remove the uploads in progress of dead owners, and their partial files: a heartbeat older than
+        ``upload_stale_seconds`` (or none), or an owner on this host whose process is gone. Partial files without
+        a row are removed once they are as old as a stale heartbeat. Returns the number of rows removed."""
+        now = now or utcnow()
+        cutoff = now - timedelta(seconds=self.settings.upload_stale_seconds)
+        with self.db.read() as s:
+            rows = list(s.execute(select(UploadRow.id, UploadRow.owner, UploadRow.heartbeat_at, UploadRow.created_at)
+                                  .where(UploadRow.status == "receiving", UploadRow.owner.is_distinct_from(self.owner)
+                                         | UploadRow.heartbeat_at.is_(None))))
+        stale = [r.id for r in rows if (r.heartbeat_at or r.created_at) < cutoff or owner_is_dead_here(r.owner)]
+        removed = 0
+        if stale:
+            with self.db.write() as s:
+                for upload_id in stale:
+                    # conditional: an owner that renewed in the meantime keeps its upload
+                    n = s.execute(UploadRow.__table__.delete().where(
+                        UploadRow.id == upload_id, UploadRow.status == "receiving",
+                        or_(UploadRow.heartbeat_at.is_(None), UploadRow.heartbeat_at < cutoff,
+                            UploadRow.owner.in_([r.owner for r in rows if r.id == upload_id
+                                                 and owner_is_dead_here(r.owner)] or [""])))).rowcount
+                    removed += n
+            for upload_id in stale:
+                if not self._has_row(upload_id):
+                    (self.tmp / f"{upload_id}.part").unlink(missing_ok=True)
+        age = self.settings.upload_stale_seconds
         for p in self.tmp.glob("*.part"):
-            p.unlink(missing_ok=True)
-        return len(rows)
+            try:
+                if time.time() - p.stat().st_mtime > age and not self._has_row(p.stem):
+                    p.unlink(missing_ok=True)
+            except FileNotFoundError:
+                continue
+        if removed:
+            log.warning("removed %d uploads in progress whose receiving process is gone", removed)
+        return removed
+
+    def _has_row(self, upload_id: str) -> bool:
+        with self.db.read() as s:
+            return s.get(UploadRow, upload_id) is not None
 
     # -- read / delete -------------------------------------------------------------------------------------------------
 

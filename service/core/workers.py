@@ -33,6 +33,10 @@ class WorkerRegistry:
 
     def set_model(self, worker_id: str, info: dict[str, Any] | None, card: dict[str, Any] | None,
                   error: str | None) -> None:
+        if error is not None:  # shown by /v1/models and (unauthenticated) /readyz: words, not server paths
+            from service.errors import public_text
+
+            error = public_text(error)
         with self.db.write() as s:
             s.execute(update(WorkerRow).where(WorkerRow.id == worker_id).values(
                 model_loaded=info is not None, model_info=info, model_card=card, error=error, heartbeat_at=utcnow()))

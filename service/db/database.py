@@ -5,11 +5,22 @@ SQLite (the embedded default) is opened in WAL mode with a busy timeout, and wri
 failing with "database is locked" when it upgrades a read lock (which no timeout resolves). Reads run without an
 explicit transaction (each statement is atomic) and never wait for writers in WAL mode. PostgreSQL needs none of
 this.
+
+Faults (docs/SERVICE.md, "Faults"). A SQLite file is opened in ``mode=rw``, so a deleted database is never silently
+recreated empty; the file's identity (device, inode) is checked before every session, so connections still open on a
+deleted file cannot write into it unseen (the write would be lost). A missing file is
+:class:`~service.errors.DatabaseUnavailableError` (503) until it is back; a file put back (a restored backup) is
+adopted when it holds the service's schema. :meth:`Database.on_fault` drops the pooled connections after a fault, so
+that the fault clearing (a read-only database writable again) is seen by the next request without a restart.
+:meth:`Database.probe_write` is what ``/readyz`` asks: can this database take a write now?
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import sqlite3
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -64,6 +75,20 @@ class Database:
             kw["pool_pre_ping"] = True
             kw["pool_size"] = 10
             kw["max_overflow"] = 20
+        self.sqlite_path: Path | None = None
+        self._identity: tuple[int, int] | None = None
+        self._identity_lock = threading.Lock()
+        if self.is_sqlite and self.url.database and self.url.database != ":memory:" and \
+                not self.url.database.startswith("file:"):
+            path = Path(self.url.database).resolve()
+            self.sqlite_path = path
+            if not path.exists():
+                sqlite3.connect(path).close()  # create it once; every later connection requires it to exist
+            timeout = busy_timeout_ms / 1000
+            uri = f"file:{path}?mode=rw"
+            kw.pop("connect_args")
+            kw["creator"] = lambda: sqlite3.connect(uri, uri=True, check_same_thread=False, timeout=timeout)
+            self._identity = _file_identity(path)
         self.engine = create_engine(self.url, **kw)
         if self.is_sqlite:
             _sqlite_setup(self.engine, busy_timeout_ms)
@@ -73,23 +98,92 @@ class Database:
 
     @contextmanager
     def read(self) -> Iterator[Session]:
+        self.check_file()
         with self._read() as s, s.begin():
             yield s
 
     @contextmanager
     def write(self) -> Iterator[Session]:
         """A session in a write transaction, committed on exit (rolled back on an exception)."""
+        self.check_file()
         with self._write() as s, s.begin():
             yield s
 
-    def ping(self) -> bool:
+    @contextmanager
+    def connect(self) -> Iterator[Any]:
+        """A Core connection (the status poll's fast path), after the same file check as the sessions."""
+        self.check_file()
+        with self.engine.connect() as c:
+            yield c
+
+    # -- faults --------------------------------------------------------------------------------------------------------
+
+    def check_file(self) -> None:
+        """Raise :class:`DatabaseUnavailableError` when the SQLite file is gone; adopt a file put back in its place
+        (a restored backup) when it holds the service's schema. A no-op for other databases."""
+        if self.sqlite_path is None:
+            return
+        try:
+            ident = _file_identity(self.sqlite_path)
+        except FileNotFoundError:
+            if self._identity is not None:
+                log.error("the database file %s is missing: refusing reads and writes until it is back",
+                          self.sqlite_path)
+                with self._identity_lock:
+                    self._identity = None
+                    self.engine.dispose()  # connections on the deleted file would write into nothing
+            raise _unavailable("the database file is missing; nothing can be read or stored until it is "
+                               "restored") from None
+        if ident == self._identity:
+            return
+        with self._identity_lock:
+            if ident == self._identity:
+                return
+            self.engine.dispose()
+            if not self._has_schema():
+                raise _unavailable("the database file was replaced by one without the service's tables")
+            if self._identity is not None:
+                log.warning("the database file %s was replaced; using the new file", self.sqlite_path)
+            else:
+                log.warning("the database file %s is back", self.sqlite_path)
+            self._identity = ident
+
+    def _has_schema(self) -> bool:
         try:
             with self.engine.connect() as c:
+                return c.execute(text("SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = "
+                                      "'alembic_version'")).scalar() == 1
+        except Exception:  # unreadable: not ours (yet)
+            return False
+
+    def adopt_file(self) -> None:
+        """Take the SQLite file as it is now (after the migrations created its tables)."""
+        if self.sqlite_path is not None:
+            with self._identity_lock:
+                self._identity = _file_identity(self.sqlite_path)
+
+    def on_fault(self, fault: Any = None) -> None:
+        """After a database fault: drop the pooled connections, so that the next request opens fresh ones and sees
+        the fault clear (a read-only or replaced database) without a restart."""
+        try:
+            self.engine.dispose()
+        except Exception as exc:  # disposing is best effort
+            log.debug("dispose after a fault failed: %s", exc)
+
+    def ping(self) -> bool:
+        try:
+            with self.connect() as c:
                 c.execute(text("SELECT 1"))
             return True
         except Exception as exc:  # readiness probe: any failure means "not ready"
             log.warning("database ping failed: %s", exc)
             return False
+
+    def probe_write(self, statement: Any, params: dict[str, Any]) -> None:
+        """Run one write ``statement`` in a write transaction (readiness: can the database be written?). Raises what
+        the database raised."""
+        with self.write() as s:
+            s.execute(statement, params)
 
     def dispose(self) -> None:
         self.engine.dispose()
@@ -121,3 +215,15 @@ class Database:
                 if not self.is_sqlite:
                     conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": _PG_MIGRATION_LOCK})
                     conn.commit()
+        self.adopt_file()
+
+
+def _file_identity(path: Path) -> tuple[int, int]:
+    st = os.stat(path)
+    return st.st_dev, st.st_ino
+
+
+def _unavailable(message: str) -> Exception:
+    from service.errors import DatabaseUnavailableError
+
+    return DatabaseUnavailableError(message)

@@ -89,6 +89,9 @@ class UploadRow(Base):
     inventory: Mapped[dict[str, Any] | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
     created_by: Mapped[str | None] = mapped_column(String(64))
+    # while 'receiving': the API process receiving it, and when that process last said it is alive
+    owner: Mapped[str | None] = mapped_column(String(128))
+    heartbeat_at: Mapped[datetime | None]
 
 
 class JobRow(Base):

@@ -27,6 +27,7 @@ import logging
 import shutil
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 from calibbev.errors import CalibBEVError, CancelledError, NotFoundError
 from service.db.database import Database
-from service.errors import error_to_dict, problem_body
+from service.errors import error_to_dict, infra_fault, problem_body, public_text, status_of
 from service.jobs.store import ClaimedJob, JobStore
 from service.settings import Settings
 
@@ -162,6 +163,34 @@ class JobRunner:
         return run_job(job.id, runner=self, job=job)
 
 
+def names_for(settings: Settings, job: ClaimedJob) -> dict[str, str]:
+    """The job's server paths and what the client calls them (for its error's words)."""
+    names = {str(job_dir(settings, job.id) / "frames"): "the job's frames",
+             str(artifacts_dir(settings, job.id)): "the job's artifacts"}
+    if job.upload_id:
+        names[str(settings.data_dir / "uploads" / f"{job.upload_id}.mcap")] = f"the log of upload {job.upload_id}"
+    return names
+
+
+def damage_note(report: Any, inventory: dict[str, Any] | None, windowed: bool = False) -> str | None:
+    """What a damaged log cost the job, in words, or None when the frame pass read the whole log: the reader's own
+    account (messages salvaged, chunks skipped) and the frames lost, counted as the reference LiDAR's sweeps that the
+    upload's inventory holds and the pass did not see (unknown when the job has a time window)."""
+    if report is None or report.complete:
+        return None
+    lidar = report.reference_lidar
+    topic = (report.sensors_matched.get(lidar) or {}).get("topic") if lidar else None
+    expected = next((int(t.get("count") or 0) for t in (inventory or {}).get("topics", [])
+                     if topic is not None and t.get("name") == topic), None)
+    seen = report.sweeps_seen
+    if expected is not None and expected >= seen and not windowed:
+        lost = f"{expected - seen} of {expected} frames lost (sweeps of {lidar} that could not be read)"
+    else:
+        lost = f"an unknown number of frames lost ({seen} sweeps of {lidar} read)"
+    what = report.warnings[-1] if report.warnings else "the reader met damage"
+    return f"the log is damaged: {lost}; the result comes from the frames that could be read ({public_text(what)})"
+
+
 def source_for(runner: JobRunner, job: ClaimedJob) -> McapSource | FolderSource:
     """The job's frame source: its uploaded MCAP log, or the frame files stored with it (with the server's limits)."""
     from calibbev.data.files import DecodeLimits
@@ -247,22 +276,32 @@ def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) ->
     t0 = time.perf_counter()
     try:
         model = runner.load()
+        from calibbev.data.mcap_log import McapSalvageWarning
         from calibbev.rig import Rig
         from service.schemas.jobs import stored_options
 
         progress = _Progress(store, job_id, owner)
         progress("reading", 0.0)
         rig = Rig.parse(job.rig_json)
-        source = source_for(runner, job)
+        from calibbev.engine.sources import open_source
+
+        opened = open_source(source_for(runner, job), rig)  # opened here, so that its sync report can be read after
         options = stored_options(job.source, job.options).calibration_options()
         out = artifacts_dir(settings, job_id)
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True, exist_ok=True)
         if should_cancel():
             raise CancelledError("cancelled before the engine started")
-        result = runner.engine.calibrate(rig, source, options, model=model, progress=progress,
-                                         should_cancel=should_cancel, artifacts_dir=out)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", McapSalvageWarning)  # the sync report says it; damage_note words it
+            result = runner.engine.calibrate(rig, opened, options, model=model, progress=progress,
+                                             should_cancel=should_cancel, artifacts_dir=out)
         result_d, artifacts = _check_result(result, out)
+        windowed = bool(job.options.get("start_ns") is not None or job.options.get("end_ns") is not None)
+        note = damage_note(opened.sync_report, _upload_inventory(runner, job), windowed)
+        if note is not None:
+            log.warning("job %s: %s", job_id, note)
+            result_d["warnings"] = [note, *result_d.get("warnings", [])]
         from service.schemas.jobs import summarise
 
         ok = store.succeed(job_id, owner, result_d, artifacts, summarise(result_d))
@@ -283,19 +322,42 @@ def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) ->
         log.info("job %s cancelled: %s", job_id, exc.message)
         return "cancelled" if store.mark_cancelled(job_id, owner) else "lost"
     except EngineUnavailable as exc:
-        err = problem_body(503, "engine-unavailable", str(exc))
+        log.error("job %s: %s", job_id, exc)
+        err = problem_body(503, "engine-unavailable", f"the calibration engine or its model could not be loaded on "
+                                                      f"worker {owner} (its log says why)")
         return store.fail(job_id, owner, err, retry=True) or "lost"
     except CalibBEVError as exc:
         log.info("job %s failed: %s", job_id, exc.message)
-        return store.fail(job_id, owner, error_to_dict(exc), retry=False) or "lost"
+        return store.fail(job_id, owner, error_to_dict(exc, names_for(settings, job)), retry=False) or "lost"
     except Exception as exc:
-        log.exception("job %s: attempt %d failed unexpectedly", job_id, job.attempts)
-        err = problem_body(500, "internal-error", f"{type(exc).__name__}: {exc}"[:2000])
+        fault = infra_fault(exc)
+        if fault is not None:  # the database or the disk: not the job's fault; another attempt may succeed
+            log.warning("job %s: attempt %d met an infrastructure fault: %s: %s", job_id, job.attempts,
+                        type(exc).__name__, exc)
+            err = problem_body(status_of(fault), fault.code, f"attempt {job.attempts}: {fault.message}")
+        else:
+            log.exception("job %s: attempt %d failed unexpectedly", job_id, job.attempts)
+            err = problem_body(500, "internal-error", f"attempt {job.attempts} failed with an internal error; the "
+                                                      f"log of worker {owner} has the details (job {job_id})")
         return store.fail(job_id, owner, err, retry=True) or "lost"
     finally:
         lease.stop.set()
         hb.join(timeout=5)
         runner.current_job = None
+
+
+def _upload_inventory(runner: JobRunner, job: ClaimedJob) -> dict[str, Any] | None:
+    if job.source != "upload" or job.upload_id is None:
+        return None
+    from service.db.models import UploadRow
+
+    try:
+        with runner.db.read() as s:
+            row = s.get(UploadRow, job.upload_id)
+            return dict(row.inventory) if row is not None and row.inventory else None
+    except Exception as exc:  # the note then says "an unknown number"
+        log.warning("job %s: the upload's inventory could not be read: %s", job.id, exc)
+        return None
 
 
 def _check_result(result: Any, out: Path) -> tuple[dict[str, Any], list[str]]:

@@ -2,9 +2,14 @@
 runs jobs from the database queue; and the supervisor that keeps it alive.
 
 Spawn, not fork: the API process has threads (the event loop's pool) and may have touched CUDA, both of which make
-forking unsafe. The worker watches its parent and exits when the parent is gone, so a killed API leaves no orphan.
-The supervisor (in the API process) restarts a dead worker with back-off and immediately recovers the jobs it held
-(requeued while attempts remain), without waiting for their leases to expire.
+forking unsafe. The worker exits within moments when its API process dies, mid-job included: a thread blocks on the
+parent's sentinel (the read end of a pipe whose write end only the parent holds; the kernel closes it when the parent
+dies, however it dies), gives the running job back to the queue without using up an attempt, and ends the process.
+No signal is involved (``PR_SET_PDEATHSIG`` would fire when the parent *thread* that spawned the worker exits, and
+the supervisor spawns from pool and maintenance threads). The supervisor (in the API process) restarts a dead worker
+with back-off and immediately recovers the jobs it held (requeued while attempts remain), without waiting for their
+leases to expire; and at start-up the API recovers the jobs of this host's workers whose processes are gone
+(:meth:`JobStore.reclaim_dead_owners`), so a restarted API does not wait for its previous worker's leases either.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import uuid
 from typing import Any
 
 from service.core.workers import WorkerRegistry, start_heartbeat
+from service.errors import infra_fault
 from service.jobs.execute import EngineFactory, EngineUnavailable, JobRunner
 from service.jobs.store import JobStore
 from service.settings import Settings
@@ -61,13 +67,15 @@ def worker_main(settings: Settings, worker_id: str, engine_factory: EngineFactor
     registry.register(worker_id, "local", settings.device)
     runner = JobRunner(settings, db, engine_factory=engine_factory, worker_id=worker_id, stop_requested=stop.is_set)
     beat = start_heartbeat(registry, worker_id, lambda: runner.current_job, min(settings.heartbeat_interval, 2.0))
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        watch_parent(parent.sentinel, lambda: _parent_gone(runner, registry, worker_id))
     ready = load_and_report(runner, registry)
     retry_at = time.monotonic() + MODEL_RETRY_SECONDS
-    parent = multiprocessing.parent_process()
     log.info("worker %s started (pid %d, model %s)", worker_id, os.getpid(), "loaded" if ready else "not loaded")
     try:
         while not stop.is_set():
-            if parent is not None and not parent.is_alive():
+            if parent is not None and not parent.is_alive():  # the watcher's backstop
                 log.warning("worker %s: the API process is gone; exiting", worker_id)
                 break
             if not runner.ready:
@@ -78,8 +86,11 @@ def worker_main(settings: Settings, worker_id: str, engine_factory: EngineFactor
                 continue
             try:
                 state = runner.run_next()
-            except Exception:  # the database went away, say: wait and try again
-                log.exception("worker %s: claiming a job failed", worker_id)
+            except Exception as exc:  # the database went away, say: wait and try again
+                if infra_fault(exc) is not None:
+                    log.warning("worker %s: cannot claim jobs: %s", worker_id, exc)
+                else:
+                    log.exception("worker %s: claiming a job failed", worker_id)
                 stop.wait(1.0)
                 continue
             if state is None:
@@ -91,6 +102,41 @@ def worker_main(settings: Settings, worker_id: str, engine_factory: EngineFactor
         except Exception:  # exiting anyway
             pass
         db.dispose()
+
+
+def watch_parent(sentinel: int, on_gone: Any) -> threading.Thread:
+    """A daemon thread that waits for ``sentinel`` (the parent's death pipe) to become readable, then calls
+    ``on_gone()``."""
+    from multiprocessing.connection import wait
+
+    def run() -> None:
+        wait([sentinel])
+        on_gone()
+
+    t = threading.Thread(target=run, name="parent-watch", daemon=True)
+    t.start()
+    return t
+
+
+def _parent_gone(runner: JobRunner, registry: WorkerRegistry, worker_id: str) -> None:
+    """The API process died: hand the running job back (no attempt used: the worker was not at fault), leave the
+    registry, and end the process now, mid-batch if need be. Bounded: after 5 s the process ends regardless."""
+    log.warning("worker %s: the API process is gone; giving back job %s and exiting", worker_id, runner.current_job)
+
+    def tidy() -> None:
+        job = runner.current_job
+        try:
+            if job is not None:
+                runner.store.release(job, worker_id, "the worker's API process died")
+            registry.remove(worker_id)
+        except Exception as exc:  # the lease expiry (or the next API's start-up reclaim) recovers it
+            log.warning("worker %s: could not give back job %s: %s", worker_id, job, exc)
+
+    t = threading.Thread(target=tidy, daemon=True)
+    t.start()
+    t.join(5.0)
+    logging.shutdown()
+    os._exit(0)
 
 
 class LocalWorkerSupervisor:
@@ -183,12 +229,15 @@ class Maintenance:
     re-sends undelivered ones to Celery."""
 
     def __init__(self, settings: Settings, store: JobStore, dispatcher: Any, registry: WorkerRegistry,
-                 supervisor: LocalWorkerSupervisor | None) -> None:
+                 supervisor: LocalWorkerSupervisor | None, uploads: Any = None, bind_guard: Any = None) -> None:
         self.settings = settings
         self.store = store
         self.dispatcher = dispatcher
         self.registry = registry
         self.supervisor = supervisor
+        self.uploads = uploads
+        self.bind_guard = bind_guard
+        self._last_warning: dict[str, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="calibbev-maintenance", daemon=True)
         self.last_sweep = 0.0
@@ -197,27 +246,51 @@ class Maintenance:
         self._thread.start()
 
     def sweep(self) -> None:
-        """Requeue expired leases and re-dispatch lost messages (also callable directly, e.g. in tests)."""
+        """Requeue expired leases and the jobs of dead local workers, and re-dispatch lost messages (also callable
+        directly, e.g. in tests)."""
         self.store.requeue_expired()
+        self.store.reclaim_dead_owners()
         self.dispatcher.sweep()
         self.last_sweep = time.monotonic()
 
+    def _task(self, name: str, fn: Any) -> None:
+        """Run one periodic task; a failure is logged (an infrastructure fault at most every 30 s, as a warning)."""
+        try:
+            fn()
+        except Exception as exc:  # keep the loop alive whatever one task met
+            if infra_fault(exc) is None:
+                log.exception("maintenance: %s failed", name)
+                return
+            now = time.monotonic()
+            if now - self._last_warning.get(name, -1e9) >= 30.0:
+                self._last_warning[name] = now
+                log.warning("maintenance: %s failed (%s); retrying", name, exc)
+
     def _run(self) -> None:
+        s = self.settings
+        start = time.monotonic()
         next_sweep = 0.0
-        next_prune = time.monotonic() + 600
+        next_prune = start + 600
+        next_beat = 0.0
+        next_upload_sweep = start + min(30.0, s.upload_stale_seconds / 2)
         while not self._stop.wait(0.25):
-            try:
-                if self.supervisor is not None:
-                    self.supervisor.check()
-                now = time.monotonic()
-                if now >= next_sweep:
-                    self.sweep()
-                    next_sweep = now + self.settings.reaper_seconds
-                if now >= next_prune:
-                    self.registry.prune()
-                    next_prune = now + 600
-            except Exception:  # keep the loop alive whatever one sweep met
-                log.exception("maintenance sweep failed")
+            now = time.monotonic()
+            if self.supervisor is not None:
+                self._task("worker check", self.supervisor.check)
+            if now >= next_sweep:
+                self._task("lease sweep", self.sweep)
+                next_sweep = now + s.reaper_seconds
+            if self.uploads is not None and now >= next_beat:
+                self._task("upload heartbeat", self.uploads.heartbeat)
+                next_beat = now + s.upload_heartbeat_seconds
+            if self.uploads is not None and now >= next_upload_sweep:
+                self._task("upload sweep", self.uploads.sweep_stale)
+                next_upload_sweep = now + min(30.0, s.upload_stale_seconds / 2)
+            if self.bind_guard is not None and not self.bind_guard.checked and now - start > 1.0:
+                self._task("bind check", self.bind_guard.check)
+            if now >= next_prune:
+                self._task("worker prune", self.registry.prune)
+                next_prune = now + 600
 
     def stop(self) -> None:
         self._stop.set()

@@ -31,7 +31,7 @@ from service.db.models import FINAL_STATES, JobRow
 from service.db.pagination import keyset_page
 from service.db.types import utcnow
 from service.errors import IdempotencyKeyReusedError, problem_body
-from service.ids import new_id
+from service.ids import new_id, owner_is_dead_here
 
 log = logging.getLogger("calibbev.service.jobs")
 
@@ -129,7 +129,7 @@ class JobStore:
 
     def status(self, job_id: str) -> Any:
         """The job's columns without the rig and result documents, as a Core row (the status poll: no ORM)."""
-        with self.db.engine.connect() as c:
+        with self.db.connect() as c:
             row = c.execute(_STATUS_QUERY, {"job_id": job_id}).first()
         if row is None:
             raise NotFoundError(f"no calibration job {job_id!r}")
@@ -303,6 +303,18 @@ class JobStore:
             rows = list(s.scalars(select(JobRow).where(JobRow.state == "running", JobRow.lease_expires_at < now)))
         return [r for r in (self._recover(row, "its worker stopped renewing the lease (lease expired)", now)
                             for row in rows) if r]
+
+    def reclaim_dead_owners(self) -> list[tuple[str, str]]:
+        """Recover the running jobs of workers that ran on this host and whose process is gone (their ids carry host
+        and pid: :func:`service.ids.new_instance_id`), without waiting for their leases: at start-up, a restarted
+        API takes back what its previous embedded worker held."""
+        with self.db.read() as s:
+            owners = set(s.scalars(select(JobRow.lease_owner).where(JobRow.state == "running",
+                                                                    JobRow.lease_owner.is_not(None)).distinct()))
+        out: list[tuple[str, str]] = []
+        for owner in sorted(o for o in owners if owner_is_dead_here(o)):
+            out += self.release_owner(owner, "its worker's process is gone (found at start-up or by the sweep)")
+        return out
 
     def release_owner(self, owner: str, reason: str) -> list[tuple[str, str]]:
         """Recover every running job of a worker known to be dead (no need to wait for the lease)."""

@@ -21,6 +21,7 @@ from service.jobs.dispatch import Dispatcher
 from service.jobs.execute import artifacts_dir, job_dir
 from service.jobs.frames import MANIFEST, FrameFilesValidator
 from service.jobs.store import Idempotency, JobStore
+from service.middleware import json_body_problem
 from service.schemas.jobs import FramesJobOptions, JobCreate, JobLinks, JobList, JobOptions, JobPublic
 from service.settings import Settings
 
@@ -111,6 +112,7 @@ class JobService:
                 return to_public(existing), False
         if body.rig is not None:
             rig, rig_version = body.rig, None
+            self.rigs.check(rig)
         else:
             assert body.rig_id is not None
             rig, rig_version = self.rigs.load(body.rig_id, body.rig_version)
@@ -133,7 +135,16 @@ class JobService:
         """Validate every file, store them under the job's folder by generated names, then queue the job."""
         from calibbev.data.files import DecodeLimits
 
-        rig = Rig.parse(rig_text)
+        for name, text in (("rig", rig_text), ("options", options_text)):
+            why = json_body_problem(text.encode("utf-8", "surrogateescape"), self.settings.max_json_depth) \
+                if text else None
+            if why is not None:
+                raise BadInputError(f"the {name} part: {why}")
+        try:
+            rig = Rig.parse(rig_text)
+        except RecursionError:
+            raise BadInputError("the rig part nests too deeply to be read") from None
+        self.rigs.check(rig)
         try:
             opts = FramesJobOptions.model_validate_json(options_text) if options_text else FramesJobOptions()
         except ValidationError as exc:

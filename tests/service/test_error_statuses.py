@@ -27,6 +27,9 @@ EXPECTED = {
     "ConfigMismatchError": 409, "ConflictError": 409, "CancelledError": 409,
     "UnauthorizedError": 401, "ForbiddenError": 403, "UnsupportedMediaTypeError": 415, "PayloadTooLargeError": 413,
     "IdempotencyKeyReusedError": 422, "ServiceUnavailableError": 503,
+    # infrastructure faults and transport limits (issue 16)
+    "DatabaseUnavailableError": 503, "StorageUnavailableError": 503, "InsufficientStorageError": 507,
+    "RequestTimeoutError": 408, "UriTooLongError": 414, "HeaderTooLargeError": 431,
 }
 
 

@@ -79,7 +79,7 @@ def test_an_engine_that_cannot_load_keeps_readyz_false(tmp_path: Path, monkeypat
             time.sleep(0.1)
         assert m["loaded"] is False and "LOAD_FAIL" in m["errors"][0]
         b = h.assert_problem(c.get("/readyz"), 503)
-        assert b["checks"] == {"database": True, "worker": True, "model": False}
+        assert b["checks"] == {"database": True, "disk": True, "worker": True, "model": False}
         upload_id = h.upload(c, sim_log)
         job = c.post("/v1/calibration-jobs", json={"upload_id": upload_id, "rig": rig.to_dict()}).json()
         time.sleep(0.5)
