@@ -46,6 +46,10 @@ from pydantic import ConfigDict, Field, field_validator
 
 from calibbev.config_model import ConfigModel
 from calibbev.errors import BadInputError, ShapeError
+from calibbev.image_edges import EdgeMap as EdgeMap  # re-exported: the objective's users build maps from here
+from calibbev.image_edges import canny_edges as canny_edges
+from calibbev.image_edges import edge_map as edge_map
+from calibbev.image_edges import reduced_K
 
 # ----------------------------------------------------------------------------------------------------------------------
 # LiDAR edges
@@ -66,6 +70,7 @@ class EdgeConfig(ConfigModel):
     jump_abs_m: float = Field(0.3, ge=0)  # ... and at least this much
     intensity_ratio: float = Field(2.0, gt=1)  # a texture edge: intensities differ by this factor ...
     same_surface_rel: float = Field(0.05, ge=0)  # ... between returns whose ranges agree to this share
+    texture_runs: bool = True  # ... and only a step between two even runs (no lone speckle of a noisy return)
     min_range_m: float = Field(1.0, ge=0)  # returns nearer than this are not used
     max_intensity_samples: int = Field(800, ge=0)  # at most this many intensity-edge samples per sweep (strided)
     # rings by elevation clustering per azimuth sector (_sector_rings)
@@ -99,6 +104,10 @@ class LidarEdges:
 
     def __len__(self) -> int:
         return len(self.xyz)
+
+    def subset(self, keep: np.ndarray) -> LidarEdges:
+        """The samples where ``keep (N,)`` is true (same method, rings and origin)."""
+        return LidarEdges(self.xyz[keep], self.kind[keep], self.method, self.rings, self.origin)
 
 
 @dataclass
@@ -721,7 +730,21 @@ def _sequence_edges(rel: np.ndarray, r: np.ndarray, ring: np.ndarray, inten: np.
     if inten is not None:
         li = np.log(np.maximum(inten, 0.0) + 1e-2 * max(float(np.percentile(inten, 99)), 1e-6))
         surface = np.abs(ra - rb) < cfg.same_surface_rel * np.minimum(ra, rb)
-        tex = np.flatnonzero(surface & (np.abs(li[a] - li[b]) > math.log(cfg.intensity_ratio)))
+        step_ = np.abs(li[a] - li[b]) > math.log(cfg.intensity_ratio)
+        if cfg.texture_runs:  # a step between two even runs: each return's other neighbour is on its side's level
+            half = 0.5 * math.log(cfg.intensity_ratio)
+            n = len(r)
+            prev_ok = np.zeros(len(a), bool)
+            next_ok = np.zeros(len(a), bool)
+            ap, bn = a - 1, b + 1
+            hp = ap >= 0
+            hn = bn < n
+            prev_ok[hp] = (ring[ap[hp]] == ring[a[hp]]) & (np.abs(li[ap[hp]] - li[a[hp]]) < half) & \
+                (np.abs(r[ap[hp]] - ra[hp]) < cfg.same_surface_rel * ra[hp])
+            next_ok[hn] = (ring[bn[hn]] == ring[b[hn]]) & (np.abs(li[bn[hn]] - li[b[hn]]) < half) & \
+                (np.abs(r[bn[hn]] - rb[hn]) < cfg.same_surface_rel * rb[hn])
+            step_ &= prev_ok & next_ok
+        tex = np.flatnonzero(surface & step_)
         if len(tex) > cfg.max_intensity_samples:  # lane paint gives many; a strided subset keeps their spread
             tex = tex[np.linspace(0, len(tex) - 1, cfg.max_intensity_samples).round().astype(np.int64)]
         out.append(0.5 * (rel[a[tex]] + rel[b[tex]]))
@@ -821,37 +844,6 @@ def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfi
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# Image edges
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-def canny_edges(image: np.ndarray) -> np.ndarray:
-    """Canny edges ``(H, W)`` uint8 of an RGB (or grey) uint8 image, thresholds from the median grey level."""
-    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-    grey = cv2.GaussianBlur(grey, (3, 3), 0)
-    v = float(np.median(grey))
-    return cv2.Canny(grey, max(0.0, 0.66 * v), min(255.0, 1.33 * v) + 1)
-
-
-@dataclass
-class EdgeMap:
-    """Distance to the nearest image edge, ``dist (H, W)`` float32 in pixels (Euclidean distance transform of the
-    Canny edges)."""
-
-    dist: np.ndarray
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.dist.shape  # type: ignore[return-value]
-
-
-def edge_map(image: np.ndarray) -> EdgeMap:
-    edges = canny_edges(image)
-    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return EdgeMap(dist.astype(np.float32))
-
-
-# ----------------------------------------------------------------------------------------------------------------------
 # The solver
 # ----------------------------------------------------------------------------------------------------------------------
 
@@ -868,17 +860,35 @@ class View:
     camera_id: str = ""
 
 
+class CoarseStage(ConfigModel):
+    """One coarse stage of the solve, on the edge map of the image reduced by ``reduce``
+    (:class:`calibbev.image_edges.EdgeMap` levels: the crossing edges of the reduced image)."""
+
+    model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
+
+    reduce: int = Field(ge=2, le=64)  # image reduction (a level of the views' edge maps)
+    tau_px: float = Field(gt=0)  # Geman-McClure scale, in full-resolution pixels
+    rotation_only: bool = False  # this stage solves the rotation alone
+
+
 class AlignConfig(ConfigModel):
-    """How the edge objective is solved (a schedule of robust scales and what is solved for)."""
+    """How the edge objective is solved: optional coarse stages on reduced images (``pyramid``, coarse to fine), then
+    a schedule of robust scales at full resolution (``taus_px``), and what is solved for."""
 
     model_config = ConfigDict(**ConfigModel.model_config, frozen=True)
 
     taus_px: tuple[float, ...] = Field((16.0, 8.0, 4.0, 2.0), min_length=1)  # Geman-McClure scale, coarse to fine
+    pyramid: tuple[CoarseStage, ...] = ()  # stages on reduced images, run before taus_px (coarse to fine)
     iterations: int = Field(12, ge=1)  # LM iterations per scale (at most)
     rotation_only: bool = False  # solve the rotation alone (a single camera constrains translation poorly)
     rotation_first_px: float = Field(0.0, ge=0)  # scales at or above this solve the rotation alone (wider basin)
     focal: bool = False  # also solve a common scale of the views' focal lengths (a camera alone: wrong intrinsics)
     starts_deg: float = Field(0.0, ge=0)  # > 0: also start from rotations ±this about each axis; lowest cost wins
+    search_deg: float = Field(0.0, ge=0)  # > 0: first a grid of rotations within ±this of the start, on the coarsest
+    search_step_deg: float = Field(1.0, gt=0)  # ... map, in steps of this; the lowest robust cost is the start
+    search_samples: int = Field(6000, ge=100)  # ... scored on at most this many samples (an even subset)
+    max_step_deg: float = Field(1.0, gt=0)  # an LM step rotates at most this much ...
+    max_step_m: float = Field(0.05, gt=0)  # ... and translates at most this much (longer steps are shortened)
     min_depth_m: float = Field(0.5, gt=0)  # samples nearer to the camera than this are out of view
     step_tol: float = Field(1e-5, gt=0)  # stop a scale when the step is below this (rad / m)
 
@@ -888,6 +898,13 @@ class AlignConfig(ConfigModel):
         if any(t <= 0 for t in v):
             raise ValueError(f"every scale must be > 0 px, got {v}")
         return v
+
+    def stages(self) -> list[tuple[int, float, bool]]:
+        """The whole schedule: (reduction, scale in full-resolution px, rotation only) per stage."""
+        out = [(c.reduce, c.tau_px, self.rotation_only or c.rotation_only) for c in self.pyramid]
+        out += [(1, t, self.rotation_only or (self.rotation_first_px > 0 and t >= self.rotation_first_px))
+                for t in self.taus_px]
+        return out
 
 
 @dataclass
@@ -905,10 +922,12 @@ class _Stack:
     """All views' samples concatenated for vectorised evaluation, sorted by rig pose ``c_T_a`` (views of one camera
     in different frames share it, so a frame set costs one transform per camera, not one per view)."""
 
-    def __init__(self, views: Sequence[View]) -> None:
+    def __init__(self, views: Sequence[View], reduce: int = 1) -> None:
         if not views:
             raise BadInputError("edge alignment needs at least one view")
         self.views = list(views)
+        self.reduce = reduce  # the level of the views' edge maps (1: full resolution)
+        maps = [v.edges.level(reduce) for v in views]
         poses: list[np.ndarray] = []
         group = []
         for v in views:
@@ -926,17 +945,17 @@ class _Stack:
         order = np.argsort(view_group[view], kind="stable")
         self.all_p, self.all_view = p[order], view[order]
         self.view_group = view_group
-        shapes = {v.edges.shape for v in views}
-        self.size = np.array([[v.edges.shape[1], v.edges.shape[0]] for v in views], np.float64)  # W, H per view
+        shapes = {m.shape for m in maps}
+        self.size = np.array([[m.shape[1], m.shape[0]] for m in maps], np.float64)  # W, H per view
         if len(shapes) == 1:
-            self.dist = np.stack([v.edges.dist for v in views])
+            self.dist = np.stack(maps)
         else:  # maps of different sizes in one padded stack (a lookup never leaves a map's own size)
             H, W = max(s[0] for s in shapes), max(s[1] for s in shapes)
             self.dist = np.full((len(views), H, W), 1e3, np.float32)
-            for k, v in enumerate(views):
-                h, w = v.edges.shape
-                self.dist[k, :h, :w] = v.edges.dist
-        self.K = np.stack([v.K for v in views]).astype(np.float64)
+            for k, m in enumerate(maps):
+                h, w = m.shape
+                self.dist[k, :h, :w] = m
+        self.K = np.stack([v.K if reduce == 1 else reduced_K(v.K, reduce) for v in views]).astype(np.float64)
         self.use: np.ndarray | None = None  # per view: take part in the solve (None: all)
         self.scale = 1.0  # common scale of the focal lengths (the solver's 7th unknown when it solves for it)
         self._set(np.ones(len(self.all_p), bool))
@@ -950,15 +969,21 @@ class _Stack:
         self.cx, self.cy = self.K[self.view, 0, 2], self.K[self.view, 1, 2]
         self.wh = self.size[self.view]
 
-    def restrict(self, a_T_lidar: np.ndarray, margin_px: float, min_depth: float) -> None:
+    def restrict(self, a_T_lidar: np.ndarray, margin_px: float, min_depth: float, max_samples: int | None = None
+                 ) -> None:
         """Keep only the (sample, view) pairs that project within ``margin_px`` of their image at ``a_T_lidar``: the
-        others cost 1 whatever a small step does (far fewer pairs to evaluate; each sample is in one or two views)."""
+        others cost 1 whatever a small step does (far fewer pairs to evaluate; each sample is in one or two views).
+        With ``max_samples``, an even subset of at most that many of them."""
         used = np.ones(len(self.all_p), bool) if self.use is None else self.use[self.all_view]
         self._set(used)
         u, v, z = self._project(a_T_lidar)[:3]
         near = np.zeros(len(self.all_p), bool)
         near[used] = (z > min_depth) & (u >= -margin_px) & (v >= -margin_px) & (u <= self.wh[:, 0] + margin_px) & \
             (v <= self.wh[:, 1] + margin_px)
+        if max_samples is not None and near.sum() > max_samples:
+            idx = np.flatnonzero(near)
+            near[:] = False
+            near[idx[np.linspace(0, len(idx) - 1, max_samples).round().astype(np.int64)]] = True
         self._set(near)
         self.n_out = int(used.sum()) - len(self.p)  # samples of the used views left out (each costs 1)
 
@@ -976,21 +1001,32 @@ class _Stack:
 
     def evaluate(self, a_T_lidar: np.ndarray, tau: float, min_depth: float, jac: bool
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """Per sample: robust cost ρ (N,), distance d (N,), in-view mask (N,), and with ``jac`` the (N, 7) Jacobian of
-        d with respect to ξ in ``a_T_lidar · exp(ξ)`` (ξ = rotation vector, translation) and to the log of the focal
-        scale."""
+        """Per sample: robust cost ρ (N,), distance d (N,), in-image mask (N,), and with ``jac`` the (N, 7) Jacobian
+        of d with respect to ξ in ``a_T_lidar · exp(ξ)`` (ξ = rotation vector, translation) and to the log of the
+        focal scale.
+
+        A sample in front of the camera but outside its image is at the distance of the nearest image point plus
+        that point's distance to an edge (an upper bound of its distance to an edge of the image, continuous across
+        the border): a sample leaving the image costs more gradually, not in one jump to 1, and the gradient brings
+        it back. Samples behind ``min_depth`` cost 1."""
         u, v, z, pc, c_T_l = self._project(a_T_lidar)
-        inside = (z > min_depth) & (u >= 0) & (v >= 0) & (u <= self.wh[:, 0] - 1.001) & (v <= self.wh[:, 1] - 1.001)
+        front = z > min_depth
+        wmax, hmax = self.wh[:, 0] - 1.001, self.wh[:, 1] - 1.001
+        inside = front & (u >= 0) & (v >= 0) & (u <= wmax) & (v <= hmax)
         d = np.full(len(z), np.inf)
         rho = np.ones(len(z))
         J = np.zeros((len(z), 7)) if jac else None
-        idx = np.flatnonzero(inside)
+        idx = np.flatnonzero(front)
         if not len(idx):
             return rho, d, inside, J
         uu, vv, kk = u[idx], v[idx], self.view[idx]
-        u0 = np.floor(uu).astype(np.int64)
-        v0 = np.floor(vv).astype(np.int64)
-        fu, fv = uu - u0, vv - v0
+        uc = np.clip(uu, 0.0, wmax[idx])
+        vc = np.clip(vv, 0.0, hmax[idx])
+        eu, ev = uu - uc, vv - vc  # beyond the border (0 inside)
+        out = np.hypot(eu, ev)
+        u0 = np.floor(uc).astype(np.int64)
+        v0 = np.floor(vc).astype(np.int64)
+        fu, fv = uc - u0, vc - v0
         # bilinear interpolation of the distance; its gradient is the exact one of the interpolant
         D = self.dist
         a00 = D[kk, v0, u0].astype(np.float64)
@@ -999,12 +1035,13 @@ class _Stack:
         a11 = D[kk, v0 + 1, u0 + 1].astype(np.float64)
         top = a00 + (a01 - a00) * fu
         bot = a10 + (a11 - a10) * fu
-        di = top + (bot - top) * fv
+        di = top + (bot - top) * fv + out
         d[idx] = di
         rho[idx] = di * di / (di * di + tau * tau)
         if J is not None:
-            gu = (a01 - a00) * (1 - fv) + (a11 - a10) * fv
-            gv = bot - top
+            safe = np.maximum(out, 1e-12)
+            gu = np.where(eu != 0, eu / safe, (a01 - a00) * (1 - fv) + (a11 - a10) * fv)
+            gv = np.where(ev != 0, ev / safe, bot - top)
             X, Y, Z = pc[idx, 0], pc[idx, 1], z[idx]
             fx, fy = self.scale * self.fx[idx], self.scale * self.fy[idx]
             # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
@@ -1043,15 +1080,25 @@ class EdgeProblem:
     def __init__(self, views: Sequence[View]) -> None:
         self._stack = _Stack(views)
         self.views = self._stack.views
+        self._levels: dict[int, _Stack] = {1: self._stack}
+
+    def _at(self, reduce: int) -> _Stack:
+        """The stack of the views' maps at reduction ``reduce`` (built on first use)."""
+        if reduce not in self._levels:
+            self._levels[reduce] = _Stack(self.views, reduce)
+        return self._levels[reduce]
 
     def solve(self, a_T_lidar: np.ndarray, cfg: AlignConfig = AlignConfig(),
               use: Sequence[bool] | np.ndarray | None = None) -> AlignResult:
         """:func:`align` over all views, or only those where ``use`` (one flag per view) is true."""
-        st = self._stack
-        st.use = None if use is None else np.asarray(use, bool)
-        if st.use is not None and st.use.shape != (len(st.views),):
-            raise BadInputError(f"use needs one flag per view ({len(st.views)}), got shape {st.use.shape}")
-        return _solve(st, a_T_lidar, cfg)
+        flags = None if use is None else np.asarray(use, bool)
+        if flags is not None and flags.shape != (len(self.views),):
+            raise BadInputError(f"use needs one flag per view ({len(self.views)}), got shape {flags.shape}")
+        for f, _, _ in cfg.stages():
+            self._at(f)
+        for st in self._levels.values():
+            st.use = flags
+        return _solve(self, a_T_lidar, cfg)
 
 
     def view_costs(self, a_T_lidar: np.ndarray, reference: np.ndarray, tau: float = 3.0, min_depth: float = 0.5,
@@ -1087,15 +1134,15 @@ def align(views: Sequence[View], a_T_lidar: np.ndarray, cfg: AlignConfig = Align
     return EdgeProblem(views).solve(a_T_lidar, cfg)
 
 
-def _solve(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
-    best = _align_from(st, np.asarray(a_T_lidar, np.float64), cfg)
+def _solve(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
+    best = _align_from(problem, np.asarray(a_T_lidar, np.float64), cfg)
     if cfg.starts_deg > 0:
         cost_start = best.cost_start
         for axis in range(3):
             for sign in (-1.0, 1.0):
                 w = np.zeros(6)
                 w[axis] = sign * math.radians(cfg.starts_deg)
-                r = _align_from(st, np.asarray(a_T_lidar, np.float64) @ _exp(w), cfg)
+                r = _align_from(problem, np.asarray(a_T_lidar, np.float64) @ _exp(w), cfg.replace(search_deg=0.0))
                 best = r if r.cost < best.cost else best
         best.cost_start = cost_start
     return best
@@ -1109,56 +1156,106 @@ def _mean_cost(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> tuple
     return (float(rho.sum()) + st.n_out) / max(len(rho) + st.n_out, 1), d, inside
 
 
-def _align_from(st: _Stack, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
-    if len(st.all_p) == 0:
+def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> np.ndarray:
+    """The rotation of a grid within ±``cfg.search_deg`` of ``T`` (steps of ``search_step_deg`` about each axis of
+    the solved frame) with the lowest robust cost at scale ``tau`` (the map's pixels) on an even subset of the
+    samples in view at ``T``; ``T`` itself when nothing is lower."""
+    st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m, max_samples=cfg.search_samples)
+    steps = np.radians(np.arange(-cfg.search_deg, cfg.search_deg + 1e-9, cfg.search_step_deg))
+    best_cost, best = float(st.evaluate(T, tau, cfg.min_depth_m, False)[0].sum()), T
+    for a in steps:
+        for b in steps:
+            for c in steps:
+                Tn = T @ _exp(np.array([a, b, c, 0.0, 0.0, 0.0]))
+                cost = float(st.evaluate(Tn, tau, cfg.min_depth_m, False)[0].sum())
+                if cost < best_cost:
+                    best_cost, best = cost, Tn
+    return best
+
+
+def _bounded(step: np.ndarray, dof: list[int], cfg: AlignConfig) -> np.ndarray:
+    """``step`` (over ``dof``) shortened so that it rotates at most ``max_step_deg`` and translates at most
+    ``max_step_m`` (the direction is kept)."""
+    xi = np.zeros(7)
+    xi[dof] = step
+    k = min(1.0, math.radians(cfg.max_step_deg) / max(float(np.linalg.norm(xi[:3])), 1e-12),
+            cfg.max_step_m / max(float(np.linalg.norm(xi[3:6])), 1e-12))
+    return step * k
+
+
+def _lm(st: _Stack, T: np.ndarray, tau: float, dof: list[int], cfg: AlignConfig) -> tuple[np.ndarray, int]:
+    """Levenberg-Marquardt on the IRLS steps of one scale ``tau`` (the map's pixels) over ``dof``, from ``T``; a step
+    is kept only when it lowers the robust cost, and is at most ``max_step_deg`` / ``max_step_m`` long. Updates
+    ``st.scale`` (the focal scale) in place; returns the pose and the iterations taken."""
+    lam = 1e-3
+    iters = 0
+    # the samples in the image at the start of a scale are the scale's set: one that leaves costs more gradually
+    # (evaluate), one that enters is not counted (were it counted, poses that bring more of the cloud into a
+    # small image would look better whatever their fit)
+    st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m)
+    rho, d, _, J = st.evaluate(T, tau, cfg.min_depth_m, True)
+    cost = float(rho.sum())
+    for _ in range(cfg.iterations):
+        iters += 1
+        assert J is not None
+        front = np.isfinite(d)
+        di = np.where(front, d, 0.0)
+        w = np.where(front, 2 * tau * tau / (di * di + tau * tau) ** 2, 0.0)  # IRLS weight ρ'(d)/d
+        Jd = J[:, dof]
+        Hd = (Jd * w[:, None]).T @ Jd
+        g = (Jd * (w * di)[:, None]).sum(0)
+        improved = False
+        scale = st.scale
+        step = np.zeros(len(dof))
+        for _try in range(6):
+            A = Hd + lam * np.diag(np.diag(Hd) + 1e-9)
+            try:
+                step = _bounded(-np.linalg.solve(A, g), dof, cfg)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            xi = np.zeros(7)
+            xi[dof] = step
+            T_new = T @ _exp(xi[:6])
+            st.scale = scale * math.exp(xi[6])
+            rho_n, d_n, _, J_n = st.evaluate(T_new, tau, cfg.min_depth_m, True)
+            if rho_n.sum() < cost:
+                T, rho, d, J, cost = T_new, rho_n, d_n, J_n, float(rho_n.sum())
+                lam = max(lam / 3, 1e-7)
+                improved = True
+                break
+            st.scale = scale
+            lam *= 4
+        if not improved or np.abs(step).max() < cfg.step_tol:
+            break
+    return T, iters
+
+
+def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -> AlignResult:
+    full = problem._at(1)
+    if len(full.all_p) == 0:
         raise BadInputError("edge alignment: no LiDAR edge samples in any view")
     T = np.asarray(a_T_lidar, np.float64).copy()
-    st.scale = 1.0
     fine = cfg.taus_px[-1]
-    cost_start = _mean_cost(st, T, fine, cfg)[0]
+    full.scale = 1.0
+    cost_start = _mean_cost(full, T, fine, cfg)[0]
+    stages = cfg.stages()
+    if cfg.search_deg > 0:
+        f, tau, _ = stages[0]
+        T = _search(problem._at(f), T, tau / f, cfg)
     iters = 0
-    for tau in cfg.taus_px:
-        lam = 1e-3
-        st.restrict(T, margin_px=4 * tau + 16, min_depth=cfg.min_depth_m)
-        rot_only = cfg.rotation_only or (cfg.rotation_first_px > 0 and tau >= cfg.rotation_first_px)
+    scale = 1.0
+    for f, tau, rot_only in stages:
+        st = problem._at(f)
+        st.scale = scale
         dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
         if cfg.focal:
             dof.append(6)
-        rho, d, inside, J = st.evaluate(T, tau, cfg.min_depth_m, True)
-        cost = float(rho.sum())
-        for _ in range(cfg.iterations):
-            iters += 1
-            assert J is not None
-            di = np.where(inside, d, 0.0)
-            w = np.where(inside, 2 * tau * tau / (di * di + tau * tau) ** 2, 0.0)  # IRLS weight ρ'(d)/d
-            Jd = J[:, dof]
-            Hd = (Jd * w[:, None]).T @ Jd
-            g = (Jd * (w * di)[:, None]).sum(0)
-            improved = False
-            scale = st.scale
-            for _try in range(6):
-                A = Hd + lam * np.diag(np.diag(Hd) + 1e-9)
-                try:
-                    step = -np.linalg.solve(A, g)
-                except np.linalg.LinAlgError:
-                    lam *= 10
-                    continue
-                xi = np.zeros(7)
-                xi[dof] = step
-                T_new = T @ _exp(xi[:6])
-                st.scale = scale * math.exp(xi[6])
-                rho_n, d_n, inside_n, J_n = st.evaluate(T_new, tau, cfg.min_depth_m, True)
-                if rho_n.sum() < cost:
-                    T, rho, d, inside, J, cost = T_new, rho_n, d_n, inside_n, J_n, float(rho_n.sum())
-                    lam = max(lam / 3, 1e-7)
-                    improved = True
-                    break
-                st.scale = scale
-                lam *= 4
-            if not improved or np.abs(step).max() < cfg.step_tol:
-                break
-    cost_end, d, inside = _mean_cost(st, T, fine, cfg)
-    focal_scale = st.scale
-    st.scale = 1.0
+        T, k = _lm(st, T, tau / f, dof, cfg)
+        iters += k
+        scale, st.scale = st.scale, 1.0
+    full.scale = scale
+    cost_end, d, inside = _mean_cost(full, T, fine, cfg)
+    full.scale = 1.0
     return AlignResult(a_T_lidar=T, cost_start=cost_start, cost=cost_end, samples=int(inside.sum()),
-                       inliers=int((inside & (d < fine)).sum()), iterations=iters, focal_scale=focal_scale)
+                       inliers=int((inside & (d < fine)).sum()), iterations=iters, focal_scale=scale)

@@ -118,6 +118,10 @@ class EdgeAlignment(_Model):
     cost_start: float = Field(description="mean robust cost at the network estimate (0 = all on edges, 1 = none)")
     cost: float = Field(description="the same at the solution")
     excluded_cameras: list[str] = Field(default_factory=list, description="suspect cameras left out of the final solve")
+    texture_edges: bool | None = Field(None, description="LiDAR intensity (texture) edges took part: they do only "
+                                                         "where they carry alignment information (texture_gain)")
+    texture_gain: float | None = Field(None, description="how much turning the depth-edge solution by 0.5° raises "
+                                                         "the texture samples' mean cost (chance: 1; used from 1.05)")
 
 
 class CameraDiagnostics(_Model):

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -23,11 +24,19 @@ import numpy as np
 
 from calibbev.aggregate import residuals
 from calibbev.data.frame import Frame
-from calibbev.edge_align import LidarEdges, lidar_edges
+from calibbev.edge_align import LidarEdges
 from calibbev.engine.aggregation import aggregate_frames, own_estimates
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
 from calibbev.engine.contract import ModelHandle
-from calibbev.engine.edges import EdgeFrame, EdgeOutcome, edge_frames, edge_stage, no_evidence
+from calibbev.engine.edges import (
+    EdgeFrame,
+    EdgeOutcome,
+    edge_frames,
+    edge_stage,
+    frame_edges,
+    no_evidence,
+    samples_in_view,
+)
 from calibbev.engine.inference import (
     FrameInput,
     LoadedModel,
@@ -156,6 +165,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
     """The stages for one LiDAR; returns its result and the overlay files written."""
     warnings: list[str] = []
     opts = run.opts
+    selected = frames  # the edge stage may use more of them than the network (edge_samples)
     if opts.work_frames is not None:
         frames = [frames[i] for i in spread_indices(len(frames), max(opts.work_frames, opts.edge_frames,
                                                                       opts.per_camera_frames))]
@@ -165,7 +175,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
         raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
     prior = run.rig.base_T(lid)
     diag_idx = spread_indices(len(inputs), run.opts.per_camera_frames)
-    edges, contours = _edge_inputs(run, inputs, lid, warnings)
+    edges, contours = _edge_inputs(run, selected, inputs, lid, warnings)
     # with edge alignment, each camera's own estimate comes from the edges, not from per-camera network passes
     net = _network(run, inputs, diag_idx, per_camera=run.opts.per_camera and not edges, stage="inference")
     with run.timings("aggregate_s"):
@@ -179,7 +189,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
     with run.timings("diagnostics_s"):
         for i in diag_idx:
             if i not in contours:
-                contours[i] = lidar_edges(inputs[i].frame.clouds[lid].points, ring=inputs[i].frame.clouds[lid].ring)
+                contours[i] = frame_edges(inputs[i].frame, lid)
         cams = [camera_diagnostics(run.lm, run.rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id),
                                    run.opts, outcome.cameras.get(c.id), contours) for c in run.rig.cameras]
         flag_relative(cams, run.opts)
@@ -235,20 +245,32 @@ def _overlays(run: _Run, frame: Frame, lid: str, prior: np.ndarray, pose: np.nda
     return sorted(names.values())
 
 
-def _edge_inputs(run: _Run, inputs: list[FrameInput], lid: str, warnings: list[str]
+def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid: str, warnings: list[str]
                  ) -> tuple[list[EdgeFrame], dict[int, LidarEdges]]:
     """The edge frames (image edge maps and LiDAR contour samples), and the contours by input index, which the edge
-    score reuses; no edge frames when the stage is off or the sweeps have too few contour samples."""
+    score reuses; no edge frames when the stage is off or the sweeps have too few contour samples.
+
+    The frames are ``edge_frames`` spread over the ``selected`` ones, or more (up to ``edge_frames_max``) when those
+    hold fewer than ``edge_samples`` depth-edge samples in view at the prior."""
     opts = run.opts
     if not opts.edge_align:
         return [], {}
     with run.timings("edge_align_s"):
-        idx = spread_indices(len(inputs), opts.edge_frames)
-        used = fill_motion([inputs[i].frame for i in idx], lid, run.rig.base_T(lid), opts.ego_motion)
+        idx = spread_indices(len(selected), opts.edge_frames)
+        known = {i: frame_edges(selected[i], lid) for i in idx}
+        seen = sum(samples_in_view(run.rig, known[i], lid) for i in idx)
+        if seen < opts.edge_samples and len(selected) > len(idx):
+            per_frame = max(seen / max(len(idx), 1), 1.0)
+            want = min(max(math.ceil(opts.edge_samples / per_frame), opts.edge_frames), opts.edge_frames_max)
+            idx = spread_indices(len(selected), max(want, len(idx)))
+        chosen = [selected[i] for i in idx]
+        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion)
         if (line := describe_motion(used)) is not None:
             warnings.append(line)
-        frames = edge_frames(run.rig, inputs, idx, lid, use_motion=opts.ego_motion != "off")
-    contours = {i: ef.samples for i, ef in zip(idx, frames, strict=True)}
+        frames = edge_frames(run.rig, chosen, lid, use_motion=opts.ego_motion != "off",
+                             samples=[known.get(i) for i in idx])
+    by_frame = {id(x.frame): k for k, x in enumerate(inputs)}
+    contours = {by_frame[id(f)]: ef.samples for f, ef in zip(chosen, frames, strict=True) if id(f) in by_frame}
     n_samples = sum(len(ef.samples) for ef in frames)
     if n_samples < opts.edge_min_samples:
         warnings.append(f"edge alignment skipped: {n_samples} LiDAR edge samples in {len(frames)} frames "

@@ -19,16 +19,19 @@ camera's own estimate (docs/RESULTS.md, "Decision by evidence").
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from calibbev.aggregate import residuals
 from calibbev.data.ego_motion import motion_of
+from calibbev.data.frame import Frame
 from calibbev.data.preprocess import undistort
 from calibbev.edge_align import (
     AlignConfig,
     AlignResult,
+    CoarseStage,
     EdgeMap,
     EdgeProblem,
     LidarEdges,
@@ -36,6 +39,7 @@ from calibbev.edge_align import (
     edge_map,
     lidar_edges,
 )
+from calibbev.edge_align import _exp as exp_se3
 from calibbev.engine.evidence import (
     HOLDOUT_FIT_CAMERA,
     Candidate,
@@ -46,7 +50,6 @@ from calibbev.engine.evidence import (
     score_fitted,
     score_fixed,
 )
-from calibbev.engine.inference import FrameInput
 from calibbev.engine.options import CalibrationOptions
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
 from calibbev.results import (
@@ -64,7 +67,18 @@ from calibbev.rig import Rig
 # docs/RESULTS.md). A camera alone: rotation only (one camera pins the translation down weakly) and a common scale of
 # its focal lengths (wrong intrinsics), a shorter schedule, and, when its local solution moved, six more starts ±5°
 # (a wrong camera is usually farther off than the basin).
-_FUSED = AlignConfig(taus_px=(48.0, 24.0, 12.0, 6.0, 3.0, 1.5), rotation_first_px=24.0)
+_FUSED = AlignConfig(pyramid=(CoarseStage(reduce=8, tau_px=16.0, rotation_only=True),
+                              CoarseStage(reduce=4, tau_px=8.0, rotation_only=True),
+                              CoarseStage(reduce=4, tau_px=8.0), CoarseStage(reduce=2, tau_px=4.0)),
+                     taus_px=(3.0, 1.5), iterations=30)
+# a wider search around the prior: a grid of rotations within ±6° on the coarsest map first (a prior a few degrees off
+# on a real, textured scene lies outside the local basin: docs/RESULTS.md, "Edge objective on real images")
+_SEARCH = _FUSED.replace(search_deg=6.0, search_step_deg=1.0)
+# texture (intensity-edge) samples take part only when they carry alignment information: at the depth-edge solution,
+# rotating it by 0.5° about each axis raises their mean robust cost by at least this factor on average (the simulator's
+# lane paint: 1.9; the KITTI HDL-64's intensity steps: 1.02, no better than chance)
+_TEXTURE_GAIN = 1.05
+_TEXTURE_PROBE_DEG = 0.5
 _CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True, focal=True)
 _CAMERA_SEARCH = _CAMERA.replace(starts_deg=5.0)
 _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
@@ -114,29 +128,62 @@ def no_evidence(prior: np.ndarray, why: str) -> EdgeOutcome:
     return EdgeOutcome("inconclusive", why, prior, None, None, None)
 
 
-def edge_frames(rig: Rig, inputs: list[FrameInput], idx: list[int], lid: str, use_motion: bool = True
-                ) -> list[EdgeFrame]:
+def frame_edges(frame: Frame, lid: str) -> LidarEdges:
+    """The LiDAR edge samples of one frame's sweep of ``lid``."""
+    cloud = frame.clouds[lid]
+    return lidar_edges(cloud.points, ring=cloud.ring)
+
+
+def samples_in_view(rig: Rig, samples: LidarEdges, lid: str, min_depth: float = 0.5) -> int:
+    """How many depth-edge samples (kind 0) of one sweep project into at least one of the rig's camera images at the
+    rig's pose of ``lid``."""
+    xyz = samples.xyz[samples.kind == 0]
+    seen = np.zeros(len(xyz), bool)
+    for cam in rig.cameras:
+        intr = cam.intrinsics
+        assert intr is not None
+        c_T_l = se3_inverse(rig.base_T(cam.id)) @ rig.base_T(lid)
+        pc = xyz @ c_T_l[:3, :3].T + c_T_l[:3, 3]
+        z = pc[:, 2]
+        front = z > min_depth
+        zs = np.where(front, z, 1.0)
+        u = intr.K[0, 0] * pc[:, 0] / zs + intr.K[0, 2]
+        v = intr.K[1, 1] * pc[:, 1] / zs + intr.K[1, 2]
+        seen |= front & (u >= 0) & (v >= 0) & (u < intr.width) & (v < intr.height)
+    return int(seen.sum())
+
+
+def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = True,
+                samples: Sequence[LidarEdges | None] | None = None) -> list[EdgeFrame]:
+    """Edge frames of ``frames``: each sweep's edge samples (``samples``, where already computed) and each camera's
+    edge map (undistorted image; the pyramid's crossing edges follow the LiDAR's spin axis at the rig's pose), with
+    the rig's motion to each camera's capture when ``use_motion`` and the frame carries it."""
     out = []
-    for i in idx:
-        f = inputs[i].frame
+    base_T_lidar = rig.base_T(lid)
+    for k, f in enumerate(frames):
         maps = {}
         for cid, im in f.images.items():
             intr = rig.sensor(cid).intrinsics
             assert intr is not None
-            maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image)
-        out.append(EdgeFrame(lidar_edges(f.clouds[lid].points, ring=f.clouds[lid].ring), maps))
+            axis = (se3_inverse(rig.base_T(cid)) @ base_T_lidar)[:3, 2]  # the LiDAR's spin axis in the camera
+            maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image, intr.K, axis)
+        known = None if samples is None else samples[k]
+        out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps))
         if use_motion:
             out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
     return out
 
 
-def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], alone: bool = False) -> tuple[list[View], list[int]]:
+def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], alone: bool = False,
+           kinds: tuple[int, ...] | None = None) -> tuple[list[View], list[int]]:
     """Fused views (``c_T_a = cam_T_rig``; the rig pose of the LiDAR is solved for) or, with ``alone``, one camera's
-    views with ``c_T_a = I`` (its cam_T_lidar is solved for); with each view's frame index."""
+    views with ``c_T_a = I`` (its cam_T_lidar is solved for); with each view's frame index. ``kinds``: only the
+    samples of these kinds (0 depth edges, 1 texture edges; all when None)."""
     out, frame_of = [], []
     for k, ef in enumerate(frames):
+        samples = ef.samples if kinds is None else ef.samples.subset(np.isin(ef.samples.kind, kinds))
         for cid in cams:
-            if cid in ef.maps and len(ef.samples):
+            if cid in ef.maps and len(samples):
                 intr = rig.sensor(cid).intrinsics
                 assert intr is not None
                 c_T_base = se3_inverse(rig.base_T(cid))
@@ -145,7 +192,7 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], alone: bool = Fal
                     c_T_a = np.eye(4) if M is None else c_T_base @ M @ rig.base_T(cid)
                 else:
                     c_T_a = c_T_base if M is None else c_T_base @ M
-                out.append(View(c_T_a, intr.K, ef.maps[cid], ef.samples, cid))
+                out.append(View(c_T_a, intr.K, ef.maps[cid], samples, cid))
                 frame_of.append(k)
     return out, frame_of
 
@@ -208,6 +255,7 @@ class _Decision:
     best: tuple[str, AlignResult]  # the lowest-cost edge solution and its start
     cost_start: float  # robust cost at the network's estimate
     prior: Candidate  # the prior as a candidate (its held-out costs)
+    texture: tuple[bool, float | None] = (True, None)  # texture samples used, and the check's factor
 
     @property
     def pose(self) -> np.ndarray:
@@ -221,7 +269,8 @@ class _Decision:
         unc = u.model_copy(update={"bound_rot_deg": max(u.bound_rot_deg or 0.0, r),
                                    "bound_trans_m": max(u.bound_trans_m or 0.0, t)})
         ev = self.evidence.model_copy(update={"result_cost": self.evidence.prior_cost, "p_value": None})
-        return _Decision("inconclusive", reason, self.prior, unc, ev, self.best, self.cost_start, self.prior)
+        return _Decision("inconclusive", reason, self.prior, unc, ev, self.best, self.cost_start, self.prior,
+                         self.texture)
 
     def outcome(self, frames: list[EdgeFrame], pose_net: np.ndarray, calls: dict[str, CameraCall],
                 excluded: list[str]) -> EdgeOutcome:
@@ -229,17 +278,54 @@ class _Decision:
         d = _dist(self.pose, pose_net)
         report = EdgeAlignment(
             applied=self.verdict == "calibrated" and self.chosen.fitted, reason=self.reason,
-            start="prior" if start == "the prior" else "network", network_rig_T_lidar=pose_net.tolist(),
+            start="prior" if "prior" in start else "network", network_rig_T_lidar=pose_net.tolist(),
             change_from_network=RotTrans(rot_deg=d[0], trans_m=d[1]), frames=len(frames), samples=sol.samples,
-            inliers=sol.inliers, cost_start=self.cost_start, cost=float(sol.cost), excluded_cameras=excluded)
+            inliers=sol.inliers, cost_start=self.cost_start, cost=float(sol.cost), excluded_cameras=excluded,
+            texture_edges=self.texture[0], texture_gain=self.texture[1])
         reason = self.reason + (f" (without the suspect camera(s) {', '.join(excluded)})" if excluded else "")
         return EdgeOutcome(self.verdict, reason, self.pose, self.uncertainty, self.evidence, report, calls)
+
+
+def _texture_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np.ndarray, opts: CalibrationOptions
+                   ) -> tuple[bool, float | None, AlignResult | None]:
+    """Whether the texture (intensity-edge) samples carry alignment information here: at the depth-edge solution
+    from the prior, turning the pose by ±0.5° about each axis must raise their mean robust cost by ``_TEXTURE_GAIN``
+    on average. A LiDAR whose intensity steps are speckle, or whose intensity does not follow the image's texture,
+    fails and its texture samples are left out (they would only bias the solve). Returns the decision, the measured
+    factor (None when there was nothing to measure) and the depth-edge solution when it was left out (reused as the
+    solve from the prior)."""
+    tex, _ = _views(rig, frames, cams, kinds=(1,))
+    if not tex:
+        return False, None, None
+    depth, _ = _views(rig, frames, cams, kinds=(0,))
+    if not depth:
+        return True, None, None
+    solution = EdgeProblem(depth).solve(prior, _FUSED)
+    T = solution.a_T_lidar
+    problem = EdgeProblem(tex)
+    tau = opts.evidence_tau_px
+    c0, n0 = problem.view_costs(T, T, tau)
+    w = n0.astype(np.float64)
+    base = float(np.sum(c0 * w)) / max(float(w.sum()), 1.0)
+    if w.sum() == 0 or base <= 0:
+        return False, None, solution
+    rises = []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            xi = np.zeros(6)
+            xi[axis] = sign * np.radians(_TEXTURE_PROBE_DEG)
+            c = problem.view_costs(T @ exp_se3(xi), T, tau)[0]
+            rises.append(float(np.sum(c * w)) / float(w.sum()) / base)
+    gain = float(np.mean(rises))
+    informative = gain >= _TEXTURE_GAIN
+    return informative, gain, None if informative else solution
 
 
 def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.ndarray, prior: np.ndarray,
             opts: CalibrationOptions) -> _Decision | EdgeOutcome:
     """The decision on the views of ``cams``, or an inconclusive outcome when there is too little to score."""
-    views, frame_list = _views(rig, frames, cams)
+    texture, texture_gain, depth_solution = _texture_check(rig, frames, cams, prior, opts)
+    views, frame_list = _views(rig, frames, cams, kinds=None if texture else (0,))
     if not views:
         return no_evidence(prior, "inconclusive: no LiDAR edge sample projects into any image")
     frame_of = np.asarray(frame_list)
@@ -259,7 +345,9 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     if not _far(prior, pose_net, 0.5, 0.05):
         starts.append(("the network moved by 3° / 0.15 m",
                        pose_net @ make_se3(euler_zyx_to_matrix(np.radians([3.0, 0.0, 0.0])), np.array([0.15, 0, 0]))))
-    sols = [(name, problem.solve(start, _FUSED)) for name, start in starts]
+    sols = [(name, depth_solution if name == "the prior" and depth_solution is not None else
+             problem.solve(start, _FUSED)) for name, start in starts]
+    sols.append(("a search around the prior", problem.solve(prior, _SEARCH)))
     from_prior = next(r for name, r in sols if name == "the prior")
     # the rotation alone from the prior: where the views pin the translation down poorly (one camera, a narrow
     # field of view), a rotation can still be well determined
@@ -312,8 +400,11 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
                   "the prior is kept")
     elif better:
         best = min(pinned, key=lambda c: float(np.sum(counts * c.costs)))
+        # a rival is another optimum: as good on held-out frames and farther from the best than the data pin the
+        # best down (two solutions within its bound are one optimum seen twice)
+        reach_r, reach_t = profile(best)
         rivals = [c for c in not_beaten_by(best) if c.name != "prior" and (c in pinned or not c.fitted)
-                  and _far(c.pose, best.pose, opts.edge_agree_deg, opts.edge_agree_m)]
+                  and _far(c.pose, best.pose, max(opts.edge_agree_deg, reach_r), max(opts.edge_agree_m, reach_t))]
         if rivals:
             r = rivals[0]
             d = _dist(r.pose, best.pose)
@@ -355,7 +446,8 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     if chosen.rotation_only:  # it claims nothing about the translation, which stays the prior's
         unc = unc.model_copy(update={"bound_trans_m": None})
     evidence = _evidence(cands, chosen, vs_prior, counts, frame_of, views, prior, scored_frames, samples, fold, opts)
-    return _Decision(verdict, reason, chosen, unc, evidence, distinct[0], float(sols[0][1].cost_start), base)
+    return _Decision(verdict, reason, chosen, unc, evidence, distinct[0], float(sols[0][1].cost_start), base,
+                     (texture, texture_gain))
 
 
 def _uncertainty(verdict: str, pose: np.ndarray, prior: np.ndarray, fitted: Candidate | None,

@@ -12,6 +12,7 @@ from calibbev import geometry as g
 from calibbev.aggregate import residuals
 from calibbev.edge_align import (
     AlignConfig,
+    EdgeConfig,
     EdgeMap,
     LidarEdges,
     View,
@@ -86,12 +87,27 @@ def test_intensity_edges_outline_a_painted_stripe():
 
     e = lidar_edges(ring_scan(ground, paint))
     tex = e.xyz[e.kind == 1]
-    assert len(tex) > 20
+    assert len(tex) >= 20  # both boundaries on every ring where the stripe spans two returns or more
     # each sample is the midpoint of two neighbours straddling a boundary: within half a step's arc of y = 1 or 1.15
     half_arc = np.linalg.norm(tex[:, :2], axis=1) * math.radians(AZ_STEP_DEG) / 2
     near = np.minimum(np.abs(tex[:, 1] - 1.0), np.abs(tex[:, 1] - 1.15))
     assert np.all(near <= half_arc + 1e-6)
     assert np.allclose(tex[:, 2], -1.8, atol=1e-4)
+
+
+def test_lone_bright_returns_are_no_texture_edges():
+    """Speckle (single returns far brighter than their neighbours on an even surface) is no texture edge: a step
+    needs an even run on both sides. The same cloud with the run rule off gives one on each side of every speck."""
+    def ground(d):
+        return np.where(d[:, 2] < -1e-3, -1.8 / np.minimum(d[:, 2], -1e-3), np.inf)
+
+    pts = ring_scan(ground)
+    specks = np.zeros(len(pts), bool)
+    specks[::37] = True
+    pts[:, 3] = np.where(specks, 0.9, 0.1)
+    assert (lidar_edges(pts).kind == 1).sum() == 0
+    loose = lidar_edges(pts, EdgeConfig(texture_runs=False))
+    assert (loose.kind == 1).sum() > specks.sum()
 
 
 def test_storage_order_does_not_matter():

@@ -111,7 +111,6 @@ def test_motion_makes_the_true_rig_fit_a_moving_log_better():
     from calibbev.edge_align import EdgeProblem
     from calibbev.engine.edges import EdgeFrame, _views
     from calibbev.engine.edges import edge_frames as make_edge_frames
-    from calibbev.engine.inference import FrameInput
 
     rig = Rig.load("rigs/synthetic_surround6.json")
     cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 12.0))
@@ -121,8 +120,7 @@ def test_motion_makes_the_true_rig_fit_a_moving_log_better():
     with tempfile.TemporaryDirectory() as tmp:
         path = write_log(Path(tmp) / "m.mcap", rig, simulate(rig, 4, 21, cfg), odometry_frame="odom")
         frames = list(frames_of_log(open_log(path), rig))
-    inputs = [FrameInput(frame=f, pf=None, sample=None) for f in frames]  # type: ignore[arg-type]
-    with_motion = make_edge_frames(rig, inputs, list(range(len(frames))), "lidar_top")
+    with_motion = make_edge_frames(rig, frames, "lidar_top")
     without = [EdgeFrame(ef.samples, ef.maps) for ef in with_motion]
     truth = rig.base_T("lidar_top")
     cams = [c.id for c in rig.cameras]

@@ -271,11 +271,16 @@ def test_too_few_frames_are_inconclusive_and_keep_the_prior(rig, frames, model):
     assert all(c.status != "suspect" for c in lr.cameras)  # no held-out evidence, no suspect
 
 
-def test_solutions_that_cannot_be_told_apart_are_inconclusive(rig, frames, model):
-    """With no tolerance for agreement, the solutions from different starts are distinct candidates that beat the
-    prior equally: the objective looks multi-modal, so the prior is kept."""
+def test_solutions_that_cannot_be_told_apart_are_inconclusive(rig, frames, model, monkeypatch):
+    """With no tolerance for agreement and the data taken to pin each solution down exactly (a zero profile bound),
+    the solutions from different starts are distinct optima that beat the prior equally: the objective looks
+    multi-modal, so the prior is kept. Solutions within the best one's profile bound are one optimum: with the real
+    bound such a run is calibrated (test_a_drifted_prior_is_calibrated_closer_to_the_truth)."""
+    from calibbev.engine import edges as engine_edges
+
     prior = _perturbed(rig, 1.5, 0.06)
     opts = EIGHT.replace(edge_agree_deg=0.0, edge_agree_m=0.0)
+    monkeypatch.setattr(engine_edges, "profile_bound", lambda *a, **k: (0.0, 0.0))
     (lr,) = calibrate(prior, frames, opts, model=model).lidars
     assert lr.verdict == "inconclusive" and "cannot tell them apart" in lr.verdict_reason, lr.verdict_reason
     np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"))

@@ -1,6 +1,7 @@
 """Issue 14's properties on real logs (skipped without ../shared/data/real): from the dataset's own calibration the
-engine never reports drift and never moves farther than 0.4° / 0.05 m; from a perturbed prior, a ``calibrated``
-result is always closer to the dataset's calibration than the prior was (no confidently wrong result). Measured
+engine never reports drift and never moves farther than 0.4° / 0.05 m (the dataset's calibration has errors of its
+own: a calibrated move within that is allowed); from a perturbed prior, a ``calibrated`` result is always closer to
+the dataset's calibration than the prior was (no confidently wrong result). Measured
 values are printed with -s; bench/real.py runs the whole table (docs/RESULTS.md, "Real data")."""
 
 from __future__ import annotations
@@ -63,9 +64,9 @@ def _check(model, truth, source, deg: float, draw: int) -> None:
         assert lr.verdict != "calibrated" or (e[0] <= 0.4 and e[1] <= 0.05), (e, lr.verdict_reason)
     if deg >= 1:  # a prior this far off must not be confirmed
         assert lr.verdict != "confirmed", lr.verdict_reason
-    if lr.verdict == "calibrated":
-        assert e[0] <= e_prior[0] and e[1] <= e_prior[1], (e, e_prior, lr.verdict_reason)
-    else:  # the prior is returned unchanged
+    if lr.verdict == "calibrated" and deg > 0:  # closer than the prior (from the dataset's calibration: the bound
+        assert e[0] <= e_prior[0] and e[1] <= e_prior[1], (e, e_prior, lr.verdict_reason)  # above, its own error)
+    elif lr.verdict != "calibrated":  # the prior is returned unchanged
         np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T(lid))
         assert not lr.drift
 
