@@ -167,9 +167,12 @@ class BodyLimitMiddleware:
             return
         received = 0
         idle = self.idle_timeout
+        body_done = False
 
         async def limited_receive() -> Message:
-            nonlocal received
+            nonlocal received, body_done
+            if body_done:  # after the body, a receive waits for a disconnect: no idle timeout on that
+                return await receive()
             try:
                 with anyio.fail_after(idle):
                     message = await receive()
@@ -179,6 +182,9 @@ class BodyLimitMiddleware:
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise BodyTooLarge(limit, what)
+                body_done = not message.get("more_body", False)
+            else:
+                body_done = True
             return message
 
         ctype = (_header(scope, b"content-type") or b"").split(b";")[0].strip().lower()

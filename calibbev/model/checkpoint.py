@@ -9,6 +9,8 @@ Inference (the engine, evaluation) and training both read checkpoints through th
 from __future__ import annotations
 
 import os
+import pickle
+import re
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +71,12 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         # weights_only: a checkpoint is plain data (tensors, numbers, strings); nothing in it may run code on load
         blob = torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:  # weights-only refusal: name the object, not torch's advice to disable it
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        what = f" ({found.group(1)})" if found else ""
+        raise BadInputError(f"{p}: not a readable checkpoint: it holds Python objects{what} that a weights-only load "
+                            "refuses; CalibBEV checkpoints hold only tensors, numbers and strings, so this one was "
+                            "written by other code (or tampered with) and is not loaded") from None
     except Exception as exc:  # a truncated or foreign file: torch raises many kinds
         raise BadInputError(f"{p}: not a readable checkpoint: {exc}") from None
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:

@@ -34,6 +34,7 @@ from calibbev.errors import CorruptFileError, LimitExceededError
 
 MAGIC = b"\x89MCAP0\r\n"
 _BLOCK = 1 << 20
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
 @dataclass
@@ -263,6 +264,21 @@ def _verify_chunk(chunk: Any, start: int, rep: VerifyReport, schemas: set[int], 
         if length > n - pos - 9:
             raise _damage(start, "bad-chunk", f"a record inside the chunk claims {length} bytes, {n - pos - 9} "
                           "remain")
+        if opcode == R.Opcode.MESSAGE:  # the hot path: the fixed fields only, the payload is not copied
+            if length < _MESSAGE_HEAD.size:
+                raise _damage(start, "bad-record", f"a message record inside the chunk has {length} bytes, fewer "
+                              f"than its {_MESSAGE_HEAD.size} fixed ones")
+            channel_id, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(data, pos + 9)
+            if channel_id not in channels:
+                raise _damage(start, "bad-reference", f"a message on channel {channel_id}, which no earlier record "
+                              "defines")
+            rep.messages += 1
+            rep.channel_messages[channel_id] += 1
+            if not chunk.message_start_time <= log_time <= chunk.message_end_time:
+                raise _damage(start, "bad-chunk", f"a message logged at {log_time} ns lies outside its chunk's "
+                              f"time range [{chunk.message_start_time}, {chunk.message_end_time}]")
+            pos += 9 + length
+            continue
         body = bytes(data[pos + 9:pos + 9 + length])
         if opcode == R.Opcode.SCHEMA:
             schemas.add(_parse(R.Schema, body, start, "schema (in a chunk)")[0].id)
@@ -270,12 +286,6 @@ def _verify_chunk(chunk: Any, start: int, rep: VerifyReport, schemas: set[int], 
             rec = _parse(R.Channel, body, start, "channel (in a chunk)")[0]
             _check_channel(rec, schemas, start)
             channels.add(rec.id)
-        elif opcode == R.Opcode.MESSAGE:
-            rec = _parse(R.Message, body, start, "message (in a chunk)", length)[0]
-            _count_message(rep, rec, channels, start)
-            if not chunk.message_start_time <= rec.log_time <= chunk.message_end_time:
-                raise _damage(start, "bad-chunk", f"a message logged at {rec.log_time} ns lies outside its chunk's "
-                              f"time range [{chunk.message_start_time}, {chunk.message_end_time}]")
         elif opcode < 0x80:
             raise _damage(start, "bad-chunk", f"a record with opcode {opcode:#04x} inside a chunk (only schemas, "
                           "channels and messages belong there)")

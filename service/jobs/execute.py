@@ -18,7 +18,11 @@ The engine is injected: :class:`JobRunner` receives an :class:`calibbev.engine.E
 with the ``engine_factory`` the app was created with; :func:`default_engine` is the real CalibBEV engine, imported
 only in the worker so that the API process never loads torch). The job's stored options are parsed back into the
 request model they were validated with (:mod:`service.schemas.jobs`), which turns them into the engine's
-``CalibrationOptions`` and a frame-source spec; the engine opens that spec and alone applies its time window.
+``CalibrationOptions`` and a frame-source spec. The spec is opened with the engine's own
+:func:`calibbev.engine.sources.open_source` (which alone applies its time window) and the opened source is what the
+engine gets (``calibrate`` takes specs and opened sources alike), so that the job can read the MCAP pass's sync
+report afterwards: a log damaged after upload puts a warning with the frames lost first in the result
+(:func:`damage_note`).
 """
 
 from __future__ import annotations
@@ -334,11 +338,12 @@ def run_job(job_id: str, *, runner: JobRunner, job: ClaimedJob | None = None) ->
         if fault is not None:  # the database or the disk: not the job's fault; another attempt may succeed
             log.warning("job %s: attempt %d met an infrastructure fault: %s: %s", job_id, job.attempts,
                         type(exc).__name__, exc)
-            err = problem_body(status_of(fault), fault.code, f"attempt {job.attempts}: {fault.message}")
+            err = problem_body(status_of(fault), fault.code, fault.message)
         else:
             log.exception("job %s: attempt %d failed unexpectedly", job_id, job.attempts)
-            err = problem_body(500, "internal-error", f"attempt {job.attempts} failed with an internal error; the "
-                                                      f"log of worker {owner} has the details (job {job_id})")
+            err = problem_body(500, "internal-error", f"an internal error ({type(exc).__name__}) stopped the "
+                                                      f"attempt; the log of worker {owner} has the details (job "
+                                                      f"{job_id})")
         return store.fail(job_id, owner, err, retry=True) or "lost"
     finally:
         lease.stop.set()

@@ -77,9 +77,14 @@ def test_injected_engine_runs_and_stores_the_result(setup):
     assert row.result["lidars"][0]["frames_used"] == 3 and row.artifacts
     # what crossed the seam: typed options (the stored ones, parsed back; the rest the engine's defaults), a folder
     # source spec with the server's limits, and the worker's runtime given to load_model
-    (job_rig, source, options), = r.engine.calls
+    (job_rig, opened, options), = r.engine.calls
     assert job_rig.name == r.store.get(job_id, full=True).rig_name
     assert isinstance(options, CalibrationOptions) and options == CalibrationOptions(max_frames=3)
+    # the source arrives opened by the engine's own open_source (so that the job can read its sync report after)
+    from calibbev.engine.sources import OpenedSource
+
+    assert isinstance(opened, OpenedSource)
+    source = opened.spec
     assert isinstance(source, FolderSource) and source.path.name == "frames" and source.path.parent.name == job_id
     assert source.limits.max_points == r.settings.max_points and source.window.is_open
     assert r.model.batch_size == 2 and isinstance(r.engine, DoubleEngine)

@@ -207,7 +207,7 @@ def test_a_transient_crash_is_retried(env, upload_id, rig):
                  max_frames=1).json()
     done = h.wait_job(client, job["id"])
     assert marker.exists() and done["state"] == "succeeded" and done["attempts"] == 2
-    assert "simulated transient failure" in done["notes"][0]
+    assert "RuntimeError" in done["notes"][0] and "simulated transient failure" not in done["notes"][0]  # words only
 
 
 @pytest.mark.parametrize(("body", "status", "code"), [

@@ -161,7 +161,8 @@ def test_life_cycle_with_postgres_redis_and_celery(celery_env, sim_log: Path, si
         try:
             h.wait_ready(c, timeout=90)
             ready = c.get("/readyz").json()
-            assert ready["checks"] == {"database": True, "broker": True, "worker": True, "model": True}
+            assert ready["checks"] == {"database": True, "disk": True, "broker": True, "worker": True,
+                                     "model": True}
             upload_id = h.upload(c, sim_log)
             c.post("/v1/rigs", json={"id": "pg-rig", "rig": prior.to_dict()})
             job = c.post("/v1/calibration-jobs", json={"upload_id": upload_id, "rig_id": "pg-rig", "max_frames": 3},
@@ -193,7 +194,8 @@ def test_life_cycle_with_postgres_redis_and_celery(celery_env, sim_log: Path, si
             assert c.post(f"/v1/calibration-jobs/{s['id']}:cancel").json()["cancel_requested"] is True
             assert h.wait_job(c, s["id"], timeout=60)["state"] == "cancelled"
 
-            # a worker killed mid-job: the lease expires, the job is requeued and sent again, a new worker runs it
+            # a worker killed mid-job: the job is requeued (its process is gone, or its lease expired) and sent again,
+            # a new worker runs it
             k = c.post("/v1/calibration-jobs", json={"upload_id": upload_id, "rig": slow, "max_frames": 3}).json()
             deadline = time.monotonic() + 60
             while c.get(f"/v1/calibration-jobs/{k['id']}").json()["progress"] <= 0:
@@ -204,6 +206,7 @@ def test_life_cycle_with_postgres_redis_and_celery(celery_env, sim_log: Path, si
             worker = CeleryWorker(env, data.parent / "celery.log")
             done = h.wait_job(c, k["id"], timeout=90)
             assert done["state"] == "succeeded" and done["attempts"] == 2, done
-            assert any("lease expired" in n for n in done["notes"])
+            # on this host the sweep sees the worker's process gone before its lease expires (issue 16)
+            assert any("lease expired" in n or "process is gone" in n for n in done["notes"]), done["notes"]
         finally:
             worker.stop()

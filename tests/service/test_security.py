@@ -96,3 +96,109 @@ def test_serve_command_refuses_a_public_host_without_keys(monkeypatch: pytest.Mo
     monkeypatch.delenv("CALIBBEV_API_KEYS", raising=False)
     assert main(["serve", "--host", "0.0.0.0", "--data-dir", str(tmp_path)]) == 2
     assert "refusing to bind 0.0.0.0 without API keys" in capsys.readouterr().err
+
+
+# -- issue 16: the bound socket, reverse proxies --------------------------------------------------------------------
+
+
+def test_a_keyless_server_bound_beyond_loopback_serves_no_one(tmp_path: Path):
+    """``uvicorn --host 0.0.0.0`` without keys: the app checks the socket it really listens on and refuses every
+    request (503 problem+json, /readyz false), even from loopback."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import httpx
+
+    # the tests' factory, bound to the wildcard address (CALIBBEV_HOST stays 127.0.0.1: only the bind differs)
+    port = h.free_port()
+    with open(tmp_path / "wild.log", "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "tests.service.live_app:create_app",
+                                 "--host", "0.0.0.0", "--port", str(port), "--log-level", "warning"], cwd=h.REPO,
+                                env={**os.environ, "CALIBBEV_DATA_DIR": str(tmp_path / "data"),
+                                     "CALIBBEV_EMBEDDED_WORKER": "false", "PYTHONPATH": str(h.REPO)},
+                                stdout=out, stderr=subprocess.STDOUT)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, (tmp_path / "wild.log").read_text()[-2000:]
+            try:
+                if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        b = h.assert_problem(httpx.get(f"{url}/v1/rigs"), 503, "service-unavailable")
+        assert "0.0.0.0" in b["detail"] and "CALIBBEV_API_KEYS" in b["detail"]
+        r = h.assert_problem(httpx.get(f"{url}/readyz"), 503)
+        assert r["checks"]["listen"] is False
+        assert "listens on 0.0.0.0" in (tmp_path / "wild.log").read_text()
+    finally:
+        proc.terminate()
+        proc.wait(20)
+
+
+def test_a_loopback_bound_server_is_not_refused_by_the_guard(tmp_path: Path):
+    from service.security import ApiKeyAuth, BindGuard
+
+    guard = BindGuard(ApiKeyAuth(h.settings(tmp_path)))
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        assert guard.check() is None and guard.checked
+    guard = BindGuard(ApiKeyAuth(h.settings(tmp_path)))
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        assert "0.0.0.0" in (guard.check() or "")
+
+
+@pytest.mark.parametrize("peer, headers, trusted, ok", [
+    ("127.0.0.1", {"X-Forwarded-For": "203.0.113.7"}, [], False),  # a proxy on the same host, not trusted
+    ("127.0.0.1", {"Forwarded": "for=203.0.113.7"}, [], False),
+    ("127.0.0.1", {"X-Real-IP": "203.0.113.7"}, [], False),
+    ("127.0.0.1", {"X-Forwarded-For": "203.0.113.7"}, ["127.0.0.1"], False),  # trusted: the client is remote
+    ("127.0.0.1", {"X-Forwarded-For": "127.0.0.1"}, ["127.0.0.0/8"], True),  # trusted: a local client behind it
+    ("127.0.0.1", {"X-Forwarded-For": "203.0.113.7, 10.0.0.2"}, ["127.0.0.1", "10.0.0.0/8"], False),
+    ("127.0.0.1", {}, [], True),
+])
+def test_forwarded_requests_to_a_keyless_server(tmp_path: Path, peer, headers, trusted, ok):
+    with h.app_client(h.settings(tmp_path / "data", embedded_worker=False, trusted_proxies=trusted),
+                      client=(peer, 50000)) as c:
+        r = c.get("/v1/rigs", headers=headers)
+        if ok:
+            assert r.status_code == 200, r.text
+        else:
+            h.assert_problem(r, 401, "unauthorized")
+
+
+def test_with_keys_a_proxied_request_needs_its_key(tmp_path: Path):
+    s = h.settings(tmp_path / "data", embedded_worker=False, api_keys=KEYS, trusted_proxies=["127.0.0.1"])
+    with h.app_client(s) as c:
+        h.assert_problem(c.get("/v1/rigs", headers={"X-Forwarded-For": "203.0.113.7"}), 401)
+        assert c.get("/v1/rigs", headers={"X-Forwarded-For": "203.0.113.7", "X-API-Key": READ}).status_code == 200
+
+
+def test_client_details_carry_no_server_paths(tmp_path: Path, sim_log, rig):
+    """404s, upload problems and failed jobs speak of uploads and jobs, never of files on the server."""
+    data = tmp_path / "data"
+    with h.app_client(h.settings(data)) as c:
+        up = h.upload(c, sim_log)
+        (data / "uploads" / f"{up}.mcap").unlink()  # the file vanished behind the service's back
+        r = c.get(f"/v1/uploads/{up}/inspect")
+        b = h.assert_problem(r, 404)
+        assert str(data) not in r.text and "/" not in b["detail"], b
+        r = c.post("/v1/calibration-jobs", json={"upload_id": up, "rig": rig.to_dict()})
+        assert str(data) not in r.text
+        up2 = h.upload(c, sim_log)
+        job = c.post("/v1/calibration-jobs", json={"upload_id": up2, "rig": rig.to_dict()}).json()
+        (data / "uploads" / f"{up2}.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 100)  # broken after upload
+        done = h.wait_job(c, job["id"])
+        assert done["state"] == "failed", done
+        assert str(data) not in str(done) and ".mcap" not in done["error"]["detail"], done["error"]
+        assert up2 in done["error"]["detail"], done["error"]  # named by what the client knows

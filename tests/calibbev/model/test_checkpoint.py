@@ -109,6 +109,8 @@ def test_broken_and_foreign_files_are_refused(tmp_path):
 def test_a_checkpoint_that_would_run_code_is_refused(tmp_path, capsys):
     p = tmp_path / "evil.pt"
     torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "payload": _RunsOnLoad()}, p)
-    with pytest.raises(BadInputError, match="not a readable checkpoint"):
+    with pytest.raises(BadInputError, match="not a readable checkpoint") as err:
         load_checkpoint(p)
     assert "code ran" not in capsys.readouterr().out
+    msg = err.value.message
+    assert "(print)" in msg and "weights-only" in msg and "weights_only=False" not in msg, msg
