@@ -114,8 +114,10 @@ def verify_mcap(path: str | Path, max_record_bytes: int) -> VerifyReport:
     in_summary = False
     with open(path, "rb") as f:
         r = _Reader(f, size)
-        if r.read(len(MAGIC)) != MAGIC:
-            raise _damage(0, "bad-magic", "the file does not start with the MCAP magic")
+        head = r.read(len(MAGIC))
+        if head != MAGIC:
+            hint = " (it looks like a ROS 1 bag; convert it with `mcap convert`)" if head.startswith(b"#ROSBAG") else ""
+            raise _damage(0, "bad-magic", f"the file does not start with the MCAP magic: it is not an MCAP log{hint}")
         while True:
             start = r.pos
             crc_before = r.crc

@@ -172,6 +172,7 @@ def test_a_second_app_starting_on_the_same_data_dir_leaves_the_first_ones_upload
         assert a.get(f"/v1/uploads/{up.id}").json()["status"] == "ready"
 
 
+@pytest.mark.slow
 def test_a_stalled_upload_is_aborted_and_cleaned_up(tmp_path, log_bytes):
     """A live server with a 1 s idle timeout: a client that sends part of the body and stops gets a 408 and leaves
     no row and no file behind."""
@@ -187,6 +188,8 @@ def test_a_stalled_upload_is_aborted_and_cleaned_up(tmp_path, log_bytes):
             t0 = time.monotonic()
             reply = s.recv(65536).decode("latin-1")
             waited = time.monotonic() - t0
+            while chunk := s.recv(65536):  # the body may come in a second segment; the server closes after it
+                reply += chunk.decode("latin-1")
         assert reply.startswith("HTTP/1.1 408"), reply[:300]
         assert "application/problem+json" in reply and "request-timeout" in reply
         assert 0.8 < waited < 10, waited
