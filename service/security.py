@@ -24,6 +24,7 @@ import ipaddress
 import logging
 import os
 import socket
+import stat
 import threading
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -145,8 +146,8 @@ def client_of(request: Request, trusted: list[Any]) -> tuple[str | None, bool]:
 
 
 def listening_addresses() -> list[tuple[str, int]]:
-    """The TCP sockets this process listens on, as ``(host, port)`` (Linux/macOS: every open descriptor is
-    looked at through a duplicate; nothing is changed)."""
+    """The TCP sockets this process listens on, as ``(host, port)`` (Linux/macOS: every open socket descriptor is
+    looked at through a duplicate; nothing is changed, and no other kind of descriptor is touched)."""
     fd_dir = "/proc/self/fd" if os.path.isdir("/proc/self/fd") else "/dev/fd"
     out = []
     try:
@@ -154,7 +155,12 @@ def listening_addresses() -> list[tuple[str, int]]:
     except OSError:
         return out
     for fd in fds:
+        # Only sockets are duplicated: closing a duplicate of a *file* descriptor would drop every POSIX lock this
+        # process holds on that file, SQLite's included (another process could then take the database for its own
+        # and corrupt the WAL index under this one's feet).
         try:
+            if not stat.S_ISSOCK(os.fstat(fd).st_mode):
+                continue
             dup = os.dup(fd)
         except OSError:
             continue

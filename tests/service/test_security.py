@@ -202,3 +202,27 @@ def test_client_details_carry_no_server_paths(tmp_path: Path, sim_log, rig):
         assert done["state"] == "failed", done
         assert str(data) not in str(done) and ".mcap" not in done["error"]["detail"], done["error"]
         assert up2 in done["error"]["detail"], done["error"]  # named by what the client knows
+
+
+def test_looking_for_listening_sockets_keeps_this_process_file_locks(tmp_path: Path):
+    """listening_addresses() looks at descriptors through duplicates: closing a duplicate of a *file* descriptor
+    would drop this process's POSIX locks on that file, SQLite's included (found by the fault suite: another process
+    then took the database and this one read a 'malformed' image). Only sockets may be duplicated."""
+    import sqlite3
+    import subprocess
+    import sys
+
+    from service.security import listening_addresses
+
+    db = tmp_path / "x.db"
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA journal_mode=WAL")
+    con.execute("CREATE TABLE t (x)")
+    con.commit()
+    con.execute("BEGIN IMMEDIATE")  # this process holds the write lock
+    listening_addresses()
+    other = subprocess.run([sys.executable, "-c", f"import sqlite3; c = sqlite3.connect({str(db)!r}, timeout=0.2); "
+                            "c.execute('BEGIN IMMEDIATE')"], capture_output=True, text=True)
+    assert other.returncode != 0 and "locked" in other.stderr, other.stderr  # still ours
+    con.rollback()
+    con.close()
