@@ -181,7 +181,10 @@ class UploadStore:
     def _mark_ready(self, upload_id: str, size: int, sha: str, inventory: dict[str, Any]) -> UploadPublic:
         with self.db.write() as s:
             row = s.get(UploadRow, upload_id)
-            assert row is not None
+            if row is None:  # swept meanwhile: this process looked dead to another (a stalled heartbeat)
+                self.path(upload_id).unlink(missing_ok=True)
+                raise ConflictError(f"upload {upload_id} was removed while it was being received (its receiving "
+                                    "process looked gone to another); send it again")
             row.size_bytes, row.sha256, row.status, row.inventory = size, sha, "ready", inventory
         return self.get(upload_id)
 

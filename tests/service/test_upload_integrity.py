@@ -247,3 +247,28 @@ def test_a_job_over_a_log_damaged_after_upload_warns_with_the_frames_lost(tmp_pa
         assert first.startswith("the log is damaged:"), res["warnings"]
         assert " of 6 frames lost" in first and not first.startswith("the log is damaged: 0 of"), first
         assert str(path) not in first and str(tmp_path) not in first
+
+
+def test_an_upload_swept_while_it_was_received_is_a_409_and_leaves_nothing(client, log_bytes):
+    """If another process swept this upload (this one looked dead to it: a stalled heartbeat), the receiver says so
+    instead of failing with a 500, and removes what it wrote."""
+    import anyio
+
+    s = client.app.state.services
+    store = s.uploads
+
+    async def body():
+        yield log_bytes[:1000]
+        with s.db.write() as ses:  # what a sweeper elsewhere does to a row it believes dead
+            ses.execute(UploadRow.__table__.delete())
+        yield log_bytes[1000:]
+
+    async def run():
+        return await store.receive(body(), content_type="application/octet-stream", filename=None,
+                                   expected_sha256=None, created_by="test")
+
+    from calibbev.errors import ConflictError
+
+    with pytest.raises(ConflictError, match="removed while it was being received"):
+        anyio.run(run)
+    _nothing_left(client)
