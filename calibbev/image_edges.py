@@ -130,11 +130,16 @@ class EdgeMap:
 
 
 def edge_map(image: np.ndarray, K: np.ndarray | None = None, axis: np.ndarray | None = None,
-             reductions: tuple[int, ...] = PYRAMID) -> EdgeMap:
+             reductions: tuple[int, ...] = PYRAMID, ignore: np.ndarray | None = None) -> EdgeMap:
     """The :class:`EdgeMap` of an (undistorted) RGB or grey uint8 ``image``. With the camera's ``K (3, 3)`` and the
     LiDAR's spin ``axis (3,)`` in the camera frame, the pyramid levels (``reductions``) hold the crossing edges
-    only; without them, every edge of the reduced image."""
-    full = distance_to(canny_edges(image))
+    only; without them, every edge of the reduced image. ``ignore (H, W)`` bool: pixels whose edges do not count
+    (the ego vehicle, :func:`calibbev.engine.visibility.persistent_edges`); a reduced pixel is ignored when any of
+    its pixels is."""
+    edges = canny_edges(image)
+    if ignore is not None:
+        edges[ignore] = 0
+    full = distance_to(edges)
     levels: dict[int, np.ndarray] = {}
     h, w = full.shape
     for f in reductions:
@@ -143,5 +148,9 @@ def edge_map(image: np.ndarray, K: np.ndarray | None = None, axis: np.ndarray | 
         # cropped to a multiple of f so that the reduction is exactly f (reduced_K); at most f - 1 pixels go
         small = cv2.resize(image[: h // f * f, : w // f * f], (w // f, h // f), interpolation=cv2.INTER_AREA)
         Kf = None if K is None else reduced_K(K, f)
-        levels[f] = distance_to(crossing_edges(small, Kf, axis) if Kf is not None else canny_edges(small))
+        e = crossing_edges(small, Kf, axis) if Kf is not None else canny_edges(small)
+        if ignore is not None:
+            cut = ignore[: h // f * f, : w // f * f].astype(np.float32)
+            e[cv2.resize(cut, (w // f, h // f), interpolation=cv2.INTER_AREA) > 0] = 0
+        levels[f] = distance_to(e)
     return EdgeMap(full, levels)

@@ -51,6 +51,7 @@ from calibbev.engine.evidence import (
     score_fixed,
 )
 from calibbev.engine.options import CalibrationOptions
+from calibbev.engine.visibility import hidden, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
 from calibbev.results import (
     CameraEvidence,
@@ -92,6 +93,11 @@ class EdgeFrame:
     # camera id -> base(t_c)_T_base(t_s), the rig's motion from the sweep to the camera's capture (odometry,
     # calibbev.data.ego_motion); cameras without it are taken as captured at the sweep
     motion: dict[str, np.ndarray] = field(default_factory=dict)
+    # the sweep's returns (P, 3) float32, for the cameras' depth buffers (None: no occlusion test)
+    cloud: np.ndarray | None = None
+    # camera id -> per sample: visible to that camera at the rig's pose (not hidden, not in the near field); filled by
+    # _views on first use
+    visible: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -155,37 +161,72 @@ def samples_in_view(rig: Rig, samples: LidarEdges, lid: str, min_depth: float = 
 
 def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = True,
                 samples: Sequence[LidarEdges | None] | None = None) -> list[EdgeFrame]:
-    """Edge frames of ``frames``: each sweep's edge samples (``samples``, where already computed) and each camera's
-    edge map (undistorted image; the pyramid's crossing edges follow the LiDAR's spin axis at the rig's pose), with
-    the rig's motion to each camera's capture when ``use_motion`` and the frame carries it."""
+    """Edge frames of ``frames``: each sweep's edge samples (``samples``, where already computed) and returns, and
+    each camera's edge map (undistorted image; the pyramid's crossing edges follow the LiDAR's spin axis at the
+    rig's pose; the edges that persist at the same pixels through a moving log are the ego vehicle's and are left
+    out, :mod:`calibbev.engine.visibility`), with the rig's motion to each camera's capture when ``use_motion`` and
+    the frame carries it."""
     out = []
     base_T_lidar = rig.base_T(lid)
-    for k, f in enumerate(frames):
-        maps = {}
+    images: dict[str, list[np.ndarray]] = {}
+    for f in frames:
         for cid, im in f.images.items():
             intr = rig.sensor(cid).intrinsics
             assert intr is not None
+            images.setdefault(cid, []).append(undistort(im.image, intr) if intr.is_distorted else im.image)
+    ego = {cid: persistent_edges(ims) for cid, ims in images.items()}
+    seen = dict.fromkeys(images, 0)
+    for k, f in enumerate(frames):
+        maps = {}
+        for cid in f.images:
+            intr = rig.sensor(cid).intrinsics
+            assert intr is not None
             axis = (se3_inverse(rig.base_T(cid)) @ base_T_lidar)[:3, 2]  # the LiDAR's spin axis in the camera
-            maps[cid] = edge_map(undistort(im.image, intr) if intr.is_distorted else im.image, intr.K, axis)
+            im = images[cid][seen[cid]]
+            seen[cid] += 1
+            mask = ego[cid]
+            maps[cid] = edge_map(im, intr.K, axis, ignore=mask if mask is not None and mask.shape == im.shape[:2]
+                                 else None)
         known = None if samples is None else samples[k]
-        out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps))
+        cloud = f.clouds[lid].points[:, :3].astype(np.float32)
+        out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps, cloud=cloud))
         if use_motion:
             out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
     return out
 
 
-def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], alone: bool = False,
+def _visible(rig: Rig, ef: EdgeFrame, cid: str, lid_pose: np.ndarray) -> np.ndarray:
+    """Per sample of ``ef``: visible to camera ``cid`` at the LiDAR pose ``lid_pose`` (rig frame): not hidden behind
+    a nearer return in the camera's depth buffer, not in its near field (cached per camera)."""
+    if cid not in ef.visible:
+        intr = rig.sensor(cid).intrinsics
+        assert intr is not None
+        c_T_l = se3_inverse(rig.base_T(cid)) @ lid_pose
+        xyz = ef.samples.xyz
+        bad = near(c_T_l, xyz)
+        if ef.cloud is not None and len(xyz):
+            bad |= hidden(c_T_l, intr.K, (intr.width, intr.height), ef.cloud, xyz)
+        ef.visible[cid] = ~bad
+    return ef.visible[cid]
+
+
+def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndarray, alone: bool = False,
            kinds: tuple[int, ...] | None = None) -> tuple[list[View], list[int]]:
     """Fused views (``c_T_a = cam_T_rig``; the rig pose of the LiDAR is solved for) or, with ``alone``, one camera's
-    views with ``c_T_a = I`` (its cam_T_lidar is solved for); with each view's frame index. ``kinds``: only the
-    samples of these kinds (0 depth edges, 1 texture edges; all when None)."""
+    views with ``c_T_a = I`` (its cam_T_lidar is solved for); with each view's frame index. Each view holds the
+    samples its camera sees at ``lid_pose`` (the LiDAR's rig pose the decision starts from; :func:`_visible`).
+    ``kinds``: only the samples of these kinds (0 depth edges, 1 texture edges; all when None)."""
     out, frame_of = [], []
     for k, ef in enumerate(frames):
-        samples = ef.samples if kinds is None else ef.samples.subset(np.isin(ef.samples.kind, kinds))
+        kind_ok = np.ones(len(ef.samples), bool) if kinds is None else np.isin(ef.samples.kind, kinds)
         for cid in cams:
-            if cid in ef.maps and len(samples):
+            if cid in ef.maps and kind_ok.any():
                 intr = rig.sensor(cid).intrinsics
                 assert intr is not None
+                keep = kind_ok & _visible(rig, ef, cid, lid_pose)
+                if not keep.any():
+                    continue
+                samples = ef.samples.subset(keep)
                 c_T_base = se3_inverse(rig.base_T(cid))
                 M = ef.motion.get(cid)  # points from the sweep's instant to the camera's (ego-motion)
                 if alone:  # c_T_base M base_T_lidar = (c_T_base M base_T_c) c_T_lidar
@@ -294,10 +335,10 @@ def _texture_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np
     fails and its texture samples are left out (they would only bias the solve). Returns the decision, the measured
     factor (None when there was nothing to measure) and the depth-edge solution when it was left out (reused as the
     solve from the prior)."""
-    tex, _ = _views(rig, frames, cams, kinds=(1,))
+    tex, _ = _views(rig, frames, cams, prior, kinds=(1,))
     if not tex:
         return False, None, None
-    depth, _ = _views(rig, frames, cams, kinds=(0,))
+    depth, _ = _views(rig, frames, cams, prior, kinds=(0,))
     if not depth:
         return True, None, None
     solution = EdgeProblem(depth).solve(prior, _FUSED)
@@ -325,7 +366,7 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
             opts: CalibrationOptions) -> _Decision | EdgeOutcome:
     """The decision on the views of ``cams``, or an inconclusive outcome when there is too little to score."""
     texture, texture_gain, depth_solution = _texture_check(rig, frames, cams, prior, opts)
-    views, frame_list = _views(rig, frames, cams, kinds=None if texture else (0,))
+    views, frame_list = _views(rig, frames, cams, prior, kinds=None if texture else (0,))
     if not views:
         return no_evidence(prior, "inconclusive: no LiDAR edge sample projects into any image")
     frame_of = np.asarray(frame_list)
@@ -503,7 +544,7 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
     """Each camera alone (rotation and focal scale, from ``pose``), judged on its own held-out frames."""
     out: dict[str, CameraCall] = {}
     for cid in (c.id for c in rig.cameras):
-        mine, frame_list = _views(rig, frames, [cid], alone=True)
+        mine, frame_list = _views(rig, frames, [cid], pose, alone=True)
         if not mine:
             continue
         rig_T_cam = rig.base_T(cid)

@@ -126,7 +126,7 @@ def test_motion_makes_the_true_rig_fit_a_moving_log_better():
     cams = [c.id for c in rig.cameras]
     costs, errs = {}, {}
     for name, efs in (("with", with_motion), ("without", without)):
-        views, _ = _views(rig, efs, cams)
+        views, _ = _views(rig, efs, cams, truth)
         prob = EdgeProblem(views)
         c, n = prob.view_costs(truth, truth, 3.0)
         costs[name] = float(np.sum(c * n) / np.sum(n))
