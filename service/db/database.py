@@ -12,7 +12,7 @@ deleted file cannot write into it unseen (the write would be lost). A missing fi
 :class:`~service.errors.DatabaseUnavailableError` (503) until it is back; a file put back (a restored backup) is
 adopted when it holds the service's schema. :meth:`Database.on_fault` drops the pooled connections after a fault, so
 that the fault clearing (a read-only database writable again) is seen by the next request without a restart.
-:meth:`Database.probe_write` is what ``/readyz`` asks: can this database take a write now?
+``/readyz`` asks whether it can take a write now (the API process's upload heartbeat, an ``UPDATE``).
 """
 
 from __future__ import annotations
@@ -178,12 +178,6 @@ class Database:
         except Exception as exc:  # readiness probe: any failure means "not ready"
             log.warning("database ping failed: %s", exc)
             return False
-
-    def probe_write(self, statement: Any, params: dict[str, Any]) -> None:
-        """Run one write ``statement`` in a write transaction (readiness: can the database be written?). Raises what
-        the database raised."""
-        with self.write() as s:
-            s.execute(statement, params)
 
     def dispose(self) -> None:
         self.engine.dispose()
