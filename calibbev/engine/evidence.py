@@ -137,8 +137,11 @@ def jackknife(pose: np.ndarray, refits: list[np.ndarray]) -> tuple[float, float]
     return float(np.sqrt(var[:3].sum())), float(np.sqrt(var[3:].sum()))
 
 
-PROFILE_ROT_DEG = (0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4)  # steps tried along each rotation axis
-PROFILE_TRANS_M = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64)  # ... and each translation axis
+# steps tried along each rotation axis and each translation axis, factors of √2 apart: the bound is the first step
+# found significantly worse, so a ladder overstates it by up to its factor (×2 before: a KITTI raw draw was declined
+# for a 0.12 m bound against the 0.10 m limit)
+PROFILE_ROT_DEG = tuple(round(0.05 * 2 ** (k / 2), 4) for k in range(15))  # 0.05° ... 6.4°
+PROFILE_TRANS_M = tuple(round(0.005 * 2 ** (k / 2), 5) for k in range(15))  # 5 mm ... 0.64 m
 
 
 def profile_bound(problem: EdgeProblem, pose: np.ndarray, costs: np.ndarray, reference: np.ndarray,
