@@ -1240,9 +1240,11 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
     full.scale = 1.0
     cost_start = _mean_cost(full, T, fine, cfg)[0]
     stages = cfg.stages()
+    outputs = [(T, 1.0)]  # the start, the search's start and each stage's result, with its focal scale
     if cfg.search_deg > 0:
         f, tau, _ = stages[0]
         T = _search(problem._at(f), T, tau / f, cfg)
+        outputs.append((T, 1.0))
     iters = 0
     scale = 1.0
     for f, tau, rot_only in stages:
@@ -1254,6 +1256,32 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
         T, k = _lm(st, T, tau / f, dof, cfg)
         iters += k
         scale, st.scale = st.scale, 1.0
+        outputs.append((T, scale))
+    # never worse than where it started: each stage lowers its own scale's cost, but a coarse map can mislead (few
+    # samples, a small image); the result is the stage output of the lowest cost at the finest scale, on the samples
+    # in view at the start
+    def best_output() -> int:
+        full.restrict(outputs[0][0], margin_px=0.0, min_depth=cfg.min_depth_m)
+        costs = []
+        for T_k, s_k in outputs:
+            full.scale = s_k
+            costs.append(float(full.evaluate(T_k, fine, cfg.min_depth_m, False)[0].sum()))
+        return min(range(len(costs)), key=lambda k: (costs[k], -k))  # ties: the later, finer stage
+
+    k_best = best_output()
+    if k_best == 0 and len(stages) > len(cfg.taus_px):  # the coarse stages led astray: the fine ones alone, locally
+        T, scale = outputs[0]
+        for _, tau, rot_only in stages[len(stages) - len(cfg.taus_px):]:
+            full.scale = scale
+            dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
+            if cfg.focal:
+                dof.append(6)
+            T, k = _lm(full, T, tau, dof, cfg)
+            iters += k
+            scale = full.scale
+        outputs.append((T, scale))
+        k_best = best_output()
+    T, scale = outputs[k_best]
     full.scale = scale
     cost_end, d, inside = _mean_cost(full, T, fine, cfg)
     full.scale = 1.0

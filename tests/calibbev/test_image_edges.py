@@ -168,3 +168,18 @@ def test_leaving_the_image_costs_gradually():
     assert rho[0] == pytest.approx(d[0] ** 2 / (d[0] ** 2 + 9.0))
     # moving the point left (translation -x) brings it back: the derivative of d along -x is negative
     assert J is not None and J[0, 3] > 0
+
+
+def test_coarse_maps_that_mislead_do_not_make_the_result_worse():
+    """Coarse maps shifted by 40 px (a wrong pyramid: ~5.7° of yaw) pull the coarse stages away from the truth; the
+    solve then keeps the pose that is best at the finest scale, refined locally from the start: the truth."""
+    views = _box_views()
+    for v in views:
+        for f in (2, 4, 8):
+            v.edges.levels[f] = np.roll(v.edges.level(f), 40 // f, axis=1)
+    problem = EdgeProblem(views)
+    cfg = AlignConfig(pyramid=_STAGES, taus_px=(3.0, 1.5), rotation_only=True, iterations=30)
+    start = _yawed(0.3)
+    r = problem.solve(start, cfg)
+    assert residuals(r.a_T_lidar[None], np.eye(4))[0][0] < 0.15
+    assert r.cost <= r.cost_start
