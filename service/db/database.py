@@ -6,7 +6,7 @@ failing with "database is locked" when it upgrades a read lock (which no timeout
 explicit transaction (each statement is atomic) and never wait for writers in WAL mode. PostgreSQL needs none of
 this.
 
-Faults (docs/SERVICE.md, "Faults"). A SQLite file is opened in ``mode=rw``, so a deleted database is never silently
+Faults (docs/RELIABILITY.md). A SQLite file is opened in ``mode=rw``, so a deleted database is never silently
 recreated empty; the file's identity (device, inode) is checked before every session, so connections still open on a
 deleted file cannot write into it unseen (the write would be lost). A missing file is
 :class:`~service.errors.DatabaseUnavailableError` (503) until it is back; a file put back (a restored backup) is

@@ -107,7 +107,7 @@ def test_request_ids_are_echoed_and_generated(client):
 @pytest.mark.slow
 @pytest.mark.parametrize("http", ["h11", "httptools"])
 def test_what_uvicorn_answers_itself_is_documented(tmp_path: Path, http: str):
-    """What never reaches the app (docs/SERVICE.md, "Limits"): with h11, a head over its 16 KiB limit, and with
+    """What never reaches the app (docs/RELIABILITY.md, "Limits"): with h11, a head over its 16 KiB limit, and with
     either parser a malformed request, get uvicorn's own plain-text 400 and a closed connection. With httptools
     (uvicorn's default when it is installed) a big head reaches the app, whose limit answers 431 problem+json. The
     server stays up either way."""
