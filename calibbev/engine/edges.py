@@ -72,9 +72,10 @@ _FUSED = AlignConfig(pyramid=(CoarseStage(reduce=8, tau_px=16.0, rotation_only=T
                               CoarseStage(reduce=4, tau_px=8.0, rotation_only=True),
                               CoarseStage(reduce=4, tau_px=8.0), CoarseStage(reduce=2, tau_px=4.0)),
                      taus_px=(3.0, 1.5), iterations=30)
-# a wider search around the prior: a grid of rotations within ±6° on the coarsest map first (a prior a few degrees off
-# on a real, textured scene lies outside the local basin: docs/RESULTS.md, "Edge objective on real images")
-_SEARCH = _FUSED.replace(search_deg=6.0, search_step_deg=1.0)
+# a wider search around the prior: a grid of rotations within ±6° (1.5° steps, inside the pyramid's basin) on the
+# coarsest map first (a prior a few degrees off on a real, textured scene lies outside the local basin:
+# docs/RESULTS.md, "Edge objective on real images")
+_SEARCH = _FUSED.replace(search_deg=6.0, search_step_deg=1.5)
 # texture (intensity-edge) samples take part only when they carry alignment information: at the depth-edge solution,
 # rotating it by 0.5° about each axis raises their mean robust cost by at least this factor on average (the simulator's
 # lane paint: 1.9; the KITTI HDL-64's intensity steps: 1.02, no better than chance)

@@ -50,7 +50,7 @@ class CalibrationOptions(ConfigModel):
     edge_frames: int = Field(10, ge=1)  # frames spread over the selection that the edge alignment and evidence use
     # ... or more, up to edge_frames_max, until they hold about edge_samples depth-edge samples in view at the prior
     # (one narrow camera sees a tenth of what a surround rig sees: more frames pin the pose down as well)
-    edge_samples: int = Field(4000, ge=0)
+    edge_samples: int = Field(6000, ge=0)
     edge_frames_max: int = Field(40, ge=1)
     edge_min_samples: int = Field(500, ge=0)  # fewer LiDAR edge samples in view: inconclusive
     edge_agree_deg: float = Field(0.25, ge=0)  # edge solutions closer than this are one candidate
