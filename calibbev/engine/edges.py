@@ -51,7 +51,7 @@ from calibbev.engine.evidence import (
     score_fixed,
 )
 from calibbev.engine.options import CalibrationOptions
-from calibbev.engine.visibility import hidden, near, persistent_edges
+from calibbev.engine.visibility import camera_points, hidden, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
 from calibbev.results import (
     CameraEvidence,
@@ -149,13 +149,7 @@ def samples_in_view(rig: Rig, samples: LidarEdges, lid: str, min_depth: float = 
     for cam in rig.cameras:
         intr = cam.intrinsics
         assert intr is not None
-        c_T_l = se3_inverse(rig.base_T(cam.id)) @ rig.base_T(lid)
-        pc = xyz @ c_T_l[:3, :3].T + c_T_l[:3, 3]
-        z = pc[:, 2]
-        front = z > min_depth
-        zs = np.where(front, z, 1.0)
-        u = intr.K[0, 0] * pc[:, 0] / zs + intr.K[0, 2]
-        v = intr.K[1, 1] * pc[:, 1] / zs + intr.K[1, 2]
+        u, v, _, front = camera_points(se3_inverse(rig.base_T(cam.id)) @ rig.base_T(lid), intr.K, xyz, min_depth)
         seen |= front & (u >= 0) & (v >= 0) & (u < intr.width) & (v < intr.height)
     return int(seen.sum())
 

@@ -36,7 +36,7 @@ PERSISTENT_MAX_SHARE = 0.08  # ... unless this share of all edges persists (a sc
 MAX_CLOUD_POINTS = 150_000  # returns of a sweep the depth buffer is built from (an even subset beyond)
 
 
-def _camera_points(c_T_l: np.ndarray, K: np.ndarray, xyz: np.ndarray, min_depth: float
+def camera_points(c_T_l: np.ndarray, K: np.ndarray, xyz: np.ndarray, min_depth: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Points ``xyz (N, 3)`` in the LiDAR frame seen from a pinhole camera: pixel ``u``, ``v``, depth ``z`` (N,) and
     the mask of those in front of it (``z > min_depth``)."""
@@ -58,12 +58,12 @@ def hidden(c_T_l: np.ndarray, K: np.ndarray, size: tuple[int, int], cloud: np.nd
     nx, ny = int(np.ceil(w / cell)), int(np.ceil(h / cell))
     if len(cloud) > MAX_CLOUD_POINTS:
         cloud = cloud[np.linspace(0, len(cloud) - 1, MAX_CLOUD_POINTS).round().astype(np.int64)]
-    u, v, z, front = _camera_points(c_T_l, K, np.asarray(cloud, np.float64), min_depth)
+    u, v, z, front = camera_points(c_T_l, K, np.asarray(cloud, np.float64), min_depth)
     ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
     zbuf = np.full(nx * ny, np.inf)
     key = (v[ok] // cell).astype(np.int64) * nx + (u[ok] // cell).astype(np.int64)
     np.minimum.at(zbuf, key, z[ok])
-    su, sv, sz, sfront = _camera_points(c_T_l, K, np.asarray(samples, np.float64), min_depth)
+    su, sv, sz, sfront = camera_points(c_T_l, K, np.asarray(samples, np.float64), min_depth)
     sin = sfront & (su >= 0) & (sv >= 0) & (su < w) & (sv < h)
     out = np.zeros(len(samples), bool)
     if sin.any():

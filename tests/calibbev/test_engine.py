@@ -355,3 +355,14 @@ def test_stages_work_on_a_spread_subset_of_the_selected_frames(rig, frames, mode
     assert res.lidars[0].frames_used + res.lidars[0].frames_rejected == 8
     res = calibrate(rig, frames, opts.replace(work_frames=1, edge_frames=5), model=model)  # never below edge_frames
     assert res.lidars[0].frames_used + res.lidars[0].frames_rejected == 5
+
+
+def test_edge_frames_grow_until_enough_samples_are_in_view(rig, frames, model):
+    """edge_frames is the floor; more frames (up to edge_frames_max) are added while the ones taken hold fewer than
+    edge_samples depth-edge samples in view at the prior."""
+    few = EIGHT.replace(edge_frames=4, edge_samples=0, per_camera=False, evidence_min_frames=2)
+    (lr,) = calibrate(rig, frames, few, model=model).lidars
+    assert lr.edge_alignment is not None and lr.edge_alignment.frames == 4
+    many = few.replace(edge_samples=10**9, edge_frames_max=6)
+    (lr,) = calibrate(rig, frames, many, model=model).lidars
+    assert lr.edge_alignment is not None and lr.edge_alignment.frames == 6
