@@ -90,14 +90,15 @@ def persistent_edges(images: Sequence[np.ndarray], share: float = PERSISTENT_SHA
     count = np.zeros(images[0].shape[:2], np.int32)
     total = 0
     kernel = np.ones((3, 3), np.uint8)
+    first = None
     for im in images:
         e = canny_edges(im)
+        first = e > 0 if first is None else first
         total += int((e > 0).sum())
         count += cv2.dilate(e, kernel) > 0
     stay = count >= share * len(images)
     if not stay.any():
         return None
-    first = canny_edges(images[0]) > 0
     mean_edges = total / len(images)
     if mean_edges == 0 or int((first & stay).sum()) > max_share * mean_edges:
         return None
