@@ -8,7 +8,8 @@ It exercises everything the service relies on, without a network: ``load_model``
 so the time window applies), walks the frames in batches of the loaded model's batch size, calls
 ``progress(stage, fraction)``, checks ``should_cancel()`` between batches (raising :class:`CancelledError`), raises
 :class:`NotFoundError` for an unknown LiDAR and :class:`InsufficientDataError` without usable frames, writes one
-overlay PNG per camera and returns a valid :class:`CalibrationResult` built from the rig.
+before/after overlay PNG per camera in the engine's own layout (prior left, estimate right) and returns a valid
+:class:`CalibrationResult` built from the rig.
 
 Its "estimate" is the frames' ground-truth rig when they carry one (a simulated log's ``calibbev.rig`` metadata),
 else the prior: it checks plumbing, not accuracy.
@@ -197,7 +198,7 @@ def _calibrate(engine: DoubleEngine, rig: Rig | None, source: Any, options: Cali
             overlay = None
             if out_dir is not None:
                 name = f"overlay_{_safe(lid)}_{k:02d}_{_safe(cam.id)}.png"
-                overlay = _overlay(out_dir, name, rig, cam.id, cam_T_lidar,
+                overlay = _overlay(out_dir, name, rig, cam.id, prior, est,
                                    next((f for f in used if cam.id in f.images), None), lid)
                 if overlay:
                     artifacts.append(overlay)
@@ -222,15 +223,18 @@ def _calibrate(engine: DoubleEngine, rig: Rig | None, source: Any, options: Cali
                              warnings=["computed by the engine double (service tests), not by the CalibBEV model"])
 
 
-def _overlay(out_dir: Path, name: str, rig: Rig, cam_id: str, cam_T_lidar: np.ndarray, frame: Frame | None,
-             lidar_id: str) -> str | None:
+def _overlay(out_dir: Path, name: str, rig: Rig, cam_id: str, prior_rig_T_lidar: np.ndarray,
+             est_rig_T_lidar: np.ndarray, frame: Frame | None, lidar_id: str) -> str | None:
+    """The engine's overlay of one camera (:func:`calibbev.overlays.side_by_side`: the prior on the left, the
+    "estimate" on the right, captions above, a colour bar below), so clients see the artifact as the engine draws it."""
     import cv2
+
+    from calibbev.overlays import camera_views, side_by_side
 
     if frame is None:
         return None
-    img = frame.images[cam_id].image.copy()
-    uv = _project(rig, cam_id, cam_T_lidar, frame.clouds[lidar_id].xyz).astype(int)
-    img[uv[:, 1], uv[:, 0]] = (255, 0, 0)
+    (view,) = [v for v in camera_views(rig, frame) if v.camera_id == cam_id]
+    img = side_by_side(view, frame.clouds[lidar_id].points, lidar_id, prior_rig_T_lidar, est_rig_T_lidar)
     out_dir.mkdir(parents=True, exist_ok=True)
     ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     if not ok:

@@ -72,8 +72,9 @@ def test_life_cycle_from_an_upload(env, upload_id, rig, prior):
         assert a.status_code == 200 and a.headers["content-type"] == "image/png"
         img = cv2.imdecode(np.frombuffer(a.content, np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size > 0
-        if not h.real_engine_requested():  # the double's overlay is the camera image itself
-            assert img.shape == (48, 64, 3)
+        # prior | white gap | result, each at the camera's 64 px width (the engine's layout, which the double uses)
+        assert img.shape[1] == 2 * 64 + 2 and img.shape[0] > 48
+        assert (img[img.shape[0] // 2, 64:66] == 255).all()
         assert cam.overlay in res.artifacts
     for bad in ("result.json", "..%2Fresult.json", ".hidden.png", "overlay_none.png"):
         h.assert_problem(client.get(f"/v1/calibration-jobs/{job['id']}/artifacts/{bad}"), 404)
