@@ -288,7 +288,7 @@ def infra_fault(exc: BaseException) -> CalibBEVError | None:
 _private_roots: list[str] = sorted({str(Path(p)) for p in (sys.prefix, sys.base_prefix, tempfile.gettempdir(),
                                                            Path(__file__).resolve().parents[1], Path.home())
                                     if str(p) not in ("", "/")}, key=len, reverse=True)
-_API_PREFIXES = ("/v1/", "/v1:", "/healthz", "/readyz", "/metrics", "/docs", "/openapi", "/redoc")
+_API_PREFIXES = ("/v1/", "/v1:", "/healthz", "/readyz", "/metrics", "/docs", "/openapi", "/redoc", "/ui/")
 _ABS_PATH = re.compile(r"(?<![\w/:.~-])/(?:[\w.@+~-]+/)+[\w.@+~-]*")
 _DATA_NAMES = [
     (re.compile(r"(?:^|/)uploads/(upl_[0-9A-Za-z]+)\.mcap$"), r"the log of upload \1"),
