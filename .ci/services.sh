@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Servers for the service's PostgreSQL + Redis + Celery tests (tests/service/test_postgres_celery.py).
+# Servers for the service's PostgreSQL + Redis + Celery tests (tests/service/test_postgres_celery.py), and the
+# headless Chromium + chromedriver that the review page's browser test drives (tests/service/test_ui_browser.py).
 #
 # Sourced by .ci/run (which then runs `make test`), or run directly (`bash .ci/services.sh`), which prints the
 # `export` lines the tests read. It starts PostgreSQL and Redis when the machine has them but they are not
@@ -34,6 +35,9 @@ _calibbev_services() {
     fi
   fi
 
+  # --- Chromium (Debian's browser and its driver; Selenium is told their paths, so nothing is downloaded) ---------
+  { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; } || _cb_apt chromium chromium-driver
+
   # --- PostgreSQL ----------------------------------------------------------------------------------------------------
   command -v pg_lsclusters >/dev/null 2>&1 || _cb_apt postgresql
   if command -v pg_lsclusters >/dev/null 2>&1; then
@@ -60,10 +64,11 @@ _calibbev_services() {
       fi
     fi
   fi
-  local pg=unavailable rd=unavailable
+  local pg=unavailable rd=unavailable br=unavailable
   [ -n "${CALIBBEV_TEST_POSTGRES_URL:-}" ] && pg=up
   [ -n "${CALIBBEV_TEST_REDIS_URL:-}" ] && rd=up
-  echo "services: postgresql $pg, redis $rd (details: $log)" >&2
+  [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ] && br=installed
+  echo "services: postgresql $pg, redis $rd, chromium $br (details: $log)" >&2
   return 0
 }
 
