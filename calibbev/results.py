@@ -7,12 +7,15 @@ also given as a translation and a named-key quaternion.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from calibbev.geometry import matrix_to_quat
+
+if TYPE_CHECKING:
+    from calibbev.data.frame import Frame
 
 CameraStatus = Literal["ok", "suspect", "inconclusive", "insufficient_data"]
 Verdict = Literal["calibrated", "confirmed", "inconclusive"]
@@ -91,7 +94,10 @@ class Evidence(_Model):
 
     objective: Literal["edges"] = "edges"
     tau_px: float = Field(description="scale of the robust edge cost the candidates are scored with")
-    folds: int = Field(description="groups of frames held out in turn")
+    unit: Literal["frame", "view"] = Field(
+        "frame", description="the paired test's unit: frames, or views (one camera in one frame) when a log of "
+                             "several cameras has fewer frames than the test needs")
+    folds: int = Field(description="groups of units held out in turn")
     frames: int = Field(description="frames with at least one scored view")
     views: int = Field(description="(frame, camera) pairs scored")
     samples: int = Field(description="LiDAR edge samples in view at the prior, summed over the views")
@@ -174,6 +180,22 @@ class ModelInfo(_Model):
                                                                     "(geometry is float32 either way)")
 
 
+class FrameRef(_Model):
+    """One frame the engine used, as its source names it (so that a tool can find it again, e.g. the review log)."""
+
+    index: int = Field(ge=0, description="the frame's index in its source (MCAP: the n-th synchronised frame of the "
+                                         "pass; a frame folder: the frame number in the file names)")
+    stamp_ns: int = Field(description="the frame's stamp: its reference sweep's (ns since the epoch)")
+    log_time_ns: int | None = Field(None, description="the MCAP log time of that sweep (None for other sources)")
+
+    @classmethod
+    def of(cls, frame: Frame) -> FrameRef:
+        """The reference of a frame (its ``meta["log_time_ns"]`` when its reader set one)."""
+        lt = (frame.meta or {}).get("log_time_ns")
+        return cls(index=int(frame.index), stamp_ns=int(frame.timestamp_ns),
+                   log_time_ns=None if lt is None else int(lt))
+
+
 class CalibrationResult(_Model):
     schema_version: Literal[1, 2] = 2
     rig_name: str
@@ -181,6 +203,9 @@ class CalibrationResult(_Model):
     model: ModelInfo
     timings_s: dict[str, float] = Field(default_factory=dict)
     frames_total: int = 0
+    frames: list[FrameRef] = Field(default_factory=list, description="the frames the engine selected and used, in "
+                                                                     "source order (empty in results written before "
+                                                                     "the frames were listed)")
     warnings: list[str] = Field(default_factory=list)
     artifacts: list[str] = Field(default_factory=list, description="names of the files written next to the result")
 

@@ -93,10 +93,11 @@ def _turbo(v: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap(u8, cv2.COLORMAP_TURBO).reshape(-1, 3)[:, ::-1]
 
 
-def depth_colours(depth: np.ndarray, max_depth_m: float) -> np.ndarray:
-    """``(n, 3)`` uint8 RGB colours of depths ``(n,)`` on the turbo map (near = blue ... far = red)."""
+def depth_colours(depth: np.ndarray, max_depth_m: float, colour_map: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """``(n, 3)`` uint8 RGB colours of depths ``(n,)`` on an OpenCV colour map over 0..``max_depth_m`` (turbo: near
+    = blue ... far = red)."""
     v = np.clip(depth / max_depth_m * 255.0, 0, 255).astype(np.uint8).reshape(-1, 1)
-    return cv2.applyColorMap(v, cv2.COLORMAP_TURBO).reshape(-1, 3)[:, ::-1]
+    return cv2.applyColorMap(v, colour_map).reshape(-1, 3)[:, ::-1]
 
 
 def rank_equalise(values: np.ndarray) -> np.ndarray:
@@ -183,9 +184,10 @@ def draw_points(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, depth: np
     flat[pix[~fill]] = OUTLINE_RGB
 
 
-def _project(K: np.ndarray, cam_T_lidar: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project(K: np.ndarray, cam_T_lidar: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`calibbev.geometry.project_points` in numpy (float64; the torch round trip costs more than the maths
-    for one image)."""
+    for one image): ``xyz (N, 3)`` in the LiDAR frame through ``cam_T_lidar (4, 4)`` and ``K (3, 3)`` to
+    ``uv (N, 2)``, ``depth (N,)`` and ``front (N,)`` (depth above 1 mm; mask ``uv`` with it)."""
     if K.shape != (3, 3) or cam_T_lidar.shape != (4, 4):
         raise ShapeError(f"K must be 3x3 and cam_T_lidar 4x4, got {K.shape} and {cam_T_lidar.shape}")
     cam = xyz.astype(np.float64) @ cam_T_lidar[:3, :3].T + cam_T_lidar[:3, 3]
@@ -194,6 +196,15 @@ def _project(K: np.ndarray, cam_T_lidar: np.ndarray, xyz: np.ndarray) -> tuple[n
     uvw = cam @ K.T
     uv = uvw[:, :2] / np.where(front, depth, 1e-3)[:, None]
     return uv, depth, front
+
+
+def in_image(uv: np.ndarray, front: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Indices of the points ``uv (N, 2)`` (pixel coordinates, pixel centres at integers) in front of the camera
+    (``front (N,)``) whose nearest pixel lies in a ``width x height`` image: the one rule for "in view" of the
+    overlays and the review log."""
+    c = np.round(uv[:, 0])
+    r = np.round(uv[:, 1])
+    return np.flatnonzero(front & (c >= 0) & (c < width) & (r >= 0) & (r < height))
 
 
 def overlay_points(image: np.ndarray, K: np.ndarray, cam_T_lidar: np.ndarray, xyz_lidar: np.ndarray,
@@ -224,10 +235,10 @@ def overlay_points(image: np.ndarray, K: np.ndarray, cam_T_lidar: np.ndarray, xy
         raise BadInputError(f"radius must be >= 0, got {radius}")
     if len(xyz) == 0:
         return out, 0
-    uv, depth, front = _project(np.asarray(K, np.float64), np.asarray(cam_T_lidar, np.float64), xyz)
+    uv, depth, front = project(np.asarray(K, np.float64), np.asarray(cam_T_lidar, np.float64), xyz)
     c = np.round(uv[:, 0]).astype(np.int64)
     r = np.round(uv[:, 1]).astype(np.int64)
-    ok = np.flatnonzero(front & (c >= 0) & (c < W) & (r >= 0) & (r < H))
+    ok = in_image(uv, front, W, H)
     if colour_by == "depth":
         col = depth_colours(depth[ok], max_depth_m)
     else:

@@ -1,4 +1,4 @@
-"""``calibbev calibrate`` (a log or a folder of frames -> result.json + overlays) and ``calibbev export``."""
+"""``calibbev calibrate``: a log or a folder of frames -> result.json, overlays and the review log."""
 
 from __future__ import annotations
 
@@ -109,38 +109,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{c.status} {c.camera_id}: {c.message}", file=sys.stderr)
     for w in result.warnings + [f"{lr.lidar_id}: {w}" for lr in result.lidars for w in lr.warnings]:
         print(f"warning: {w}", file=sys.stderr)
-    print(f"result: {out / 'result.json'} ({len(result.artifacts)} overlays in {out / 'overlays'})")
-    return 0
-
-
-def _configure_export(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--result", required=True, help="result.json of calibbev calibrate (or a job)")
-    p.add_argument("--rig", required=True, help="the rig the calibration started from")
-    p.add_argument("--format", required=True, help="tf_static, urdf, autoware, nuscenes, kalibr, koide, calibbev")
-    p.add_argument("--out", help="output file (default: stdout)")
-
-
-@command("export", "write the calibrated rig (the rig with the result applied) in an external format",
-         _configure_export)
-def run_export(args: argparse.Namespace) -> int:
-    from calibbev.engine import apply_result
-    from calibbev.errors import BadInputError, NotFoundError
-    from calibbev.results import CalibrationResult
-    from calibbev.rig import Rig
-    from calibbev.rig_formats import export_rig
-
-    p = Path(args.result)
-    if not p.is_file():
-        raise NotFoundError(f"result file not found: {p}")
-    try:
-        result = CalibrationResult.model_validate_json(p.read_text())
-    except ValueError as exc:
-        raise BadInputError(f"{p}: not a calibration result: {exc}") from None
-    rig = apply_result(Rig.load(args.rig), result)
-    text = export_rig(rig, args.format)
-    text = text if text.endswith("\n") else text + "\n"
-    if args.out:
-        Path(args.out).write_text(text)
-    else:
-        sys.stdout.write(text)
+    pngs = [a for a in result.artifacts if a.endswith(".png")]
+    review = next((a for a in result.artifacts if a.endswith(".mcap")), None)
+    print(f"result: {out / 'result.json'} ({len(pngs)} overlays in {out / 'overlays'}"
+          + (f"; open {out / 'overlays' / review} in Foxglove, docs/FOXGLOVE.md)" if review else ")"))
     return 0

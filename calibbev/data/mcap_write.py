@@ -173,6 +173,23 @@ def _camera_info_values(sensor: Sensor) -> tuple[str, list[float], list[float], 
     return model, D, [float(v) for v in K], [float(v) for v in P]
 
 
+def foxglove_camera_model(sensor: Sensor) -> tuple[str, list[float]]:
+    """``(distortion_model, D)`` of a camera as Foxglove's ``CameraCalibration`` names them: ``plumb_bob`` (k1, k2,
+    p1, p2, k3; four coefficients get k3 = 0, the same model), ``rational_polynomial`` (eight), ``kannala_brandt``
+    (OpenCV's fisheye, the rig's ``equidistant``); an undistorted camera is ``plumb_bob`` with five zeros. The
+    reader maps these names back (:mod:`calibbev.data.mcap_rig`)."""
+    intr = sensor.intrinsics
+    assert intr is not None
+    D = [float(d) for d in intr.D]
+    if intr.distortion_model == "none":
+        return "plumb_bob", [0.0] * 5
+    if intr.distortion_model == "equidistant":
+        return "kannala_brandt", D
+    if len(D) == 8:
+        return "rational_polynomial", D
+    return "plumb_bob", D + [0.0] * (5 - len(D))
+
+
 def _cloud_bytes(points: np.ndarray, ring: np.ndarray | None = None) -> bytes:
     """Packed records: x, y, z, intensity float32 (16 bytes), or with ``ring`` also a uint16 ring index at byte 16
     (20 bytes, 2 of padding)."""
@@ -309,7 +326,8 @@ class _FoxgloveBase:
         ]}
 
     def _calib_dict(self, sensor: Sensor, stamp_ns: int) -> dict:
-        model, D, K, P = _camera_info_values(sensor)
+        _, _, K, P = _camera_info_values(sensor)
+        model, D = foxglove_camera_model(sensor)
         intr = sensor.intrinsics
         assert intr is not None
         return {"timestamp": self._ts(stamp_ns), "frame_id": sensor.frame_id, "width": intr.width,
@@ -648,4 +666,5 @@ def write_log(path: str | Path, rig: Rig, frames: Iterable[Frame], *, encoding: 
 
 
 __all__ = ["ENCODINGS", "IMAGE_FORMATS", "RIG_METADATA_NAME", "ROS2_MSGDEFS", "TF_STATIC_TOPIC", "McapLogWriter",
-           "camera_info_topic", "cloud_topic", "foxglove_json_schema", "image_topic", "rig_metadata", "write_log"]
+           "camera_info_topic", "cloud_topic", "foxglove_camera_model", "foxglove_json_schema", "image_topic",
+           "rig_metadata", "write_log"]

@@ -220,6 +220,54 @@ def undistort(image: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     return cv2.remap(image, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
+@functools.lru_cache(maxsize=32)
+def _valid_radius(intrinsics_json: str) -> float:
+    """How far from the axis (normalised radius ``sqrt(x² + y²)`` of ``x/z, y/z``) a ``plumb_bob`` camera's points
+    can be mapped: up to where its radial factor stops growing (beyond, the polynomial folds points back towards
+    the centre), and no farther than 1.25 times the reach of the image border (64 points along it, undistorted)."""
+    intr = Intrinsics.model_validate_json(intrinsics_json)
+    D = list(intr.D) + [0.0] * (8 - len(intr.D))
+    k1, k2, _, _, k3, k4, k5, k6 = D
+    r = np.linspace(1e-4, 20.0, 20_000)
+    r2 = r * r
+    g = r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    falling = np.flatnonzero(np.diff(g) <= 0)
+    turn = float(r[falling[0]]) if len(falling) else math.inf
+    w, h = intr.width, intr.height
+    t = np.linspace(0.0, 1.0, 16, endpoint=False)
+    border = np.concatenate([np.c_[t * w, np.zeros_like(t)], np.c_[np.full_like(t, w), t * h],
+                             np.c_[w - t * w, np.full_like(t, h)], np.c_[np.zeros_like(t), h - t * h]]) - 0.5
+    xy = cv2.undistortPoints(border.reshape(-1, 1, 2), intr.K, np.asarray(intr.D, np.float64),
+                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)).reshape(-1, 2)
+    return min(turn, 1.25 * float(np.linalg.norm(xy, axis=1).max()))
+
+
+def distort_points(xy_norm: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates ``uv (N, 2)`` in the raw (distorted) image of normalised pinhole coordinates
+    ``xy_norm (N, 2)`` (``x/z, y/z`` in the optical frame, points in front of the camera), through the camera's
+    distortion: OpenCV ``plumb_bob`` (``cv2.projectPoints``) or ``equidistant`` (``cv2.fisheye.projectPoints``),
+    the forward model of :func:`undistort`; ``K @ [x, y, 1]`` without distortion.
+
+    Returns ``(uv, valid (N,) bool)``: ``plumb_bob`` points farther from the axis than the image reaches are not
+    valid (the radial polynomial folds them back into the image); every point is valid otherwise."""
+    xy = np.asarray(xy_norm, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ShapeError(f"xy_norm must have shape (N, 2), got {xy.shape}")
+    K = intrinsics.K
+    valid = np.ones(len(xy), dtype=bool)
+    if not intrinsics.is_distorted or len(xy) == 0:
+        return xy @ K[:2, :2].T + K[:2, 2], valid
+    pts = np.concatenate([xy, np.ones((len(xy), 1))], axis=1).reshape(-1, 1, 3)
+    zero = np.zeros(3)
+    D = np.asarray(intrinsics.D, dtype=np.float64)
+    if intrinsics.distortion_model == "equidistant":
+        uv, _ = cv2.fisheye.projectPoints(pts, zero, zero, K, D.reshape(4, 1))
+    else:
+        uv, _ = cv2.projectPoints(pts, zero, zero, K, D)
+        valid = np.linalg.norm(xy, axis=1) <= _valid_radius(intrinsics.model_dump_json())
+    return uv.reshape(-1, 2), valid
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # Points
 # ----------------------------------------------------------------------------------------------------------------------

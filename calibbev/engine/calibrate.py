@@ -52,10 +52,18 @@ from calibbev.engine.motion import fill_motion
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, at_working_resolution, frames_of
-from calibbev.errors import BadInputError, CancelledError, ConflictError, InsufficientDataError, NotFoundError
+from calibbev.errors import (
+    BadInputError,
+    CalibBEVError,
+    CancelledError,
+    ConflictError,
+    InsufficientDataError,
+    NotFoundError,
+)
 from calibbev.results import (
     CalibrationResult,
     CameraDiagnostics,
+    FrameRef,
     LidarResult,
     RotTrans,
     Uncertainty,
@@ -155,10 +163,13 @@ def calibrate(
         res, arts = _calibrate_lidar(run, sel.frames, lid)
         results.append(res)
         artifacts += arts
+    result = CalibrationResult(rig_name=rig.name, lidars=results, model=run.lm.info, frames_total=sel.seen,
+                               frames=[FrameRef.of(f) for f in sel.frames], warnings=warnings, artifacts=artifacts)
+    result.artifacts += _review_log(run, sel.frames, result)
     timings.add("total_s", time.perf_counter() - t_start)
+    result.timings_s = timings.rounded()
     run.say("done", 1.0)
-    return CalibrationResult(rig_name=rig.name, lidars=results, model=run.lm.info, timings_s=timings.rounded(),
-                             frames_total=sel.seen, warnings=warnings, artifacts=artifacts)
+    return result
 
 
 def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarResult, list[str]]:
@@ -243,6 +254,22 @@ def _overlays(run: _Run, frame: Frame, lid: str, prior: np.ndarray, pose: np.nda
         c.overlay = names.get(c.camera_id)
     run.say("overlays", 1.0)
     return sorted(names.values())
+
+
+def _review_log(run: _Run, frames: list[Frame], result: CalibrationResult) -> list[str]:
+    """The Foxglove review log of the result (``review.mcap``, :mod:`calibbev.review_log`) next to the overlays, when
+    they are written; a review log that cannot be written is a warning of the result, not a failed calibration."""
+    if not run.opts.overlays or run.artifacts_dir is None:
+        return []
+    from calibbev.review_log import REVIEW_LOG_NAME, write_review_log
+
+    with run.timings("review_log_s"):
+        try:
+            write_review_log(run.artifacts_dir / REVIEW_LOG_NAME, run.rig, frames, result)
+        except CalibBEVError as exc:
+            result.warnings.append(f"review log not written: {exc}")
+            return []
+    return [REVIEW_LOG_NAME]
 
 
 def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid: str, warnings: list[str]

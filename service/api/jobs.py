@@ -99,7 +99,9 @@ def get_result(job_id: JobIdPath, jobs: JobsDep, _: ReadAccess) -> CalibrationRe
 
 
 @router.get("/{job_id}/artifacts/{name}", operation_id="getCalibrationArtifact", response_class=FileResponse,
-            responses={200: {"content": {"image/png": {}}, "description": "the artifact file"}})
+            responses={200: {"content": {"image/png": {}, "application/octet-stream": {}},
+                             "description": "the artifact file: an overlay PNG, or the review log review.mcap "
+                                            "(application/octet-stream; open it in Foxglove, docs/FOXGLOVE.md)"}})
 def get_artifact(job_id: JobIdPath, name: Annotated[str, Path(max_length=255)], jobs: JobsDep, _: ReadAccess
                  ) -> FileResponse:
     path = jobs.artifact_path(job_id, name)

@@ -56,7 +56,14 @@ def test_result_is_consistent_and_complete(rig, frames, model, tmp_path):
     assert lr.delta_from_prior.rot_deg == pytest.approx(rot, abs=1e-6)
     assert lr.delta_from_prior.trans_m == pytest.approx(trans, abs=1e-9)
     assert lr.frames_used + lr.frames_rejected == 4
-    assert set(res.artifacts) == {c.overlay for c in lr.cameras} | {"overlays_lidar_top.png"}
+    assert set(res.artifacts) == {c.overlay for c in lr.cameras} | {"overlays_lidar_top.png", "review.mcap"}
+    # the frames it used, listed; its review log (tests/calibbev/test_review_log.py) holds those frames
+    assert [(r.index, r.stamp_ns) for r in res.frames] == [(f.index, f.timestamp_ns) for f in frames[:4]]
+    from calibbev.data.mcap_log import open_log
+
+    topics = {t.name: t.count for t in open_log(tmp_path / "review.mcap").inventory().topics}
+    assert topics["/lidar_top/points"] == 4 and topics["/cam_front/projected/lidar_top/estimate"] == 4
+    assert "review_log_s" in res.timings_s
     assert stages[-1] == ("done", 1.0) and {"inference", "edge_align"} <= {s for s, _ in stages}
     assert {"read_s", "inference_s", "total_s"} <= set(res.timings_s)
     json.loads(res.model_dump_json())  # serialisable
@@ -149,6 +156,18 @@ def test_calibrate_and_export_cli(rig, frames, tiny_rig_path, tiny_checkpoint, t
     assert res["lidars"][0]["lidar_id"] == "lidar_top" and len(res["lidars"][0]["cameras"]) == 6
     assert (out / "overlays" / "overlays_lidar_top.png").is_file()
     assert "cam_back_left" in capsys.readouterr().out
+    # the review log from the log again (`calibbev export --format mcap`) is the one the engine wrote
+    assert main(["export", "--result", str(out / "result.json"), "--log", str(log), "--format", "mcap", "--rig",
+                 str(tiny_rig_path), "--out", str(tmp_path / "review.mcap")]) == 0
+    assert "review log:" in capsys.readouterr().out
+    from mcap.reader import make_reader
+
+    def messages(path: Path) -> list[tuple[str, int, bytes]]:
+        with open(path, "rb") as f:
+            return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+                    if not c.topic.endswith("/compressed")]  # JPEGs of the same pixels may differ in bytes
+
+    assert messages(tmp_path / "review.mcap") == messages(out / "overlays" / "review.mcap")
     exported = tmp_path / "rig.json"
     # three frames cannot decide: the result keeps the prior and there is nothing to export
     assert res["lidars"][0]["verdict"] == "inconclusive"
@@ -366,3 +385,27 @@ def test_edge_frames_grow_until_enough_samples_are_in_view(rig, frames, model):
     many = few.replace(edge_samples=10**9, edge_frames_max=6)
     (lr,) = calibrate(rig, frames, many, model=model).lidars
     assert lr.edge_alignment is not None and lr.edge_alignment.frames == 6
+
+
+def test_a_short_log_of_several_cameras_is_decided_over_views(rig, frames, model):
+    """Three frames cannot reach alpha = 0.01 as units of the paired test (2^-3 = 0.125 at best); the views of six
+    cameras can (18 units): a drifted prior is calibrated to the truth, and the evidence says its unit is the view.
+    One camera over the same three frames has three views: inconclusive by their count, the prior kept."""
+    prior = _perturbed(rig, 1.5, 0.06)
+    short = EIGHT.replace(max_frames=3, edge_frames=3, edge_frames_max=3)
+    (lr,) = calibrate(prior, frames[:3], short, model=model).lidars
+    assert lr.evidence is not None and lr.evidence.unit == "view" and lr.evidence.frames == 3
+    assert lr.verdict == "calibrated", lr.verdict_reason
+    r, t = _err(np.array(lr.rig_T_lidar), rig.base_T("lidar_top"))
+    assert r < 0.2 and t < 0.02, (r, t)
+
+    d = rig.to_dict()
+    d["sensors"] = [s for s in d["sensors"] if s["type"] != "camera" or s["id"] == "cam_front"]
+    one = Rig.parse(d)
+    one_prior = one.with_sensor_pose("lidar_top", prior.base_T("lidar_top"), "prior")
+    from dataclasses import replace
+
+    front = [replace(f, images={"cam_front": f.images["cam_front"]}) for f in frames[:3]]
+    (lr,) = calibrate(one_prior, front, short.replace(per_camera=False), model=model).lidars
+    assert lr.verdict == "inconclusive" and "need 7 frames" in lr.verdict_reason, lr.verdict_reason
+    np.testing.assert_allclose(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"), atol=1e-12)  # the rig's JSON
