@@ -887,6 +887,12 @@ class AlignConfig(ConfigModel):
     search_deg: float = Field(0.0, ge=0)  # > 0: first a grid of rotations within ±this of the start, on the coarsest
     search_step_deg: float = Field(1.0, gt=0)  # ... map, in steps of this; the lowest robust cost is the start
     search_samples: int = Field(6000, ge=100)  # ... scored on at most this many samples (an even subset)
+    # ... on this map (1: the full-resolution map of every edge; None: the first stage's) at this scale (full-
+    # resolution px; None: the first stage's), and the lowest ``search_keep`` local minima of the grid each start the
+    # stages (the lowest final cost at the finest scale wins)
+    search_reduce: int | None = Field(None, ge=1, le=64)
+    search_tau_px: float | None = Field(None, gt=0)
+    search_keep: int = Field(1, ge=1, le=16)
     max_step_deg: float = Field(1.0, gt=0)  # an LM step rotates at most this much ...
     max_step_m: float = Field(0.05, gt=0)  # ... and translates at most this much (longer steps are shortened)
     min_depth_m: float = Field(0.5, gt=0)  # samples nearer to the camera than this are out of view
@@ -1096,6 +1102,8 @@ class EdgeProblem:
             raise BadInputError(f"use needs one flag per view ({len(self.views)}), got shape {flags.shape}")
         for f, _, _ in cfg.stages():
             self._at(f)
+        if cfg.search_reduce is not None:
+            self._at(cfg.search_reduce)
         for st in self._levels.values():
             st.use = flags
         return _solve(self, a_T_lidar, cfg)
@@ -1156,21 +1164,34 @@ def _mean_cost(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> tuple
     return (float(rho.sum()) + st.n_out) / max(len(rho) + st.n_out, 1), d, inside
 
 
-def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> np.ndarray:
-    """The rotation of a grid within ±``cfg.search_deg`` of ``T`` (steps of ``search_step_deg`` about each axis of
-    the solved frame) with the lowest robust cost at scale ``tau`` (the map's pixels) on an even subset of the
-    samples in view at ``T``; ``T`` itself when nothing is lower."""
+def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> list[np.ndarray]:
+    """The rotations of a grid within ±``cfg.search_deg`` of ``T`` (steps of ``search_step_deg`` about each axis of
+    the solved frame) that are local minima of the robust cost at scale ``tau`` (the map's pixels) on an even subset of
+    the samples in view at ``T`` (lower than their 26 grid neighbours or equal), the ``cfg.search_keep`` lowest first,
+    only those lower than ``T`` itself; ``[T]`` when none is."""
     st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m, max_samples=cfg.search_samples)
     steps = np.radians(np.arange(-cfg.search_deg, cfg.search_deg + 1e-9, cfg.search_step_deg))
-    best_cost, best = float(st.evaluate(T, tau, cfg.min_depth_m, False)[0].sum()), T
-    for a in steps:
-        for b in steps:
-            for c in steps:
-                Tn = T @ _exp(np.array([a, b, c, 0.0, 0.0, 0.0]))
-                cost = float(st.evaluate(Tn, tau, cfg.min_depth_m, False)[0].sum())
-                if cost < best_cost:
-                    best_cost, best = cost, Tn
-    return best
+    n = len(steps)
+    start_cost = float(st.evaluate(T, tau, cfg.min_depth_m, False)[0].sum())
+    cost = np.empty((n, n, n))
+    for i, a in enumerate(steps):
+        for j, b in enumerate(steps):
+            for k, c in enumerate(steps):
+                cost[i, j, k] = float(st.evaluate(T @ _exp(np.array([a, b, c, 0.0, 0.0, 0.0])), tau,
+                                                  cfg.min_depth_m, False)[0].sum())
+    # local minima: no lower grid neighbour (the grid's border padded with +inf)
+    padded = np.pad(cost, 1, constant_values=np.inf)
+    lowest = np.full_like(cost, np.inf)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for dk in (-1, 0, 1):
+                if di or dj or dk:
+                    lowest = np.minimum(lowest, padded[1 + di:n + 1 + di, 1 + dj:n + 1 + dj, 1 + dk:n + 1 + dk])
+    minima = np.argwhere((cost <= lowest) & (cost < start_cost))
+    minima = sorted(minima.tolist(), key=lambda m: cost[tuple(m)])[: cfg.search_keep]
+    if not minima:
+        return [T]
+    return [T @ _exp(np.array([steps[i], steps[j], steps[k], 0.0, 0.0, 0.0])) for i, j, k in minima]
 
 
 def _bounded(step: np.ndarray, dof: list[int], cfg: AlignConfig) -> np.ndarray:
@@ -1240,23 +1261,27 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
     full.scale = 1.0
     cost_start = _mean_cost(full, T, fine, cfg)[0]
     stages = cfg.stages()
-    outputs = [(T, 1.0)]  # the start, the search's start and each stage's result, with its focal scale
+    outputs = [(T, 1.0)]  # the start, the search's starts and each stage's result, with its focal scale
+    seeds = [T]
     if cfg.search_deg > 0:
-        f, tau, _ = stages[0]
-        T = _search(problem._at(f), T, tau / f, cfg)
-        outputs.append((T, 1.0))
+        f0, tau0, _ = stages[0]
+        f = cfg.search_reduce if cfg.search_reduce is not None else f0
+        tau = cfg.search_tau_px if cfg.search_tau_px is not None else tau0
+        seeds = _search(problem._at(f), T, tau / f, cfg)
+        outputs += [(S, 1.0) for S in seeds]
     iters = 0
-    scale = 1.0
-    for f, tau, rot_only in stages:
-        st = problem._at(f)
-        st.scale = scale
-        dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
-        if cfg.focal:
-            dof.append(6)
-        T, k = _lm(st, T, tau / f, dof, cfg)
-        iters += k
-        scale, st.scale = st.scale, 1.0
-        outputs.append((T, scale))
+    for seed in seeds:
+        T, scale = seed, 1.0
+        for f, tau, rot_only in stages:
+            st = problem._at(f)
+            st.scale = scale
+            dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
+            if cfg.focal:
+                dof.append(6)
+            T, k = _lm(st, T, tau / f, dof, cfg)
+            iters += k
+            scale, st.scale = st.scale, 1.0
+            outputs.append((T, scale))
     # never worse than where it started: each stage lowers its own scale's cost, but a coarse map can mislead (few
     # samples, a small image); the result is the stage output of the lowest cost at the finest scale, on the samples
     # in view at the start

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -76,6 +77,13 @@ _FUSED = AlignConfig(pyramid=(CoarseStage(reduce=8, tau_px=16.0, rotation_only=T
 # coarsest map first (a prior a few degrees off on a real, textured scene lies outside the local basin:
 # docs/RESULTS.md, "Edge objective on real images")
 _SEARCH = _FUSED.replace(search_deg=6.0, search_step_deg=1.5)
+# where those solutions disagree: a finer grid (±3°, 0.5° steps) on the full-resolution map of every edge at 3 px,
+# whose four lowest local minima each go through the last pyramid stage and the fine scales. The crossing-edge
+# pyramid has its basin on long sequences (KITTI raw) but can lead a few, sparse frames astray (the 9 KITTI object
+# frames: every coarse grid minimum lies 5.7-7.9° from the dataset's calibration, where the full-resolution objective
+# has its minimum; docs/RESULTS.md, "Edge objective on real images")
+_FINE_SEARCH = AlignConfig(pyramid=(CoarseStage(reduce=2, tau_px=4.0),), taus_px=(3.0, 1.5), iterations=30,
+                           search_deg=3.0, search_step_deg=0.5, search_reduce=1, search_tau_px=3.0, search_keep=4)
 # texture (intensity-edge) samples take part only when they carry alignment information: at the depth-edge solution,
 # rotating it by 0.5° about each axis raises their mean robust cost by at least this factor on average (the simulator's
 # lane paint: 1.9; the KITTI HDL-64's intensity steps: 1.02, no better than chance)
@@ -280,6 +288,30 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
 
 
 @dataclass
+class _Units:
+    """The unit of the decision's paired test, per view: its frame, or the view itself (see :func:`_decide`)."""
+
+    unit: Literal["frame", "view"]
+    unit_of: np.ndarray  # V, the unit of each view
+    frame_of: np.ndarray  # V, the frame of each view
+    scored: int  # units with at least one sample in view
+    views: int  # views with at least one sample in view
+
+    @classmethod
+    def of(cls, frame_of: np.ndarray, counts: np.ndarray, min_frames: int, several_cameras: bool) -> _Units:
+        frames = len(set(frame_of[counts > 0].tolist()))
+        views = int(np.sum(counts > 0))
+        if frames >= min_frames or not several_cameras:
+            return cls("frame", frame_of, frame_of, frames, views)
+        return cls("view", np.arange(len(frame_of)), frame_of, views, views)
+
+    def consistent(self, a: np.ndarray, b: np.ndarray, counts: np.ndarray) -> bool:
+        """With views as the unit: ``b`` lowers the sample-weighted cost of every frame (a frame where it is worse
+        would be hidden among many better views). Always true with frames as the unit."""
+        return self.unit == "frame" or bool(compare(a, b, counts, self.frame_of).per_frame.min() > 0)
+
+
+@dataclass
 class _Decision:
     """One decision over a set of cameras' views (see :func:`_decide`)."""
 
@@ -370,11 +402,16 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     _, counts = problem.view_costs(prior, prior, tau)
     scored_frames = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0})
     samples = int(counts.sum())
-    if scored_frames < opts.evidence_min_frames or samples < opts.edge_min_samples:
-        return no_evidence(prior, f"inconclusive: {_n(scored_frames, 'frame')} with {samples} LiDAR edge samples in "
-                                  f"view (need {opts.evidence_min_frames} frames and {opts.edge_min_samples} samples): "
-                                  "too little to tell a better pose from the prior")
-    fold = folds_of(frame_of, min(opts.evidence_folds, scored_frames))
+    # the unit of the paired test: frames (their cameras share the sweep's motion and timing), or, when a log has
+    # fewer frames than the test needs and several cameras, views (one camera in one frame: a surround rig's cameras
+    # see different parts of the scene); then no frame may say the candidate is worse (_Units.consistent)
+    units = _Units.of(frame_of, counts, opts.evidence_min_frames, len(cams) > 1)
+    if units.scored < opts.evidence_min_frames or samples < opts.edge_min_samples:
+        return no_evidence(prior, f"inconclusive: {_n(scored_frames, 'frame')} ({_n(units.views, 'view')}) with "
+                                  f"{samples} LiDAR edge samples in view (need {opts.evidence_min_frames} frames, or "
+                                  f"as many views of several cameras, and {opts.edge_min_samples} samples): too little "
+                                  "to tell a better pose from the prior")
+    fold = folds_of(units.unit_of, min(opts.evidence_folds, units.scored))
 
     # 1. edge solutions from several starts; solutions that agree are one candidate (the lower cost kept)
     starts = [("the network", pose_net), ("the prior", prior)]
@@ -384,6 +421,8 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     sols = [(name, depth_solution if name == "the prior" and depth_solution is not None else
              problem.solve(start, _FUSED)) for name, start in starts]
     sols.append(("a search around the prior", problem.solve(prior, _SEARCH)))
+    if any(_far(a.a_T_lidar, b.a_T_lidar, opts.edge_agree_deg, opts.edge_agree_m) for _, a in sols for _, b in sols):
+        sols.append(("a fine search around the prior", problem.solve(prior, _FINE_SEARCH)))
     from_prior = next(r for name, r in sols if name == "the prior")
     # the rotation alone from the prior: where the views pin the translation down poorly (one camera, a narrow
     # field of view), a rotation can still be well determined
@@ -403,19 +442,20 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     cands.append(score_fitted(problem, "edges from the prior, rotation only", rot_only.a_T_lidar, prior, tau, fold,
                               rotation_only=True))
     base = cands[0]
-    vs_prior = {c.name: compare(base.costs, c.costs, counts, frame_of) for c in cands[1:]}
+    unit_of = units.unit_of
+    vs_prior = {c.name: compare(base.costs, c.costs, counts, unit_of) for c in cands[1:]}
     moved = {c.name: _far(c.pose, prior, opts.same_pose_deg, opts.same_pose_m) for c in cands[1:]}
-    better = [c for c in cands[1:] if moved[c.name] and vs_prior[c.name].better(opts.evidence_alpha,
-                                                                               opts.evidence_min_gain)]
+    better = [c for c in cands[1:] if moved[c.name] and units.consistent(base.costs, c.costs, counts)
+              and vs_prior[c.name].better(opts.evidence_alpha, opts.evidence_min_gain)]
 
     def not_beaten_by(winner: Candidate) -> list[Candidate]:
         """Candidates (other than ``winner``) that ``winner`` is not significantly better than."""
-        return [c for c in cands if c is not winner and not compare(c.costs, winner.costs, counts, frame_of)
+        return [c for c in cands if c is not winner and not compare(c.costs, winner.costs, counts, unit_of)
                 .better(opts.evidence_alpha, opts.evidence_min_gain)]
 
     def profile(c: Candidate) -> tuple[float, float]:
         if c.bound is None:
-            c.bound = profile_bound(problem, c.pose, c.costs, prior, counts, frame_of, tau, opts.evidence_alpha,
+            c.bound = profile_bound(problem, c.pose, c.costs, prior, counts, unit_of, tau, opts.evidence_alpha,
                                     opts.evidence_min_gain, translation=not c.rotation_only)
         return c.bound
 
@@ -453,8 +493,8 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
             c = vs_prior[best.name]
             d = _dist(best.pose, prior)
             reason = (f"calibrated: {best.name} is {d[0]:.2f}° / {d[1]:.3f} m from the prior and lowers the held-out "
-                      f"edge cost by {100 * c.gain:.1f} % (sign-flip p = {c.p_value:.4f} over {c.frames} frames; "
-                      f"threshold {opts.evidence_alpha})")
+                      f"edge cost by {100 * c.gain:.1f} % (sign-flip p = {c.p_value:.4f} over "
+                      f"{_n(c.frames, units.unit)}; threshold {opts.evidence_alpha})")
     elif not _far(from_prior.a_T_lidar, prior, opts.edge_agree_deg, opts.edge_agree_m) and not determined(base):
         verdict, chosen = "inconclusive", base
         r, t = profile(base)
@@ -481,7 +521,8 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     unc = _uncertainty(verdict, chosen.pose, prior, fitted, not_beaten_by(chosen), gap, profile(chosen))
     if chosen.rotation_only:  # it claims nothing about the translation, which stays the prior's
         unc = unc.model_copy(update={"bound_trans_m": None})
-    evidence = _evidence(cands, chosen, vs_prior, counts, frame_of, views, prior, scored_frames, samples, fold, opts)
+    evidence = _evidence(cands, chosen, vs_prior, counts, views, prior, scored_frames, samples, fold, units.unit,
+                         opts)
     return _Decision(verdict, reason, chosen, unc, evidence, distinct[0], float(sols[0][1].cost_start), base,
                      (texture, texture_gain))
 
@@ -504,8 +545,8 @@ def _uncertainty(verdict: str, pose: np.ndarray, prior: np.ndarray, fitted: Cand
                        bound_trans_m=max(float(np.hypot(2 * se_t, max(gap[1], alt_t))), profile[1]))
 
 
-def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts: np.ndarray, frame_of: np.ndarray,
-              views: list[View], prior: np.ndarray, frames: int, samples: int, fold: np.ndarray,
+def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts: np.ndarray, views: list[View],
+              prior: np.ndarray, frames: int, samples: int, fold: np.ndarray, unit: str,
               opts: CalibrationOptions) -> Evidence:
     w = counts.astype(np.float64)
 
@@ -526,7 +567,7 @@ def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts:
         per_cam.append(CameraEvidence(camera_id=cid, views=int(np.sum((counts > 0) & (sel > 0))), samples=n,
                                       prior_cost=mean_cost(base.costs, sel) if n else None,
                                       result_cost=mean_cost(chosen.costs, sel) if n else None))
-    return Evidence(tau_px=opts.evidence_tau_px, folds=int(fold.max()) + 1, frames=frames,
+    return Evidence(tau_px=opts.evidence_tau_px, unit=unit, folds=int(fold.max()) + 1, frames=frames,
                     views=int(np.sum(counts > 0)), samples=samples, alpha=opts.evidence_alpha,
                     min_gain=opts.evidence_min_gain, prior_cost=mean_cost(base.costs),
                     result_cost=mean_cost(chosen.costs),

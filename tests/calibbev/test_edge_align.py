@@ -284,3 +284,64 @@ def test_views_of_different_image_sizes_evaluate_as_they_do_alone():
     alone = [_Stack([v]).evaluate(T, 4.0, 0.5, False) for v in (big, small)]
     for k in range(3):  # rho, d, inside
         np.testing.assert_array_equal(both[k], np.concatenate([alone[0][k], alone[1][k]]))
+
+
+def _blocks_view(seed: int = 2) -> View:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((120, 160, 3), np.uint8)
+    for _ in range(6):
+        x, y = rng.integers(0, 140), rng.integers(0, 100)
+        img[y:y + 20, x:x + 30] = rng.integers(60, 255)
+    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    pts = np.c_[rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)]
+    return View(np.eye(4), K, edge_map(img), LidarEdges(pts, np.zeros(len(pts), np.uint8)))
+
+
+def test_the_search_keeps_the_lowest_local_minima_of_its_grid():
+    """_search against a brute-force scan of the same grid: the poses it returns are grid points no neighbour
+    undercuts, lower than the start, ascending, at most search_keep of them, and the first is the grid's minimum."""
+    from calibbev.edge_align import _search
+
+    st = _Stack([_blocks_view()])
+    T0 = g.make_se3(g.euler_zyx_to_matrix(np.radians([3.0, -2.0, 1.0])), np.zeros(3))
+    cfg = AlignConfig(search_deg=4.0, search_step_deg=2.0, search_keep=3, search_samples=100_000)
+    steps = np.radians(np.arange(-4.0, 4.0 + 1e-9, 2.0))
+
+    def cost(T):
+        return float(st.evaluate(T, 8.0, 0.5, False)[0].sum())
+
+    found = _search(st, T0, 8.0, cfg)
+    st.restrict(T0, margin_px=0.0, min_depth=0.5)  # the search's sample set (every sample: max_samples is large)
+    grid = {(i, j, k): cost(T0 @ _exp(np.array([a, b, c, 0, 0, 0])))
+            for i, a in enumerate(steps) for j, b in enumerate(steps) for k, c in enumerate(steps)}
+    index = {}
+    for key in grid:
+        i, j, k = key
+        index[key] = T0 @ _exp(np.array([steps[i], steps[j], steps[k], 0, 0, 0]))
+    assert 1 <= len(found) <= 3
+    keys = [next(key for key, T in index.items() if np.allclose(T, F)) for F in found]
+    costs = [grid[key] for key in keys]
+    assert costs == sorted(costs) and all(c < cost(T0) for c in costs)
+    assert costs[0] == min(grid.values())
+    for i, j, k in keys:
+        nbrs = [grid[(i + a, j + b, k + c)] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                if (a or b or c) and (i + a, j + b, k + c) in grid]
+        assert grid[(i, j, k)] <= min(nbrs)
+
+
+def test_more_search_seeds_never_end_worse(sim):
+    """search_keep > 1 runs the stages from more grid minima and keeps the lowest final cost: never above one seed's,
+    and a grid on the full-resolution map (search_reduce=1) works as a start."""
+    truth, data = sim
+    gt = truth.base_T("lidar_top")
+    views = [View(g.se3_inverse(truth.base_T(c.id)), c.intrinsics.K, maps[c.id], s, c.id)
+             for s, maps in data[:2] for c in truth.cameras]
+    start = gt @ g.make_se3(g.euler_zyx_to_matrix(np.radians([2.0, -1.5, 1.0])), np.array([0.05, -0.05, 0.05]))
+    base = AlignConfig(taus_px=(3.0, 1.5), iterations=15, search_deg=2.0, search_step_deg=1.0, search_reduce=1,
+                       search_tau_px=3.0)
+    one = align(views, start, base)
+    four = align(views, start, base.replace(search_keep=4))
+    assert four.cost <= one.cost + 1e-12
+    assert four.cost < four.cost_start
+    rot, _ = residuals(four.a_T_lidar[None], gt)
+    assert rot[0] < 0.3, rot

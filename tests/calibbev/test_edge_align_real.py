@@ -54,6 +54,6 @@ def test_one_keyframe_is_too_little_evidence_and_keeps_the_prior(nusc):
     lr = calibrate(rig, [frame], options=CalibrationOptions(overlays=False, min_points_in_view=10)).lidars[0]
     net = np.array(lr.network_rig_T_lidar)
     print(f"nuScenes: network {g.rotation_geodesic_deg(net, rig.base_T(lid)):.1f}° off; {lr.verdict_reason}")
-    assert lr.verdict == "inconclusive" and "1 frame with" in lr.verdict_reason and not lr.drift
+    assert lr.verdict == "inconclusive" and "1 frame (6 views) with" in lr.verdict_reason and not lr.drift
     np.testing.assert_array_equal(np.array(lr.rig_T_lidar), rig.base_T(lid))
     assert all(c.status != "suspect" for c in lr.cameras)

@@ -100,3 +100,24 @@ def test_a_fitted_candidate_scores_every_view_with_a_fit_that_did_not_see_it():
     for v, fit in enumerate(cand.costs.astype(int)):
         assert not problem.uses[fit][v], f"view {v} was scored by fit {fit}, which was fitted on it"
         assert problem.uses[fit].sum() == len(frame_of) - (fold == fold[v]).sum()
+
+
+def test_views_are_the_unit_only_for_short_logs_of_several_cameras_and_no_frame_may_get_worse():
+    from calibbev.engine.edges import _Units
+
+    frame_of = np.repeat(np.arange(3), 4)  # 3 frames x 4 cameras
+    counts = np.full(12, 100)
+    u = _Units.of(frame_of, counts, min_frames=7, several_cameras=True)
+    assert u.unit == "view" and u.scored == 12 and list(u.unit_of) == list(range(12))
+    assert _Units.of(frame_of, counts, 7, several_cameras=False).unit == "frame"
+    assert _Units.of(np.repeat(np.arange(8), 2), np.full(16, 5), 7, True).unit == "frame"
+    unseen = counts.copy()
+    unseen[:4] = 0  # frame 0 has no sample in view: it is not scored
+    assert _Units.of(frame_of, unseen, 7, True).scored == 8
+    a = np.full(12, 0.5)
+    b = a - 0.1  # better everywhere
+    assert u.consistent(a, b, counts)
+    b[4:8] = 0.6  # frame 1 worse, while 8 of 12 views are better
+    assert not u.consistent(a, b, counts)
+    long_log = _Units.of(np.repeat(np.arange(8), 2), np.full(16, 5), 7, True)
+    assert long_log.consistent(np.zeros(16), np.ones(16), np.full(16, 5))  # frames: the paired test alone decides
