@@ -142,7 +142,7 @@ def test_cli_submit_wait_out_and_rigs(server, sim_log: Path, rig, tmp_path: Path
     assert "lidar_top" in printed and "cam_front" in printed
     result = json.loads((out / "result.json").read_text())
     assert result["lidars"][0]["frames_used"] + result["lidars"][0]["frames_rejected"] == 2
-    assert sorted(p.name for p in out.glob("*.png")) == sorted(result["artifacts"])
+    assert sorted(p.name for p in out.iterdir() if p.name != "result.json") == sorted(result["artifacts"])
 
     assert cli([*url, "jobs", "--limit", "1"]) == 0
     job_id = capsys.readouterr().out.split()[0]

@@ -57,7 +57,9 @@ def _check(client, job_id: str, gt, prior) -> dict:
     assert rot <= max_rot and trans <= max_trans, f"error {rot:.3f} deg / {trans:.3f} m vs the ground truth"
     assert lid["frames_used"] >= 1 and len(lid["cameras"]) == len(gt.cameras)
     for url in done["links"]["artifacts"]:
-        assert client.get(url).headers["content-type"] == "image/png"
+        media = "image/png" if url.endswith(".png") else "application/octet-stream"  # and review.mcap
+        assert client.get(url).headers["content-type"] == media
+    assert any(url.endswith("/review.mcap") for url in done["links"]["artifacts"])
     models = client.get("/v1/models").json()
     assert models["loaded"] and models["models"][0]["checkpoint_sha256"] == res["model"]["checkpoint_sha256"]
     return lid

@@ -44,9 +44,46 @@ def test_a_job_runs_through_the_real_engine(tiny):
     (lid,) = res["lidars"]
     assert lid["frames_used"] <= 2 and [c["camera_id"] for c in lid["cameras"]] == [c.id for c in rig.cameras]
     assert sorted(done["artifacts"]) == sorted(res["artifacts"]) and done["artifacts"]
+    assert "review.mcap" in done["artifacts"]  # the Foxglove review log (docs/FOXGLOVE.md)
     for url in done["links"]["artifacts"]:
         r = client.get(url)
-        assert r.status_code == 200 and r.content.startswith(b"\x89PNG")
+        if url.endswith(".png"):
+            assert r.status_code == 200 and r.content.startswith(b"\x89PNG")
+        else:
+            assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+            assert r.content.startswith(b"\x89MCAP0\r\n") and url.endswith("/artifacts/review.mcap")
+            _check_review_log(r.content, res, rig)
+
+
+def _check_review_log(data: bytes, res: dict, rig: Rig) -> None:
+    """The downloaded review log decodes with the Foxglove schemas: the job's frames, the cameras' annotations,
+    and the LiDAR at the result's estimate and prior."""
+    import io
+
+    import numpy as np
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+    from scipy.spatial.transform import Rotation
+
+    counts: dict[str, int] = {}
+    tf = None
+    for _, ch, _, m in make_reader(io.BytesIO(data), decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            log_time_order=False):
+        counts[ch.topic] = counts.get(ch.topic, 0) + 1
+        tf = m if ch.topic == "/tf_static" else tf
+    n = len(res["frames"])
+    assert n == res["lidars"][0]["frames_used"] + res["lidars"][0]["frames_rejected"]
+    for c in rig.cameras:
+        assert counts[f"/{c.id}/image/compressed"] == counts[f"/{c.id}/projected/lidar_top/estimate"] == n
+        assert counts[f"/{c.id}/projected/lidar_top/prior"] == n
+    assert tf is not None
+    for t in tf.transforms:
+        if t.child_frame_id in ("lidar_top", "lidar_top_prior"):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat([t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w]).as_matrix()
+            T[:3, 3] = [t.translation.x, t.translation.y, t.translation.z]
+            key = "rig_T_lidar" if t.child_frame_id == "lidar_top" else "prior_rig_T_lidar"
+            np.testing.assert_allclose(T, res["lidars"][0][key], atol=1e-9)
 
 
 def test_cancelling_a_real_engine_job(tiny):

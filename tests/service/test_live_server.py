@@ -51,8 +51,9 @@ def test_life_cycle_over_http(http, sim_log: Path, sim_frames, rig, prior):
         assert done["state"] == "succeeded", done
         res = http.get(f"/v1/calibration-jobs/{j['id']}/result").json()
         assert res["lidars"][0]["frames_used"] + res["lidars"][0]["frames_rejected"] == 3
-        for url in done["links"]["artifacts"]:
-            assert http.get(url).headers["content-type"] == "image/png"
+        for url in done["links"]["artifacts"]:  # overlay PNGs (and review.mcap from the real engine)
+            media = "image/png" if url.endswith(".png") else "application/octet-stream"
+            assert http.get(url).headers["content-type"] == media
     lid = http.get(f"/v1/calibration-jobs/{job.json()['id']}/result").json()["lidars"][0]
     h.assert_ground_truth_reached(lid["rig_T_lidar"], rig)
     assert http.get("/v1/models").json()["loaded"] is True
