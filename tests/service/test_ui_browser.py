@@ -200,7 +200,6 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
     assert _one(driver, "#auth").get_attribute("hidden") is not None  # loopback without keys: no key asked for
     _one(driver, "#upload-file").send_keys(str(ui_log))
     _select(_one(driver, "#upload-rig"), "van-042")
-    _shot(driver, tmp_path, "upload")
     driver.execute_cdp_cmd("Network.enable", {})
     driver.execute_cdp_cmd("Network.emulateNetworkConditions", {"offline": False, "latency": 0,
                                                                 "downloadThroughput": -1,
@@ -217,6 +216,8 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
             if state is not None:
                 seen.append((float(state[0]), int(state[1])))
                 assert int(state[2]) in (0, ui_log.stat().st_size)
+                if 0.3 < seen[-1][0] < 0.8 and not (tmp_path / "ui_upload.png").exists():
+                    _shot(driver, tmp_path, "upload")
             time.sleep(0.03)
     finally:
         driver.execute_cdp_cmd("Network.emulateNetworkConditions", {"offline": False, "latency": 0,
@@ -325,6 +326,8 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
                                   "return r ? r.dataset.state : null", second["id"])
         if s and (not row_states or row_states[-1] != s):
             row_states.append(s)
+            if s == "running":
+                _shot(driver, tmp_path, "jobs")
         time.sleep(0.05)
     assert row_states[-1] == "succeeded" and set(row_states[:-1]) & {"queued", "running"}, row_states
     first_row = _one(driver, f"tr[data-job-id='{job_id}']")
@@ -333,7 +336,6 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
     assert line.get_attribute("data-drift") == str(lid["drift"]).lower()
     assert line.find_element("css selector", ".delta").text == \
         f"{lid['delta_from_prior']['rot_deg']:.2f}° / {lid['delta_from_prior']['trans_m']:.3f} m"
-    _shot(driver, tmp_path, "jobs")
     _select(_one(driver, "#filter-rig"), "other-rig")
     _wait(driver, lambda d: "rig_id=other-rig" in d.current_url and d.execute_script(
         "return document.getElementById('main').dataset.loaded === 'true'"), what="the filtered list")

@@ -336,8 +336,8 @@ function lidarLines(job) {
     el("span", {class: "mono", text: `${s.lidar_id} `}),
     s.verdict ? badge(s.verdict) : el("span", {class: "muted", text: "no verdict"}), " ",
     s.drift ? badge("drift", "the LiDAR moved beyond the drift threshold") : null, " ",
-    el("span", {class: "delta", text: `${deg(s.delta_from_prior.rot_deg, 2)} / ${metres(s.delta_from_prior.trans_m, 3)}`,
-                title: "change from the prior"}),
+    el("span", {class: "delta", title: "change from the prior",
+                text: `${deg(s.delta_from_prior.rot_deg, 2)} / ${metres(s.delta_from_prior.trans_m, 3)}`}),
     s.suspect_cameras && s.suspect_cameras.length ?
       el("span", {class: "b-suspect", text: ` suspect: ${s.suspect_cameras.join(", ")}`}) : null));
 }
@@ -351,7 +351,7 @@ function jobRow(job) {
   return el("tr", {dataset: {jobId: job.id, state: job.state}},
     el("td", null, el("a", {class: "mono", href: jobPath(job.id), text: job.id})),
     el("td", {class: "created", text: when(job.created_at)}),
-    el("td", null, rigCell(job)),
+    el("td", {class: "rig"}, rigCell(job)),
     el("td", {class: "state"}, badge(job.state), job.cancel_requested && !FINAL.has(job.state) ?
       el("span", {class: "muted", text: " cancel requested"}) : null),
     el("td", {class: "stage", text: job.stage}),
@@ -403,11 +403,11 @@ async function jobsPage(main) {
     put(body, ...(list.items.length ? list.items.map(jobRow) :
       [el("tr", {class: "empty"}, el("td", {colspan: "8", class: "muted", text: "No jobs" +
         (rigId ? ` of rig ${rigId}` : "") + (state ? ` in state ${state}` : "") + "."}))]));
+    const filtersOnly = {...(rigId && {rig_id: rigId}), ...(state && {state})};
     put(pager,
-      cursor ? el("a", {href: "?" + new URLSearchParams({...(rigId && {rig_id: rigId}), ...(state && {state})}),
-                        text: "← Newest"}) : null,
-      list.next_cursor ? el("a", {id: "older", href: "?" + new URLSearchParams({
-        ...(rigId && {rig_id: rigId}), ...(state && {state}), cursor: list.next_cursor}), text: "Older jobs →"}) : null);
+      cursor ? el("a", {id: "newest", href: "?" + new URLSearchParams(filtersOnly), text: "← Newest"}) : null,
+      list.next_cursor ? el("a", {id: "older", text: "Older jobs →",
+                                  href: "?" + new URLSearchParams({...filtersOnly, cursor: list.next_cursor})}) : null);
     status.textContent = `Updated ${when(new Date().toISOString())}; refreshed every ${JOBS_POLL_MS / 1000} s.`;
     main.dataset.loaded = "true";
   };
@@ -767,7 +767,8 @@ function sensorTable(rig) {
         el("td", {class: "num", text: [e.translation.x, e.translation.y, e.translation.z].map((v) => fmt(v, 4))
           .join(", ")}),
         el("td", {class: "num", text: r.map((v) => fmt(v, 3)).join(", ")}), el("td", {text: e.source}),
-        el("td", {text: i ? `${i.width}×${i.height}, f ${fmt(i.fx, 1)}/${fmt(i.fy, 1)}, ${i.distortion_model}` : "—"}),
+        el("td", {text: i ? `${i.width}×${i.height}, f ${fmt(i.fx, 1)}/${fmt(i.fy, 1)}, ${i.distortion_model}` :
+                            "—"}),
         el("td", {class: "num", text: b.map((v) => fmt(v, 4)).join(", ")}));
     }), {class: "sensors"});
 }
@@ -842,7 +843,8 @@ async function rigPage(main, rigId) {
         el("td", {class: "num rot", text: r.rot_deg === undefined ? "—" : deg(r.rot_deg, 4)}),
         el("td", {class: "num trans", text: r.trans_m === undefined ? "—" : metres(r.trans_m, 4)}),
         el("td", {class: "num", text: r.d ? r.d.map((v) => fmt(v, 4)).join(", ") : "—"}),
-        el("td", {text: r.intrinsics ? "changed" : r.status === "changed" || r.status === "unchanged" ? "same" : "—"}))),
+        el("td", {text: r.intrinsics ? "changed" : r.status === "changed" || r.status === "unchanged" ? "same" :
+                        "—"}))),
       {id: "diff-table", dataset: {from: na, to: nb}}));
     } catch (e) {
       report(diffOut, e, showDiff, "The versions could not be compared:");
