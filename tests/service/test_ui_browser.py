@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -112,9 +111,13 @@ def _shot(driver, tmp: Path, name: str) -> Path:
     path = tmp / f"ui_{name}.png"
     driver.save_screenshot(str(path))
     out = os.environ.get("CALIBBEV_UI_SCREENSHOTS")
-    if out:
+    if out:  # for the docs: a 256-colour palette keeps each file small (Pillow comes with matplotlib)
+        from PIL import Image
+
         Path(out).mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, Path(out) / path.name)
+        with Image.open(path) as img:
+            img.convert("RGB").quantize(256, method=Image.Quantize.FASTOCTREE).save(Path(out) / path.name,
+                                                                                   optimize=True)
     return path
 
 
