@@ -119,3 +119,38 @@ def offset_pose(rot_deg: float, trans_m: float, rng: np.random.Generator) -> np.
     direction = rng.normal(size=3)
     direction /= np.linalg.norm(direction)
     return make_se3(np.asarray(axis_angle_to_matrix(axis * np.radians(rot_deg))), direction * trans_m)
+
+
+def trained_range(protocol: str) -> Protocol:
+    """The half-ranges a network trained on ``protocol`` has seen: the protocol's own, or for ``mix`` the largest of
+    its protocols' per axis (a mix with planar360 has seen any turn about the vertical)."""
+    if protocol != "mix":
+        return get_protocol(protocol)
+    rot = np.max([p.rot_max_deg for p in PROTOCOLS.values()], axis=0)
+    trans = np.max([p.trans_max_m for p in PROTOCOLS.values()], axis=0)
+    return Protocol("mix", tuple(float(x) for x in rot), tuple(float(x) for x in trans))  # type: ignore[arg-type]
+
+
+def _euler_zyx(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both (θ, φ, ψ) in radians with ``R = Rz(ψ) Ry(φ) Rx(θ)`` (``R (3, 3)``): the one with |φ| <= 90° and its twin
+    (θ + π, π - φ, ψ + π), wrapped to (-π, π]."""
+    phi = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
+    theta = np.arctan2(R[2, 1], R[2, 2])
+    psi = np.arctan2(R[1, 0], R[0, 0])
+    a = np.array([theta, phi, psi])
+    b = np.array([theta + np.pi, np.pi - phi, psi + np.pi])
+    wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    return wrap(a), wrap(b)
+
+
+def range_excess(protocol: Protocol, P_vol: np.ndarray, margin: float = 0.25, min_deg: float = 1.0,
+                 min_m: float = 0.05) -> float:
+    """How far the perturbation ``P_vol (4, 4)`` (volume frame, as :func:`sample_perturbations` draws them) lies
+    outside ``protocol``'s half-ranges widened by ``margin`` (a fraction) and at least ``min_deg`` / ``min_m`` per
+    axis: the largest ratio |value| / allowed over the six axes, of whichever of the rotation's two Euler forms is
+    lower; ``<= 1`` means inside."""
+    rot_ok = np.maximum(np.asarray(protocol.rot_max_deg) * (1 + margin), min_deg)
+    trans_ok = np.maximum(np.asarray(protocol.trans_max_m) * (1 + margin), min_m)
+    t = np.abs(P_vol[:3, 3]) / trans_ok
+    best = min(float(np.max(np.abs(np.degrees(e)) / rot_ok)) for e in _euler_zyx(P_vol[:3, :3]))
+    return max(best, float(t.max()))

@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibbev.aggregate import bootstrap_interval, median_pose, robust_aggregate
-from calibbev.engine.inference import FrameInput
+from calibbev.data.perturb import Protocol, range_excess
+from calibbev.engine.inference import FrameInput, LoadedModel
 from calibbev.engine.options import CalibrationOptions
+from calibbev.geometry import se3_inverse
 from calibbev.results import Interval, Uncertainty
 
 
@@ -50,3 +52,27 @@ def own_estimates(per_camera: dict[int, np.ndarray], inputs: list[FrameInput], c
         if mine:
             own[cid] = median_pose(np.stack(mine))
     return own
+
+
+def in_trained_range(lm: LoadedModel, inputs: list[FrameInput], estimates: np.ndarray, opts: CalibrationOptions
+                     ) -> np.ndarray:
+    """Per frame ``(N,)`` bool: its network estimate ``estimates[i] (4, 4)`` corrects the prior by no more than the
+    checkpoint's training half-ranges widened by ``opts.network_range_margin``. The correction is measured as the
+    training protocols draw it: the perturbation ``P = inv(Δ_vol)`` in the volume frame, ``Δ_vol = vol_T_rig @ est @
+    inv(init) @ inv(vol_T_rig)`` (calibbev.data.perturb). All true without a known range or with the check off."""
+    n = len(estimates)
+    if lm.trained is None or opts.network_range_margin is None:
+        return np.ones(n, bool)
+    out = np.ones(n, bool)
+    for i, x in enumerate(inputs[:n]):
+        v_T_r = x.sample.vol_T_rig
+        delta = v_T_r @ estimates[i] @ se3_inverse(x.sample.rig_T_lidar_init) @ se3_inverse(v_T_r)
+        out[i] = range_excess(lm.trained, se3_inverse(delta), opts.network_range_margin) <= 1.0
+    return out
+
+
+def trained_words(p: Protocol) -> str:
+    """The half-ranges in words, e.g. ``±20° / ±180° / ±20°, ±10 / ±1.5 / ±10 m (mix)``."""
+    rot = " / ".join(f"±{x:g}°" for x in p.rot_max_deg)
+    trans = " / ".join(f"±{x:g}" for x in p.trans_max_m)
+    return f"{rot}, {trans} m ({p.name})"

@@ -25,7 +25,7 @@ import numpy as np
 from calibbev.aggregate import residuals
 from calibbev.data.frame import Frame
 from calibbev.edge_align import LidarEdges
-from calibbev.engine.aggregation import aggregate_frames, own_estimates
+from calibbev.engine.aggregation import aggregate_frames, in_trained_range, own_estimates, trained_words
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
 from calibbev.engine.contract import ModelHandle
 from calibbev.engine.edges import (
@@ -190,7 +190,18 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
     # with edge alignment, each camera's own estimate comes from the edges, not from per-camera network passes
     net = _network(run, inputs, diag_idx, per_camera=run.opts.per_camera and not edges, stage="inference")
     with run.timings("aggregate_s"):
-        agg = aggregate_frames(net.final, run.opts)
+        inside = in_trained_range(run.lm, inputs, net.final, run.opts)
+        if inside.any():
+            agg = aggregate_frames(net.final[inside], run.opts)
+        else:  # no estimate to trust: the prior is the network's candidate
+            agg = aggregate_frames(np.stack([prior]), run.opts.replace(bootstrap=0))
+            agg.used, agg.warnings = 0, []
+    out_of_range = int((~inside).sum())
+    if out_of_range:
+        assert run.lm.trained is not None
+        warnings.append(f"the network's estimate of {out_of_range} of {len(inside)} frames corrects the prior by more "
+                        f"than the checkpoint was trained for ({trained_words(run.lm.trained)}): not used"
+                        + ("; the prior stands in for it" if not inside.any() else ""))
     warnings += agg.warnings
     outcome = _decide(run, edges, agg.pose, prior)
     if outcome.verdict == "inconclusive":
@@ -206,8 +217,10 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
         flag_relative(cams, run.opts)
     artifacts = _overlays(run, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior, pose, cams)
     uncertainty = outcome.uncertainty or agg.uncertainty
-    return _lidar_result(lid, pose, prior, uncertainty, agg.used, agg.rejected, cams, outcome, agg.pose, warnings,
-                         run.opts), artifacts
+    res = _lidar_result(lid, pose, prior, uncertainty, agg.used, agg.rejected, cams, outcome, agg.pose, warnings,
+                        run.opts)
+    res.frames_out_of_range = out_of_range
+    return res, artifacts
 
 
 def _decide(run: _Run, edges: list[EdgeFrame], pose_net: np.ndarray, prior: np.ndarray) -> EdgeOutcome:

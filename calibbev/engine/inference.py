@@ -25,6 +25,7 @@ import torch
 
 from calibbev import __version__
 from calibbev.data.frame import Frame
+from calibbev.data.perturb import Protocol, trained_range
 from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess_frame, spec_for_size
 from calibbev.engine.options import InferenceSettings
 from calibbev.errors import BadInputError, CancelledError
@@ -65,6 +66,9 @@ class LoadedModel:
     batch_size: int = 4
     crop: str | None = None  # crop preset the checkpoint was trained with (None: derived from the image size)
     explicit_trained: bool = True  # False for a stage-1 checkpoint: its explicit branch is not used
+    # the perturbation half-ranges the checkpoint was trained on (its protocol); a correction beyond them is not used
+    # by the engine (None: unknown, e.g. a model being trained; nothing is rejected)
+    trained: Protocol | None = None
 
     @classmethod
     def wrap(cls, model: CalibBEV, *, device: str | torch.device = "cpu", precision: str = "fp32",
@@ -126,7 +130,8 @@ def load_model(checkpoint: str | Path | None = None, runtime: InferenceSettings 
     crop = cfg.crop or parse_data_spec(cfg.data).kind
     info = ModelInfo(id=sha[:12], preset=cfg.preset, version=__version__, checkpoint_sha256=sha, precision=precision)
     return LoadedModel(model=model, info=info, card=card, device=dev, precision=precision,
-                       batch_size=rt.batch_size, crop=crop, explicit_trained=blob["stage"] == "explicit")
+                       batch_size=rt.batch_size, crop=crop, explicit_trained=blob["stage"] == "explicit",
+                       trained=trained_range(cfg.protocol))
 
 
 # ----------------------------------------------------------------------------------------------------------------------

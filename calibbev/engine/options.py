@@ -44,6 +44,10 @@ class CalibrationOptions(ConfigModel):
     ego_motion: Literal["auto", "odometry", "off"] = "auto"
     min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
+    # a frame's network estimate whose correction of the prior lies beyond the checkpoint's training half-ranges
+    # (its protocol, calibbev.data.perturb) by more than this fraction is not used (never a flip the network was not
+    # trained to make); None: every estimate is used
+    network_range_margin: float | None = Field(0.25, ge=0)
     per_camera_frames: int = Field(8, ge=1)  # frames used for the per-camera estimates and image scores
     # Edge alignment (calibbev.edge_align) and the decision by evidence (calibbev.engine.edges, docs/RESULTS.md)
     edge_align: bool = True  # off: nothing scores the candidates, the prior is returned (inconclusive)

@@ -409,3 +409,22 @@ def test_a_short_log_of_several_cameras_is_decided_over_views(rig, frames, model
     (lr,) = calibrate(one_prior, front, short.replace(per_camera=False), model=model).lidars
     assert lr.verdict == "inconclusive" and "need 7 frames" in lr.verdict_reason, lr.verdict_reason
     np.testing.assert_allclose(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"), atol=1e-12)  # the rig's JSON
+
+
+def test_network_estimates_outside_the_trained_range_are_not_used(rig, frames, model, monkeypatch):
+    """Every frame's estimate out of the checkpoint's range: none is aggregated, the prior stands in as the
+    network's candidate, the result counts them and warns; the shipped checkpoint knows its range (mix)."""
+    import sys
+
+    from calibbev.data.perturb import trained_range
+
+    C = sys.modules["calibbev.engine.calibrate"]  # the module (the package's name `calibrate` is the function)
+
+    prior = _perturbed(rig, 1.5, 0.06)
+    monkeypatch.setattr(C, "in_trained_range", lambda lm, inputs, est, opts: np.zeros(len(est), bool))
+    monkeypatch.setattr(model, "trained", trained_range("drift"))
+    (lr,) = calibrate(prior, frames[:4], EIGHT.replace(max_frames=4, per_camera=False), model=model).lidars
+    assert lr.frames_out_of_range == 4 and lr.frames_used == 0
+    np.testing.assert_allclose(np.array(lr.network_rig_T_lidar), prior.base_T("lidar_top"), atol=1e-12)
+    assert any("4 of 4 frames" in w and "±3°" in w and "prior stands in" in w for w in lr.warnings), lr.warnings
+    assert load_model().trained == trained_range("mix")

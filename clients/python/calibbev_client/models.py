@@ -186,6 +186,7 @@ class LidarResult(_Model):
     drift: bool
     frames_used: int
     frames_rejected: int
+    frames_out_of_range: int = 0  # network estimates beyond the checkpoint's trained range, not used
     cameras: list[CameraDiagnostics]
     verdict: Verdict | None = None  # None only from servers older than result schema 2
     verdict_reason: str = ""
