@@ -41,19 +41,29 @@ class CameraImage:
         return int(self.image.shape[1])
 
 
+#: The most a point's time may differ from its sweep's stamp (a 1 Hz LiDAR's sweep lasts 1 s; beyond this a "time"
+#: is an absolute stamp or a clock in another unit, not an offset within the sweep).
+MAX_POINT_TIME_NS = 2_000_000_000
+
+
 @dataclass
 class LidarSweep:
     """A point cloud ``(P, 4) float32`` = (x, y, z, intensity) in the LiDAR's own frame, with its stamp (ns), and,
     when the cloud has one, each point's ring (laser) index ``ring (P,)`` (PointCloud2 ``ring`` / ``laser_id`` ...;
-    :func:`calibbev.edge_align.lidar_edges` uses it to find its rings).
+    :func:`calibbev.edge_align.lidar_edges` uses it to find its rings), and, when the cloud has per-point times
+    (``t`` / ``time`` / ``timestamp`` ...), each point's instant ``time_ns (P,) int64`` as an offset from ``stamp_ns``
+    (negative for a sweep stamped at its end, as most are): a spinning LiDAR measures its points over one period
+    while the vehicle moves, and reports each one in the sensor frame *at its own instant*; the engine moves them to
+    the stamp before using them (:func:`calibbev.engine.motion.deskew`).
 
     Non-finite points are not allowed here; readers drop them (and count them) before building a sweep, and drop the
-    same entries of ``ring``.
+    same entries of ``ring`` and ``time_ns``.
     """
 
     points: np.ndarray  # P, 4 float32: x, y, z, intensity (LiDAR frame)
     stamp_ns: int
     ring: np.ndarray | None = None  # P int: ring / laser index per point, or None
+    time_ns: np.ndarray | None = None  # P int64: each point's instant - stamp_ns (ns), or None
 
     def __post_init__(self) -> None:
         p = self.points
@@ -71,6 +81,17 @@ class LidarSweep:
                 raise ShapeError(f"ring must be an integer array (a laser index per point), got dtype {r.dtype}")
             if r.size and int(r.min()) < 0:
                 raise BadInputError(f"ring indices must be >= 0, got {int(r.min())}")
+        t = self.time_ns
+        if t is not None:
+            if not isinstance(t, np.ndarray) or t.ndim != 1 or t.shape[0] != p.shape[0]:
+                got = t.shape if isinstance(t, np.ndarray) else type(t).__name__
+                raise ShapeError(f"time_ns must be a ({p.shape[0]},) array, one time per point, got {got}")
+            if t.dtype.kind not in "iu":
+                raise ShapeError(f"time_ns must be an integer array (ns from the sweep's stamp), got dtype {t.dtype}")
+            if t.size and max(abs(int(t.min())), abs(int(t.max()))) > MAX_POINT_TIME_NS:
+                raise BadInputError(
+                    f"time_ns must be offsets from the sweep's stamp within ±{MAX_POINT_TIME_NS / 1e9:g} s, got "
+                    f"{int(t.min())}..{int(t.max())} ns (absolute times must be made relative to the stamp)")
 
     @property
     def xyz(self) -> np.ndarray:

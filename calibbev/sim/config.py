@@ -106,6 +106,14 @@ class SimConfig(ConfigModel):
     # LiDAR's beam passes its optical axis during a sweep that ends at the stamp (from the seam behind the rig,
     # counter-clockwise), i.e. up to one sweep period before the stamp, as on surround rigs with triggered cameras
     camera_trigger: Literal["stamp", "azimuth"] = "stamp"
+    # a rolling sweep: the LiDARs measure each sweep over one frame period while the rig moves, each azimuth column
+    # from the rig's pose at the instant the beam passes it (the sweep ends at the stamp and starts behind the rig,
+    # as 'azimuth' triggering assumes), and report each point in the LiDAR frame at its own instant (uncorrected)
+    # with its time (LidarSweep.time_ns); off: every point measured at the stamp (calibbev.sim.lidar)
+    rolling_sweep: bool = False
+    # a rolling sweep is cast in sectors of consecutive columns, as many as keep every point within this of where
+    # its own column's pose puts it (calibbev.sim.lidar.rolling_sectors)
+    rolling_residual_m: _Positive = 0.01
     # --- ego motion -------------------------------------------------------------------------------------------------
     speed_mps: tuple[float, float] = (5.0, 12.0)  # range of the ego's mean speed (drawn per scene), 0 < lo <= hi <= 40
     # --- cameras ----------------------------------------------------------------------------------------------------

@@ -248,6 +248,14 @@ class PlainGround:
         return self.colours[(ix + iy) & 1], np.full(len(p), self.reflectivity, np.float32)
 
 
+def _within(prims: Primitives, xy: np.ndarray, radius: float) -> Primitives:
+    """The primitives whose bounding sphere reaches within ``radius`` (horizontally) of ``xy``."""
+    if not len(prims):
+        return prims
+    d = np.hypot(prims.center[:, 0] - xy[0], prims.center[:, 1] - xy[1]) - prims.bounding_radius()
+    return prims.subset(np.flatnonzero(d < radius))
+
+
 class StaticScene:
     """Explicit primitives over a plain (or given) ground: for tests and hand-made set-ups. Time has no effect."""
 
@@ -260,6 +268,12 @@ class StaticScene:
 
     def primitives_near(self, xy: np.ndarray, radius: float, time_s: float) -> Primitives:
         return self.prims
+
+    def static_near(self, xy: np.ndarray, radius: float) -> Primitives:
+        return self.prims
+
+    def moving_near(self, xy: np.ndarray, radius: float, time_s: float) -> Primitives:
+        return Primitives.empty()
 
     def ground_shade(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.ground.ground_shade(p)
@@ -651,6 +665,21 @@ class StreetScene:
         return Primitives.concat(parts)
 
     # -- Scene protocol ------------------------------------------------------------------------------------------------
+
+    def static_near(self, xy: np.ndarray, radius: float) -> Primitives:
+        """The static primitives of :meth:`primitives_near` (the same at every time)."""
+        x = float(xy[0])
+        bm = self.config.block_m
+        pad = 30.0
+        prims = Primitives.concat([self.block(b) for b in range(math.floor((x - radius - pad) / bm),
+                                                                math.floor((x + radius + pad) / bm) + 1)])
+        return _within(prims, xy, radius)
+
+    def moving_near(self, xy: np.ndarray, radius: float, time_s: float) -> Primitives:
+        """The moving primitives of :meth:`primitives_near` at ``time_s``."""
+        x = float(xy[0])
+        pad = 30.0
+        return _within(self.moving_cars(time_s, x - radius - pad, x + radius + pad), xy, radius)
 
     def primitives_near(self, xy: np.ndarray, radius: float, time_s: float) -> Primitives:
         x = float(xy[0])

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -14,7 +14,7 @@ from calibbev.geometry import se3_inverse
 from calibbev.rig import Rig
 from calibbev.sim.camera import check_renderable, render_camera
 from calibbev.sim.config import SimConfig
-from calibbev.sim.lidar import cast_lidar
+from calibbev.sim.lidar import cast_lidar, cast_lidar_rolling, sweep_fraction
 from calibbev.sim.scene import Scene, StreetScene
 
 
@@ -27,6 +27,7 @@ def render_frame(
     index: int = 0, stamp_ns: int | None = None, camera_world_T_rig: np.ndarray | None = None,
     camera_time_s: float | None = None, camera_stamp_ns: int | None = None,
     camera_at: dict[str, tuple[np.ndarray, float, int]] | None = None,
+    world_T_rig_at: Callable[[float], np.ndarray] | None = None,
 ) -> Frame:
     """Render every camera and LiDAR of ``rig`` at pose ``world_T_rig`` (4x4) in ``scene``.
 
@@ -35,9 +36,16 @@ def render_frame(
     ``camera_world_T_rig`` / ``camera_time_s`` / ``camera_stamp_ns`` (default: the LiDAR's), or per camera
     ``camera_at = {camera id: (world_T_rig, time_s, stamp_ns)}``.
 
+    With ``config.rolling_sweep`` each LiDAR's sweep is measured over the frame period before the stamp
+    (:func:`calibbev.sim.lidar.cast_lidar_rolling`) from the rig's pose at each instant, ``world_T_rig_at(t)`` (t in
+    scene seconds, like ``time_s``; None: the rig stands still at ``world_T_rig``), and the sweeps carry per-point
+    times (``LidarSweep.time_ns``).
+
     Returns:
         A :class:`Frame` with ``gt_rig = rig`` and ``meta`` holding ``scene_seed``, ``world_T_rig`` (4x4 nested list),
-        ``time_s``, per-camera ``exposure`` and, with ``config.keep_depth``, ``depth`` (camera id -> H x W float32).
+        ``time_s``, per-camera ``exposure``, with a rolling sweep ``sweep_start`` (``stamp_ns`` and ``world_T_rig``
+        where the sweeps began: the writer's odometry covers the whole sweep) and, with ``config.keep_depth``,
+        ``depth`` (camera id -> H x W float32).
     """
     cfg = config or SimConfig()
     world_T_rig = np.asarray(world_T_rig, dtype=np.float64)
@@ -67,17 +75,27 @@ def render_frame(
             depth[cam.id] = out.depth
     clouds: dict[str, LidarSweep] = {}
     rig_T_world = se3_inverse(world_T_rig)
+    period_ns = round(1e9 / cfg.frame_rate_hz)
+    pose_at = world_T_rig_at if world_T_rig_at is not None else (lambda _t: world_T_rig)
     for j, lid in enumerate(rig.lidars):
         rng = _sensor_rng(scene.seed, index, 1000 + j)
-        cast = cast_lidar(scene, world_T_rig @ rig.base_T(lid.id), cfg.pattern_for(lid.id), time_s=time_s, rng=rng,
-                          range_noise_m=cfg.range_noise_m, dropout=cfg.dropout, intensity_scale=cfg.intensity_scale,
-                          intensity_falloff_m=cfg.intensity_falloff_m, ego_box_m=cfg.ego_box_m,
-                          rig_T_world=rig_T_world)
-        clouds[lid.id] = LidarSweep(cast.points, int(stamp_ns))
+        noise = {"rng": rng, "range_noise_m": cfg.range_noise_m, "dropout": cfg.dropout,
+                 "intensity_scale": cfg.intensity_scale, "intensity_falloff_m": cfg.intensity_falloff_m,
+                 "ego_box_m": cfg.ego_box_m}
+        if cfg.rolling_sweep:
+            cast = cast_lidar_rolling(scene, pose_at, rig.base_T(lid.id), cfg.pattern_for(lid.id), stamp_s=time_s,
+                                      period_ns=period_ns, residual_m=cfg.rolling_residual_m, **noise)
+        else:
+            cast = cast_lidar(scene, world_T_rig @ rig.base_T(lid.id), cfg.pattern_for(lid.id), time_s=time_s,
+                              rig_T_world=rig_T_world, **noise)
+        clouds[lid.id] = LidarSweep(cast.points, int(stamp_ns), time_ns=cast.time_ns)
     meta: dict[str, Any] = {
         "source": "calibbev.sim", "scene_seed": int(scene.seed), "time_s": float(time_s),
         "world_T_rig": world_T_rig.tolist(), "exposure": exposure,
     }
+    if cfg.rolling_sweep and rig.lidars:
+        start = np.asarray(pose_at(time_s - period_ns * 1e-9), np.float64)
+        meta["sweep_start"] = {"stamp_ns": int(stamp_ns) - period_ns, "world_T_rig": start.tolist()}
     if camera_at:
         meta["camera_world_T_rig"] = {c: np.asarray(p[0], np.float64).tolist() for c, p in camera_at.items()}
     elif camera_world_T_rig is not None:
@@ -90,13 +108,14 @@ def render_frame(
 def trigger_offsets_ns(rig: Rig, cfg: SimConfig) -> dict[str, int]:
     """Each camera's stamp minus the sweep's with ``camera_trigger='azimuth'``: the sweep lasts one frame period and
     ends at the stamp; the beam starts behind the rig (azimuth 180°) and turns counter-clockwise, and a camera fires
-    when it passes the azimuth of its optical axis (plus ``camera_offset_ns``)."""
+    when it passes the azimuth of its optical axis (plus ``camera_offset_ns``). A rolling sweep
+    (``SimConfig.rolling_sweep``) casts its columns at the same instants (:func:`calibbev.sim.lidar.column_times_ns`),
+    so a camera sees the world as the beam sweeping past it does."""
     period_ns = round(1e9 / cfg.frame_rate_hz)
     out = {}
     for cam in rig.cameras:
         axis = rig.base_T(cam.id)[:3, 2]  # optical axis in the rig frame
-        az = math.atan2(axis[1], axis[0])
-        frac = ((az - math.pi) % (2 * math.pi)) / (2 * math.pi)  # share of the sweep done when the beam is there
+        frac = float(sweep_fraction(math.atan2(axis[1], axis[0])))  # share of the sweep done when the beam is there
         out[cam.id] = round(-period_ns + frac * period_ns) + cfg.camera_offset_ns
     return out
 
@@ -142,4 +161,6 @@ def _drive(scene: StreetScene, rig: Rig, n_frames: int, cfg: SimConfig) -> Itera
             tc = t + cfg.camera_offset_ns * 1e-9
             kw = {"camera_world_T_rig": traj.pose(tc), "camera_time_s": tc,
                   "camera_stamp_ns": stamp + cfg.camera_offset_ns}
+        if cfg.rolling_sweep:
+            kw["world_T_rig_at"] = traj.pose
         yield render_frame(scene, rig, traj.pose(t), time_s=t, config=cfg, index=i, stamp_ns=stamp, **kw)
