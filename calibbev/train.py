@@ -140,11 +140,25 @@ class Trainer:
     Files: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step and per validation),
     ``checkpoints/last.pt`` (rolling, for resume), ``checkpoints/<stage>-step<N>.pt``, ``<stage>.pt`` (final weights
     of each stage), ``model.pt`` (the final model).
+
+    ``time_budget_s`` bounds the wall time from the trainer's creation (rendering and validation included; the
+    validation and checkpoint of the step that ends a stage come after it). Each stage gets, once its data is ready
+    (the validation frames are then rendered up front), a share of the time left proportional to its steps left; a
+    stage whose share runs out ends at the step it reached as if that were its last (validated, saved as done,
+    ``<stage>.pt`` written), and ``metrics.jsonl`` gets an ``{"event": "time_budget"}`` record with the planned steps.
+    Every stage runs at least one step. The learning-rate schedule and the curriculum stay those of the planned
+    steps, so size the steps to the budget and use the budget as a guard.
     """
+
+    clock: Callable[[], float] = staticmethod(time.monotonic)  # the time budget's clock (seconds)
 
     def __init__(self, cfg: TrainConfig, out_dir: str | Path, *, stages: tuple[str, ...] = STAGES,
                  resume: bool = False, device: str | None = None, progress: bool = True,
-                 init: str | Path | None = None, log: Callable[[str], None] = print) -> None:
+                 init: str | Path | None = None, log: Callable[[str], None] = print,
+                 time_budget_s: float | None = None) -> None:
+        if time_budget_s is not None and not time_budget_s > 0:
+            raise BadInputError(f"the time budget must be a positive number of seconds, got {time_budget_s}")
+        self.deadline = self.clock() + time_budget_s if time_budget_s is not None else None
         self.cfg, self.out = cfg, Path(out_dir)
         self.stages = stages
         self.dist = init_distributed(device)
@@ -238,20 +252,41 @@ class Trainer:
                 if start_stage is None:
                     self.log("the run is complete")
                     return self._final_path()
-        for stage in self.stages:
-            if start_stage is not None and STAGES.index(stage) < STAGES.index(start_stage):
-                continue
+        todo = [s for s in self.stages if start_stage is None or STAGES.index(s) >= STAGES.index(start_stage)]
+        for k, stage in enumerate(todo):
             resuming = blob is not None and stage == blob["stage"] and not blob["stage_done"]
             if stage == "explicit" and not resuming:
                 self.model.init_explicit_from_implicit()
+            # steps this stage and the later ones have left: the stage's share of the time budget
+            left = [getattr(self.cfg, s).steps - (start_step if resuming and i == 0 else 0)
+                    for i, s in enumerate(todo[k:])]
             self._train_stage(stage, start_step if resuming else 0, position if resuming else 0,
-                              blob if resuming else None)
+                              blob if resuming else None, share=max(left[0], 0) / max(sum(left), 1))
         return self._final_path()
 
     def _final_path(self) -> Path:
         return self.out / "model.pt"
 
-    def _train_stage(self, stage: str, step: int, position: int, blob: dict[str, Any] | None) -> None:
+    def _stage_deadline(self, share: float) -> float | None:
+        """The monotonic time at which a stage given ``share`` of the budget left ends (None: no budget)."""
+        if self.deadline is None:
+            return None
+        now = self.clock()
+        return now + max(self.deadline - now, 0.0) * share
+
+    def _out_of_time(self, deadline: float | None) -> bool:
+        """Whether the stage's share of the budget is spent; every process takes the main one's answer."""
+        if deadline is None:
+            return False
+        late = self.clock() >= deadline
+        if self.dist.world > 1:
+            flag = torch.tensor([1.0 if late else 0.0], device=self.dist.device)
+            torch.distributed.broadcast(flag, src=0)
+            late = bool(flag.item())
+        return late
+
+    def _train_stage(self, stage: str, step: int, position: int, blob: dict[str, Any] | None,
+                     share: float = 1.0) -> None:
         cfg, dist = self.cfg, self.dist
         sc: StageConfig = getattr(cfg, stage)
         model = self.model.set_stage(stage)
@@ -268,6 +303,9 @@ class Trainer:
             sched.load_state_dict(blob["scheduler"])
             torch.set_rng_state(blob["rng"]["torch"])
         frames = self.train_frames()
+        if self.deadline is not None and dist.main:
+            self.val_samples()  # rendered now, so that the stage's share of the budget is all training
+        deadline = self._stage_deadline(share)
         data = TrainingSamples(frames, cfg, stage, dist.world)
         sampler = EpochSampler(len(data), cfg.seed, dist.rank, dist.world, start=position)
         loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler,
@@ -299,16 +337,24 @@ class Trainer:
                 sched.step()
                 step += 1
                 position += cfg.batch_size * dist.world
+                cut = step < sc.steps and self._out_of_time(deadline)
+                done = step == sc.steps or cut
                 if bar:
                     bar.update(step, float(losses["total"].detach()))
-                if metrics_file and (step % cfg.log_every == 0 or step == sc.steps):
+                if metrics_file and (step % cfg.log_every == 0 or done):
                     rec = {"stage": stage, "step": step, "lr": sched.get_last_lr()[0],
                            "grad_norm": float(grad_norm), "time_s": round(time.time() - t0 + seen_t, 2),
                            **{f"loss/{k}": float(v.detach()) for k, v in losses.items()},
                            "temperature": float(1 / model.clip_logit_scale.detach().exp())}
                     metrics_file.write(json.dumps(rec) + "\n")
                     metrics_file.flush()
-                done = step == sc.steps
+                if cut:
+                    spent = round(time.time() - t0 + seen_t, 2)
+                    self.log(f"time budget: {stage} stops at step {step} of {sc.steps} ({spent} s in the stage)")
+                    if metrics_file:
+                        metrics_file.write(json.dumps({"stage": stage, "step": step, "event": "time_budget",
+                                                       "planned_steps": sc.steps, "time_s": spent}) + "\n")
+                        metrics_file.flush()
                 val = None
                 if done or step % cfg.val_every == 0:
                     val = self.validate(stage, step, metrics_file)
@@ -324,6 +370,8 @@ class Trainer:
                         save_checkpoint(self.ckpt_dir / f"{stage}-step{step:07d}.pt", **kw)
                 if dist.world > 1 and (done or step % cfg.ckpt_every == 0):
                     torch.distributed.barrier()
+                if cut:
+                    break
         finally:
             if bar:
                 bar.close()
@@ -379,15 +427,18 @@ class _Progress:
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, stage: str = "both", resume: bool = False,
-          device: str | None = None, progress: bool = True, init: str | Path | None = None) -> Path:
+          device: str | None = None, progress: bool = True, init: str | Path | None = None,
+          time_budget_s: float | None = None) -> Path:
     """Train ``stage`` (implicit, explicit or both). ``--stage explicit`` on a fresh run needs ``init`` (a stage-1
-    checkpoint); after ``--stage implicit`` the same run directory continues with ``--stage explicit --resume``."""
+    checkpoint); after ``--stage implicit`` the same run directory continues with ``--stage explicit --resume``.
+    ``time_budget_s`` bounds the run's wall time (see :class:`Trainer`)."""
     stages = STAGES if stage == "both" else (stage,)
     if stage not in ("both", *STAGES):
         raise BadInputError(f"--stage must be implicit, explicit or both, got {stage!r}")
     if stages == ("explicit",) and not resume and init is None:
         raise BadInputError("--stage explicit needs a stage-1 model: --init CHECKPOINT, or --resume in its run dir")
-    trainer = Trainer(cfg, out_dir, stages=stages, resume=resume, device=device, progress=progress, init=init)
+    trainer = Trainer(cfg, out_dir, stages=stages, resume=resume, device=device, progress=progress, init=init,
+                      time_budget_s=time_budget_s)
     try:
         return trainer.run()
     finally:

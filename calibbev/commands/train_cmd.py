@@ -24,6 +24,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="override any config field, e.g. --set batch_size=8 --set model.points.num_points=8192")
     p.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda when available)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
+    p.add_argument("--time-budget", type=float, metavar="SECONDS",
+                   help="wall-clock bound of the run, rendering included: a stage out of its share of the time "
+                        "ends at the step it reached (saved as done; metrics.jsonl says so)")
 
 
 @command("train", "train the CalibBEV model (both stages; torchrun for several processes)", _configure_train)
@@ -41,7 +44,7 @@ def run_train(args: argparse.Namespace) -> int:
     overrides.update(parse_set_args(args.set))
     cfg = get_train_config(args.preset, overrides)
     path = train(cfg, args.out, stage=args.stage, resume=args.resume, device=args.device,
-                 progress=not args.no_progress, init=args.init)
+                 progress=not args.no_progress, init=args.init, time_budget_s=args.time_budget)
     print(f"model: {path}")
     return 0
 
