@@ -13,6 +13,13 @@ swaps each view's ``cam_T_base`` for ``cam_T_base · base(t_c)_T_base(t_s)`` (:f
 :class:`PoseTrack` holds the odometry samples and interpolates between them (translation linearly, rotation by
 slerp); it extrapolates at most ``max_extrapolation_ns`` past its ends and refuses gaps wider than ``max_gap_ns``.
 Frames carry the result as ``frame.meta["base_motion"] = {camera id: 4x4 nested list}``.
+
+A spinning LiDAR also measures its sweep over a period while the rig moves, and reports each point in the sensor
+frame at its own instant (``LidarSweep.time_ns``). The rig's motion over the sweep is kept per frame and LiDAR as
+``frame.meta["sweep_motion"] = {lidar id: {"step": base(t_s + d)_T_base(t_s) as a 4x4 nested list, "dt_ns": d,
+"source": "odometry" | "registration"}}``, with ``d`` the offset of the sweep's far end (its per-point time
+farthest from the stamp; for registration, the previous sweep's stamp). At constant velocity a point measured at
+``t_s + dt`` is moved to the stamp by the step's screw scaled by ``dt / d`` (:func:`calibbev.engine.motion.deskew`).
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from calibbev.errors import CalibBEVError
 from calibbev.geometry import matrix_to_quat, quat_to_matrix, se3_inverse
 
 META_KEY = "base_motion"
+#: ``frame.meta`` key of the rig's motion over each LiDAR's sweep (see the module docstring)
+SWEEP_MOTION_KEY = "sweep_motion"
 #: ``frame.meta`` key of the reference LiDAR's previous sweep (``stamp_ns`` and ``points``, e.g. a LidarSweep or a
 #: :class:`LazySweep`), when the reader has it
 PREVIOUS_SWEEP_KEY = "previous_sweep"
@@ -131,10 +140,40 @@ def base_motion(track: PoseTrack, sweep_ns: int, camera_ns: Mapping[str, int]) -
     return out
 
 
+def sweep_step(track: PoseTrack, stamp_ns: int, time_ns: np.ndarray) -> tuple[np.ndarray, int] | None:
+    """``(base(t_s + d)_T_base(t_s), d)`` over a sweep stamped ``stamp_ns`` whose points were measured at
+    ``stamp_ns + time_ns (P,)``, with ``d`` the per-point time farthest from the stamp; None when the sweep has no
+    extent or the track does not cover it."""
+    if time_ns.size == 0:
+        return None
+    lo, hi = int(time_ns.min()), int(time_ns.max())
+    d = lo if abs(lo) >= abs(hi) else hi
+    if d == 0:
+        return None
+    at_stamp, at_end = track.pose_at(stamp_ns), track.pose_at(stamp_ns + d)
+    if at_stamp is None or at_end is None:
+        return None
+    return se3_inverse(at_end) @ at_stamp, d
+
+
+def sweep_motion_entry(step: np.ndarray, dt_ns: int, source: str) -> dict:
+    """The ``meta["sweep_motion"][lidar]`` record (JSON-able)."""
+    return {"step": np.asarray(step, np.float64).tolist(), "dt_ns": int(dt_ns), "source": source}
+
+
+def sweep_motion_of(meta: Mapping, lidar_id: str) -> tuple[np.ndarray, int, str] | None:
+    """A frame's ``(base(t_s + d)_T_base(t_s) (4, 4), d (ns), source)`` over the sweep of ``lidar_id``, or None."""
+    m = (meta or {}).get(SWEEP_MOTION_KEY, {}).get(lidar_id)
+    if m is None:
+        return None
+    return np.asarray(m["step"], np.float64), int(m["dt_ns"]), str(m.get("source", "odometry"))
+
+
 def motion_of(meta: Mapping, camera_id: str) -> np.ndarray | None:
     """A frame's ``base(t_c)_T_base(t_s)`` for ``camera_id`` (4x4), or None when the frame has none."""
     m = (meta or {}).get(META_KEY, {}).get(camera_id)
     return None if m is None else np.asarray(m, np.float64)
 
 
-__all__ = ["META_KEY", "PREVIOUS_SWEEP_KEY", "LazySweep", "PoseTrack", "base_motion", "motion_of"]
+__all__ = ["META_KEY", "PREVIOUS_SWEEP_KEY", "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "base_motion", "motion_of",
+           "sweep_motion_entry", "sweep_motion_of", "sweep_step"]

@@ -28,6 +28,7 @@ import numpy as np
 from pydantic import ConfigDict, Field
 
 from calibbev.config_model import ConfigModel
+from calibbev.data.frame import MAX_POINT_TIME_NS
 from calibbev.errors import CorruptFileError, LimitExceededError, UnsupportedFormatError
 
 MiB = 1024 * 1024
@@ -152,8 +153,8 @@ def unpack_points(data: bytes | bytearray | memoryview, layout: CloudLayout, *, 
                   drop_origin: bool = True) -> tuple[np.ndarray, int, int]:
     """Packed point records -> ``(points (P, 4) float32 = x, y, z, intensity, n_nonfinite, n_origin)``
     (:func:`unpack_points_and_ring` without the ring)."""
-    pts, _, n_nonfinite, n_origin = _unpack(data, layout, topic, drop_origin, with_ring=False)
-    return pts, n_nonfinite, n_origin
+    u = _unpack(data, layout, topic, drop_origin, with_ring=False)
+    return u.points, u.n_nonfinite, u.n_origin
 
 
 def unpack_points_and_ring(data: bytes | bytearray | memoryview, layout: CloudLayout, *, topic: str = "",
@@ -172,11 +173,39 @@ def unpack_points_and_ring(data: bytes | bytearray | memoryview, layout: CloudLa
     dropped from it); None when the cloud has none, or when its values are no ring index (negative, fractional or
     non-finite: the field is then ignored rather than the cloud refused).
     """
-    return _unpack(data, layout, topic, drop_origin, with_ring=True)
+    u = _unpack(data, layout, topic, drop_origin, with_ring=True)
+    return u.points, u.ring, u.n_nonfinite, u.n_origin
+
+
+def unpack_sweep(data: bytes | bytearray | memoryview, layout: CloudLayout, stamp_ns: int, *, topic: str = "",
+                 drop_origin: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, str | None]:
+    """:func:`unpack_points_and_ring` plus the per-point times: ``(points (P, 4) float32, ring (P,) int32 or None,
+    time_ns (P,) int64 or None, time_issue)``.
+
+    ``time_ns`` is each point's time minus ``stamp_ns`` (:func:`point_times`: units and absolute or relative times
+    inferred), for the same points as ``points``; None when the cloud has no time field, or when the field is
+    broken: then ``time_issue`` says why (``unreadable``: it does not fit the record or has no numeric type;
+    ``nonfinite``: some kept point's time is NaN or infinite; ``implausible``: the times spread over more than
+    :data:`calibbev.data.frame.MAX_POINT_TIME_NS` or lie farther than that from the stamp, as times of another
+    clock or unit do). A broken time field is ignored (the sweep is still used, as a sweep without times), never
+    the cloud refused; the readers count it."""
+    u = _unpack(data, layout, topic, drop_origin, with_ring=True, stamp_ns=int(stamp_ns))
+    return u.points, u.ring, u.time_ns, u.time_issue
+
+
+@dataclass
+class _Unpacked:
+    points: np.ndarray  # P, 4 float32
+    ring: np.ndarray | None  # P int32
+    n_nonfinite: int
+    n_origin: int
+    time_ns: np.ndarray | None = None  # P int64 from the stamp
+    time_issue: str | None = None  # why a per-point time field the cloud has was not used
 
 
 def _unpack(data: bytes | bytearray | memoryview, layout: CloudLayout, topic: str, drop_origin: bool,
-            with_ring: bool) -> tuple[np.ndarray, np.ndarray | None, int, int]:
+            with_ring: bool, stamp_ns: int | None = None) -> _Unpacked:
+    """The points (and ``ring``; and, with ``stamp_ns``, the per-point times, :func:`point_times`)."""
     where = f"point cloud on {topic or '?'}"
     by_name = {f.name: f for f in layout.fields}
     missing = [c for c in ("x", "y", "z") if c not in by_name]
@@ -208,7 +237,7 @@ def _unpack(data: bytes | bytearray | memoryview, layout: CloudLayout, topic: st
     n = width * height
     if n == 0:
         ring_field = next((by_name[k] for k in RING_NAMES if k in by_name), None) if with_ring else None
-        return np.zeros((0, 4), np.float32), None if ring_field is None else np.zeros(0, np.int32), 0, 0
+        return _Unpacked(np.zeros((0, 4), np.float32), None if ring_field is None else np.zeros(0, np.int32), 0, 0)
     if row_step < width * step:
         raise MessageDecodeError(f"{where}: row_step {row_step} < width {width} * point_step {step}")
     need = (height - 1) * row_step + width * step
@@ -234,10 +263,17 @@ def _unpack(data: bytes | bytearray | memoryview, layout: CloudLayout, topic: st
         n_origin = int(np.count_nonzero(origin & finite))
         keep = finite & ~origin
     ring = _ring_column(data, layout, by_name, row_step) if with_ring else None
+    times = _point_time_column(data, layout, stamp_ns) if stamp_ns is not None else None
     if n_nonfinite or n_origin:
         out = out[keep]
         ring = None if ring is None else ring[keep]
-    return out, ring, n_nonfinite, n_origin
+        times = None if times is None else (times[0][keep], times[1][keep])
+    res = _Unpacked(out, ring, n_nonfinite, n_origin)
+    if times is not None:
+        res.time_ns, res.time_issue = _checked_times(*times)
+    elif stamp_ns is not None and _time_field(layout) is not None:
+        res.time_issue = "unreadable"
+    return res
 
 
 def _ring_column(data: bytes | bytearray | memoryview, layout: CloudLayout, by_name: dict[str, PointField],
@@ -266,16 +302,17 @@ def _ring_column(data: bytes | bytearray | memoryview, layout: CloudLayout, by_n
 TIME_NAMES = ("t", "time", "timestamp", "time_stamp", "offset_time")
 
 
-def point_time_span(data: bytes | bytearray | memoryview, layout: CloudLayout, stamp_ns: int
-                    ) -> tuple[float, float] | None:
-    """``(first, last)`` point time of a sweep relative to its stamp (ns), from its per-point time field, or None
-    when the cloud has none (or the field's values cannot be read as a sweep's times).
-
-    Units are inferred from the values: floats are seconds (absolute when larger than 10^6 s, i.e. epoch times);
-    integers are ns, or µs when their range is too short to be a sweep in ns; integers beyond 10^15 are absolute ns.
-    """
+def _time_field(layout: CloudLayout) -> PointField | None:
     by_name = {f.name: f for f in layout.fields}
-    f = next((by_name[n] for n in TIME_NAMES if n in by_name), None)
+    return next((by_name[n] for n in TIME_NAMES if n in by_name), None)
+
+
+def _point_time_column(data: bytes | bytearray | memoryview, layout: CloudLayout, stamp_ns: int
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(time_ns (n,) int64, finite (n,) bool)`` for every record: its time minus ``stamp_ns`` (0 where the value is
+    not finite), units inferred as :func:`point_time_span` says; None when the cloud has no time field or it cannot
+    be read (no numeric type, outside the record, data shorter than the layout)."""
+    f = _time_field(layout)
     n = layout.n_points
     if f is None or n == 0:
         return None
@@ -285,23 +322,70 @@ def point_time_span(data: bytes | bytearray | memoryview, layout: CloudLayout, s
         return None
     step, width, height = int(layout.point_step), int(layout.width), int(layout.height)
     row_step = int(layout.row_step) or width * step
-    if step <= 0 or f.offset < 0 or f.offset + dt.itemsize > step or row_step < width * step or \
-            len(data) < (height - 1) * row_step + width * step:
+    if dt.kind not in "iuf" or step <= 0 or f.offset < 0 or f.offset + dt.itemsize > step or \
+            row_step < width * step or len(data) < (height - 1) * row_step + width * step:
         return None
-    col = np.ndarray((height, width), dtype=dt, buffer=data, offset=f.offset, strides=(row_step, step))
-    v = col.astype(np.float64).ravel()
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return None
-    lo, hi = float(v.min()), float(v.max())
+    col = np.ndarray((height, width), dtype=dt, buffer=data, offset=f.offset, strides=(row_step, step)).ravel()
     if dt.kind == "f":
-        if abs(hi) > 1e6:  # absolute seconds
-            return (lo * 1e9 - stamp_ns, hi * 1e9 - stamp_ns)
-        return (lo * 1e9, hi * 1e9)
-    if abs(hi) > 1e15:  # absolute ns
-        return (lo - stamp_ns, hi - stamp_ns)
-    scale = 1e3 if 0 < hi - lo < 2e6 else 1.0  # a sweep shorter than 2 ms in ns is a sweep in µs
-    return (lo * scale, hi * scale)
+        v = col.astype(np.float64)
+        finite = np.isfinite(v)
+        if not finite.any():
+            return np.zeros(n, np.int64), finite
+        hi = float(np.abs(v[finite]).max())
+        if hi > 1e6:  # absolute seconds: subtract the stamp's whole seconds first (the difference is exact)
+            sec, frac = divmod(int(stamp_ns), 1_000_000_000)
+            v = (v - float(sec)) - frac * 1e-9
+        with np.errstate(invalid="ignore", over="ignore"):
+            t = np.where(finite, np.round(np.clip(v * 1e9, -9e18, 9e18)), 0.0).astype(np.int64)
+        return t, finite
+    finite = np.ones(n, bool)
+    if dt.kind == "u" and dt.itemsize == 8 and int(col.max()) >= 2**63:
+        return None  # no time in ns since the epoch (or within a sweep) is that large
+    v = col.astype(np.int64)
+    lo, hi = int(v.min()), int(v.max())
+    if max(abs(lo), abs(hi)) > 10**15:  # absolute ns
+        return v - int(stamp_ns), finite
+    if 0 < hi - lo < 2_000_000:  # a sweep shorter than 2 ms in ns is a sweep in µs
+        return v * 1000, finite
+    return v, finite
+
+
+def _checked_times(t: np.ndarray, finite: np.ndarray) -> tuple[np.ndarray | None, str | None]:
+    """The per-point times when they are a sweep's, else ``(None, why)`` (see :func:`unpack_sweep`)."""
+    if not finite.all():
+        return None, "nonfinite"
+    if t.size and (int(t.max()) - int(t.min()) > MAX_POINT_TIME_NS or
+                   max(abs(int(t.min())), abs(int(t.max()))) > MAX_POINT_TIME_NS):
+        return None, "implausible"
+    return t, None
+
+
+def point_times(data: bytes | bytearray | memoryview, layout: CloudLayout, stamp_ns: int
+                ) -> tuple[np.ndarray | None, str | None]:
+    """Each record's time minus ``stamp_ns``, ``(n,) int64`` ns, from the cloud's per-point time field (the first of
+    :data:`TIME_NAMES`), for every record of the layout (points with a bad coordinate included: :func:`unpack_sweep`
+    gives them for the kept points only); ``(None, None)`` when the cloud has no time field, ``(None, why)`` when it
+    is broken (see :func:`unpack_sweep`). Units as :func:`point_time_span` infers them."""
+    col = _point_time_column(data, layout, stamp_ns)
+    if col is None:
+        return None, None if _time_field(layout) is None or layout.n_points == 0 else "unreadable"
+    return _checked_times(*col)
+
+
+def point_time_span(data: bytes | bytearray | memoryview, layout: CloudLayout, stamp_ns: int
+                    ) -> tuple[float, float] | None:
+    """``(first, last)`` point time of a sweep relative to its stamp (ns), from its per-point time field, or None
+    when the cloud has none (or the field's values cannot be read as a sweep's times; non-finite values are left
+    out).
+
+    Units are inferred from the values: floats are seconds (absolute when larger than 10^6 s, i.e. epoch times);
+    integers are ns, or µs when their range is too short to be a sweep in ns; integers beyond 10^15 are absolute ns.
+    """
+    col = _point_time_column(data, layout, stamp_ns)
+    if col is None or not col[1].any():
+        return None
+    t = col[0][col[1]]
+    return float(t.min()), float(t.max())
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -442,6 +526,7 @@ class CloudMessage:
     frame_T_cloud: np.ndarray | None = None
     n_nonfinite: int = 0
     n_origin: int = 0
+    time_issue: str | None = None  # why the per-point time field was not used (set by points_ring_time)
 
     @property
     def n_points_raw(self) -> int:
@@ -454,21 +539,30 @@ class CloudMessage:
     def points(self, drop_origin: bool = True) -> np.ndarray:
         """``(P, 4) float32`` x, y, z, intensity in ``frame_id`` (the Foxglove pose applied); invalid points dropped
         (their counts land in ``n_nonfinite`` / ``n_origin``)."""
-        return self._decode(drop_origin, with_ring=False)[0]
+        return self._decode(drop_origin, with_ring=False).points
 
     def points_and_ring(self, drop_origin: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`points` and the per-point ring index of the same points (``(P,) int32``; None when the cloud has no
         ring field, see :func:`unpack_points_and_ring`)."""
-        return self._decode(drop_origin, with_ring=True)
+        u = self._decode(drop_origin, with_ring=True)
+        return u.points, u.ring
 
-    def _decode(self, drop_origin: bool, with_ring: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        pts, ring, self.n_nonfinite, self.n_origin = _unpack(self.data, self.layout, self.topic, drop_origin,
-                                                             with_ring)
+    def points_ring_time(self, drop_origin: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """:meth:`points_and_ring` and each point's time minus the stamp (``(P,) int64`` ns; None when the cloud has
+        no per-point time field or a broken one, whose reason lands in ``time_issue``; :func:`unpack_sweep`)."""
+        u = self._decode(drop_origin, with_ring=True, with_time=True)
+        self.time_issue = u.time_issue
+        return u.points, u.ring, u.time_ns
+
+    def _decode(self, drop_origin: bool, with_ring: bool, with_time: bool = False) -> _Unpacked:
+        u = _unpack(self.data, self.layout, self.topic, drop_origin, with_ring, self.stamp_ns if with_time else None)
+        self.n_nonfinite, self.n_origin = u.n_nonfinite, u.n_origin
+        pts = u.points
         if self.frame_T_cloud is not None and pts.shape[0]:
             T = self.frame_T_cloud
             xyz = pts[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
             pts[:, :3] = xyz.astype(np.float32)
-        return pts, ring
+        return u
 
 
 @dataclass
@@ -895,8 +989,10 @@ __all__ = [
     "message_stamp",
     "normalise_schema_name",
     "point_time_span",
+    "point_times",
     "raw_image_to_rgb",
     "stamp_to_ns",
     "unpack_points",
     "unpack_points_and_ring",
+    "unpack_sweep",
 ]

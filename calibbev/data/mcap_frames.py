@@ -20,7 +20,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calibbev.data.ego_motion import META_KEY, PREVIOUS_SWEEP_KEY, LazySweep, PoseTrack, base_motion
+from calibbev.data.ego_motion import (
+    META_KEY,
+    PREVIOUS_SWEEP_KEY,
+    SWEEP_MOTION_KEY,
+    LazySweep,
+    PoseTrack,
+    base_motion,
+    sweep_motion_entry,
+    sweep_step,
+)
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.data.image_scale import reduced_size
 from calibbev.data.mcap_decode import (
@@ -43,6 +52,12 @@ from calibbev.errors import BadInputError, CalibBEVError, CorruptFileError, Unsu
 from calibbev.rig import Rig
 
 _CONTEXT_NS = 2_000_000_000  # read-ahead around a log-time window when the sync tolerance is not fixed
+_TIME_ISSUES = {  # calibbev.data.mcap_decode.unpack_sweep's reasons, in words
+    "unreadable": "the field does not fit the point record or has no numeric type",
+    "nonfinite": "some are NaN or infinite",
+    "implausible": "they spread over more than 2 s or lie farther than that from the sweep's stamp: another clock "
+                   "or unit",
+}
 
 # ----------------------------------------------------------------------------------------------------------------------
 # The frame pass: sensor matching + synchroniser + materialisation
@@ -97,6 +112,7 @@ class _FramePass:
         # the latest reference sweeps by stamp (bounded), so a frame can carry the sweep before it: the engine
         # registers the two when the log has no odometry (calibbev/engine/motion.py)
         self.recent_sweeps: dict[int, CloudMessage] = {}
+        self.time_warned: set[str] = set()  # topics whose broken per-point times were reported
 
     # -- sensor matching -----------------------------------------------------------------------------------------------
 
@@ -321,23 +337,24 @@ class _FramePass:
         images: dict[str, CameraImage] = {}
         missing = list(synced.missing)
         try:
-            pts, ring = sweep.points_and_ring(self.opt.drop_origin_points)
+            pts, ring, times = sweep.points_ring_time(self.opt.drop_origin_points)
         except MessageDecodeError as exc:
             return self._skip(f"decode_error:{sweep.topic}", exc)
         self._count_points(sweep)
         if pts.shape[0] == 0:
             return self._skip(f"empty_cloud:{self.ref}", None)
-        clouds[self.ref] = LidarSweep(pts, synced.sweep.stamp_ns, ring)  # ring: the cloud's ring field, or None
+        # ring / time_ns: the cloud's ring and per-point time fields, or None
+        clouds[self.ref] = LidarSweep(pts, synced.sweep.stamp_ns, ring, times)
         for lid, e in synced.clouds.items():
             try:
-                p, ring = e.payload.points_and_ring(self.opt.drop_origin_points)
+                p, ring, times = e.payload.points_ring_time(self.opt.drop_origin_points)
             except MessageDecodeError as exc:
                 rep.note_error(e.payload.topic, exc.message)
                 missing.append(lid)
                 continue
             self._count_points(e.payload)
             if p.shape[0]:
-                clouds[lid] = LidarSweep(p, e.stamp_ns, ring)
+                clouds[lid] = LidarSweep(p, e.stamp_ns, ring, times)
             else:
                 missing.append(lid)
         required = self.sync.required
@@ -364,6 +381,13 @@ class _FramePass:
         motion = base_motion(self.track, synced.sweep.stamp_ns, {c: im.stamp_ns for c, im in images.items()})
         if motion:
             rep.frames_with_motion += 1
+        over_sweep = {}  # the rig's motion over each sweep that has per-point times, from the odometry
+        for lid, c in clouds.items():
+            got = None if c.time_ns is None else sweep_step(self.track, c.stamp_ns, c.time_ns)
+            if got is not None:
+                over_sweep[lid] = sweep_motion_entry(got[0], got[1], "odometry")
+        if over_sweep:
+            rep.frames_with_sweep_motion += 1
         self.track.prune_before(synced.sweep.stamp_ns - 2_000_000_000)
         for m in missing:
             rep.missing[m] += 1
@@ -376,6 +400,7 @@ class _FramePass:
                                  if c in images},
                   "topics": {s: self.bound.get(s) for s in [*clouds, *images]},
                   **({META_KEY: {c: m.tolist() for c, m in motion.items()}} if motion else {}),
+                  **({SWEEP_MOTION_KEY: over_sweep} if over_sweep else {}),
                   **({PREVIOUS_SWEEP_KEY: previous} if previous is not None else {})},
         )
         rep.frames_synced += 1
@@ -402,6 +427,13 @@ class _FramePass:
             self.report.points_dropped["nonfinite"] += c.n_nonfinite
         if c.n_origin:
             self.report.points_dropped["origin"] += c.n_origin
+        if c.time_issue is not None:  # a broken per-point time field: the sweep is used without its times
+            self.report.point_times_ignored[c.time_issue] += 1
+            if c.topic not in self.time_warned:
+                self.time_warned.add(c.topic)
+                self.report.warnings.append(
+                    f"{c.topic}: per-point times ignored ({_TIME_ISSUES[c.time_issue]}); its sweeps are used "
+                    "without them (not deskewed); counted in point_times_ignored")
 
     def _skip(self, reason: str, exc: CalibBEVError | None) -> bool:
         rep = self.report

@@ -108,6 +108,8 @@ class SyncReport:
     warnings: list[str] = field(default_factory=list)
     odometry_samples: int = 0  # fixed_T_base samples read from /tf (calibbev.data.ego_motion)
     frames_with_motion: int = 0  # frames whose cameras got the rig's motion from the sweep to their capture
+    frames_with_sweep_motion: int = 0  # frames with the rig's motion over a sweep that has per-point times
+    point_times_ignored: Counter = field(default_factory=Counter)  # broken per-point time fields: reason -> sweeps
     complete: bool = True  # False when the log was damaged and only part of it could be read
     stopped: str = "end"  # 'end', 'max_frames' or 'corruption'
 
@@ -160,6 +162,8 @@ class SyncReport:
             "warnings": list(self.warnings),
             "odometry_samples": self.odometry_samples,
             "frames_with_motion": self.frames_with_motion,
+            "frames_with_sweep_motion": self.frames_with_sweep_motion,
+            "point_times_ignored": dict(sorted(self.point_times_ignored.items())),
             "complete": self.complete,
             "stopped": self.stopped,
         }

@@ -144,12 +144,16 @@ def _transforms(rig: Rig) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
 
 
 def _frame_poses(frame: Frame) -> list[tuple[int, np.ndarray]]:
-    """``(stamp, world_T_rig)`` a frame knows: at its sweep (meta ``world_T_rig``) and at each camera's capture (meta
-    ``camera_world_T_rig``: one 4x4 for all cameras, or camera id -> 4x4)."""
+    """``(stamp, world_T_rig)`` a frame knows: at its sweep (meta ``world_T_rig``), at each camera's capture (meta
+    ``camera_world_T_rig``: one 4x4 for all cameras, or camera id -> 4x4) and where a rolling sweep began (meta
+    ``sweep_start``: ``stamp_ns`` and ``world_T_rig``)."""
     meta = frame.meta or {}
     if "world_T_rig" not in meta:
         return []
     out = {int(frame.timestamp_ns): np.asarray(meta["world_T_rig"], np.float64)}
+    start = meta.get("sweep_start")
+    if isinstance(start, dict) and "stamp_ns" in start and "world_T_rig" in start:
+        out.setdefault(int(start["stamp_ns"]), np.asarray(start["world_T_rig"], np.float64))
     cams = meta.get("camera_world_T_rig")
     if cams is not None:
         per = cams if isinstance(cams, dict) else {c: cams for c in frame.images}
@@ -190,23 +194,38 @@ def foxglove_camera_model(sensor: Sensor) -> tuple[str, list[float]]:
     return "plumb_bob", D + [0.0] * (5 - len(D))
 
 
-def _cloud_bytes(points: np.ndarray, ring: np.ndarray | None = None) -> bytes:
-    """Packed records: x, y, z, intensity float32 (16 bytes), or with ``ring`` also a uint16 ring index at byte 16
-    (20 bytes, 2 of padding)."""
-    pts = np.ascontiguousarray(points, dtype="<f4")  # P, 4: x, y, z, intensity
-    if ring is None:
-        return pts.tobytes()
-    rec = np.zeros(len(pts), np.dtype({"names": ["p", "ring"], "formats": [("<f4", 4), "<u2"], "offsets": [0, 16],
-                                       "itemsize": _RING_STEP}))
-    rec["p"] = pts
-    rec["ring"] = ring
-    return rec.tobytes()
-
-
-def _cloud_layout(ring: np.ndarray | None) -> tuple[int, list[tuple[str, int, str]]]:
-    """``(point_step, [(name, offset, type)])`` of :func:`_cloud_bytes` records; type ``f4`` or ``u2``."""
+def _cloud_layout(ring: np.ndarray | None, time_ns: np.ndarray | None) -> tuple[int, list[tuple[str, int, str]]]:
+    """``(point_step, [(name, offset, type)])`` of :func:`_cloud_bytes` records: x, y, z, intensity float32 (16
+    bytes), then with ``ring`` a uint16 ring index at byte 16 (2 bytes of padding after it), then with ``time_ns`` an
+    int32 ``t`` (ns from the stamp, the convention of Ouster's ``t``; :data:`calibbev.data.frame.MAX_POINT_TIME_NS`
+    keeps it in range)."""
     fields = [(name, off, "f4") for name, off in _XYZI_FIELDS]
-    return (16, fields) if ring is None else (_RING_STEP, [*fields, ("ring", 16, "u2")])
+    step = 16
+    if ring is not None:
+        fields.append(("ring", step, "u2"))
+        step += 4
+    if time_ns is not None:
+        fields.append(("t", step, "i4"))
+        step += 4
+    return step, fields
+
+
+def _cloud_bytes(points: np.ndarray, ring: np.ndarray | None = None, time_ns: np.ndarray | None = None) -> bytes:
+    """Packed records (:func:`_cloud_layout`)."""
+    pts = np.ascontiguousarray(points, dtype="<f4")  # P, 4: x, y, z, intensity
+    if ring is None and time_ns is None:
+        return pts.tobytes()
+    step, fields = _cloud_layout(ring, time_ns)
+    extra = fields[4:]
+    rec = np.zeros(len(pts), np.dtype({"names": ["p", *(f[0] for f in extra)],
+                                       "formats": [("<f4", 4), *("<" + f[2] for f in extra)],
+                                       "offsets": [0, *(f[1] for f in extra)], "itemsize": step}))
+    rec["p"] = pts
+    if ring is not None:
+        rec["ring"] = ring
+    if time_ns is not None:
+        rec["t"] = time_ns
+    return rec.tobytes()
 
 
 def _encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int) -> bytes:
@@ -223,9 +242,8 @@ def _encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int) -> byte
 
 
 _XYZI_FIELDS = (("x", 0), ("y", 4), ("z", 8), ("intensity", 12))
-_RING_STEP = 20  # point_step with a uint16 ring index after x, y, z, intensity
-_ROS_TYPES = {"f4": 7, "u2": 4}  # sensor_msgs/PointField datatypes
-_FOXGLOVE_TYPES = {"f4": 7, "u2": 3}  # foxglove PackedElementField.NumericType
+_ROS_TYPES = {"f4": 7, "u2": 4, "i4": 5}  # sensor_msgs/PointField datatypes
+_FOXGLOVE_TYPES = {"f4": 7, "u2": 3, "i4": 6}  # foxglove PackedElementField.NumericType
 
 # ----------------------------------------------------------------------------------------------------------------------
 # Backends
@@ -291,12 +309,13 @@ class _Ros2Backend:
             self._write(topic, "sensor_msgs/msg/CompressedImage", msg, stamp_ns)
 
     def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int,
-              ring: np.ndarray | None = None) -> None:
+              ring: np.ndarray | None = None, time_ns: np.ndarray | None = None) -> None:
         n = int(points.shape[0])
-        step, layout = _cloud_layout(ring)
+        step, layout = _cloud_layout(ring, time_ns)
         fields = [{"name": name, "offset": off, "datatype": _ROS_TYPES[t], "count": 1} for name, off, t in layout]
         msg = {"header": self._header(stamp_ns, frame_id), "height": 1, "width": n, "fields": fields,
-               "is_bigendian": False, "point_step": step, "row_step": step * n, "data": _cloud_bytes(points, ring),
+               "is_bigendian": False, "point_step": step, "row_step": step * n,
+               "data": _cloud_bytes(points, ring, time_ns),
                "is_dense": True}
         self._write(topic, "sensor_msgs/msg/PointCloud2", msg, stamp_ns)
 
@@ -345,14 +364,15 @@ class _FoxgloveBase:
                                             "format": image_format,
                                             "data": _encode_image(rgb, image_format, jpeg_quality)}
 
-    def _cloud_dict(self, frame_id: str, points: np.ndarray, stamp_ns: int, ring: np.ndarray | None = None) -> dict:
-        step, layout = _cloud_layout(ring)
+    def _cloud_dict(self, frame_id: str, points: np.ndarray, stamp_ns: int, ring: np.ndarray | None = None,
+                    time_ns: np.ndarray | None = None) -> dict:
+        step, layout = _cloud_layout(ring, time_ns)
         return {"timestamp": self._ts(stamp_ns), "frame_id": frame_id,
                 "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
                          "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
                 "point_stride": step,
                 "fields": [{"name": name, "offset": off, "type": _FOXGLOVE_TYPES[t]} for name, off, t in layout],
-                "data": _cloud_bytes(points, ring)}
+                "data": _cloud_bytes(points, ring, time_ns)}
 
 
 def _pb_classes() -> dict[str, Any]:
@@ -412,8 +432,9 @@ class _ProtobufBackend(_FoxgloveBase):
         self._write(topic, schema, d, stamp_ns)
 
     def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int,
-              ring: np.ndarray | None = None) -> None:
-        self._write(topic, "foxglove.PointCloud", self._cloud_dict(frame_id, points, stamp_ns, ring), stamp_ns)
+              ring: np.ndarray | None = None, time_ns: np.ndarray | None = None) -> None:
+        self._write(topic, "foxglove.PointCloud", self._cloud_dict(frame_id, points, stamp_ns, ring, time_ns),
+                    stamp_ns)
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self.w.add_metadata(name, data)
@@ -595,7 +616,8 @@ class McapLogWriter:
                                     f"{self._backend.log_delay_ns} ns)")
         if self.odometry_frame is not None:
             for stamp, pose in _frame_poses(frame):
-                items.append((stamp, -1, "", pose))
+                if stamp >= 0 and stamp + self._backend.log_delay_ns >= 0:  # (a sweep's start may precede the epoch)
+                    items.append((stamp, -1, "", pose))
         items.sort(key=lambda it: (it[0], it[1], it[2]))
         if not self._started:
             self._start(items[0][0])
@@ -608,7 +630,8 @@ class McapLogWriter:
                 pts = obj.points
                 if pts.ndim != 2 or pts.shape[1] != 4:
                     raise ShapeError(f"cloud {sid}: points must be (P, 4), got {pts.shape}")
-                self._backend.cloud(cloud_topic(s), s.frame_id, pts, stamp, getattr(obj, "ring", None))
+                self._backend.cloud(cloud_topic(s), s.frame_id, pts, stamp, getattr(obj, "ring", None),
+                                    getattr(obj, "time_ns", None))
             else:
                 self._backend.image(image_topic(s, self.image_format), s.frame_id, obj.image, stamp,
                                     self.image_format, self.jpeg_quality)

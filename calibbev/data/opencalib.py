@@ -42,7 +42,9 @@ Per-point fields: the PCD's ``ring`` (uint16) and per-point time (a field named 
 float seconds) go to ``frame.meta["point_fields"]["lidar"] = {"ring": (P,), "time": (P,)}``, aligned with
 ``frame.clouds["lidar"].points`` after non-finite points are dropped; ``time`` is float64 seconds after the sweep's
 earliest point (which is the frame's stamp when the times are absolute, below). A field the file lacks is absent
-from the dict.
+from the dict. The times also go to the sweep as ``LidarSweep.time_ns`` (ns from the frame's stamp), unless they
+are broken (not one per point, non-finite, spread over more than 2 s): then the sweep has none and
+``frame.meta["point_times_ignored"] = {"lidar": reason}``.
 
 Timestamps: a sweep whose point times are absolute (Unix seconds, after 1973) is stamped with its earliest point
 (the sweep start; the bundled sweeps span 0.1 s); the image has no time of its own and gets the same stamp. A frame
@@ -62,7 +64,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from calibbev.data.files import IMAGE_EXTENSIONS, DecodeLimits, read_image, read_image_size, read_pcd_with_fields
-from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.data.frame import MAX_POINT_TIME_NS, CameraImage, Frame, LidarSweep
 from calibbev.data.kitti_calib import split_projection
 from calibbev.errors import (
     BadInputError,
@@ -393,6 +395,7 @@ class OpenCalibSource:
                 extra["time"] = t - stamp / 1e9
             elif finite.size:
                 extra["time"] = t - float(finite.min())
+        time_ns, issue = _sweep_times(extra.get("time"), len(cloud.points))
         calib = self.calibration(k)
         meta: dict[str, Any] = {
             "dataset": "opencalib", "layout": ff.layout, "frame_id": ff.frame_id,
@@ -400,12 +403,32 @@ class OpenCalibSource:
             "timestamp_source": source, "point_fields": {LIDAR_ID: extra},
             "nonfinite_dropped": {LIDAR_ID: cloud.n_nonfinite},
         }
+        if issue is not None:
+            meta["point_times_ignored"] = {LIDAR_ID: issue}
         if calib.declared_size is not None and calib.declared_size != (img.shape[1], img.shape[0]):
             meta["declared_image_size"] = list(calib.declared_size)
         frame = Frame(timestamp_ns=stamp, images={CAMERA_ID: CameraImage(img, stamp)},
-                      clouds={LIDAR_ID: LidarSweep(cloud.points, stamp)}, gt_rig=rig, index=k, meta=meta)
+                      clouds={LIDAR_ID: LidarSweep(cloud.points, stamp, time_ns=time_ns)}, gt_rig=rig, index=k,
+                      meta=meta)
         frame.check_against(rig)
         return frame
+
+
+def _sweep_times(t: np.ndarray | None, n: int) -> tuple[np.ndarray | None, str | None]:
+    """``LidarSweep.time_ns`` from the per-point times (float seconds from the frame's stamp, aligned with the
+    points), or ``(None, why)`` for a broken field, which is then ignored (the sweep is used without times; the
+    reason is kept in ``frame.meta["point_times_ignored"]``): ``length`` (not one time per point), ``nonfinite``,
+    ``implausible`` (spread over more than :data:`~calibbev.data.frame.MAX_POINT_TIME_NS`: another unit)."""
+    if t is None:
+        return None, None
+    if t.ndim != 1 or len(t) != n:
+        return None, "length"
+    if not np.isfinite(t).all():
+        return None, "nonfinite"
+    ns = np.round(t * 1e9)
+    if ns.size and (float(np.abs(ns).max()) > MAX_POINT_TIME_NS):
+        return None, "implausible"
+    return ns.astype(np.int64), None
 
 
 __all__ = ["OpenCalibCalibration", "OpenCalibSource", "discover_frames", "read_auto_calib", "read_manual_calib",

@@ -321,3 +321,32 @@ def test_non_finite_points_are_dropped_with_their_fields(tmp_path):
     pf = f.meta["point_fields"]["lidar"]
     assert len(pf["ring"]) == len(pf["time"]) == len(f.clouds["lidar"]) == 198
     np.testing.assert_array_equal(pf["ring"], np.delete(rec["ring"], [1, 50]))
+
+
+def test_point_times_go_to_the_sweep(tmp_path):
+    """The PCD's per-point times become LidarSweep.time_ns (ns from the frame's stamp, which is the earliest point
+    for absolute times), aligned with the points after non-finite ones are dropped."""
+    folder = _auto_frame(tmp_path / "a", mode="binary")
+    rec = ring_cloud(200, 0)
+    rec["x"][7] = np.nan
+    (folder / "calib.pcd").write_bytes(pcd_bytes(rec, "binary"))
+    f = OpenCalibSource(folder)[0]
+    t = f.clouds["lidar"].time_ns
+    assert t is not None and t.dtype == np.int64 and len(t) == 199 and "point_times_ignored" not in f.meta
+    want = (np.delete(rec["timestamp"], 7) - f.timestamp_ns / 1e9) * 1e9
+    np.testing.assert_allclose(t, want, atol=1e3, rtol=0)  # float64 epoch seconds hold ~0.2 µs
+    assert t.min() >= 0 and 0.09e9 < t.max() <= 0.1e9  # the sweep starts at the stamp and lasts 0.1 s
+
+
+@pytest.mark.parametrize("damage,why", [("nan", "nonfinite"), ("ms", "implausible")])
+def test_broken_point_times_are_ignored_and_noted(tmp_path, damage, why):
+    folder = _auto_frame(tmp_path / "a", mode="binary")
+    rec = ring_cloud(200, 0)
+    if damage == "nan":
+        rec["timestamp"][11] = np.nan  # a point with coordinates but no time
+    else:
+        rec["timestamp"] = rec["timestamp"][0] + (rec["timestamp"] - rec["timestamp"][0]) * 1e3  # a 100 s sweep
+    (folder / "calib.pcd").write_bytes(pcd_bytes(rec, "binary"))
+    f = OpenCalibSource(folder)[0]
+    assert f.clouds["lidar"].time_ns is None and len(f.clouds["lidar"]) == 200  # the sweep is still used
+    assert f.meta["point_times_ignored"] == {"lidar": why}
