@@ -1,7 +1,7 @@
 """Decision by evidence on the simulator: verdicts, errors and stated bounds for the true rig and perturbed priors.
 
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
-        [--motion none|uncompensated|odometry]
+        [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -15,6 +15,12 @@ one sweep period before the sweep's stamp, while the rig drives at 5-12 m/s), an
 and calibrated from it with the default sync: ``uncompensated`` without odometry and ``ego_motion="off"``,
 ``registration`` without odometry (the engine registers each edge frame's sweep to the one before), ``odometry``
 with ``/tf`` from the simulator's poses; the engine moves each camera's view to the sweep's instant.
+
+With ``--rolling`` (needs ``--motion``) the LiDAR's sweep rolls too (``SimConfig(rolling_sweep=True)``): each column is
+measured from the rig's pose when the beam passes it, over the 100 ms before the stamp, and reported in the LiDAR
+frame at its own instant with its time (written as the cloud's ``t`` field). ``--deskew`` says whether the engine
+moves each sweep's points to its stamp first (``CalibrationOptions.deskew``); ``both`` calibrates every log and prior
+both ways (the same simulated log), and the table has a row per setting.
 """
 
 from __future__ import annotations
@@ -58,7 +64,13 @@ def main() -> None:
                     help="cameras fire as the beam passes them (up to a sweep before its stamp) while the rig moves; "
                          "the log is written to MCAP and calibrated from it: with ego_motion off, from registering "
                          "sweeps (no odometry), or with /tf odometry")
+    ap.add_argument("--rolling", action="store_true",
+                    help="rolling sweep: each column measured at its own instant while the rig moves (with --motion)")
+    ap.add_argument("--deskew", choices=("on", "off", "both"), default="on",
+                    help="CalibrationOptions.deskew (both: each log and prior calibrated with and without)")
     args = ap.parse_args()
+    if args.rolling and args.motion == "none":
+        ap.error("--rolling needs --motion (the rolling sweep is read back from an MCAP log)")
 
     import tempfile
 
@@ -74,27 +86,30 @@ def main() -> None:
     opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4,
                               ego_motion="off" if args.motion == "uncompensated" else "auto")
     levels = [float(x) for x in args.perturb.split(",")]
+    deskews = {"on": [True], "off": [False], "both": [True, False]}[args.deskew]
     runs = []
     tmp = tempfile.TemporaryDirectory(prefix="calibbev-decision-")
     for i in range(args.logs):
         seed = args.seed + i
         t0 = time.perf_counter()
-        cfg = SimConfig(camera_trigger="azimuth") if args.motion != "none" else SimConfig()
+        cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=args.rolling) if args.motion != "none" else SimConfig()
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         source = frames
         if args.motion != "none":
             source = McapSource(path=write_log(Path(tmp.name) / f"drive{seed}.mcap", truth, frames, image_format="jpeg",
                                                odometry_frame="odom" if args.motion == "odometry" else None))
         t_sim = time.perf_counter() - t0
-        for deg in levels:
+        for deg, deskew in ((d, k) for d in levels for k in deskews):
             prior = perturb(truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
             t0 = time.perf_counter()
-            res = calibrate(prior, source, opts, model=model).lidars[0]
+            res = calibrate(prior, source, opts.replace(deskew=deskew), model=model).lidars[0]
             gt = truth.base_T(lid)
             e_res = err(np.array(res.rig_T_lidar), gt)
             e_prior = err(prior.base_T(lid), gt)
             u = res.uncertainty
-            run = {"seed": seed, "perturb_deg": deg, "verdict": res.verdict, "drift": res.drift,
+            motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
+            run = {"seed": seed, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
+                   "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
                    "error_rot_deg": e_res[0], "error_trans_m": e_res[1], "prior_rot_deg": e_prior[0],
                    "prior_trans_m": e_prior[1], "bound_rot_deg": u.bound_rot_deg, "bound_trans_m": u.bound_trans_m,
                    "p_value": res.evidence.p_value if res.evidence else None,
@@ -106,7 +121,7 @@ def main() -> None:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
                               if k != "reason"}), file=sys.stderr, flush=True)
     tmp.cleanup()
-    print(table(runs, levels))
+    print(table(runs, levels, by_deskew=len(deskews) > 1))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
 
@@ -131,12 +146,14 @@ def covered(r: dict) -> bool | None:
                                                          or r["error_trans_m"] <= r["bound_trans_m"])
 
 
-def table(runs: list[dict], levels: list[float]) -> str:
-    rows = ["| prior | logs | calibrated | confirmed | inconclusive | wrong moves | drift flagged | prior error "
-            "(median) | result error (median) | calibrated error (max) | bound covers | s per log |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for deg in levels:
-        rs = [r for r in runs if r["perturb_deg"] == deg]
+def table(runs: list[dict], levels: list[float], by_deskew: bool = False) -> str:
+    rows = ["| " + ("deskew | " if by_deskew else "") + "prior | logs | calibrated | confirmed | inconclusive | wrong "
+            "moves | drift flagged | prior error (median) | result error (median) | calibrated error (max) | bound "
+            "covers | s per log |",
+            "|---|" + ("---|" if by_deskew else "") + "---|---|---|---|---|---|---|---|---|---|---|"]
+    groups = [(d, k) for k in ((True, False) if by_deskew else (None,)) for d in levels]
+    for deg, deskew in groups:
+        rs = [r for r in runs if r["perturb_deg"] == deg and (deskew is None or r.get("deskew", True) == deskew)]
         n = {v: sum(r["verdict"] == v for r in rs) for v in ("calibrated", "confirmed", "inconclusive")}
         cal = [r for r in rs if r["verdict"] == "calibrated"]
         cov = [c for c in (covered(r) for r in rs) if c is not None]
@@ -147,7 +164,8 @@ def table(runs: list[dict], levels: list[float]) -> str:
         worst = (f"{max(r['error_rot_deg'] for r in cal):.3f}° / {max(r['error_trans_m'] for r in cal):.4f} m"
                  if cal else "-")
         rows.append(
-            f"| {'true rig' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | {n['calibrated']} | "
+            "| " + ("" if deskew is None else f"{'on' if deskew else 'off'} | ") +
+            f"{'true rig' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | {n['calibrated']} | "
             f"{n['confirmed']} | {n['inconclusive']} | {sum(wrong(r) for r in rs)} | {sum(r['drift'] for r in rs)} | "
             f"{med('prior_rot_deg', rs):.2f}° / {med('prior_trans_m', rs):.3f} m | "
             f"{med('error_rot_deg', rs):.3f}° / {med('error_trans_m', rs):.4f} m | {worst} | "

@@ -304,11 +304,11 @@ def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid
             want = min(max(math.ceil(opts.edge_samples / per_frame), opts.edge_frames), opts.edge_frames_max)
             idx = spread_indices(len(selected), max(want, len(idx)))
         chosen = [selected[i] for i in idx]
-        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion)
+        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew)
         if (line := describe_motion(used)) is not None:
             warnings.append(line)
         frames = edge_frames(run.rig, chosen, lid, use_motion=opts.ego_motion != "off",
-                             samples=[known.get(i) for i in idx])
+                             samples=[known.get(i) for i in idx], deskew=opts.deskew)
     by_frame = {id(x.frame): k for k, x in enumerate(inputs)}
     contours = {by_frame[id(f)]: ef.samples for f, ef in zip(chosen, frames, strict=True) if id(f) in by_frame}
     n_samples = sum(len(ef.samples) for ef in frames)

@@ -51,6 +51,7 @@ from calibbev.engine.evidence import (
     score_fitted,
     score_fixed,
 )
+from calibbev.engine.motion import deskewed_sweep
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.visibility import camera_points, hidden, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
@@ -163,12 +164,14 @@ def samples_in_view(rig: Rig, samples: LidarEdges, lid: str, min_depth: float = 
 
 
 def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = True,
-                samples: Sequence[LidarEdges | None] | None = None) -> list[EdgeFrame]:
+                samples: Sequence[LidarEdges | None] | None = None, deskew: bool = True) -> list[EdgeFrame]:
     """Edge frames of ``frames``: each sweep's edge samples (``samples``, where already computed) and returns, and
     each camera's edge map (undistorted image; the pyramid's crossing edges follow the LiDAR's spin axis at the
     rig's pose; the edges that persist at the same pixels through a moving log are the ego vehicle's and are left
     out, :mod:`calibbev.engine.visibility`), with the rig's motion to each camera's capture when ``use_motion`` and
-    the frame carries it."""
+    the frame carries it. With ``use_motion`` and ``deskew``, a sweep with per-point times whose frame carries the
+    rig's motion over it is first moved to its stamp through the prior extrinsic
+    (:func:`calibbev.engine.motion.deskewed_sweep`; its samples are then computed from the deskewed points)."""
     out = []
     base_T_lidar = rig.base_T(lid)
     images: dict[str, list[np.ndarray]] = {}
@@ -191,7 +194,10 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
             maps[cid] = edge_map(im, intr.K, axis, ignore=mask if mask is not None and mask.shape == im.shape[:2]
                                  else None)
         known = None if samples is None else samples[k]
-        cloud = f.clouds[lid].points[:, :3].astype(np.float32)
+        sweep = deskewed_sweep(f, lid, base_T_lidar) if use_motion and deskew else None
+        if sweep is not None:  # the points at the sweep's stamp (samples computed on the skewed sweep are not used)
+            known = lidar_edges(sweep.points, ring=sweep.ring)
+        cloud = (sweep if sweep is not None else f.clouds[lid]).points[:, :3].astype(np.float32)
         out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps, cloud=cloud))
         if use_motion:
             out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}

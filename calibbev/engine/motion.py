@@ -11,6 +11,14 @@ sweep is the step's screw scaled by ``-dt / (t_s - t_p)``.
 Frames whose cameras all fire within ``_AT_SWEEP_NS`` of the sweep need none. A registration that does not converge,
 or moves more than a vehicle can (``_MAX_SPEED_MPS``, ``_MAX_YAW_RATE``), gives no motion for that frame. Which
 source was used is counted per frame and reported in the result's warnings.
+
+A sweep with per-point times (``LidarSweep.time_ns``, a rolling sweep) is deskewed too (:func:`deskew`): each point
+is moved from its own instant to the sweep's stamp, ``p_lidar(t_s) = lidar_T_base · base(t_s)_T_base(t_p) ·
+base_T_lidar · p(t_p)``, through the prior extrinsic, at constant velocity over the sweep, with the rig's motion over
+the sweep (``frame.meta["sweep_motion"]``, :mod:`calibbev.data.ego_motion`) from the log's odometry, else from the
+same registration (the step to the previous sweep). The per-camera motion then takes the points from ``t_s`` to each
+camera. The registration itself runs on the sweeps as measured (both skewed alike at a steady speed, so the step
+between them is nearly unbiased; docs/RESULTS.md, "Ego-motion and surround timing").
 """
 
 from __future__ import annotations
@@ -20,8 +28,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from calibbev.data.ego_motion import META_KEY, PREVIOUS_SWEEP_KEY, motion_of
-from calibbev.data.frame import Frame
+from calibbev.data.ego_motion import (
+    META_KEY,
+    PREVIOUS_SWEEP_KEY,
+    SWEEP_MOTION_KEY,
+    motion_of,
+    sweep_motion_entry,
+    sweep_motion_of,
+)
+from calibbev.data.frame import Frame, LidarSweep
+from calibbev.errors import BadInputError, ShapeError
 from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_inverse
 
 _AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
@@ -45,13 +61,95 @@ def register_sweeps(previous: np.ndarray, current: np.ndarray) -> np.ndarray | N
     return np.asarray(r.T_target_source, np.float64)
 
 
-def scaled_motion(step: np.ndarray, fraction: float) -> np.ndarray:
+def scaled_motion(step: np.ndarray, fraction: float | np.ndarray) -> np.ndarray:
     """The screw ``step`` (4x4) scaled by ``fraction`` (rotation angle and translation scaled together: constant
-    velocity; exact for straight driving, first order in the yaw over the step otherwise)."""
-    out = np.eye(4)
-    out[:3, :3] = axis_angle_to_matrix(fraction * np.asarray(matrix_to_axis_angle(step[:3, :3]), np.float64))
-    out[:3, 3] = fraction * step[:3, 3]
+    velocity; exact for straight driving, first order in the yaw over the step otherwise): ``(4, 4)`` for a number,
+    ``(..., 4, 4)`` for an array of fractions."""
+    w = np.asarray(matrix_to_axis_angle(np.asarray(step, np.float64)[:3, :3]), np.float64)
+    f = np.asarray(fraction, np.float64)
+    out = np.zeros((*f.shape, 4, 4))
+    out[..., 3, 3] = 1.0
+    out[..., :3, :3] = axis_angle_to_matrix(f[..., None] * w) if f.ndim else axis_angle_to_matrix(float(f) * w)
+    out[..., :3, 3] = f[..., None] * step[:3, 3]
     return out
+
+
+def deskew(points: np.ndarray, time_ns: np.ndarray, base_T_lidar: np.ndarray, step: np.ndarray, step_dt_ns: int
+           ) -> np.ndarray:
+    """A sweep's points ``(P, >=3)`` (LiDAR frame, each at its instant ``t_s + time_ns (P,)``) moved to the stamp
+    ``t_s``: ``lidar_T_base · base(t_s)_T_base(t_p) · base_T_lidar · p``, with ``base(t_s + dt)_T_base(t_s) =
+    scaled_motion(step, dt / step_dt_ns)`` (``step`` = base(t_s + step_dt_ns)_T_base(t_s): constant velocity).
+    Returns the same shape and dtype, extra columns (intensity) unchanged."""
+    if len(points) != len(time_ns):
+        raise ShapeError(f"deskew: {len(points)} points and {len(time_ns)} times")
+    if step_dt_ns == 0:
+        raise BadInputError("deskew: the step's time (step_dt_ns) is 0")
+    L = np.asarray(base_T_lidar, np.float64)
+    p_b = points[:, :3].astype(np.float64) @ L[:3, :3].T + L[:3, 3]  # base(t_p)
+    M = scaled_motion(step, np.asarray(time_ns, np.float64) / float(step_dt_ns))  # P, 4, 4: base(t_p)_T_base(t_s)
+    # base(t_s)_T_base(t_p) = inverse(M): R_Mᵀ (p - t_M)
+    q = np.einsum("nji,nj->ni", M[:, :3, :3], p_b - M[:, :3, 3])
+    out = points.copy()
+    out[:, :3] = ((q - L[:3, 3]) @ L[:3, :3]).astype(points.dtype)  # lidar_T_base
+    return out
+
+
+def _times_span(frame: Frame, lid: str) -> np.ndarray | None:
+    """The sweep's per-point times when they spread over more than ``_AT_SWEEP_NS`` (a sweep worth deskewing)."""
+    c = frame.clouds.get(lid)
+    t = None if c is None else c.time_ns
+    if t is None or not t.size or int(t.max()) - int(t.min()) <= _AT_SWEEP_NS:
+        return None
+    return t
+
+
+class _Registration:
+    """The rig's step to the previous sweep, ``base(t_p)_T_base(t_s)`` by GICP through the prior extrinsic,
+    computed at most once per frame: ``(step, t_p - t_s)`` or the reason there is none."""
+
+    def __init__(self, frame: Frame, lid: str, base_T_lidar: np.ndarray) -> None:
+        self.frame, self.lid, self.base_T_lidar = frame, lid, base_T_lidar
+        self._out: tuple[np.ndarray, int] | str | None = None
+
+    def get(self) -> tuple[np.ndarray, int] | str:
+        if self._out is None:
+            self._out = self._run()
+        return self._out
+
+    def _run(self) -> tuple[np.ndarray, int] | str:
+        frame, lid = self.frame, self.lid
+        prev = (frame.meta or {}).get(PREVIOUS_SWEEP_KEY)
+        if prev is None or lid not in frame.clouds:
+            return "no_previous_sweep"
+        span = frame.timestamp_ns - prev.stamp_ns
+        if span <= 0:
+            return "no_previous_sweep"
+        lp_T_lc = register_sweeps(prev.points, frame.clouds[lid].points)
+        if lp_T_lc is None:
+            return "registration_failed"
+        step = self.base_T_lidar @ lp_T_lc @ se3_inverse(self.base_T_lidar)  # base(t_p)_T_base(t_s)
+        dt_s = span * 1e-9
+        yaw = float(np.linalg.norm(matrix_to_axis_angle(step[:3, :3])))
+        if np.linalg.norm(step[:3, 3]) > _MAX_SPEED_MPS * dt_s or yaw > _MAX_YAW_RATE * dt_s:
+            return "registration_failed"
+        return step, -span
+
+
+def _camera_motion(frame: Frame, reg: _Registration | None) -> tuple[dict[str, np.ndarray], str]:
+    offsets = {c: im.stamp_ns - frame.timestamp_ns for c, im in frame.images.items()}
+    if all(abs(dt) <= _AT_SWEEP_NS for dt in offsets.values()):
+        return {}, "at_sweep"
+    given = {c: m for c in frame.images if (m := motion_of(frame.meta, c)) is not None}
+    if given:
+        return given, "odometry"
+    if reg is None:
+        return {}, "no_odometry"
+    got = reg.get()
+    if isinstance(got, str):
+        return {}, got
+    step, d = got
+    # base(t_s + dt)_T_base(t_s): for dt = -span it is the step itself
+    return {c: scaled_motion(step, dt / d) for c, dt in offsets.items() if abs(dt) > _AT_SWEEP_NS}, "registration"
 
 
 def frame_motion(frame: Frame, lid: str, base_T_lidar: np.ndarray, register: bool = True
@@ -59,53 +157,64 @@ def frame_motion(frame: Frame, lid: str, base_T_lidar: np.ndarray, register: boo
     """``({camera: base(t_c)_T_base(t_s)}, source)`` for one frame; source is ``odometry``, ``registration``,
     ``at_sweep`` (no camera far from the sweep), ``no_odometry`` (and ``register`` false), ``no_previous_sweep`` or
     ``registration_failed``."""
-    offsets = {c: im.stamp_ns - frame.timestamp_ns for c, im in frame.images.items()}
-    if all(abs(dt) <= _AT_SWEEP_NS for dt in offsets.values()):
-        return {}, "at_sweep"
-    given = {c: m for c in frame.images if (m := motion_of(frame.meta, c)) is not None}
-    if given:
-        return given, "odometry"
-    if not register:
-        return {}, "no_odometry"
-    prev = (frame.meta or {}).get(PREVIOUS_SWEEP_KEY)
-    if prev is None or lid not in frame.clouds:
-        return {}, "no_previous_sweep"
-    span = frame.timestamp_ns - prev.stamp_ns
-    if span <= 0:
-        return {}, "no_previous_sweep"
-    lp_T_lc = register_sweeps(prev.points, frame.clouds[lid].points)
-    if lp_T_lc is None:
-        return {}, "registration_failed"
-    step = base_T_lidar @ lp_T_lc @ se3_inverse(base_T_lidar)  # base(t_p)_T_base(t_s)
-    dt_s = span * 1e-9
-    yaw = float(np.linalg.norm(matrix_to_axis_angle(step[:3, :3])))
-    if np.linalg.norm(step[:3, 3]) > _MAX_SPEED_MPS * dt_s or yaw > _MAX_YAW_RATE * dt_s:
-        return {}, "registration_failed"
-    # base(t_s + dt)_T_base(t_s): for dt = -span it is the step itself
-    return {c: scaled_motion(step, -dt / span) for c, dt in offsets.items() if abs(dt) > _AT_SWEEP_NS}, \
-        "registration"
+    return _camera_motion(frame, _Registration(frame, lid, base_T_lidar) if register else None)
 
 
-def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mode: str = "auto") -> Counter:
+def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mode: str = "auto",
+                deskew: bool = True) -> Counter:
     """Put each frame's motion in its ``meta["base_motion"]`` (registering sweeps where the log had no odometry and
-    ``mode`` is ``auto``); returns how many frames got it from which source (``off``: none counted)."""
+    ``mode`` is ``auto``) and, with ``deskew``, the rig's motion over each sweep with per-point times in its
+    ``meta["sweep_motion"]`` (from the odometry the reader put there, else from the same registration); returns how
+    many frames got the cameras' motion from which source (``off``: none counted), and ``deskewed`` /
+    ``not_deskewed``: the frames whose sweep has per-point times with / without the motion over it."""
     used: Counter = Counter()
     if mode == "off":
         return used
     for f in frames:
-        motion, source = frame_motion(f, lid, base_T_lidar, register=mode == "auto")
+        reg = _Registration(f, lid, base_T_lidar) if mode == "auto" else None
+        motion, source = _camera_motion(f, reg)
         used[source] += 1
         if motion and source == "registration":
             f.meta[META_KEY] = {c: m.tolist() for c, m in motion.items()}
+        if not deskew or _times_span(f, lid) is None:
+            continue
+        if sweep_motion_of(f.meta, lid) is None and reg is not None and not isinstance(got := reg.get(), str):
+            f.meta.setdefault(SWEEP_MOTION_KEY, {})[lid] = sweep_motion_entry(got[0], got[1], "registration")
+        used["deskewed" if sweep_motion_of(f.meta, lid) is not None else "not_deskewed"] += 1
     return used
 
 
-def describe(used: Counter) -> str | None:
-    """A warning line for the result, or None when every frame was captured at its sweep."""
-    if not used or set(used) == {"at_sweep"}:
+def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray) -> LidarSweep | None:
+    """The frame's sweep of ``lid`` moved to its stamp (:func:`deskew`), when it has per-point times and the frame
+    the rig's motion over it (``meta["sweep_motion"]``); None otherwise. Records ``meta["deskewed"][lid]``: the
+    points moved, the largest move (m) and the motion's source."""
+    t = _times_span(frame, lid)
+    got = sweep_motion_of(frame.meta, lid)
+    if t is None or got is None:
         return None
-    parts = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sorted(used.items()))
-    return f"ego-motion of the edge frames (cameras off the sweep's instant): {parts}"
+    step, d, source = got
+    sweep = frame.clouds[lid]
+    pts = deskew(sweep.points, t, base_T_lidar, step, d)
+    shift = float(np.linalg.norm(pts[:, :3] - sweep.points[:, :3], axis=1).max()) if len(pts) else 0.0
+    frame.meta.setdefault("deskewed", {})[lid] = {"points": len(pts), "max_shift_m": round(shift, 4),
+                                                  "source": source}
+    return LidarSweep(pts, sweep.stamp_ns, sweep.ring, np.zeros(len(pts), np.int64))
 
 
-__all__ = ["describe", "fill_motion", "frame_motion", "register_sweeps", "scaled_motion"]
+def describe(used: Counter) -> str | None:
+    """A warning line for the result, or None when every frame was captured at its sweep (and no sweep has
+    per-point times)."""
+    cams = {k: n for k, n in used.items() if k not in ("deskewed", "not_deskewed")}
+    sweeps = [f"{k.replace('_', ' ')} {used[k]}" for k in ("deskewed", "not_deskewed") if used.get(k)]
+    if not used or (set(cams) <= {"at_sweep"} and not sweeps):
+        return None
+    parts = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sorted(cams.items()))
+    line = f"ego-motion of the edge frames (cameras off the sweep's instant): {parts}"
+    if sweeps:
+        line += "; rolling sweeps (per-point times) " + ", ".join(sweeps) + \
+            (" (no motion over the sweep: its points stay at their own instants)" if used.get("not_deskewed") else "")
+    return line
+
+
+__all__ = ["describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
+           "scaled_motion"]

@@ -42,6 +42,10 @@ class CalibrationOptions(ConfigModel):
     # odometry, else registering each edge frame's sweep to the previous one; 'odometry' = only from odometry;
     # 'off' = cameras taken as captured at the sweep
     ego_motion: Literal["auto", "odometry", "off"] = "auto"
+    # a sweep with per-point times (a rolling sweep) is moved to its stamp before its edges are used, with the rig's
+    # motion over the sweep (from the same source as ego_motion; calibbev/engine/motion.py, deskew); off: its points
+    # are used as measured
+    deskew: bool = True
     min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     # a frame's network estimate whose correction of the prior lies beyond the checkpoint's training half-ranges

@@ -1,0 +1,223 @@
+"""Deskewing rolling sweeps: a known rolling motion undone to within the simulator's sector residual, the rig's motion
+over each sweep from the log's odometry and from registration (frame meta, counts, the result's ego-motion line),
+and the engine on a short rolling log with odometry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from calibbev import geometry as g
+from calibbev.data.ego_motion import SWEEP_MOTION_KEY, sweep_motion_of
+from calibbev.data.frame import LidarSweep
+from calibbev.data.mcap_frames import iter_frames
+from calibbev.data.mcap_log import open_log
+from calibbev.data.mcap_write import write_log
+from calibbev.engine.motion import describe, deskew, deskewed_sweep, fill_motion, scaled_motion
+from calibbev.errors import BadInputError, ShapeError
+from calibbev.geometry import axis_angle_to_matrix, se3_inverse
+from calibbev.rig import Rig
+from calibbev.sim.config import BeamPattern, SceneConfig, SimConfig
+from calibbev.sim.lidar import cast_lidar, cast_lidar_rolling
+from calibbev.sim.scene import StreetScene
+from calibbev.sim.simulate import simulate
+
+PERIOD_NS = 100_000_000
+SMALL_LIDAR = BeamPattern.uniform(16, -30, 10, 0.8)
+
+
+def _turning(start: np.ndarray, v: float = 12.0, w: float = 0.3):
+    """``world_T_rig(t)``: from ``start`` (the rig's pose at t = 0) on a circle at speed v, yaw rate w."""
+
+    def pose(t: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, w * t]))
+        T[:3, 3] = [v / w * math.sin(w * t), v / w * (1 - math.cos(w * t)), 0.0]
+        return start @ T
+
+    return pose
+
+
+def test_scaled_motion_takes_an_array_of_fractions():
+    step = _turning(np.eye(4))(-0.1)
+    f = np.array([0.0, 0.25, -1.0, 1.0])
+    many = scaled_motion(step, f)
+    assert many.shape == (4, 4, 4)
+    for k, x in enumerate(f):
+        np.testing.assert_allclose(many[k], scaled_motion(step, float(x)), atol=1e-12)
+
+
+def test_deskew_undoes_a_known_rolling_motion():
+    """A rolling sweep of a static street at 12 m/s while turning at 0.3 rad/s, deskewed with the rig's step over
+    the sweep at constant velocity: every point lands where the street is seen from the stamp's pose (within the
+    simulator's 1 cm sector residual plus the constant-velocity chord), and the deskewed sweep overlays the
+    non-rolling sweep cast at the stamp."""
+    rig = Rig.load("rigs/synthetic_surround6.json")
+    B = rig.base_T("lidar_top")
+    scene = StreetScene(4, SceneConfig(traffic_density=0.0, lead_car_prob=0.0), (10.0, 12.0))
+    pose = _turning(scene.trajectory.pose(0.0))
+    pat = SimConfig().lidar
+    ts = 0.0
+    roll = cast_lidar_rolling(scene, pose, B, pat, stamp_s=ts, period_ns=PERIOD_NS)
+    step = se3_inverse(pose(ts - 0.1)) @ pose(ts)  # base(t_s - T)_T_base(t_s)
+    fixed = deskew(roll.points, roll.time_ns, B, step, -PERIOD_NS)
+    assert fixed.dtype == np.float32 and np.array_equal(fixed[:, 3], roll.points[:, 3])
+    # where each return is (the pose it was cast from) seen from the LiDAR at the stamp
+    truth = np.empty((len(roll.points), 3))
+    for t_cast in np.unique(roll.cast_time_ns):
+        sel = roll.cast_time_ns == t_cast
+        s_T_c = se3_inverse(pose(ts) @ B) @ pose(ts + t_cast * 1e-9) @ B
+        truth[sel] = roll.points[sel, :3] @ s_T_c[:3, :3].T + s_T_c[:3, 3]
+    err = np.linalg.norm(fixed[:, :3] - truth, axis=1)
+    skew = np.linalg.norm(roll.points[:, :3] - truth, axis=1)
+    assert np.percentile(err, 99) < 0.015 and err.max() < 0.03, np.percentile(err, [50, 99, 100])
+    assert skew.max() > 1.0 and np.median(skew) > 0.3  # what was undone
+    # against the sweep a non-rolling LiDAR measures at the stamp: the deskewed points lie on its surfaces (the
+    # distance to the plane through the 8 nearest of its points; the two sample the surfaces at other places)
+    still = cast_lidar(scene, pose(ts) @ B, pat, time_s=ts).points[:, :3].astype(np.float64)
+    tree = cKDTree(still)
+
+    def to_surface(q: np.ndarray) -> np.ndarray:
+        q = q[np.linalg.norm(q, axis=1) < 25].astype(np.float64)  # where the sweep is dense enough to compare
+        d, idx = tree.query(q, k=8)
+        q, nb = q[d[:, -1] < 0.5], still[idx[d[:, -1] < 0.5]]
+        c = nb.mean(axis=1)
+        normal = np.linalg.eigh(np.einsum("nki,nkj->nij", nb - c[:, None], nb - c[:, None]))[1][:, :, 0]
+        return np.abs(np.einsum("ni,ni->n", q - c, normal))
+
+    d_fixed, d_skew = np.percentile(to_surface(fixed[:, :3]), 90), np.percentile(to_surface(roll.points[:, :3]), 90)
+    assert d_fixed < 0.02 and d_skew > 5 * d_fixed, (d_fixed, d_skew)
+
+
+def test_deskew_refuses_what_it_cannot_use():
+    pts = np.ones((3, 4), np.float32)
+    with pytest.raises(ShapeError, match="3 points and 2 times"):
+        deskew(pts, np.zeros(2, np.int64), np.eye(4), np.eye(4), -PERIOD_NS)
+    with pytest.raises(BadInputError, match="step_dt_ns"):
+        deskew(pts, np.zeros(3, np.int64), np.eye(4), np.eye(4), 0)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from tests.conftest import small_rig_dict
+
+    return Rig.parse(small_rig_dict())
+
+
+@pytest.fixture(scope="module")
+def rolling(rig):
+    cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth", rolling_sweep=True, speed_mps=(10.0, 10.5))
+    return list(simulate(rig, 4, 5, cfg))
+
+
+def _trajectory():
+    cfg = SimConfig(speed_mps=(10.0, 10.5))
+    return StreetScene(5, cfg.scene, cfg.speed_mps).trajectory  # the drive of the `rolling` frames
+
+
+def test_odometry_gives_each_rolling_sweep_the_motion_over_it(tmp_path, rig, rolling):
+    L = rig.base_T("lidar_top")
+    log = open_log(write_log(tmp_path / "odom.mcap", rig, rolling, odometry_frame="odom"))
+    got = list(iter_frames(log, rig))
+    assert len(got) == 4 and log.sync_report.frames_with_sweep_motion == 4
+    traj = _trajectory()
+    for gf in got:
+        step, d, source = sweep_motion_of(gf.meta, "lidar_top")
+        # the far end of the sweep: where it began (its first column, or the first that returned)
+        assert source == "odometry" and -PERIOD_NS <= d < -0.99 * PERIOD_NS
+        t = (gf.timestamp_ns - SimConfig().start_time_ns) * 1e-9
+        want = se3_inverse(traj.pose(t + d * 1e-9)) @ traj.pose(t)
+        np.testing.assert_allclose(step, want, atol=1e-5)
+    used = fill_motion(got, "lidar_top", L)
+    assert used == {"odometry": 4, "deskewed": 4}
+    line = describe(used)
+    assert line is not None and "odometry 4" in line and "deskewed 4" in line
+    sweep = deskewed_sweep(got[2], "lidar_top", L)
+    assert isinstance(sweep, LidarSweep) and len(sweep) == len(got[2].clouds["lidar_top"])
+    assert not sweep.time_ns.any()  # every point now at the stamp
+    rec = got[2].meta["deskewed"]["lidar_top"]
+    assert rec["source"] == "odometry" and rec["points"] == len(sweep) and 0.5 < rec["max_shift_m"] < 1.5
+    # off: nothing about the sweeps is counted; a sweep without times is not deskewed
+    assert fill_motion(got, "lidar_top", L, deskew=False) == {"odometry": 4}
+    plain = got[0]
+    plain.clouds["lidar_top"] = LidarSweep(plain.clouds["lidar_top"].points, plain.timestamp_ns)
+    assert deskewed_sweep(plain, "lidar_top", L) is None
+
+
+def test_registration_gives_the_motion_over_the_sweep_without_odometry(tmp_path, rig, rolling):
+    """Without /tf the step to the previous sweep (registered as measured: both skewed alike) deskews the sweep;
+    the first frame has no sweep before it and is not deskewed."""
+    L = rig.base_T("lidar_top")
+    got = list(iter_frames(open_log(write_log(tmp_path / "noodom.mcap", rig, rolling)), rig))
+    assert all(SWEEP_MOTION_KEY not in gf.meta for gf in got)
+    used = fill_motion(got, "lidar_top", L)
+    assert used == {"registration": 3, "no_previous_sweep": 1, "deskewed": 3, "not_deskewed": 1}
+    assert "not deskewed 1" in describe(used) and "its points stay at their own instants" in describe(used)
+    traj = _trajectory()
+    for gf in got[1:]:
+        step, d, source = sweep_motion_of(gf.meta, "lidar_top")
+        assert source == "registration" and d == -PERIOD_NS  # the step to the previous sweep
+        t = (gf.timestamp_ns - SimConfig().start_time_ns) * 1e-9
+        want = se3_inverse(traj.pose(t - 0.1)) @ traj.pose(t)
+        assert np.linalg.norm(step[:3, 3] - want[:3, 3]) < 0.05, (step[:3, 3], want[:3, 3])
+        assert g.rotation_geodesic_deg(step, want) < 0.2
+    bare = list(iter_frames(open_log(tmp_path / "noodom.mcap"), rig))
+    assert fill_motion(bare, "lidar_top", L, mode="odometry") == {"no_odometry": 4, "not_deskewed": 4}
+
+
+def test_a_rolling_sweep_is_deskewed_even_when_the_cameras_fire_at_its_stamp(tmp_path, rig):
+    cfg = SimConfig(lidar=SMALL_LIDAR, rolling_sweep=True, speed_mps=(10.0, 10.5))  # cameras at the stamp
+    frames = list(simulate(rig, 2, 6, cfg))
+    got = list(iter_frames(open_log(write_log(tmp_path / "s.mcap", rig, frames, odometry_frame="odom")), rig))
+    used = fill_motion(got, "lidar_top", rig.base_T("lidar_top"))
+    assert used == {"at_sweep": 2, "deskewed": 2}  # the sweep's start is in /tf even for the first frame
+    assert "deskewed 2" in describe(used)
+    assert describe(fill_motion(got, "lidar_top", rig.base_T("lidar_top"), deskew=False)) is None
+
+
+def test_deskewed_edge_frames_fit_the_true_rig_better(tmp_path, rig):
+    """The edge frames of a rolling, azimuth-triggered log at 10-12 m/s with odometry: with the sweeps deskewed the
+    edge cost at the true rig is lower, and the edge solution started there stays there; without, it walks off."""
+    from calibbev.edge_align import EdgeProblem
+    from calibbev.engine.edges import _views, edge_frames
+
+    cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=True, speed_mps=(10.0, 12.0))
+    path = write_log(tmp_path / "m.mcap", rig, simulate(rig, 4, 21, cfg), odometry_frame="odom")
+    frames = list(iter_frames(open_log(path), rig))
+    truth = rig.base_T("lidar_top")
+    cost, moved = {}, {}
+    for desk in (True, False):
+        efs = edge_frames(rig, frames, "lidar_top", deskew=desk)
+        views, _ = _views(rig, efs, [c.id for c in rig.cameras], truth)
+        prob = EdgeProblem(views)
+        c, n = prob.view_costs(truth, truth, 3.0)
+        cost[desk] = float(np.sum(c * n) / np.sum(n))
+        sol = prob.solve(truth).a_T_lidar
+        moved[desk] = (g.rotation_geodesic_deg(sol, truth), float(np.linalg.norm(sol[:3, 3] - truth[:3, 3])))
+    assert all("deskewed" in f.meta for f in frames)
+    assert cost[True] < 0.95 * cost[False], cost
+    assert moved[True][0] < 0.1 and moved[True][1] < 0.02, moved
+    assert moved[False][0] > 2 * moved[True][0] or moved[False][1] > 0.05, moved
+
+
+@pytest.mark.slow
+def test_the_engine_reports_deskewing_a_short_rolling_log(tmp_path, rig, tiny_checkpoint):
+    """calibrate() on a short rolling log with odometry: every edge frame is deskewed (the ego-motion line says so),
+    and the true rig is not moved away; with deskew off the line says nothing about the sweeps."""
+    from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
+
+    cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=True, speed_mps=(10.0, 10.5))
+    source = McapSource(path=write_log(tmp_path / "roll.mcap", rig, simulate(rig, 4, 21, cfg),
+                                       odometry_frame="odom"))
+    model = load_model(tiny_checkpoint)
+    opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, overlays=False)
+    for desk in (True, False):
+        (lr,) = calibrate(rig, source, opts.replace(deskew=desk), model=model).lidars
+        line = next(w for w in lr.warnings if w.startswith("ego-motion"))
+        assert "odometry 4" in line and (("rolling sweeps (per-point times) deskewed 4" in line) == desk), line
+        T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
+        assert lr.verdict != "calibrated" or (g.rotation_geodesic_deg(T, truth) <= 0.4
+                                              and np.linalg.norm(T[:3, 3] - truth[:3, 3]) <= 0.05)
