@@ -2,7 +2,7 @@
 ``calibrate`` users run, from the dataset's calibration and from priors perturbed around it.
 
     python bench/real.py [--real-data ../shared/data/real] [--draws 5] [--perturb 1,2,5] [--out real.json]
-        [--only kitti_raw,dgp_scene_02,...]
+        [--only kitti_raw,dgp_scene_02,...] [--network]
 
 Each set is turned into the project's own input first: a time-stamped sequence into an MCAP log written by the
 project's writer (``calibbev.data.mcap_write``), a set without times into a frame folder
@@ -11,6 +11,11 @@ default ``CalibrationOptions`` (only ``overlays`` off). Frames of a set whose ca
 frame 000000, the OpenCalib tools' samples) are separate sets. Priors: the dataset's calibration, then k° / k·0.05 m
 in random directions (seeded) for each k of ``--perturb``, ``--draws`` each. Errors are against the dataset's
 calibration (itself good to a few tenths of a degree). docs/RESULTS.md, "Real data", keeps the table.
+
+``--network`` measures the network alone, the coarse stage that must bring a prior into the edge stage's basin:
+``edge_align`` and ``per_camera`` off, and the table counts the draws whose network aggregate
+(``network_rig_T_lidar``) lands within ``BASIN`` (5° / 0.25 m) of the dataset's calibration, with its median error
+(docs/MODEL_CARD.md, "Real data"; ``--perturb 10`` is issue 17's 10° / 0.5 m).
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 
 from decision import covered, err, perturb, wrong  # noqa: E402  (a sibling benchmark's helpers)
+
+BASIN = (5.0, 0.25)  # the edge stage's basin (docs/RESULTS.md): where the network has to land a prior
 
 
 def _kitti_raw(real: Path) -> list:
@@ -123,6 +130,8 @@ def main() -> None:
     ap.add_argument("--perturb", default="1,2,5")
     ap.add_argument("--only", help=f"comma-separated subset of {', '.join(SETS)}")
     ap.add_argument("--out")
+    ap.add_argument("--network", action="store_true",
+                    help="the network's aggregate alone (edge alignment off): how often it lands in the basin")
     args = ap.parse_args()
     real = Path(args.real_data)
     if not real.is_dir():
@@ -131,7 +140,7 @@ def main() -> None:
     from calibbev.engine import CalibrationOptions, calibrate, load_model
 
     model = load_model()
-    opts = CalibrationOptions(overlays=False)
+    opts = CalibrationOptions(overlays=False, **({"edge_align": False, "per_camera": False} if args.network else {}))
     levels = [0.0] + [float(x) for x in args.perturb.split(",")]
     runs = []
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -154,10 +163,15 @@ def main() -> None:
                                "bound_trans_m": u.bound_trans_m, "frames": res.frames_total,
                                "seconds": time.perf_counter() - t0, "reason": lr.verdict_reason,
                                "cameras": {c.camera_id: c.status for c in lr.cameras}}
+                        if lr.network_rig_T_lidar is not None:
+                            en = err(np.array(lr.network_rig_T_lidar), gt)
+                            run.update(network_rot_deg=en[0], network_trans_m=en[1],
+                                       network_in_basin=en[0] <= BASIN[0] and en[1] <= BASIN[1],
+                                       frames_out_of_range=lr.frames_out_of_range)
                         runs.append(run)
                         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()}),
                               file=sys.stderr, flush=True)
-    print(table(runs))
+    print(network_table(runs) if args.network else table(runs))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
 
@@ -179,6 +193,30 @@ def table(runs: list[dict]) -> str:
                 f"{sum(r['drift'] for r in rs)} | {med['prior_rot_deg']:.2f}° / {med['prior_trans_m']:.3f} m | "
                 f"{med['error_rot_deg']:.2f}° / {med['error_trans_m']:.3f} m | {sum(cov)}/{len(cov)} | "
                 f"{rs[0]['frames']} | {med['seconds']:.1f} |")
+    return "\n".join(rows)
+
+
+def network_table(runs: list[dict]) -> str:
+    """The network alone: per set and prior, the draws whose aggregate lands in the basin, and its median error."""
+    rows = ["| set | prior | runs | network in basin (≤ 5° / 0.25 m) | prior error (median) | network error (median) "
+            "| network error (best) | frames out of range | frames | s per run |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in dict.fromkeys(r["set"] for r in runs):
+        for deg in dict.fromkeys(r["perturb_deg"] for r in runs if r["set"] == name):
+            rs = [r for r in runs if r["set"] == name and r["perturb_deg"] == deg and "network_rot_deg" in r]
+            if not rs:
+                continue
+            med = {k: float(np.median([r[k] for r in rs])) for k in ("prior_rot_deg", "prior_trans_m",
+                                                                       "network_rot_deg", "network_trans_m",
+                                                                       "seconds")}
+            best = min(rs, key=lambda r: r["network_rot_deg"])
+            rows.append(
+                f"| {name} | {'dataset calibration' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | "
+                f"{sum(r['network_in_basin'] for r in rs)} | "
+                f"{med['prior_rot_deg']:.2f}° / {med['prior_trans_m']:.3f} m | "
+                f"{med['network_rot_deg']:.2f}° / {med['network_trans_m']:.3f} m | "
+                f"{best['network_rot_deg']:.2f}° / {best['network_trans_m']:.3f} m | "
+                f"{sum(r['frames_out_of_range'] for r in rs)} | {rs[0]['frames']} | {med['seconds']:.1f} |")
     return "\n".join(rows)
 
 

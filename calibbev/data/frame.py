@@ -46,6 +46,15 @@ class CameraImage:
 MAX_POINT_TIME_NS = 2_000_000_000
 
 
+def _check_per_point(name: str, a: object, n: int, each: str, what: str) -> None:
+    """A per-point column of a sweep: a ``(n,)`` integer array, or a ShapeError naming ``name``."""
+    if not isinstance(a, np.ndarray) or a.ndim != 1 or a.shape[0] != n:
+        got = a.shape if isinstance(a, np.ndarray) else type(a).__name__
+        raise ShapeError(f"{name} must be a ({n},) array, {each}, got {got}")
+    if a.dtype.kind not in "iu":
+        raise ShapeError(f"{name} must be an integer array ({what}), got dtype {a.dtype}")
+
+
 @dataclass
 class LidarSweep:
     """A point cloud ``(P, 4) float32`` = (x, y, z, intensity) in the LiDAR's own frame, with its stamp (ns), and,
@@ -74,20 +83,12 @@ class LidarSweep:
             raise BadInputError("points contain NaN or infinite values")
         r = self.ring
         if r is not None:
-            if not isinstance(r, np.ndarray) or r.ndim != 1 or r.shape[0] != p.shape[0]:
-                got = r.shape if isinstance(r, np.ndarray) else type(r).__name__
-                raise ShapeError(f"ring must be a ({p.shape[0]},) array, one index per point, got {got}")
-            if r.dtype.kind not in "iu":
-                raise ShapeError(f"ring must be an integer array (a laser index per point), got dtype {r.dtype}")
+            _check_per_point("ring", r, p.shape[0], "one index per point", "a laser index per point")
             if r.size and int(r.min()) < 0:
                 raise BadInputError(f"ring indices must be >= 0, got {int(r.min())}")
         t = self.time_ns
         if t is not None:
-            if not isinstance(t, np.ndarray) or t.ndim != 1 or t.shape[0] != p.shape[0]:
-                got = t.shape if isinstance(t, np.ndarray) else type(t).__name__
-                raise ShapeError(f"time_ns must be a ({p.shape[0]},) array, one time per point, got {got}")
-            if t.dtype.kind not in "iu":
-                raise ShapeError(f"time_ns must be an integer array (ns from the sweep's stamp), got dtype {t.dtype}")
+            _check_per_point("time_ns", t, p.shape[0], "one time per point", "ns from the sweep's stamp")
             if t.size and max(abs(int(t.min())), abs(int(t.max()))) > MAX_POINT_TIME_NS:
                 raise BadInputError(
                     f"time_ns must be offsets from the sweep's stamp within ±{MAX_POINT_TIME_NS / 1e9:g} s, got "
