@@ -1086,6 +1086,7 @@ class EdgeProblem:
     def __init__(self, views: Sequence[View]) -> None:
         self._stack = _Stack(views)
         self.views = self._stack.views
+        self._inside_cache: dict[tuple, np.ndarray] = {}  # view_costs: the samples in view at a reference
         self._levels: dict[int, _Stack] = {1: self._stack}
 
     def _at(self, reduce: int) -> _Stack:
@@ -1115,14 +1116,26 @@ class EdgeProblem:
         ``focal_scale``), and the sample count per view ``(V,)``.
 
         Each view's samples are those in view at ``reference`` (the same set for every pose scored against that
-        reference, so costs of different poses compare pairwise); a sample a pose moves out of view costs 1, the
-        cost of a sample on no edge. Views with no sample in view at ``reference`` get cost 1 and count 0.
+        reference, so costs of different poses compare pairwise); a sample a pose moves out of view costs what the
+        robust cost gives it there (up to 1, the cost of a sample on no edge). ``reference`` may be several poses
+        ``(K, 4, 4)``: the samples in view at every one of them, so that no pose among them is charged for the
+        samples another one moves out of the image (a short image: 5° of pitch moves a sixth of a KITTI frame's rows).
+        Views with no sample in view at ``reference`` get cost 1 and count 0.
         """
         st = self._stack
         st.use = None
         st._set(np.ones(len(st.all_p), bool))
         st.scale = 1.0
-        inside_ref = st.evaluate(np.asarray(reference, np.float64), tau, min_depth, False)[2]
+        refs = np.asarray(reference, np.float64).reshape(-1, 4, 4)
+        key = (refs.tobytes(), float(tau), float(min_depth))
+        inside_ref = self._inside_cache.get(key)
+        if inside_ref is None:  # the same reference scores every candidate and every step of a profile
+            inside_ref = st.evaluate(refs[0], tau, min_depth, False)[2].copy()
+            for R in refs[1:]:
+                inside_ref &= st.evaluate(R, tau, min_depth, False)[2]
+            if len(self._inside_cache) >= 8:
+                self._inside_cache.clear()
+            self._inside_cache[key] = inside_ref
         st.scale = float(focal_scale)
         try:
             rho = st.evaluate(np.asarray(a_T_lidar, np.float64), tau, min_depth, False)[0]

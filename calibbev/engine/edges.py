@@ -92,6 +92,9 @@ _TEXTURE_GAIN = 1.05
 _TEXTURE_PROBE_DEG = 0.5
 _CAMERA = AlignConfig(taus_px=(24.0, 6.0, 1.5), rotation_only=True, focal=True)
 _CAMERA_SEARCH = _CAMERA.replace(starts_deg=5.0)
+# the candidates whose in-view samples bound the common scoring set (farther ones are scored on it too, but do not
+# shrink it: a pose 180° off sees other samples altogether)
+_SCORING_REACH = (10.0, 1.0)
 _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
 _MIN_CAMERA_SAMPLES = 50  # fewer edge samples of a camera alone: its own estimate is not computed
 
@@ -441,11 +444,17 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
                if not _far(a.a_T_lidar, b.a_T_lidar, opts.edge_agree_deg, opts.edge_agree_m)),
               default=(0.0, 0.0))
 
-    # 2. candidates scored on held-out frames
-    cands: list[Candidate] = [score_fixed(problem, "prior", prior, prior, tau),
-                              score_fixed(problem, "network", pose_net, prior, tau)]
-    cands += [score_fitted(problem, f"edges from {name}", r.a_T_lidar, prior, tau, fold) for name, r in distinct]
-    cands.append(score_fitted(problem, "edges from the prior, rotation only", rot_only.a_T_lidar, prior, tau, fold,
+    # 2. candidates scored on held-out frames, all on the samples in view at the prior and at every candidate
+    # within reach (_SCORING_REACH): a sample one pose moves out of the image would otherwise count against it and
+    # not against the pose the set was chosen at, which favours the prior over a correct candidate a few degrees away
+    ref = np.stack([prior] + [T for T in [pose_net] + [r.a_T_lidar for _, r in distinct] + [rot_only.a_T_lidar]
+                              if not _far(T, prior, *_SCORING_REACH)])
+    counts = problem.view_costs(prior, ref, tau)[1]
+    scored_frames, samples = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0}), int(counts.sum())
+    cands: list[Candidate] = [score_fixed(problem, "prior", prior, ref, tau),
+                              score_fixed(problem, "network", pose_net, ref, tau)]
+    cands += [score_fitted(problem, f"edges from {name}", r.a_T_lidar, ref, tau, fold) for name, r in distinct]
+    cands.append(score_fitted(problem, "edges from the prior, rotation only", rot_only.a_T_lidar, ref, tau, fold,
                               rotation_only=True))
     base = cands[0]
     unit_of = units.unit_of
@@ -461,7 +470,7 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
 
     def profile(c: Candidate) -> tuple[float, float]:
         if c.bound is None:
-            c.bound = profile_bound(problem, c.pose, c.costs, prior, counts, unit_of, tau, opts.evidence_alpha,
+            c.bound = profile_bound(problem, c.pose, c.costs, ref, counts, unit_of, tau, opts.evidence_alpha,
                                     opts.evidence_min_gain, translation=not c.rotation_only)
         return c.bound
 

@@ -67,8 +67,9 @@ def test_result_is_consistent_and_complete(rig, frames, model, tmp_path):
     assert stages[-1] == ("done", 1.0) and {"inference", "edge_align"} <= {s for s, _ in stages}
     assert {"read_s", "inference_s", "total_s"} <= set(res.timings_s)
     json.loads(res.model_dump_json())  # serialisable
-    # four frames are too few to decide: nothing to apply
-    assert lr.verdict == "inconclusive"
+    # four frames are fewer than the paired test needs, but 24 views of six cameras are enough: the true rig is
+    # confirmed over views, and a confirmed rig has nothing to apply
+    assert lr.verdict == "confirmed" and lr.evidence.unit == "view", lr.verdict_reason
     with pytest.raises(ConflictError, match="nothing to apply"):
         apply_result(rig, res)
 
@@ -169,8 +170,8 @@ def test_calibrate_and_export_cli(rig, frames, tiny_rig_path, tiny_checkpoint, t
 
     assert messages(tmp_path / "review.mcap") == messages(out / "overlays" / "review.mcap")
     exported = tmp_path / "rig.json"
-    # three frames cannot decide: the result keeps the prior and there is nothing to export
-    assert res["lidars"][0]["verdict"] == "inconclusive"
+    # three frames are decided over the cameras' views: the true rig is confirmed, and there is nothing to export
+    assert res["lidars"][0]["verdict"] == "confirmed" and res["lidars"][0]["evidence"]["unit"] == "view"
     assert main(["export", "--result", str(out / "result.json"), "--rig", str(tiny_rig_path), "--format",
                  "calibbev", "--out", str(exported)]) == 2
     assert "nothing to apply" in capsys.readouterr().err and not exported.exists()
@@ -280,10 +281,12 @@ def test_the_evidence_is_consistent(rig, from_drift):
 
 
 def test_too_few_frames_are_inconclusive_and_keep_the_prior(rig, frames, model):
+    """One frame of six cameras is six views, fewer than the paired test needs (seven frames, or as many views)."""
     prior = _perturbed(rig, 1.5, 0.06)
-    res = calibrate(prior, frames[:4], FAST, model=model)
+    res = calibrate(prior, frames[:1], FAST, model=model)
     (lr,) = res.lidars
-    assert lr.verdict == "inconclusive" and "4 frames" in lr.verdict_reason and lr.evidence is None
+    assert lr.verdict == "inconclusive" and "1 frame (6 views)" in lr.verdict_reason and lr.evidence is None, \
+        lr.verdict_reason
     np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"))
     assert not lr.drift and lr.delta_from_prior.rot_deg == 0.0
     assert lr.network_rig_T_lidar is not None and any(w.startswith("inconclusive") for w in lr.warnings)
