@@ -14,6 +14,7 @@ from calibbev.edge_align import (
     AlignConfig,
     EdgeConfig,
     EdgeMap,
+    EdgeProblem,
     LidarEdges,
     View,
     _exp,
@@ -345,3 +346,23 @@ def test_more_search_seeds_never_end_worse(sim):
     assert four.cost < four.cost_start
     rot, _ = residuals(four.a_T_lidar[None], gt)
     assert rot[0] < 0.3, rot
+
+
+def test_view_costs_on_several_references_use_the_samples_in_view_at_all_of_them():
+    """Scoring against several reference poses takes the samples inside the image at every one of them (so no pose
+    among them is charged for the samples another moves out), whatever their order, and the cached set of one
+    reference is not handed to another."""
+    v = _blocks_view(5)
+    A = np.eye(4)
+    B = g.make_se3(g.euler_zyx_to_matrix(np.radians([9.0, 0.0, 0.0])), np.zeros(3))  # moves samples out sideways
+    X = g.make_se3(g.euler_zyx_to_matrix(np.radians([2.0, 1.0, 0.0])), np.array([0.05, 0.0, 0.0]))
+    st = _Stack([v])
+    in_a, in_b = st.evaluate(A, 3.0, 0.5, False)[2], st.evaluate(B, 3.0, 0.5, False)[2]
+    rho_x = st.evaluate(X, 3.0, 0.5, False)[0]
+    both = in_a & in_b
+    assert 0 < both.sum() < min(in_a.sum(), in_b.sum())  # the case is a real one: each pose loses some samples
+    prob = EdgeProblem([v])
+    for ref, mask in ((A, in_a), (np.stack([A, B]), both), (np.stack([B, A]), both), (B, in_b)):
+        cost, n = prob.view_costs(X, ref, 3.0)
+        assert n[0] == mask.sum()
+        assert cost[0] == pytest.approx(rho_x[mask].mean(), rel=1e-9)
