@@ -444,10 +444,12 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
                if not _far(a.a_T_lidar, b.a_T_lidar, opts.edge_agree_deg, opts.edge_agree_m)),
               default=(0.0, 0.0))
 
-    # 2. candidates scored on held-out frames, all on the samples in view at the prior and at every candidate
+    # 2. candidates scored on held-out frames, all on the samples in view at the prior and at every edge solution
     # within reach (_SCORING_REACH): a sample one pose moves out of the image would otherwise count against it and
-    # not against the pose the set was chosen at, which favours the prior over a correct candidate a few degrees away
-    ref = np.stack([prior] + [T for T in [pose_net] + [r.a_T_lidar for _, r in distinct] + [rot_only.a_T_lidar]
+    # not against the pose the set was chosen at, which favours the prior over a correct candidate a few degrees away.
+    # The network's estimate does not shrink the set (each intersection costs samples, so power; a network estimate
+    # worth having has an edge solution next to it)
+    ref = np.stack([prior] + [T for T in [r.a_T_lidar for _, r in distinct] + [rot_only.a_T_lidar]
                               if not _far(T, prior, *_SCORING_REACH)])
     counts = problem.view_costs(prior, ref, tau)[1]
     scored_frames, samples = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0}), int(counts.sum())
