@@ -159,7 +159,8 @@ class LidarResult(_Model):
     frames_used: int
     frames_rejected: int
     frames_out_of_range: int = Field(0, description="frames whose network estimate corrected the prior by more than "
-                                                    "the checkpoint was trained for: not used")
+                                                    "the checkpoint was trained for, or by more than the options' "
+                                                    "network_max_correction (30° / 2 m): not used")
     cameras: list[CameraDiagnostics]
     verdict: Verdict | None = Field(None, description="calibrated: moved, and the held-out evidence says the new pose "
                                                       "is better; confirmed: the prior is returned and the data "

@@ -14,7 +14,7 @@ from calibbev.aggregate import bootstrap_interval, median_pose, robust_aggregate
 from calibbev.data.perturb import Protocol, range_excess
 from calibbev.engine.inference import FrameInput, LoadedModel
 from calibbev.engine.options import CalibrationOptions
-from calibbev.geometry import se3_inverse
+from calibbev.geometry import rotation_geodesic_deg, se3_inverse
 from calibbev.results import Interval, Uncertainty
 
 
@@ -57,18 +57,38 @@ def own_estimates(per_camera: dict[int, np.ndarray], inputs: list[FrameInput], c
 def in_trained_range(lm: LoadedModel, inputs: list[FrameInput], estimates: np.ndarray, opts: CalibrationOptions
                      ) -> np.ndarray:
     """Per frame ``(N,)`` bool: its network estimate ``estimates[i] (4, 4)`` corrects the prior by no more than the
-    checkpoint's training half-ranges widened by ``opts.network_range_margin``. The correction is measured as the
-    training protocols draw it: the perturbation ``P = inv(Δ_vol)`` in the volume frame, ``Δ_vol = vol_T_rig @ est @
-    inv(init) @ inv(vol_T_rig)`` (calibbev.data.perturb). All true without a known range or with the check off."""
+    checkpoint's training half-ranges widened by ``opts.network_range_margin``, and by no more than
+    ``opts.network_max_correction_deg`` / ``_m`` (geodesic rotation and translation distance from the prior in the
+    rig frame). The trained range is measured as the training protocols draw it: the perturbation ``P = inv(Δ_vol)``
+    in the volume frame, ``Δ_vol = vol_T_rig @ est @ inv(init) @ inv(vol_T_rig)`` (calibbev.data.perturb). A check
+    whose limit is None (or, for the trained range, a checkpoint that does not know its range) passes every frame."""
     n = len(estimates)
-    if lm.trained is None or opts.network_range_margin is None:
-        return np.ones(n, bool)
     out = np.ones(n, bool)
+    check_range = lm.trained is not None and opts.network_range_margin is not None
+    cap_deg, cap_m = opts.network_max_correction_deg, opts.network_max_correction_m
     for i, x in enumerate(inputs[:n]):
-        v_T_r = x.sample.vol_T_rig
-        delta = v_T_r @ estimates[i] @ se3_inverse(x.sample.rig_T_lidar_init) @ se3_inverse(v_T_r)
-        out[i] = range_excess(lm.trained, se3_inverse(delta), opts.network_range_margin) <= 1.0
+        init = x.sample.rig_T_lidar_init
+        if check_range:
+            v_T_r = x.sample.vol_T_rig
+            delta = v_T_r @ estimates[i] @ se3_inverse(init) @ se3_inverse(v_T_r)
+            out[i] = range_excess(lm.trained, se3_inverse(delta), opts.network_range_margin) <= 1.0
+        if cap_deg is not None and rotation_geodesic_deg(estimates[i], init) > cap_deg:
+            out[i] = False
+        if cap_m is not None and float(np.linalg.norm(estimates[i][:3, 3] - init[:3, 3])) > cap_m:
+            out[i] = False
     return out
+
+
+def range_words(lm: LoadedModel, opts: CalibrationOptions) -> str:
+    """The limits :func:`in_trained_range` applied, in words."""
+    parts = []
+    if lm.trained is not None and opts.network_range_margin is not None:
+        parts.append(f"the checkpoint was trained for ({trained_words(lm.trained)})")
+    caps = [f"{v:g}{u}" for v, u in ((opts.network_max_correction_deg, "°"), (opts.network_max_correction_m, " m"))
+            if v is not None]
+    if caps:
+        parts.append(" / ".join(caps) + " (network_max_correction)")
+    return " or ".join(parts)
 
 
 def trained_words(p: Protocol) -> str:

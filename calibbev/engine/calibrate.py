@@ -25,7 +25,7 @@ import numpy as np
 from calibbev.aggregate import residuals
 from calibbev.data.frame import Frame
 from calibbev.edge_align import LidarEdges
-from calibbev.engine.aggregation import aggregate_frames, in_trained_range, own_estimates, trained_words
+from calibbev.engine.aggregation import aggregate_frames, in_trained_range, own_estimates, range_words
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
 from calibbev.engine.contract import ModelHandle
 from calibbev.engine.edges import (
@@ -198,9 +198,8 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
             agg.used, agg.warnings = 0, []
     out_of_range = int((~inside).sum())
     if out_of_range:
-        assert run.lm.trained is not None
         warnings.append(f"the network's estimate of {out_of_range} of {len(inside)} frames corrects the prior by more "
-                        f"than the checkpoint was trained for ({trained_words(run.lm.trained)}): not used"
+                        f"than {range_words(run.lm, run.opts)}: not used"
                         + ("; the prior stands in for it" if not inside.any() else ""))
     warnings += agg.warnings
     outcome = _decide(run, edges, agg.pose, prior)

@@ -52,6 +52,12 @@ class CalibrationOptions(ConfigModel):
     # (its protocol, calibbev.data.perturb) by more than this fraction is not used (never a flip the network was not
     # trained to make); None: every estimate is used
     network_range_margin: float | None = Field(0.25, ge=0)
+    # ... and whatever the checkpoint was trained on, an estimate that corrects the prior by more than this rotation
+    # (geodesic, degrees) or translation (metres) is not used either: a fleet rig's specification is not 30° or 2 m
+    # off, and a checkpoint trained for full turns (planar360, in the shipped 'mix') would otherwise offer a flip on
+    # every real log it does not understand (docs/MODEL_CARD.md, "Real data"); None: no such cap
+    network_max_correction_deg: float | None = Field(30.0, gt=0)
+    network_max_correction_m: float | None = Field(2.0, gt=0)
     per_camera_frames: int = Field(8, ge=1)  # frames used for the per-camera estimates and image scores
     # Edge alignment (calibbev.edge_align) and the decision by evidence (calibbev.engine.edges, docs/RESULTS.md)
     edge_align: bool = True  # off: nothing scores the candidates, the prior is returned (inconclusive)

@@ -66,9 +66,28 @@ def test_the_engine_keeps_a_frame_only_when_its_correction_was_in_the_trained_ra
     np.testing.assert_allclose(est[0], truth, atol=1e-9)
     drift = Protocol("drift", (3.0, 3.0, 3.0), (0.2, 0.2, 0.2))
     lm = SimpleNamespace(trained=drift)
-    opts = CalibrationOptions(network_range_margin=1.0)
+    opts = CalibrationOptions(network_range_margin=1.0, network_max_correction_deg=None, network_max_correction_m=None)
     got = in_trained_range(lm, inputs, np.stack(est), opts)  # type: ignore[arg-type]
     want = np.array([range_excess(drift, p, margin=1.0) <= 1.0 for p in P])
     assert got.tolist() == want.tolist() and 0 < want.sum() < len(P)
     assert in_trained_range(lm, inputs, np.stack(est), opts.replace(network_range_margin=None)).all()  # type: ignore
     assert in_trained_range(SimpleNamespace(trained=None), inputs, np.stack(est), opts).all()  # type: ignore
+
+
+def test_a_correction_beyond_the_cap_is_not_used_whatever_the_checkpoint_was_trained_for():
+    """A checkpoint trained for full turns (the trained range allows a flip) and estimates that correct the prior by a
+    known rotation or translation: the cap alone decides, by the geodesic angle and the translation distance."""
+    init = g.make_se3(np.asarray(g.euler_zyx_to_matrix(np.radians([0.0, 0.0, 0.0]))), np.array([0.0, 0.0, 1.8]))
+    v_T_r = g.vol_T_rig((0.0, 0.0, 1.5))
+    inputs, est, want = [], [], []
+    for yaw, dx in ((10.0, 0.0), (29.0, 1.9), (31.0, 0.0), (170.0, 0.0), (0.0, 2.1), (5.0, -2.5)):
+        R = np.asarray(g.axis_angle_to_matrix(np.radians([0.0, 0.0, yaw])))  # about the rig's vertical
+        est.append(g.make_se3(R, init[:3, 3] + [dx, 0.0, 0.0]))
+        inputs.append(SimpleNamespace(sample=SimpleNamespace(vol_T_rig=v_T_r, rig_T_lidar_init=init)))
+        want.append(yaw <= 30.0 and abs(dx) <= 2.0)
+    lm = SimpleNamespace(trained=Protocol("full turns", (20.0, 180.0, 20.0), (10.0, 10.0, 10.0)))
+    got = in_trained_range(lm, inputs, np.stack(est), CalibrationOptions())  # type: ignore[arg-type]
+    assert got.tolist() == want == [True, True, False, False, False, False]
+    # the flip is inside what the checkpoint was trained for: without the cap it is used
+    off = CalibrationOptions(network_max_correction_deg=None, network_max_correction_m=None)
+    assert in_trained_range(lm, inputs, np.stack(est), off).tolist() == [True, True, True, True, True, True]  # type: ignore
