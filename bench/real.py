@@ -176,23 +176,32 @@ def main() -> None:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
 
 
+def _groups(runs: list[dict]):
+    """``(set, perturbation, runs, the prior's words)`` for each set and prior level, in the order they ran."""
+    for name in dict.fromkeys(r["set"] for r in runs):
+        for deg in dict.fromkeys(r["perturb_deg"] for r in runs if r["set"] == name):
+            rs = [r for r in runs if r["set"] == name and r["perturb_deg"] == deg]
+            yield name, rs, "dataset calibration" if deg == 0 else f"{deg:g}° / {deg * 0.05:.2f} m"
+
+
+def _medians(rs: list[dict], *keys: str) -> dict[str, float]:
+    return {k: float(np.median([r[k] for r in rs])) for k in keys}
+
+
 def table(runs: list[dict]) -> str:
     rows = ["| set | prior | runs | calibrated | confirmed | inconclusive | wrong | drift | prior error (median) | "
             "result error (median) | bound covers | frames | s per run |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name in dict.fromkeys(r["set"] for r in runs):
-        for deg in dict.fromkeys(r["perturb_deg"] for r in runs if r["set"] == name):
-            rs = [r for r in runs if r["set"] == name and r["perturb_deg"] == deg]
-            n = {v: sum(r["verdict"] == v for r in rs) for v in ("calibrated", "confirmed", "inconclusive")}
-            cov = [c for c in (covered(r) for r in rs) if c is not None]
-            med = {k: float(np.median([r[k] for r in rs])) for k in ("prior_rot_deg", "prior_trans_m",
-                                                                       "error_rot_deg", "error_trans_m", "seconds")}
-            rows.append(
-                f"| {name} | {'dataset calibration' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | "
-                f"{n['calibrated']} | {n['confirmed']} | {n['inconclusive']} | {sum(wrong(r) for r in rs)} | "
-                f"{sum(r['drift'] for r in rs)} | {med['prior_rot_deg']:.2f}° / {med['prior_trans_m']:.3f} m | "
-                f"{med['error_rot_deg']:.2f}° / {med['error_trans_m']:.3f} m | {sum(cov)}/{len(cov)} | "
-                f"{rs[0]['frames']} | {med['seconds']:.1f} |")
+    for name, rs, prior in _groups(runs):
+        n = {v: sum(r["verdict"] == v for r in rs) for v in ("calibrated", "confirmed", "inconclusive")}
+        cov = [c for c in (covered(r) for r in rs) if c is not None]
+        med = _medians(rs, "prior_rot_deg", "prior_trans_m", "error_rot_deg", "error_trans_m", "seconds")
+        rows.append(
+            f"| {name} | {prior} | {len(rs)} | "
+            f"{n['calibrated']} | {n['confirmed']} | {n['inconclusive']} | {sum(wrong(r) for r in rs)} | "
+            f"{sum(r['drift'] for r in rs)} | {med['prior_rot_deg']:.2f}° / {med['prior_trans_m']:.3f} m | "
+            f"{med['error_rot_deg']:.2f}° / {med['error_trans_m']:.3f} m | {sum(cov)}/{len(cov)} | "
+            f"{rs[0]['frames']} | {med['seconds']:.1f} |")
     return "\n".join(rows)
 
 
@@ -201,22 +210,15 @@ def network_table(runs: list[dict]) -> str:
     rows = ["| set | prior | runs | network in basin (≤ 5° / 0.25 m) | prior error (median) | network error (median) "
             "| network error (best) | frames out of range | frames | s per run |",
             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name in dict.fromkeys(r["set"] for r in runs):
-        for deg in dict.fromkeys(r["perturb_deg"] for r in runs if r["set"] == name):
-            rs = [r for r in runs if r["set"] == name and r["perturb_deg"] == deg and "network_rot_deg" in r]
-            if not rs:
-                continue
-            med = {k: float(np.median([r[k] for r in rs])) for k in ("prior_rot_deg", "prior_trans_m",
-                                                                       "network_rot_deg", "network_trans_m",
-                                                                       "seconds")}
-            best = min(rs, key=lambda r: r["network_rot_deg"])
-            rows.append(
-                f"| {name} | {'dataset calibration' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | "
-                f"{sum(r['network_in_basin'] for r in rs)} | "
-                f"{med['prior_rot_deg']:.2f}° / {med['prior_trans_m']:.3f} m | "
-                f"{med['network_rot_deg']:.2f}° / {med['network_trans_m']:.3f} m | "
-                f"{best['network_rot_deg']:.2f}° / {best['network_trans_m']:.3f} m | "
-                f"{sum(r['frames_out_of_range'] for r in rs)} | {rs[0]['frames']} | {med['seconds']:.1f} |")
+    for name, rs, prior in _groups([r for r in runs if "network_rot_deg" in r]):
+        med = _medians(rs, "prior_rot_deg", "prior_trans_m", "network_rot_deg", "network_trans_m", "seconds")
+        best = min(rs, key=lambda r: r["network_rot_deg"])
+        rows.append(
+            f"| {name} | {prior} | {len(rs)} | {sum(r['network_in_basin'] for r in rs)} | "
+            f"{med['prior_rot_deg']:.2f}° / {med['prior_trans_m']:.3f} m | "
+            f"{med['network_rot_deg']:.2f}° / {med['network_trans_m']:.3f} m | "
+            f"{best['network_rot_deg']:.2f}° / {best['network_trans_m']:.3f} m | "
+            f"{sum(r['frames_out_of_range'] for r in rs)} | {rs[0]['frames']} | {med['seconds']:.1f} |")
     return "\n".join(rows)
 
 
