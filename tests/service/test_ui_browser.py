@@ -228,7 +228,10 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
                                                                     "uploadThroughput": -1})
     moving = sorted({f for f, _ in seen if 0.02 < f < 0.98})
     assert len(moving) >= 2, f"the upload's progress was not seen moving: {seen[:5]} ... {seen[-5:]}"
-    assert max(n for _, n in seen) == ui_log.stat().st_size
+    # the bytes shown only grow and never pass the file's size (the last progress event may come between two polls
+    # and the page move on to the job: that the whole file arrived is the upload's size_bytes, checked below)
+    loaded = [n for _, n in seen]
+    assert loaded == sorted(loaded) and max(loaded) <= ui_log.stat().st_size, loaded
     job_id = driver.current_url.rsplit("/", 1)[1]
     job = http.get(f"/v1/calibration-jobs/{job_id}").json()
     assert job["upload_id"] and job["rig_id"] == "van-042" and job["rig_version"] == 1
