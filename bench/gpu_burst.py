@@ -256,14 +256,6 @@ def cmd_summary(args: argparse.Namespace) -> int:
     return 0
 
 
-# A small network, so that the trace exercises every code path in seconds; the imports do not depend on its size.
-_TRACE_MODEL = {
-    "model.channels": 8, "model.image_size": [64, 128], "model.image.width": 8, "model.image.c_rgb": 16,
-    "model.points.num_points": 256, "model.points.centroids": [32, 8], "model.points.widths": [8, 16, 32],
-    "model.points.global_width": 32, "model.points.c_pts": 16, "model.points.k": 8,
-    "model.volume.size": [32, 2, 32], "model.bev.fusion_channels": 16, "model.bev.decoder_width": 8,
-    "model.bev.head_hidden": 32,
-}
 
 
 def trace_imports(work: Path) -> dict:
@@ -272,9 +264,11 @@ def trace_imports(work: Path) -> dict:
     from importlib.metadata import packages_distributions
 
     from calibbev.cli import main
+    from calibbev.train_config import TINY_MODEL_OVERRIDES
 
     run, cache = work / "run", work / "cache"
-    sets = {**_TRACE_MODEL, "batch_size": 2, "implicit.steps": 1, "explicit.steps": 1, "val_frames": 2,
+    sets = {**TINY_MODEL_OVERRIDES,  # small, so the trace runs every code path in seconds
+            "batch_size": 2, "implicit.steps": 1, "explicit.steps": 1, "val_frames": 2,
             "synthetic.train_frames": 2, "synthetic.val_frames": 2, "synthetic.frames_per_scene": 2,
             "synthetic.workers": 1, "num_workers": 0, "synthetic.cache_dir": str(cache)}
     argv = ["train", "--preset", "lite", "--data", "synthetic", "--protocol", "mix", "--out", str(run),

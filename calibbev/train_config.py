@@ -81,6 +81,16 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: Overrides (dotted keys) for a network small enough to train and evaluate a step in seconds: the tests' models and
+#: the GPU burst's import trace (bench/gpu_burst.py). Far too small to learn anything.
+TINY_MODEL_OVERRIDES: dict[str, Any] = {
+    "model.channels": 8, "model.image_size": [64, 128], "model.image.width": 8, "model.image.c_rgb": 16,
+    "model.points.num_points": 256, "model.points.centroids": [32, 8], "model.points.widths": [8, 16, 32],
+    "model.points.global_width": 32, "model.points.c_pts": 16, "model.points.k": 8,
+    "model.volume.size": [32, 2, 32], "model.bev.fusion_channels": 16, "model.bev.decoder_width": 8,
+    "model.bev.head_hidden": 32,
+}
+
 def get_train_config(preset: str = "lite", overrides: dict[str, Any] | None = None) -> TrainConfig:
     """A new :class:`TrainConfig`: the model preset and schedule of ``preset``, then ``overrides`` (validated)."""
     if preset not in TRAIN_PRESETS:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from calibbev.train_config import TINY_MODEL_OVERRIDES
+
 REPO = Path(__file__).resolve().parent.parent
 RIGS = REPO / "rigs"
 REAL_DATA = Path(os.environ.get("CALIBBEV_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
@@ -46,13 +48,7 @@ def tiny_rig_path(tmp_path_factory) -> Path:
     return p
 
 
-TINY_MODEL = {
-    "model.channels": 8, "model.image_size": [64, 128], "model.image.width": 8, "model.image.c_rgb": 16,
-    "model.points.num_points": 256, "model.points.centroids": [32, 8], "model.points.widths": [8, 16, 32],
-    "model.points.global_width": 32, "model.points.c_pts": 16, "model.points.k": 8,
-    "model.volume.size": [32, 2, 32], "model.bev.fusion_channels": 16, "model.bev.decoder_width": 8,
-    "model.bev.head_hidden": 32,
-}
+TINY_MODEL = TINY_MODEL_OVERRIDES  # calibbev/train_config.py
 
 
 @pytest.fixture(scope="session")
