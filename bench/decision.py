@@ -2,6 +2,7 @@
 
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
+        [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -21,6 +22,10 @@ measured from the rig's pose when the beam passes it, over the 100 ms before the
 frame at its own instant with its time (written as the cloud's ``t`` field). ``--deskew`` says whether the engine
 moves each sweep's points to its stamp first (``CalibrationOptions.deskew``); ``both`` calibrates every log and prior
 both ways (the same simulated log), and the table has a row per setting.
+
+``--lidar`` picks the LiDAR that is perturbed and calibrated (default: the rig's first), and ``--lidar-offset-ms``
+sweeps every LiDAR but the first that much after it (``SimConfig.lidar_offset_ns``: LiDARs that are not
+phase-locked), so a second LiDAR's motion is measured from its own sweep.
 """
 
 from __future__ import annotations
@@ -68,6 +73,9 @@ def main() -> None:
                     help="rolling sweep: each column measured at its own instant while the rig moves (with --motion)")
     ap.add_argument("--deskew", choices=("on", "off", "both"), default="on",
                     help="CalibrationOptions.deskew (both: each log and prior calibrated with and without)")
+    ap.add_argument("--lidar", help="the LiDAR to perturb and calibrate (default: the rig's first)")
+    ap.add_argument("--lidar-offset-ms", type=float, default=0.0,
+                    help="every LiDAR but the first sweeps this much after it (with --motion)")
     args = ap.parse_args()
     if args.rolling and args.motion == "none":
         ap.error("--rolling needs --motion (the rolling sweep is read back from an MCAP log)")
@@ -81,10 +89,13 @@ def main() -> None:
     from calibbev.sim.simulate import simulate
 
     truth = Rig.load(args.rig)
-    lid = truth.lidars[0].id
+    lid = args.lidar or truth.lidars[0].id
+    if lid not in {s.id for s in truth.lidars}:
+        ap.error(f"--lidar {lid!r}: the rig's LiDARs are {', '.join(s.id for s in truth.lidars)}")
+    offsets = {s.id: round(args.lidar_offset_ms * 1e6) for s in truth.lidars[1:]} if args.lidar_offset_ms else {}
     model = load_model()
     opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4,
-                              ego_motion="off" if args.motion == "uncompensated" else "auto")
+                              ego_motion="off" if args.motion == "uncompensated" else "auto", lidar_ids=[lid])
     levels = [float(x) for x in args.perturb.split(",")]
     deskews = {"on": [True], "off": [False], "both": [True, False]}[args.deskew]
     runs = []
@@ -92,7 +103,8 @@ def main() -> None:
     for i in range(args.logs):
         seed = args.seed + i
         t0 = time.perf_counter()
-        cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=args.rolling) if args.motion != "none" else SimConfig()
+        cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=args.rolling, lidar_offset_ns=offsets) \
+            if args.motion != "none" else SimConfig()
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         source = frames
         if args.motion != "none":
@@ -108,7 +120,7 @@ def main() -> None:
             e_prior = err(prior.base_T(lid), gt)
             u = res.uncertainty
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
-            run = {"seed": seed, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
+            run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
                    "error_rot_deg": e_res[0], "error_trans_m": e_res[1], "prior_rot_deg": e_prior[0],
                    "prior_trans_m": e_prior[1], "bound_rot_deg": u.bound_rot_deg, "bound_trans_m": u.bound_trans_m,

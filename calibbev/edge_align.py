@@ -883,6 +883,9 @@ class AlignConfig(ConfigModel):
     rotation_only: bool = False  # solve the rotation alone (a single camera constrains translation poorly)
     rotation_first_px: float = Field(0.0, ge=0)  # scales at or above this solve the rotation alone (wider basin)
     focal: bool = False  # also solve a common scale of the views' focal lengths (a camera alone: wrong intrinsics)
+    # components of ξ held at the start: 0-2 rotation about the LiDAR's own x, y, z, 3-5 translation along them (the
+    # directions a log does not pin down keep the start's value; calibbev.engine.edges' partial update)
+    fixed: tuple[int, ...] = ()
     starts_deg: float = Field(0.0, ge=0)  # > 0: also start from rotations ±this about each axis; lowest cost wins
     search_deg: float = Field(0.0, ge=0)  # > 0: first a grid of rotations within ±this of the start, on the coarsest
     search_step_deg: float = Field(1.0, gt=0)  # ... map, in steps of this; the lowest robust cost is the start
@@ -904,6 +907,18 @@ class AlignConfig(ConfigModel):
         if any(t <= 0 for t in v):
             raise ValueError(f"every scale must be > 0 px, got {v}")
         return v
+
+    @field_validator("fixed")
+    @classmethod
+    def _axes(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if any(a not in range(6) for a in v):
+            raise ValueError(f"fixed axes are 0-5 (rotation x, y, z, translation x, y, z), got {v}")
+        return tuple(sorted(set(v)))
+
+    def dof(self, rot_only: bool) -> list[int]:
+        """The unknowns of a stage: ξ's free components (and 6, the focal scale, with ``focal``)."""
+        out = [d for d in ((0, 1, 2) if rot_only else (0, 1, 2, 3, 4, 5)) if d not in self.fixed]
+        return [*out, 6] if self.focal else out
 
     def stages(self) -> list[tuple[int, float, bool]]:
         """The whole schedule: (reduction, scale in full-resolution px, rotation only) per stage."""
@@ -964,16 +979,30 @@ class _Stack:
         self.K = np.stack([v.K if reduce == 1 else reduced_K(v.K, reduce) for v in views]).astype(np.float64)
         self.use: np.ndarray | None = None  # per view: take part in the solve (None: all)
         self.scale = 1.0  # common scale of the focal lengths (the solver's 7th unknown when it solves for it)
+        # per sample, once (rows: fx, fy, cx, cy, width, height): _set takes the kept columns in one gather
+        per_view = np.stack([self.K[:, 0, 0], self.K[:, 1, 1], self.K[:, 0, 2], self.K[:, 1, 2], self.size[:, 0],
+                             self.size[:, 1]])  # 6, V
+        self._all_attr = np.ascontiguousarray(per_view[:, self.all_view])  # 6, N
+        self._all_group = view_group[self.all_view]
+        H, W = self.dist.shape[1:]
+        self._dist_flat = self.dist.reshape(-1)  # the maps as one flat array: a bilinear lookup is four 1-D takes
+        self._all_flat0 = self.all_view * (H * W)  # each sample's map offset in it
         self._set(np.ones(len(self.all_p), bool))
 
     def _set(self, keep: np.ndarray) -> None:
-        self.p, self.view = self.all_p[keep], self.all_view[keep]
-        self.n_out = int((~keep).sum())
-        g = self.view_group[self.view]
-        self.bounds = np.searchsorted(g, np.arange(len(self.c_T_a) + 1))  # group k = [bounds[k], bounds[k+1])
-        self.fx, self.fy = self.K[self.view, 0, 0], self.K[self.view, 1, 1]
-        self.cx, self.cy = self.K[self.view, 0, 2], self.K[self.view, 1, 2]
-        self.wh = self.size[self.view]
+        """Solve over the samples where ``keep`` (a boolean mask over all samples)."""
+        if keep.all():  # every sample: the arrays themselves (never written to)
+            self.p, self.view, group, attr, self.flat0 = (self.all_p, self.all_view, self._all_group, self._all_attr,
+                                                          self._all_flat0)
+        else:  # (integer takes: several times faster than boolean masks over these sizes)
+            i = np.flatnonzero(keep)
+            self.p, self.view, group = self.all_p.take(i, 0), self.all_view.take(i), self._all_group.take(i)
+            attr, self.flat0 = self._all_attr.take(i, 1), self._all_flat0.take(i)
+        self.n_out = len(keep) - len(self.p)
+        self.bounds = np.searchsorted(group, np.arange(len(self.c_T_a) + 1))  # group k = [bounds[k], bounds[k+1])
+        self.fx, self.fy, self.cx, self.cy = attr[0], attr[1], attr[2], attr[3]
+        self.wh = attr[4:6].T
+        self.wmax, self.hmax = attr[4] - 1.001, attr[5] - 1.001  # the last pixel a bilinear lookup can start at
 
     def restrict(self, a_T_lidar: np.ndarray, margin_px: float, min_depth: float, max_samples: int | None = None
                  ) -> None:
@@ -1015,52 +1044,104 @@ class _Stack:
         that point's distance to an edge (an upper bound of its distance to an edge of the image, continuous across
         the border): a sample leaving the image costs more gradually, not in one jump to 1, and the gradient brings
         it back. Samples behind ``min_depth`` cost 1."""
+        e = self.value(a_T_lidar, tau, min_depth)
+        return e.rho, e.d, e.inside, (self.jacobian(e) if jac else None)
+
+    def value(self, a_T_lidar: np.ndarray, tau: float, min_depth: float) -> _Eval:
+        """:meth:`evaluate`'s cost, keeping what :meth:`jacobian` needs (a trial step that is refused then costs no
+        Jacobian)."""
         u, v, z, pc, c_T_l = self._project(a_T_lidar)
         front = z > min_depth
-        wmax, hmax = self.wh[:, 0] - 1.001, self.wh[:, 1] - 1.001
-        inside = front & (u >= 0) & (v >= 0) & (u <= wmax) & (v <= hmax)
-        d = np.full(len(z), np.inf)
-        rho = np.ones(len(z))
-        J = np.zeros((len(z), 7)) if jac else None
-        idx = np.flatnonzero(front)
-        if not len(idx):
-            return rho, d, inside, J
-        uu, vv, kk = u[idx], v[idx], self.view[idx]
-        uc = np.clip(uu, 0.0, wmax[idx])
-        vc = np.clip(vv, 0.0, hmax[idx])
+        inside = front & (u >= 0) & (v >= 0) & (u <= self.wmax) & (v <= self.hmax)
+        n = len(z)
+        # (the usual case, every sample in front: whole arrays, no gathers; otherwise the samples in front)
+        if bool(front.all()):
+            idx: np.ndarray | slice = slice(None)
+            lohi = [(int(self.bounds[k]), int(self.bounds[k + 1])) for k in range(len(c_T_l))]
+        else:
+            idx = np.flatnonzero(front)
+            lohi = [tuple(int(x) for x in np.searchsorted(idx, self.bounds[k:k + 2])) for k in range(len(c_T_l))]
+            if not len(idx):
+                return _Eval(np.ones(n), np.full(n, np.inf), inside, idx, lohi, c_T_l)
+        uu, vv = u[idx], v[idx]
+        uc = np.clip(uu, 0.0, self.wmax[idx])
+        vc = np.clip(vv, 0.0, self.hmax[idx])
         eu, ev = uu - uc, vv - vc  # beyond the border (0 inside)
         out = np.hypot(eu, ev)
-        u0 = np.floor(uc).astype(np.int64)
-        v0 = np.floor(vc).astype(np.int64)
+        u0 = uc.astype(np.int64)  # floor: uc >= 0
+        v0 = vc.astype(np.int64)
         fu, fv = uc - u0, vc - v0
         # bilinear interpolation of the distance; its gradient is the exact one of the interpolant
-        D = self.dist
-        a00 = D[kk, v0, u0].astype(np.float64)
-        a01 = D[kk, v0, u0 + 1].astype(np.float64)
-        a10 = D[kk, v0 + 1, u0].astype(np.float64)
-        a11 = D[kk, v0 + 1, u0 + 1].astype(np.float64)
+        W = self.dist.shape[2]
+        at = self.flat0[idx] + v0 * W + u0
+        Df = self._dist_flat
+        a00 = Df.take(at).astype(np.float64)
+        a01 = Df.take(at + 1).astype(np.float64)
+        a10 = Df.take(at + W).astype(np.float64)
+        a11 = Df.take(at + (W + 1)).astype(np.float64)
         top = a00 + (a01 - a00) * fu
         bot = a10 + (a11 - a10) * fu
         di = top + (bot - top) * fv + out
-        d[idx] = di
-        rho[idx] = di * di / (di * di + tau * tau)
-        if J is not None:
-            safe = np.maximum(out, 1e-12)
-            gu = np.where(eu != 0, eu / safe, (a01 - a00) * (1 - fv) + (a11 - a10) * fv)
-            gv = np.where(ev != 0, ev / safe, bot - top)
-            X, Y, Z = pc[idx, 0], pc[idx, 1], z[idx]
-            fx, fy = self.scale * self.fx[idx], self.scale * self.fy[idx]
-            # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
-            gp = np.stack([gu * fx / Z, gv * fy / Z, -(gu * fx * X + gv * fy * Y) / (Z * Z)], -1)  # n, 3
-            # d(pc)/dξ = R [-[p]x | I]: translation rows gp R, rotation rows p x (gp R)
-            gl = np.empty_like(gp)
-            for k in range(len(c_T_l)):
-                lo, hi = np.searchsorted(idx, self.bounds[k:k + 2])
-                gl[lo:hi] = gp[lo:hi] @ c_T_l[k, :3, :3]
-            J[idx, :3] = np.cross(self.p[idx], gl)
-            J[idx, 3:6] = gl
-            J[idx, 6] = gu * (uu - self.cx[idx]) + gv * (vv - self.cy[idx])  # d(u, v)/d log s = (u - cx, v - cy)
-        return rho, d, inside, J
+        rho_i = di * di / (di * di + tau * tau)
+        if isinstance(idx, slice):
+            d, rho = di, rho_i
+        else:
+            d = np.full(n, np.inf)
+            rho = np.ones(n)
+            d[idx] = di
+            rho[idx] = rho_i
+        return _Eval(rho, d, inside, idx, lohi, c_T_l, uu, vv, pc, z, eu, ev, out, fv, a00, a01, a10, a11, top, bot,
+                     self.scale)
+
+    def jacobian(self, e: _Eval) -> np.ndarray:
+        """The (N, 7) Jacobian of :meth:`value`'s distances (see :meth:`evaluate`)."""
+        n, idx = len(e.rho), e.idx
+        J = np.zeros((n, 7))
+        if e.uu is None:
+            return J
+        safe = np.maximum(e.out, 1e-12)
+        gu = np.where(e.eu != 0, e.eu / safe, (e.a01 - e.a00) * (1 - e.fv) + (e.a11 - e.a10) * e.fv)
+        gv = np.where(e.ev != 0, e.ev / safe, e.bot - e.top)
+        X, Y, Z = e.pc[idx, 0], e.pc[idx, 1], e.z[idx]
+        fx, fy = e.scale * self.fx[idx], e.scale * self.fy[idx]
+        # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
+        gp = np.stack([gu * fx / Z, gv * fy / Z, -(gu * fx * X + gv * fy * Y) / (Z * Z)], -1)  # n, 3
+        # d(pc)/dξ = R [-[p]x | I]: translation rows gp R, rotation rows p x (gp R)
+        gl = np.empty_like(gp)
+        for k, (lo, hi) in enumerate(e.lohi):
+            gl[lo:hi] = gp[lo:hi] @ e.c_T_l[k, :3, :3]
+        J[idx, :3] = np.cross(self.p[idx], gl)
+        J[idx, 3:6] = gl
+        J[idx, 6] = gu * (e.uu - self.cx[idx]) + gv * (e.vv - self.cy[idx])  # d(u, v)/d log s = (u - cx, v - cy)
+        return J
+
+
+@dataclass(slots=True)
+class _Eval:
+    """One :meth:`_Stack.value`: the cost per sample, and the intermediates of its Jacobian (None without samples
+    in front)."""
+
+    rho: np.ndarray
+    d: np.ndarray
+    inside: np.ndarray
+    idx: np.ndarray | slice
+    lohi: list
+    c_T_l: np.ndarray
+    uu: np.ndarray | None = None
+    vv: np.ndarray | None = None
+    pc: np.ndarray | None = None
+    z: np.ndarray | None = None
+    eu: np.ndarray | None = None
+    ev: np.ndarray | None = None
+    out: np.ndarray | None = None
+    fv: np.ndarray | None = None
+    a00: np.ndarray | None = None
+    a01: np.ndarray | None = None
+    a10: np.ndarray | None = None
+    a11: np.ndarray | None = None
+    top: np.ndarray | None = None
+    bot: np.ndarray | None = None
+    scale: float = 1.0
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
@@ -1223,6 +1304,8 @@ def _lm(st: _Stack, T: np.ndarray, tau: float, dof: list[int], cfg: AlignConfig)
     ``st.scale`` (the focal scale) in place; returns the pose and the iterations taken."""
     lam = 1e-3
     iters = 0
+    if not dof:  # nothing free at this stage
+        return T, 0
     # the samples in the image at the start of a scale are the scale's set: one that leaves costs more gradually
     # (evaluate), one that enters is not counted (were it counted, poses that bring more of the cloud into a
     # small image would look better whatever their fit)
@@ -1252,9 +1335,9 @@ def _lm(st: _Stack, T: np.ndarray, tau: float, dof: list[int], cfg: AlignConfig)
             xi[dof] = step
             T_new = T @ _exp(xi[:6])
             st.scale = scale * math.exp(xi[6])
-            rho_n, d_n, _, J_n = st.evaluate(T_new, tau, cfg.min_depth_m, True)
-            if rho_n.sum() < cost:
-                T, rho, d, J, cost = T_new, rho_n, d_n, J_n, float(rho_n.sum())
+            e = st.value(T_new, tau, cfg.min_depth_m)
+            if e.rho.sum() < cost:
+                T, rho, d, J, cost = T_new, e.rho, e.d, st.jacobian(e), float(e.rho.sum())
                 lam = max(lam / 3, 1e-7)
                 improved = True
                 break
@@ -1276,7 +1359,7 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
     stages = cfg.stages()
     outputs = [(T, 1.0)]  # the start, the search's starts and each stage's result, with its focal scale
     seeds = [T]
-    if cfg.search_deg > 0:
+    if cfg.search_deg > 0 and not any(a < 3 for a in cfg.fixed):  # (the grid turns about every axis)
         f0, tau0, _ = stages[0]
         f = cfg.search_reduce if cfg.search_reduce is not None else f0
         tau = cfg.search_tau_px if cfg.search_tau_px is not None else tau0
@@ -1288,10 +1371,7 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
         for f, tau, rot_only in stages:
             st = problem._at(f)
             st.scale = scale
-            dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
-            if cfg.focal:
-                dof.append(6)
-            T, k = _lm(st, T, tau / f, dof, cfg)
+            T, k = _lm(st, T, tau / f, cfg.dof(rot_only), cfg)
             iters += k
             scale, st.scale = st.scale, 1.0
             outputs.append((T, scale))
@@ -1311,10 +1391,7 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
         T, scale = outputs[0]
         for _, tau, rot_only in stages[len(stages) - len(cfg.taus_px):]:
             full.scale = scale
-            dof = [0, 1, 2] if rot_only else [0, 1, 2, 3, 4, 5]
-            if cfg.focal:
-                dof.append(6)
-            T, k = _lm(full, T, tau, dof, cfg)
+            T, k = _lm(full, T, tau, cfg.dof(rot_only), cfg)
             iters += k
             scale = full.scale
         outputs.append((T, scale))

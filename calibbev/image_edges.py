@@ -23,6 +23,7 @@ which crossing edges alone pin down poorly).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -37,10 +38,21 @@ def grey_of(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
 
 
+def median_u8(grey: np.ndarray) -> float:
+    """``np.median`` of a uint8 array, from its histogram (a partition of an HD image costs ten times more)."""
+    c = np.cumsum(np.bincount(np.asarray(grey, np.uint8).ravel(), minlength=256))
+    n = int(c[-1])
+    if n == 0:
+        return float("nan")
+    lo = int(np.searchsorted(c, (n - 1) // 2 + 1))  # the ((n-1)//2)-th and (n//2)-th smallest (0-based)
+    hi = int(np.searchsorted(c, n // 2 + 1))
+    return (lo + hi) / 2
+
+
 def canny_edges(image: np.ndarray) -> np.ndarray:
     """Canny edges ``(H, W)`` uint8 of an RGB (or grey) uint8 image, thresholds from the median grey level."""
     grey = cv2.GaussianBlur(grey_of(image), (3, 3), 0)
-    v = float(np.median(grey))
+    v = median_u8(grey)
     return cv2.Canny(grey, max(0.0, 0.66 * v), min(255.0, 1.33 * v) + 1)
 
 
@@ -58,6 +70,24 @@ def reduced_K(K: np.ndarray, f: int) -> np.ndarray:
 
 
 def scan_tangent(K: np.ndarray, shape: tuple[int, int], axis: np.ndarray) -> np.ndarray:
+    """:func:`_scan_tangent`, cached: a camera's frames share it (read-only; a few entries, each ``H x W x 2``
+    float32)."""
+    Kc = np.asarray(K, np.float64)
+    a = np.asarray(axis, np.float64)
+    return _scan_tangent_cached((float(Kc[0, 0]), float(Kc[1, 1]), float(Kc[0, 2]), float(Kc[1, 2])),
+                                (int(shape[0]), int(shape[1])), (float(a[0]), float(a[1]), float(a[2])))
+
+
+@functools.lru_cache(maxsize=48)
+def _scan_tangent_cached(f_c: tuple[float, float, float, float], shape: tuple[int, int],
+                         axis: tuple[float, float, float]) -> np.ndarray:
+    fx, fy, cx, cy = f_c
+    out = _scan_tangent(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), shape, np.array(axis))
+    out.setflags(write=False)
+    return out
+
+
+def _scan_tangent(K: np.ndarray, shape: tuple[int, int], axis: np.ndarray) -> np.ndarray:
     """Unit image direction ``(H, W, 2)`` (du, dv) of the LiDAR scan line through each pixel of a pinhole camera
     ``K (3, 3)`` of size ``shape`` (H, W), for a LiDAR whose spin axis is ``axis (3,)`` in the camera frame; zero
     where the direction is undefined (the axis along the pixel's ray).

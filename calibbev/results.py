@@ -67,6 +67,23 @@ class Uncertainty(_Model):
                                                           "solution depends on its start, and how far the candidates "
                                                           "the held-out frames cannot tell apart lie (docs/RESULTS.md)")
     bound_trans_m: float | None = Field(None, description="the same for the translation (m)")
+    profile_rot_deg: list[float | None] | None = Field(
+        None, min_length=3, max_length=3,
+        description="edge-aligned estimate: how far the result can turn about each of the LiDAR's own x, y, z axes "
+                    "before the held-out frames say it got worse (deg; the bound holds their root sum of squares; "
+                    "null for an axis kept from the prior)")
+    profile_trans_m: list[float | None] | None = Field(
+        None, min_length=3, max_length=3, description="the same along the LiDAR's x, y, z (m)")
+    kept_from_prior: list[str] = Field(
+        default_factory=list,
+        description="a calibrated result that moved only the directions the data pin down: the directions it left "
+                    "at the prior's values ('rotation about x', 'translation along z', ...: the LiDAR's axes); the "
+                    "bound says nothing about them")
+    weak_directions: list[str] = Field(
+        default_factory=list,
+        description="the directions the data do not pin down (an axis whose own reach exceeds the bound's limit), "
+                    "widest first: 'rotation about x', 'translation along z', ... (the LiDAR's axes). A log that "
+                    "leaves some unpinned needs frames that constrain them (other scenes, more cameras, turns)")
 
 
 class CandidateScore(_Model):

@@ -355,10 +355,10 @@ def _write_frame(backend: Any, rig: Rig, frame: Frame, poses: dict[str, tuple[np
         counts.add(image_topic(sid))
         counts.add(calibration_topic(sid))
         cam_T_base = se3_inverse(rig.base_T(sid))
-        motion = motion_of(frame.meta, sid)
         for lid, (prior, est) in poses.items():
             if lid not in frame.clouds:
                 continue
+            motion = motion_of(frame.meta, sid, lid)  # from this LiDAR's sweep to the camera's capture
             xyz = frame.clouds[lid].xyz
             change = (float(rotation_geodesic_deg(prior, est)), float(np.linalg.norm(est[:3, 3] - prior[:3, 3])))
             for pose, rig_T_lidar in zip(POSES, (prior, est), strict=True):

@@ -8,6 +8,8 @@
 * ``nuscenes_n015.json``: from ``nuscenes_mmdet3d_demo/calib_from_pkl.json`` (cam2ego, lidar2ego, cam2img).
 * ``synthetic_surround6.json``: a nuScenes-like 6-camera surround rig (640x320 images) with one top LiDAR, for the
   simulator. Its placements are rounded nuScenes n015 values; its LiDAR is yawed by -90° as nuScenes' LIDAR_TOP is.
+* ``synthetic_dual_lidar.json``: the same rig with a second LiDAR, ``lidar_front``, on the roof's front edge (not
+  yawed), for multi-LiDAR rigs (``SimConfig.lidar_offset_ns`` sweeps it at another instant than ``lidar_top``).
 """
 
 from __future__ import annotations
@@ -79,12 +81,23 @@ def synthetic() -> Rig:
                metadata={"source": "calibbev rigs/make_examples.py (synthetic, nuScenes-like)", "lidar_beams": 32})
 
 
+def synthetic_dual_lidar() -> Rig:
+    base = synthetic()
+    front = Sensor(id="lidar_front", type="lidar", frame_id="lidar_front", topic="/lidar_front/points",
+                   extrinsic=Extrinsic.from_matrix("base_link", make_se3(np.eye(3), np.array([1.90, 0.0, 1.95])),
+                                                   "cad"))
+    return base.model_copy(update={"name": "synthetic-dual-lidar", "sensors": [*base.sensors, front],
+                                   "metadata": {**base.metadata, "source": "calibbev rigs/make_examples.py "
+                                                "(synthetic, nuScenes-like, a second LiDAR on the roof's front)"}})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--real", type=Path, default=HERE.parent.parent / "shared" / "data" / "real")
     args = ap.parse_args()
     (HERE / "rig.schema.json").write_text(json.dumps(rig_json_schema(), indent=2) + "\n")
     synthetic().save(HERE / "synthetic_surround6.json")
+    synthetic_dual_lidar().save(HERE / "synthetic_dual_lidar.json")
     if args.real.is_dir():
         kitti(args.real).save(HERE / "kitti_2011_09_26.json")
         nuscenes(args.real).save(HERE / "nuscenes_n015.json")

@@ -29,6 +29,9 @@ def _configure(p: argparse.ArgumentParser) -> None:
                    help="network arithmetic: auto = bf16 where the device has native bf16 units (docs/RESULTS.md)")
     p.add_argument("--tolerance-ms", type=float, default=None,
                    help="fixed image-to-sweep sync tolerance (--log); default: pair by the sweep timing of the log")
+    p.add_argument("--odometry-frame", default=None,
+                   help="fixed frame of the log's odometry (--log; default: odom, map, earth or world above the "
+                        "rig's base frame, else the tf tree's root)")
     p.add_argument("--point-fields", type=int, choices=(4, 5), default=4,
                    help="float32 values per point in .bin clouds (--frames; 4 KITTI, 5 nuScenes)")
     p.add_argument("--no-progress", action="store_true")
@@ -60,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     if args.log:
         spec: McapSource | FolderSource = McapSource(
             path=args.log, window=window, sync=SyncOptions(
-                tolerance_ns=None if args.tolerance_ms is None else int(args.tolerance_ms * 1e6)))
+                tolerance_ns=None if args.tolerance_ms is None else int(args.tolerance_ms * 1e6),
+                odometry_frame=args.odometry_frame))
     else:
         if rig is None:
             raise BadInputError("--frames needs --rig")

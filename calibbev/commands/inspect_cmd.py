@@ -27,7 +27,11 @@ def _configure(p: argparse.ArgumentParser) -> None:
                    help="count only frames that have every camera as synced (default: a frame keeps its cameras)")
     p.add_argument("--max-frames", type=int, help="stop the sync after this many frames")
     p.add_argument("--decode", action="store_true",
-                   help="also decode every synced image and cloud (slower; finds corrupt pixel data)")
+                   help="also decode every synced image and cloud and read the odometry (slower; finds corrupt "
+                        "pixel data)")
+    p.add_argument("--odometry-frame", default=None,
+                   help="fixed frame of the odometry (--decode; default: odom, map, earth or world above the rig's "
+                        "base frame, else the tf tree's root)")
 
 
 def _sync_info(log: Any, rig_path: str | None) -> tuple[Any, str | None, list[str]]:
@@ -57,7 +61,7 @@ def _sync_info(log: Any, rig_path: str | None) -> tuple[Any, str | None, list[st
 
 def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float | None = None,
                 reference_lidar: str | None = None, allow_partial: bool = True, max_frames: int | None = None,
-                decode: bool = False, sweep_stamp: str = "auto") -> dict[str, Any]:
+                decode: bool = False, sweep_stamp: str = "auto", odometry_frame: str | None = None) -> dict[str, Any]:
     """The ``--json`` document: ``topics``, ``start_ns``, ``end_ns``, ``sensors_matched``, ``frames_synced``,
     ``skipped`` plus ``summary_present``, ``warnings``, ``notes``, ``rig_source``, ``inventory`` and ``sync``."""
     import warnings as _warnings
@@ -76,7 +80,7 @@ def inspect_log(path: str, rig_path: str | None = None, *, tolerance_ms: float |
         elif rig is not None:
             opt = SyncOptions(tolerance_ns=None if tolerance_ms is None else round(tolerance_ms * 1e6),
                               reference_lidar=reference_lidar, allow_partial=allow_partial, max_frames=max_frames,
-                              attach_gt_rig=False, sweep_stamp=sweep_stamp)
+                              attach_gt_rig=False, sweep_stamp=sweep_stamp, odometry_frame=odometry_frame)
             if decode:
                 for _ in iter_frames(log, rig, opt):
                     pass
@@ -156,6 +160,9 @@ def _print_tables(doc: dict[str, Any]) -> None:
         for group in ("sweeps", "images", "cameras"):
             for reason, n in sync["skipped"][group].items():
                 con.print(f"  skipped {group[:-1]}: {reason} x{n}")
+        if sync["odometry_chain"]:
+            con.print(f"odometry: {sync['odometry_chain']} ({sync['odometry_samples']} samples); "
+                      f"{sync['frames_with_motion']} frames with the rig's motion to each camera")
         for n in doc["notes"]:
             con.print(f"note: {n}")
     for w in doc["warnings"]:
@@ -166,7 +173,7 @@ def _print_tables(doc: dict[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     doc = inspect_log(args.log, args.rig, tolerance_ms=args.tolerance_ms, reference_lidar=args.reference_lidar,
                       allow_partial=not args.all_cameras, sweep_stamp=args.sweep_stamp, max_frames=args.max_frames,
-                      decode=args.decode)
+                      decode=args.decode, odometry_frame=args.odometry_frame)
     if args.json:
         print(json.dumps(doc, indent=2))
     else:

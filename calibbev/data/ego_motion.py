@@ -12,7 +12,9 @@ swaps each view's ``cam_T_base`` for ``cam_T_base · base(t_c)_T_base(t_s)`` (:f
 
 :class:`PoseTrack` holds the odometry samples and interpolates between them (translation linearly, rotation by
 slerp); it extrapolates at most ``max_extrapolation_ns`` past its ends and refuses gaps wider than ``max_gap_ns``.
-Frames carry the result as ``frame.meta["base_motion"] = {camera id: 4x4 nested list}``.
+Frames carry the result as ``frame.meta["base_motion"] = {camera id: 4x4 nested list}``, and for every other LiDAR
+stamped away from the reference sweep ``frame.meta["lidar_motion"] = {lidar id: base(t_l)_T_base(t_s)}``, so
+:func:`motion_of` gives each camera's motion from any LiDAR's sweep.
 
 A spinning LiDAR also measures its sweep over a period while the rig moves, and reports each point in the sensor
 frame at its own instant (``LidarSweep.time_ns``). The rig's motion over the sweep is kept per frame and LiDAR as
@@ -36,16 +38,23 @@ META_KEY = "base_motion"
 #: ``frame.meta`` key of the rig's motion over each LiDAR's sweep (see the module docstring)
 SWEEP_MOTION_KEY = "sweep_motion"
 #: ``frame.meta`` key of the reference LiDAR's previous sweep (``stamp_ns`` and ``points``, e.g. a LidarSweep or a
-#: :class:`LazySweep`), when the reader has it
+#: :class:`LazySweep` that also names its ``lidar_id``), when the reader has it
 PREVIOUS_SWEEP_KEY = "previous_sweep"
+#: ``frame.meta`` key of ``{lidar id: base(t_l)_T_base(t_s)}`` (4x4 nested lists) for the LiDARs whose sweep is
+#: stamped ``t_l`` away from the frame's (the reference LiDAR's) ``t_s``: LiDARs that are not phase-locked
+LIDAR_MOTION_KEY = "lidar_motion"
+#: ``frame.meta`` key naming where ``base_motion`` came from when it was not the reader's odometry
+#: (``"registration"``, :func:`calibbev.engine.motion.fill_motion`)
+MOTION_SOURCE_KEY = "motion_source"
 
 
 class LazySweep:
     """A sweep decoded on first use: ``stamp_ns`` now, ``points (P, 4)`` when asked (an empty array when it does not
     decode). Readers attach the previous sweep this way, so only the frames whose motion is registered pay for it."""
 
-    def __init__(self, stamp_ns: int, load: Callable[[], np.ndarray]) -> None:
+    def __init__(self, stamp_ns: int, load: Callable[[], np.ndarray], lidar_id: str | None = None) -> None:
         self.stamp_ns = int(stamp_ns)
+        self.lidar_id = lidar_id  # the LiDAR the sweep is from (the frame's reference LiDAR)
         self._load: Callable[[], np.ndarray] | None = load
         self._points: np.ndarray | None = None
 
@@ -127,7 +136,119 @@ class PoseTrack:
         return out
 
 
-def base_motion(track: PoseTrack, sweep_ns: int, camera_ns: Mapping[str, int]) -> dict[str, np.ndarray]:
+#: Fixed frames of ROS REP 105, lowest first. The odometry chain above a rig's base frame ends at the first of these
+#: it meets (``odom`` is continuous; ``map`` may jump when localisation corrects it, so a chain through ``odom`` never
+#: takes ``map -> odom`` into the motion between a sweep and a camera), else at the tree's root.
+FIXED_FRAMES = ("odom", "map", "earth", "world")
+
+
+class TfBuffer:
+    """``fixed_T_base`` over time through a transform chain of any length, as tf2 composes it.
+
+    Edges come from dynamic transforms (``/tf``, ``nav_msgs/Odometry``; one :class:`PoseTrack` per edge, each
+    interpolated at the asked time) and static ones (``/tf_static``). Walking up from ``base_frame`` (a dynamic edge is
+    preferred where a child has both), the chain ends at ``fixed_frame`` when one is named, else at the first of
+    :data:`FIXED_FRAMES` above the base, else at the root. The chain is odometry only when it holds a dynamic edge.
+    A child keeps the first parent it was seen with (a tf tree has one), and edges that touch ``exclude`` (the rig's
+    own frames other than the base: the rig says where those are) are ignored.
+
+    :meth:`pose_at`, :meth:`prune_before` and ``len`` match :class:`PoseTrack`, so either feeds :func:`base_motion`
+    and :func:`sweep_step`.
+    """
+
+    def __init__(self, base_frame: str, *, fixed_frame: str | None = None, exclude: frozenset[str] = frozenset(),
+                 max_gap_ns: int = 500_000_000, max_extrapolation_ns: int = 50_000_000) -> None:
+        self.base_frame = base_frame
+        self.wanted_fixed = fixed_frame
+        self.exclude = frozenset(exclude) - {base_frame}
+        self.max_gap_ns, self.max_extrapolation_ns = int(max_gap_ns), int(max_extrapolation_ns)
+        self.dynamic: dict[str, tuple[str, PoseTrack]] = {}  # child -> (parent, samples)
+        self.static: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, parent_T_child)
+        self.refused = 0  # transforms refused: a second parent for a child, an unnamed frame, a broken matrix
+        self._chain: list[tuple[str, str, bool]] | None = None  # (child, parent, dynamic) from the base up
+
+    def add(self, parent: str, child: str, stamp_ns: int, parent_T_child: np.ndarray, *, static: bool = False) -> bool:
+        """Record one transform; False when it is refused (see the class docstring)."""
+        if parent in self.exclude or child in self.exclude:
+            return False  # the rig's own frames (and below it): not odometry
+        T = np.asarray(parent_T_child, np.float64)
+        if not parent or not child or parent == child or T.shape != (4, 4) or not np.isfinite(T).all():
+            self.refused += 1
+            return False
+        known = self.dynamic.get(child, self.static.get(child))
+        if known is not None and known[0] != parent:
+            self.refused += 1
+            return False
+        if static:
+            if child not in self.static:
+                self._chain = None
+            self.static[child] = (parent, T)
+            return True
+        if child not in self.dynamic:
+            self.dynamic[child] = (parent, PoseTrack(self.max_gap_ns, self.max_extrapolation_ns))
+            self._chain = None
+        self.dynamic[child][1].add(int(stamp_ns), T)
+        return True
+
+    def chain(self) -> list[tuple[str, str, bool]]:
+        """``[(child, parent, dynamic), ...]`` from the base frame up to the fixed frame; empty when the transforms
+        seen so far give no odometry (no dynamic edge on the way, or a named fixed frame not reached)."""
+        if self._chain is None:
+            out: list[tuple[str, str, bool]] = []
+            cur, seen = self.base_frame, {self.base_frame}
+            while cur != self.wanted_fixed and not (out and self.wanted_fixed is None and cur in FIXED_FRAMES):
+                if cur in self.dynamic:
+                    parent, dyn = self.dynamic[cur][0], True
+                elif cur in self.static:
+                    parent, dyn = self.static[cur][0], False
+                else:
+                    break
+                if parent in seen:  # a cycle: the tree is broken above this point
+                    break
+                out.append((cur, parent, dyn))
+                seen.add(parent)
+                cur = parent
+            reached = self.wanted_fixed is None or cur == self.wanted_fixed
+            self._chain = out if reached and any(d for _, _, d in out) else []
+        return self._chain
+
+    @property
+    def fixed_frame(self) -> str | None:
+        """The frame the odometry is in (the chain's top), or None while there is no odometry."""
+        c = self.chain()
+        return c[-1][1] if c else None
+
+    def describe(self) -> str | None:
+        """The chain in words, top first (``"odom -> base_footprint -> base_link"``), or None."""
+        c = self.chain()
+        return None if not c else " -> ".join([c[-1][1], *(child for child, _, _ in reversed(c))])
+
+    def __len__(self) -> int:
+        """Samples on the chain's dynamic edges."""
+        return sum(len(self.dynamic[child][1]) for child, _, d in self.chain() if d)
+
+    def pose_at(self, t_ns: int) -> np.ndarray | None:
+        """``fixed_T_base`` at ``t_ns``, or None when a dynamic edge of the chain does not cover it."""
+        c = self.chain()
+        if not c:
+            return None
+        out = np.eye(4)
+        for child, _, dyn in reversed(c):  # fixed_T_base = fixed_T_a . a_T_b . ... . x_T_base
+            if dyn:
+                T = self.dynamic[child][1].pose_at(t_ns)
+                if T is None:
+                    return None
+            else:
+                T = self.static[child][1]
+            out = out @ T
+        return out
+
+    def prune_before(self, stamp_ns: int) -> None:
+        for _, track in self.dynamic.values():
+            track.prune_before(stamp_ns)
+
+
+def base_motion(track: PoseTrack | TfBuffer, sweep_ns: int, camera_ns: Mapping[str, int]) -> dict[str, np.ndarray]:
     """``{camera: base(t_c)_T_base(t_s)}`` for the cameras whose times (and the sweep's) the track covers."""
     at_sweep = track.pose_at(sweep_ns)
     if at_sweep is None:
@@ -140,7 +261,7 @@ def base_motion(track: PoseTrack, sweep_ns: int, camera_ns: Mapping[str, int]) -
     return out
 
 
-def sweep_step(track: PoseTrack, stamp_ns: int, time_ns: np.ndarray) -> tuple[np.ndarray, int] | None:
+def sweep_step(track: PoseTrack | TfBuffer, stamp_ns: int, time_ns: np.ndarray) -> tuple[np.ndarray, int] | None:
     """``(base(t_s + d)_T_base(t_s), d)`` over a sweep stamped ``stamp_ns`` whose points were measured at
     ``stamp_ns + time_ns (P,)``, with ``d`` the per-point time farthest from the stamp; None when the sweep has no
     extent or the track does not cover it."""
@@ -169,11 +290,19 @@ def sweep_motion_of(meta: Mapping, lidar_id: str) -> tuple[np.ndarray, int, str]
     return np.asarray(m["step"], np.float64), int(m["dt_ns"]), str(m.get("source", "odometry"))
 
 
-def motion_of(meta: Mapping, camera_id: str) -> np.ndarray | None:
-    """A frame's ``base(t_c)_T_base(t_s)`` for ``camera_id`` (4x4), or None when the frame has none."""
+def motion_of(meta: Mapping, camera_id: str, lidar_id: str | None = None) -> np.ndarray | None:
+    """A frame's ``base(t_c)_T_base(t_s)`` for ``camera_id`` (4x4), or None when the frame has none. With
+    ``lidar_id``, the motion from that LiDAR's sweep instead, ``base(t_c)_T_base(t_l) = base(t_c)_T_base(t_s) ·
+    inverse(base(t_l)_T_base(t_s))`` when the LiDAR is stamped away from the frame (``meta["lidar_motion"]``)."""
     m = (meta or {}).get(META_KEY, {}).get(camera_id)
-    return None if m is None else np.asarray(m, np.float64)
+    if m is None:
+        return None
+    out = np.asarray(m, np.float64)
+    if lidar_id is not None and (lm := (meta or {}).get(LIDAR_MOTION_KEY, {}).get(lidar_id)) is not None:
+        out = out @ se3_inverse(np.asarray(lm, np.float64))
+    return out
 
 
-__all__ = ["META_KEY", "PREVIOUS_SWEEP_KEY", "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "base_motion", "motion_of",
-           "sweep_motion_entry", "sweep_motion_of", "sweep_step"]
+__all__ = ["FIXED_FRAMES", "LIDAR_MOTION_KEY", "META_KEY", "MOTION_SOURCE_KEY", "PREVIOUS_SWEEP_KEY",
+           "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "TfBuffer", "base_motion", "motion_of", "sweep_motion_entry",
+           "sweep_motion_of", "sweep_step"]

@@ -82,6 +82,7 @@ SCHEMA_KINDS: dict[str, MessageKind] = {
     "tf2_msgs/TFMessage": "tf",
     "foxglove.FrameTransform": "tf",
     "foxglove.FrameTransforms": "tf",
+    "nav_msgs/Odometry": "tf",  # header.frame_id -> child_frame_id: one dynamic transform (calibbev.data.ego_motion)
 }
 
 #: MCAP message encoding -> the schema encodings we can decode it with.
@@ -96,6 +97,11 @@ SUPPORTED_ENCODINGS: dict[str, tuple[str, ...]] = {
 def normalise_schema_name(name: str) -> str:
     """``sensor_msgs/msg/Image`` -> ``sensor_msgs/Image`` (ROS 2 and ROS 1 spellings compare equal)."""
     return name.replace("/msg/", "/")
+
+
+def is_static_tf_topic(topic: str) -> bool:
+    """``/tf_static`` and namespaced spellings (``/robot/tf_static``): transforms that do not change over time."""
+    return topic.rstrip("/").endswith("tf_static")
 
 
 def kind_of(schema_name: str | None) -> MessageKind | None:
@@ -823,6 +829,14 @@ def _ros_tf(msg: Any, topic: str, limits: McapLimits) -> TransformsMessage:
     return TransformsMessage(topic, out, out[0].stamp_ns if out else 0)
 
 
+def _ros_odometry(msg: Any, topic: str, limits: McapLimits) -> TransformsMessage:
+    parent, stamp = _header(msg)
+    pose = _get(_get(msg, "pose"), "pose")
+    T = _matrix_from_tq(_get(pose, "position"), _get(pose, "orientation"), f"Odometry on {topic} pose")
+    return TransformsMessage(topic, [StampedTransform(parent, str(_get(msg, "child_frame_id", "") or ""), T, stamp)],
+                             stamp)
+
+
 def _foxglove_tf_one(msg: Any, topic: str, where: str) -> StampedTransform:
     _, stamp = _header(msg)
     T = _matrix_from_tq(_get(msg, "translation"), _get(msg, "rotation"), where)
@@ -853,6 +867,7 @@ CONVERTERS: dict[str, _Converter] = {
     "tf2_msgs/TFMessage": _ros_tf,
     "foxglove.FrameTransform": _foxglove_tf,
     "foxglove.FrameTransforms": _foxglove_tf,
+    "nav_msgs/Odometry": _ros_odometry,
 }
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -985,6 +1000,7 @@ __all__ = [
     "TransformsMessage",
     "compressed_image_size",
     "compressed_image_to_rgb",
+    "is_static_tf_topic",
     "kind_of",
     "message_stamp",
     "normalise_schema_name",

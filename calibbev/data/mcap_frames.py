@@ -21,11 +21,12 @@ from pathlib import Path
 from typing import Any
 
 from calibbev.data.ego_motion import (
+    LIDAR_MOTION_KEY,
     META_KEY,
     PREVIOUS_SWEEP_KEY,
     SWEEP_MOTION_KEY,
     LazySweep,
-    PoseTrack,
+    TfBuffer,
     base_motion,
     sweep_motion_entry,
     sweep_step,
@@ -40,6 +41,7 @@ from calibbev.data.mcap_decode import (
     MessageDecodeError,
     MessageDecoder,
     TransformsMessage,
+    is_static_tf_topic,
     kind_of,
     message_stamp,
     point_time_span,
@@ -51,6 +53,7 @@ from calibbev.data.mcap_write import RIG_METADATA_NAME
 from calibbev.errors import BadInputError, CalibBEVError, CorruptFileError, UnsupportedFormatError
 from calibbev.rig import Rig
 
+_AT_STAMP_NS = 1_000_000  # a LiDAR stamped this close to the reference sweep needs no motion of its own
 _CONTEXT_NS = 2_000_000_000  # read-ahead around a log-time window when the sync tolerance is not fixed
 _TIME_ISSUES = {  # calibbev.data.mcap_decode.unpack_sweep's reasons, in words
     "unreadable": "the field does not fit the point record or has no numeric type",
@@ -98,9 +101,9 @@ class _FramePass:
         self.by_frame = {s.frame_id: s.id for s in rig.sensors}
         self.bindings: dict[int, _Binding | None] = {}  # channel id -> binding (None = ignored)
         self.tf_channels: set[int] = set()  # dynamic transform channels: odometry (calibbev.data.ego_motion)
-        self.track = PoseTrack()  # fixed_T_base from /tf, while materialising
-        self.tf_parent: str | None = None  # the fixed frame the odometry is in (the first parent of the base seen)
-        self.rig_frames = {rig.base_frame, *(s.frame_id for s in rig.sensors)}
+        self.rig_frames = {rig.base_frame, *(s.frame_id for s in rig.sensors), *(f.frame_id for f in rig.frames)}
+        # fixed_T_base from /tf (and /tf_static above the base), while materialising
+        self.track = TfBuffer(rig.base_frame, fixed_frame=opt.odometry_frame, exclude=frozenset(self.rig_frames))
         self.bound: dict[str, str] = {}  # sensor id -> topic
         self.pending_frame_check: set[int] = set()  # channels waiting for a first message to compare frame ids
         self.topic_issue: dict[str, str] = {}
@@ -120,7 +123,7 @@ class _FramePass:
         """Bind a channel whose topic is a sensor's ``topic`` (a topic match replaces an earlier frame_id match);
         image/cloud channels of other topics wait for their first message's frame_id."""
         kind = kind_of(schema.name) if schema is not None else None
-        if kind == "tf" and ch.topic != "/tf_static" and self.materialize:
+        if kind == "tf" and self.materialize:
             self.tf_channels.add(ch.id)
             self.bindings[ch.id] = None
             return
@@ -264,8 +267,8 @@ class _FramePass:
                 yield frame
 
     def _odometry(self, schema: Any, ch: Any, msg: Any) -> None:
-        """Feed ``fixed_T_base`` samples of a dynamic transform message to the pose track (a transform whose child is
-        the rig's base frame and whose parent is not a frame of the rig; the first such parent is the fixed frame)."""
+        """Feed a transform message to the tf buffer that gives ``fixed_T_base`` (see
+        :class:`~calibbev.data.ego_motion.TfBuffer`: chains of any length above the rig's base frame)."""
         try:
             d = self.decoder.decode(schema, ch, msg)
         except (UnsupportedFormatError, MessageDecodeError) as exc:
@@ -273,13 +276,11 @@ class _FramePass:
             return
         if not isinstance(d, TransformsMessage):
             return
+        static = is_static_tf_topic(ch.topic)
         for tf in d.transforms:
-            if tf.child != self.rig.base_frame or tf.parent in self.rig_frames:
-                continue
-            if self.tf_parent is None:
-                self.tf_parent = tf.parent
-            if tf.parent == self.tf_parent:
-                self.track.add(tf.stamp_ns or d.stamp_ns or msg.log_time, tf.parent_T_child)
+            if (self.track.add(tf.parent, tf.child, tf.stamp_ns or d.stamp_ns or msg.log_time, tf.parent_T_child,
+                               static=static)
+                    and not static and any(child == tf.child for child, _, _ in self.track.chain())):
                 self.report.odometry_samples += 1
 
     def _load_gt(self, md: dict[str, str] | None) -> None:
@@ -378,9 +379,13 @@ class _FramePass:
             images[cam] = CameraImage(rgb, e.stamp_ns)
         if self.rig.cameras and not images:
             return self._skip("no_images", None)
-        motion = base_motion(self.track, synced.sweep.stamp_ns, {c: im.stamp_ns for c, im in images.items()})
+        t_s = synced.sweep.stamp_ns
+        motion = base_motion(self.track, t_s, {c: im.stamp_ns for c, im in images.items()})
         if motion:
             rep.frames_with_motion += 1
+        # other LiDARs stamped away from the reference sweep: the rig's motion to their instants
+        off_sweep = base_motion(self.track, t_s, {lid: c.stamp_ns for lid, c in clouds.items()
+                                                  if abs(c.stamp_ns - t_s) > _AT_STAMP_NS})
         over_sweep = {}  # the rig's motion over each sweep that has per-point times, from the odometry
         for lid, c in clouds.items():
             got = None if c.time_ns is None else sweep_step(self.track, c.stamp_ns, c.time_ns)
@@ -400,6 +405,7 @@ class _FramePass:
                                  if c in images},
                   "topics": {s: self.bound.get(s) for s in [*clouds, *images]},
                   **({META_KEY: {c: m.tolist() for c, m in motion.items()}} if motion else {}),
+                  **({LIDAR_MOTION_KEY: {lid: m.tolist() for lid, m in off_sweep.items()}} if off_sweep else {}),
                   **({SWEEP_MOTION_KEY: over_sweep} if over_sweep else {}),
                   **({PREVIOUS_SWEEP_KEY: previous} if previous is not None else {})},
         )
@@ -416,7 +422,7 @@ class _FramePass:
             return None
         s = max(earlier)
         msg, drop = self.recent_sweeps[s], self.opt.drop_origin_points
-        return LazySweep(s, lambda: msg.points(drop))
+        return LazySweep(s, lambda: msg.points(drop), lidar_id=self.sync.reference)
 
     def _offsets(self, synced: SyncedSet) -> None:
         for sid, e in [*synced.images.items(), *synced.clouds.items()]:
@@ -446,6 +452,12 @@ class _FramePass:
     def _finalize(self, state: _PassState) -> None:
         rep = self.report
         rep.messages_read = state.messages
+        rep.odometry_chain, rep.transforms_refused = self.track.describe(), self.track.refused
+        if self.opt.odometry_frame is not None and rep.odometry_chain is None and self.track.dynamic:
+            rep.warnings.append(
+                f"no odometry: the log's transforms do not chain odometry_frame {self.opt.odometry_frame!r} to the "
+                f"base frame {self.rig.base_frame!r} (dynamic transforms for: "
+                f"{', '.join(f'{p} -> {c}' for c, (p, _) in sorted(self.track.dynamic.items())[:8])})")
         for sid, b in self._bindings_by_sensor().items():
             rep.sensors_matched[sid] = {"topic": self.bound[sid], "by": b.by, "messages": b.messages}
         for s in self.rig.sensors:

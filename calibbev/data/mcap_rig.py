@@ -30,6 +30,7 @@ from calibbev.data.mcap_decode import (
     ImageMessage,
     McapLimits,
     TransformsMessage,
+    is_static_tf_topic,
 )
 from calibbev.data.mcap_log import McapLog, open_log
 from calibbev.errors import InsufficientDataError, RigValidationError
@@ -38,10 +39,6 @@ from calibbev.rig import Extrinsic, Intrinsics, Rig
 _SUFFIXES = {"image", "image_raw", "image_rect", "image_rect_color", "image_color", "compressed", "points",
              "pointcloud", "point_cloud", "cloud", "camera_info", "raw", "color", "rgb", "data"}
 _FRAME_RE = re.compile(r"^[A-Za-z0-9_./\-]+$")
-
-
-def _is_static_tf(topic: str) -> bool:
-    return topic.rstrip("/").endswith("tf_static")
 
 
 def _ns(topic: str) -> str:
@@ -123,7 +120,7 @@ def _collect(log: McapLog) -> _Seen:
     image_topics = {t.name for t in inv.topics_of_kind("image") if t.count and t.name in readable}
     info_topics = {t.name for t in inv.topics_of_kind("camera_info") if t.count and t.name in readable}
     cloud_topics = {t.name for t in inv.topics_of_kind("cloud") if t.count and t.name in readable}
-    tf_topics = {t.name for t in inv.topics_of_kind("tf") if _is_static_tf(t.name) and t.name in readable}
+    tf_topics = {t.name for t in inv.topics_of_kind("tf") if is_static_tf_topic(t.name) and t.name in readable}
     tf_left = sum(t.count for t in inv.topics if t.name in tf_topics)
     firsts = image_topics | info_topics | cloud_topics
     errors: list[str] = []

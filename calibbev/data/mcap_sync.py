@@ -68,6 +68,9 @@ class SyncOptions(ConfigModel):
     attach_gt_rig: bool = True  # put the log's embedded rig (calibbev.rig metadata) in Frame.gt_rig
     strict: bool = False  # raise CorruptFileError on any damage instead of salvaging what can be read
     drop_origin_points: bool = True  # drop points at exactly (0, 0, 0) ("no return" in organised clouds)
+    # the fixed frame the odometry is taken in (tf2's fixed frame: /tf, /tf_static and nav_msgs/Odometry are chained
+    # from it down to the rig's base frame); None: the lowest of odom, map, earth, world above the base, else the root
+    odometry_frame: str | None = Field(None, min_length=1, max_length=256)
 
     @field_validator("start_ns", "end_ns")
     @classmethod
@@ -106,7 +109,9 @@ class SyncReport:
     points_dropped: Counter = field(default_factory=Counter)  # 'nonfinite' / 'origin' -> points
     offsets: dict[str, list[int]] = field(default_factory=dict)  # sensor -> matched stamp - sweep stamp (ns), capped
     warnings: list[str] = field(default_factory=list)
-    odometry_samples: int = 0  # fixed_T_base samples read from /tf (calibbev.data.ego_motion)
+    odometry_samples: int = 0  # samples on the odometry chain's dynamic edges (calibbev.data.ego_motion.TfBuffer)
+    odometry_chain: str | None = None  # "odom -> base_footprint -> base_link": how fixed_T_base was composed
+    transforms_refused: int = 0  # transforms not used: a second parent for a frame, an unnamed frame, a broken matrix
     frames_with_motion: int = 0  # frames whose cameras got the rig's motion from the sweep to their capture
     frames_with_sweep_motion: int = 0  # frames with the rig's motion over a sweep that has per-point times
     point_times_ignored: Counter = field(default_factory=Counter)  # broken per-point time fields: reason -> sweeps
@@ -161,6 +166,8 @@ class SyncReport:
             "offsets_ms": self.offset_stats(),
             "warnings": list(self.warnings),
             "odometry_samples": self.odometry_samples,
+            "odometry_chain": self.odometry_chain,
+            "transforms_refused": self.transforms_refused,
             "frames_with_motion": self.frames_with_motion,
             "frames_with_sweep_motion": self.frames_with_sweep_motion,
             "point_times_ignored": dict(sorted(self.point_times_ignored.items())),

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 
 from calibbev.data.frame import Frame
-from calibbev.errors import BadInputError, ShapeError
+from calibbev.errors import BadInputError, ShapeError, UnsupportedFormatError
 from calibbev.rig import Rig, Sensor
 
 Encoding = Literal["ros2", "foxglove-protobuf", "foxglove-json"]
@@ -100,6 +100,18 @@ ROS2_MSGDEFS: dict[str, str] = {
         "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z",
         "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
     ]),
+    "nav_msgs/msg/Odometry": _SEP.join([
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+        "geometry_msgs/TwistWithCovariance twist",
+        _HEADER, _TIME,
+        "MSG: geometry_msgs/PoseWithCovariance\ngeometry_msgs/Pose pose\nfloat64[36] covariance",
+        "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
+        "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z",
+        "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
+        "MSG: geometry_msgs/TwistWithCovariance\ngeometry_msgs/Twist twist\nfloat64[36] covariance",
+        "MSG: geometry_msgs/Twist\ngeometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular",
+        "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z",
+    ]),
 }
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -133,6 +145,17 @@ def _frames_parents_first(rig: Rig) -> list[tuple[str, Any]]:
     return out
 
 
+def _t_q_xyzw(parent_T_child: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 4x4 transform as ``(t (3,), q_xyzw (4,))``, the order ROS and Foxglove messages spell a rotation in."""
+    from calibbev.geometry import matrix_to_quat
+
+    T = np.asarray(parent_T_child, np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ShapeError(f"a transform must be a finite 4x4 matrix, got shape {T.shape}")
+    w, x, y, z = np.asarray(matrix_to_quat(T[:3, :3]), np.float64)
+    return T[:3, 3].copy(), np.array([x, y, z, w])
+
+
 def _transforms(rig: Rig) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
     """``(parent, child, t (3,), q_xyzw (4,))`` for every frame of the rig, parents first."""
     out = []
@@ -145,8 +168,9 @@ def _transforms(rig: Rig) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
 
 def _frame_poses(frame: Frame) -> list[tuple[int, np.ndarray]]:
     """``(stamp, world_T_rig)`` a frame knows: at its sweep (meta ``world_T_rig``), at each camera's capture (meta
-    ``camera_world_T_rig``: one 4x4 for all cameras, or camera id -> 4x4) and where a rolling sweep began (meta
-    ``sweep_start``: ``stamp_ns`` and ``world_T_rig``)."""
+    ``camera_world_T_rig``: one 4x4 for all cameras, or camera id -> 4x4), at each LiDAR stamped away from the frame
+    (meta ``lidar_world_T_rig``: LiDAR id -> 4x4) and where a rolling sweep began (meta ``sweep_start``:
+    ``stamp_ns`` and ``world_T_rig``)."""
     meta = frame.meta or {}
     if "world_T_rig" not in meta:
         return []
@@ -154,6 +178,9 @@ def _frame_poses(frame: Frame) -> list[tuple[int, np.ndarray]]:
     start = meta.get("sweep_start")
     if isinstance(start, dict) and "stamp_ns" in start and "world_T_rig" in start:
         out.setdefault(int(start["stamp_ns"]), np.asarray(start["world_T_rig"], np.float64))
+    for lid, T in (meta.get("lidar_world_T_rig") or {}).items():  # LiDARs stamped away from the frame
+        if lid in frame.clouds:
+            out[int(frame.clouds[lid].stamp_ns)] = np.asarray(T, np.float64)
     cams = meta.get("camera_world_T_rig")
     if cams is not None:
         per = cams if isinstance(cams, dict) else {c: cams for c in frame.images}
@@ -285,6 +312,15 @@ class _Ros2Backend:
             for parent, child, t, q in items
         ]
         self._write(topic, "tf2_msgs/msg/TFMessage", {"transforms": transforms}, stamp_ns)
+
+    def odometry(self, topic: str, parent: str, child: str, t: np.ndarray, q: np.ndarray, stamp_ns: int) -> None:
+        zero3, zero36 = {"x": 0.0, "y": 0.0, "z": 0.0}, [0.0] * 36
+        msg = {"header": self._header(stamp_ns, parent), "child_frame_id": child,
+               "pose": {"pose": {"position": {"x": t[0], "y": t[1], "z": t[2]},
+                                 "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}},
+                        "covariance": zero36},
+               "twist": {"twist": {"linear": zero3, "angular": zero3}, "covariance": zero36}}
+        self._write(topic, "nav_msgs/msg/Odometry", msg, stamp_ns)
 
     def camera_info(self, topic: str, sensor: Sensor, stamp_ns: int) -> None:
         model, D, K, P = _camera_info_values(sensor)
@@ -600,8 +636,7 @@ class McapLogWriter:
 
     def write_frame(self, frame: Frame) -> None:
         """Write one frame's clouds, images and camera infos. The frame must fit the rig (sensor ids, image sizes)."""
-        if self._closed:
-            raise BadInputError(f"{self.path}: writer is closed")
+        self._check_open()
         frame.check_against(self.rig)
         items: list[tuple[int, int, str, Any]] = []
         for lid, sweep in frame.clouds.items():
@@ -639,12 +674,34 @@ class McapLogWriter:
         self.frames_written += 1
 
     def _write_odometry(self, world_T_base: np.ndarray, stamp_ns: int) -> None:
-        from calibbev.geometry import matrix_to_quat
-
         assert self.odometry_frame is not None
-        w, x, y, z = np.asarray(matrix_to_quat(world_T_base[:3, :3]), np.float64)
-        self._backend.tf("/tf", [(self.odometry_frame, self.rig.base_frame, world_T_base[:3, 3].copy(),
-                                  np.array([x, y, z, w]))], stamp_ns)
+        self._backend.tf("/tf", [(self.odometry_frame, self.rig.base_frame, *_t_q_xyzw(world_T_base))], stamp_ns)
+
+    def write_transforms(self, topic: str, transforms: Sequence[tuple[str, str, np.ndarray]], stamp_ns: int) -> None:
+        """One transform message (``tf2_msgs/TFMessage`` or ``foxglove.FrameTransforms``) on ``topic``: each item is
+        ``(parent, child, parent_T_child (4, 4))``. ``/tf`` carries transforms that change over time; a topic ending
+        in ``tf_static`` carries fixed ones."""
+        self._check_open()
+        items = [(str(p), str(c), *_t_q_xyzw(T)) for p, c, T in transforms]
+        if not self._started:
+            self._start(int(stamp_ns))
+        self._backend.tf(topic, items, int(stamp_ns))
+
+    def write_odometry(self, topic: str, parent: str, child: str, parent_T_child: np.ndarray, stamp_ns: int) -> None:
+        """One ``nav_msgs/Odometry`` message (ROS 2 encoding only: Foxglove has no odometry schema): the pose of
+        ``child`` in ``parent`` (zero twist and covariances)."""
+        self._check_open()
+        if not hasattr(self._backend, "odometry"):
+            raise UnsupportedFormatError(f"encoding {self.encoding!r} has no odometry message; use ros2, or "
+                                         "write_transforms on /tf")
+        t, q = _t_q_xyzw(parent_T_child)
+        if not self._started:
+            self._start(int(stamp_ns))
+        self._backend.odometry(topic, str(parent), str(child), t, q, int(stamp_ns))
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BadInputError(f"{self.path}: writer is closed")
 
     def write_metadata(self, name: str, data: dict[str, str]) -> None:
         """An extra MCAP metadata record (string keys and values)."""

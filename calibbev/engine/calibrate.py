@@ -303,7 +303,7 @@ def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid
             want = min(max(math.ceil(opts.edge_samples / per_frame), opts.edge_frames), opts.edge_frames_max)
             idx = spread_indices(len(selected), max(want, len(idx)))
         chosen = [selected[i] for i in idx]
-        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew)
+        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
         if (line := describe_motion(used)) is not None:
             warnings.append(line)
         frames = edge_frames(run.rig, chosen, lid, use_motion=opts.ego_motion != "off",

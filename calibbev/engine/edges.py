@@ -42,14 +42,17 @@ from calibbev.edge_align import (
 )
 from calibbev.edge_align import _exp as exp_se3
 from calibbev.engine.evidence import (
+    AXIS_NAMES,
     HOLDOUT_FIT_CAMERA,
     Candidate,
+    ProfileBound,
     compare,
     folds_of,
     jackknife,
     profile_bound,
     score_fitted,
     score_fixed,
+    weak_directions,
 )
 from calibbev.engine.motion import deskewed_sweep
 from calibbev.engine.options import CalibrationOptions
@@ -203,7 +206,7 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
         cloud = (sweep if sweep is not None else f.clouds[lid]).points[:, :3].astype(np.float32)
         out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps, cloud=cloud))
         if use_motion:
-            out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c)) is not None}
+            out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c, lid)) is not None}
     return out
 
 
@@ -470,10 +473,10 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
         return [c for c in cands if c is not winner and not compare(c.costs, winner.costs, counts, unit_of)
                 .better(opts.evidence_alpha, opts.evidence_min_gain)]
 
-    def profile(c: Candidate) -> tuple[float, float]:
+    def profile(c: Candidate) -> ProfileBound:
         if c.bound is None:
             c.bound = profile_bound(problem, c.pose, c.costs, ref, counts, unit_of, tau, opts.evidence_alpha,
-                                    opts.evidence_min_gain, translation=not c.rotation_only)
+                                    opts.evidence_min_gain, translation=not c.rotation_only, fixed=c.fixed)
         return c.bound
 
     def determined(c: Candidate) -> bool:
@@ -483,14 +486,36 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     # 3. the verdict
     verdict: Verdict
     pinned = [c for c in better if determined(c)]
+    source: Candidate | None = None  # the candidate a partial update was derived from
+    if better and not pinned and opts.partial_update:
+        # a degeneracy-aware update: the best candidate improves on the prior but some directions are not pinned
+        # down (one camera's roll, the translation of a short log); solve again from the prior with those directions
+        # kept at the prior's values, and let that candidate face the same held-out test and profile
+        best = min(better, key=lambda c: float(np.sum(counts * c.costs)))
+        keep = _unpinned(profile(best), best, opts)
+        if 0 < len(keep) < 6:
+            source = best
+            sol = problem.solve(prior, _FUSED.replace(fixed=keep))
+            part = score_fitted(problem, f"edges from the prior, {_axis_words(keep)} kept", sol.a_T_lidar, ref, tau,
+                                fold, fixed=keep)
+            cands.append(part)
+            vs_prior[part.name] = compare(base.costs, part.costs, counts, unit_of)
+            moved[part.name] = _far(part.pose, prior, opts.same_pose_deg, opts.same_pose_m)
+            if moved[part.name] and units.consistent(base.costs, part.costs, counts) and \
+                    vs_prior[part.name].better(opts.evidence_alpha, opts.evidence_min_gain):
+                better.append(part)
+                if determined(part):
+                    pinned.append(part)
     if better and not pinned:
         best = min(better, key=lambda c: float(np.sum(counts * c.costs)))
         r, t = profile(best)
         verdict, chosen = "inconclusive", base
+        weak = weak_directions(profile(best), opts.max_bound_deg, opts.max_bound_m)
         reason = (f"inconclusive: {best.name} beats the prior on held-out frames (edge cost "
                   f"{100 * vs_prior[best.name].gain:.1f} % lower), but the data pin it down only to {r:.2f}° / "
-                  f"{t:.3f} m (limits {opts.max_bound_deg}° / {opts.max_bound_m} m): not enough to move the rig; "
-                  "the prior is kept")
+                  f"{t:.3f} m (limits {opts.max_bound_deg}° / {opts.max_bound_m} m)"
+                  + (f"; not pinned down: {', '.join(weak)} (the LiDAR's axes)" if weak else "")
+                  + ": not enough to move the rig; the prior is kept")
     elif better:
         best = min(pinned, key=lambda c: float(np.sum(counts * c.costs)))
         # a rival is another optimum: as good on held-out frames and farther from the best than the data pin the
@@ -512,6 +537,9 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
             reason = (f"calibrated: {best.name} is {d[0]:.2f}° / {d[1]:.3f} m from the prior and lowers the held-out "
                       f"edge cost by {100 * c.gain:.1f} % (sign-flip p = {c.p_value:.4f} over "
                       f"{_n(c.frames, units.unit)}; threshold {opts.evidence_alpha})")
+            if best.fixed:
+                reason += (f"; the log does not pin down {_axis_words(best.fixed)} (the LiDAR's axes), which keep the "
+                           "prior's values")
     elif not _far(from_prior.a_T_lidar, prior, opts.edge_agree_deg, opts.edge_agree_m) and not determined(base):
         verdict, chosen = "inconclusive", base
         r, t = profile(base)
@@ -535,18 +563,41 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
 
     fitted = chosen if chosen.fitted else next((c for c in cands if c.fitted and c.name == "edges from the prior"),
                                                None)
-    unc = _uncertainty(verdict, chosen.pose, prior, fitted, not_beaten_by(chosen), gap, profile(chosen))
-    if chosen.rotation_only:  # it claims nothing about the translation, which stays the prior's
-        unc = unc.model_copy(update={"bound_trans_m": None})
+    unc = _uncertainty(verdict, chosen.pose, prior, fitted, not_beaten_by(chosen), gap, profile(chosen), opts,
+                       chosen.kept if verdict == "calibrated" else ())
+    if chosen.fixed and source is not None and verdict == "calibrated":
+        # the held axes' wrong values bend the moved ones (a translation held off by centimetres tilts the rotation
+        # that fits best): the bound reaches the candidate that moved every axis, which the data prefer no less firmly
+        d = _dist(chosen.pose, source.pose)
+        unc = unc.model_copy(update={"bound_rot_deg": max(unc.bound_rot_deg or 0.0, d[0]),
+                                     "bound_trans_m": max(unc.bound_trans_m or 0.0, d[1])})
+    if chosen.rotation_only or {3, 4, 5} <= set(chosen.kept):  # it claims nothing about the translation
+        unc = unc.model_copy(update={"bound_trans_m": None, "profile_trans_m": None})
     evidence = _evidence(cands, chosen, vs_prior, counts, views, prior, scored_frames, samples, fold, units.unit,
                          opts)
     return _Decision(verdict, reason, chosen, unc, evidence, distinct[0], float(sols[0][1].cost_start), base,
                      (texture, texture_gain))
 
 
+def _unpinned(bound: ProfileBound, c: Candidate, opts: CalibrationOptions) -> tuple[int, ...]:
+    """The axes of ``c`` the data do not pin down: its own reach past the limits, and what it already kept."""
+    rot = [a for a, r in enumerate(bound.rot_axes_deg) if r is not None and r > opts.max_bound_deg]
+    trans = [3 + a for a, t in enumerate(bound.trans_axes_m or ()) if t is not None and t > opts.max_bound_m]
+    return tuple(sorted(set(rot) | set(trans) | set(c.kept)))
+
+
+def _axis_words(axes: tuple[int, ...]) -> str:
+    """``(0, 3, 5)`` -> ``"rotation about x, translation along x and z"``."""
+    rot = "".join("xyz"[a] for a in axes if a < 3)
+    trans = "".join("xyz"[a - 3] for a in axes if a >= 3)
+    parts = [f"{kind} {' and '.join(ax) if len(ax) < 3 else 'x, y and z'}" for kind, ax in
+             (("rotation about", rot), ("translation along", trans)) if ax]
+    return ", ".join(parts)
+
+
 def _uncertainty(verdict: str, pose: np.ndarray, prior: np.ndarray, fitted: Candidate | None,
-                 alternatives: list[Candidate], gap: tuple[float, float], profile: tuple[float, float]
-                 ) -> Uncertainty:
+                 alternatives: list[Candidate], gap: tuple[float, float], profile: ProfileBound,
+                 opts: CalibrationOptions, kept: tuple[int, ...] = ()) -> Uncertainty:
     """Jackknife s.e. of the fitted candidate; a bound that takes the largest of: twice the s.e. combined with how
     far the start-dependence (``gap``) and the candidates the evidence cannot exclude reach, and how far the result
     can move before the held-out evidence says it got worse (``profile``)."""
@@ -558,8 +609,12 @@ def _uncertainty(verdict: str, pose: np.ndarray, prior: np.ndarray, fitted: Cand
     if verdict == "confirmed" and fitted is not None:  # how far the optimum next to the prior lies
         alt_r, alt_t = max(alt_r, _dist(fitted.pose, prior)[0]), max(alt_t, _dist(fitted.pose, prior)[1])
     return Uncertainty(rot_deg=se_r, trans_m=se_t, bootstrap=None, method="evidence",
-                       bound_rot_deg=max(float(np.hypot(2 * se_r, max(gap[0], alt_r))), profile[0]),
-                       bound_trans_m=max(float(np.hypot(2 * se_t, max(gap[1], alt_t))), profile[1]))
+                       bound_rot_deg=max(float(np.hypot(2 * se_r, max(gap[0], alt_r))), profile.rot_deg),
+                       bound_trans_m=max(float(np.hypot(2 * se_t, max(gap[1], alt_t))), profile.trans_m),
+                       profile_rot_deg=list(profile.rot_axes_deg),
+                       profile_trans_m=None if profile.trans_axes_m is None else list(profile.trans_axes_m),
+                       weak_directions=weak_directions(profile, opts.max_bound_deg, opts.max_bound_m),
+                       kept_from_prior=[AXIS_NAMES[a] for a in kept])
 
 
 def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts: np.ndarray, views: list[View],

@@ -82,7 +82,14 @@ class Candidate:
     costs: np.ndarray  # V, held-out cost per view
     fold_poses: list[np.ndarray] = field(default_factory=list)  # the refits, one per fold (fitted candidates)
     rotation_only: bool = False  # solved for the rotation alone (the translation is the prior's)
-    bound: tuple[float, float] | None = None  # profile bound (deg, m), when computed
+    bound: ProfileBound | None = None  # profile bound (deg, m, and per axis), when computed
+    fixed: tuple[int, ...] = ()  # ξ components kept at the prior's value (0-2 rotation, 3-5 translation axes)
+
+    @property
+    def kept(self) -> tuple[int, ...]:
+        """The axes this candidate claims nothing about (the prior's values): its fixed axes, and the translation of a
+        rotation-only solve."""
+        return tuple(sorted(set(self.fixed) | ({3, 4, 5} if self.rotation_only else set())))
 
     @property
     def fitted(self) -> bool:
@@ -103,7 +110,7 @@ def score_fixed(problem: EdgeProblem, name: str, pose: np.ndarray, reference: np
 
 def score_fitted(problem: EdgeProblem, name: str, pose: np.ndarray, reference: np.ndarray, tau: float,
                  fold: np.ndarray, cfg: AlignConfig = HOLDOUT_FIT, to_rig: np.ndarray | None = None,
-                 rotation_only: bool = False) -> Candidate:
+                 rotation_only: bool = False, fixed: tuple[int, ...] = ()) -> Candidate:
     """A candidate fitted to the objective: per fold, refitted on the other folds (warm start at ``pose``) and
     scored on the fold's views (with the focal scale each refit found, when ``cfg`` solves for one). ``to_rig`` maps
     the problem's solved pose into the candidate's frame (a single camera's problem solves ``cam_T_lidar``; its
@@ -114,13 +121,14 @@ def score_fitted(problem: EdgeProblem, name: str, pose: np.ndarray, reference: n
         train = fold != k
         if not train.any():
             continue
-        res = problem.solve(pose, cfg.replace(rotation_only=True) if rotation_only else cfg, use=train)
+        res = problem.solve(pose, cfg.replace(rotation_only=rotation_only or cfg.rotation_only, fixed=fixed),
+                            use=train)
         fit = res.a_T_lidar
         held = problem.view_costs(fit, reference, tau, focal_scale=res.focal_scale)[0]  # 1 unless cfg.focal
         costs[~train] = held[~train]
         refits.append(fit if to_rig is None else to_rig @ fit)
     full = pose if to_rig is None else to_rig @ pose
-    return Candidate(name, full, costs, refits, rotation_only=rotation_only)
+    return Candidate(name, full, costs, refits, rotation_only=rotation_only, fixed=tuple(fixed))
 
 
 def jackknife(pose: np.ndarray, refits: list[np.ndarray]) -> tuple[float, float]:
@@ -144,21 +152,42 @@ PROFILE_ROT_DEG = tuple(round(0.05 * 2 ** (k / 2), 4) for k in range(15))  # 0.0
 PROFILE_TRANS_M = tuple(round(0.005 * 2 ** (k / 2), 5) for k in range(15))  # 5 mm ... 0.64 m
 
 
+@dataclass(frozen=True)
+class ProfileBound:
+    """:func:`profile_bound`'s answer: the bound (``rot_deg``, ``trans_m``: the root sum of squares over the axes)
+    and each axis's reach (rotation about, translation along the LiDAR's own x, y, z; ``None`` for a rotation-only
+    profile's translation)."""
+
+    rot_deg: float
+    trans_m: float
+    rot_axes_deg: tuple[float | None, float | None, float | None] = (0.0, 0.0, 0.0)  # None: a kept axis
+    trans_axes_m: tuple[float | None, float | None, float | None] | None = (0.0, 0.0, 0.0)
+
+    def __iter__(self):  # (rot_deg, trans_m), as the bound is used
+        return iter((self.rot_deg, self.trans_m))
+
+
 def profile_bound(problem: EdgeProblem, pose: np.ndarray, costs: np.ndarray, reference: np.ndarray,
                   counts: np.ndarray, frame_of: np.ndarray, tau: float, alpha: float, min_gain: float,
-                  translation: bool = True) -> tuple[float, float]:
+                  translation: bool = True, fixed: tuple[int, ...] = ()) -> ProfileBound:
     """How far the pose can move before the held-out evidence says it got worse: along each rotation and translation
-    axis of ``pose``, both ways, the smallest tried step at which ``pose`` (per-view held-out ``costs``) is
-    significantly better than the moved pose; per axis the larger of the two directions, and over the three axes
-    their root sum of squares (a sphere holding the box). A direction in which no tried step is worse counts twice
-    the largest step (the objective is flat there). ``translation=False`` profiles the rotation only (a
-    rotation-only candidate claims nothing about the translation: its translation bound is returned as 0)."""
+    axis of ``pose`` (the LiDAR's own axes: ``pose · exp(ξ)``), both ways, the smallest tried step at which ``pose``
+    (per-view held-out ``costs``) is significantly better than the moved pose; per axis the larger of the two
+    directions, and over the three axes their root sum of squares (a sphere holding the box). A direction in which no
+    tried step is worse counts twice the largest step (the objective is flat there). ``translation=False`` profiles
+    the rotation only (a rotation-only candidate claims nothing about the translation: its translation bound is
+    returned as 0, its axes as None); the ``fixed`` axes (kept at the prior's value) are not profiled either (None
+    in the axes, left out of the bound)."""
     from calibbev.edge_align import _exp  # the solver's own exponential map (numpy Rodrigues)
 
     out = [0.0, 0.0]
+    axes: list[tuple | None] = [(0.0, 0.0, 0.0), None]
     for steps, offset in ((PROFILE_ROT_DEG, 0), (PROFILE_TRANS_M, 3))[: 2 if translation else 1]:
-        per_axis = []
+        per_axis: list[float | None] = []
         for axis in range(3):
+            if offset + axis in fixed:
+                per_axis.append(None)
+                continue
             reach = []
             for sign in (-1.0, 1.0):
                 found = 2 * steps[-1]
@@ -171,5 +200,21 @@ def profile_bound(problem: EdgeProblem, pose: np.ndarray, costs: np.ndarray, ref
                         break
                 reach.append(found)
             per_axis.append(max(reach))
-        out[offset // 3] = float(np.sqrt(np.sum(np.square(per_axis))))
-    return out[0], out[1]
+        out[offset // 3] = float(np.sqrt(np.sum(np.square([r for r in per_axis if r is not None]))))
+        axes[offset // 3] = tuple(None if r is None else float(r) for r in per_axis)
+    return ProfileBound(out[0], out[1], axes[0] or (0.0, 0.0, 0.0), axes[1])
+
+
+AXIS_NAMES = ("rotation about x", "rotation about y", "rotation about z", "translation along x",
+              "translation along y", "translation along z")  # ξ's components, in words (the LiDAR's own axes)
+
+
+def weak_directions(bound: ProfileBound, max_deg: float, max_m: float) -> list[str]:
+    """The directions the data do not pin down: each axis whose own reach exceeds the limit the whole bound must
+    meet (``"rotation about x"``, ``"translation along z"``: the LiDAR's axes), widest first."""
+    out = [(r / max_deg, f"rotation about {a}") for a, r in zip("xyz", bound.rot_axes_deg, strict=True)
+           if r is not None and r > max_deg]
+    if bound.trans_axes_m is not None:
+        out += [(t / max_m, f"translation along {a}") for a, t in zip("xyz", bound.trans_axes_m, strict=True)
+                if t is not None and t > max_m]
+    return [name for _, name in sorted(out, key=lambda x: -x[0])]

@@ -24,12 +24,14 @@ between them is nearly unbiased; docs/RESULTS.md, "Ego-motion and surround timin
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from calibbev.data.ego_motion import (
+    LIDAR_MOTION_KEY,
     META_KEY,
+    MOTION_SOURCE_KEY,
     PREVIOUS_SWEEP_KEY,
     SWEEP_MOTION_KEY,
     motion_of,
@@ -37,7 +39,7 @@ from calibbev.data.ego_motion import (
     sweep_motion_of,
 )
 from calibbev.data.frame import Frame, LidarSweep
-from calibbev.errors import BadInputError, ShapeError
+from calibbev.errors import BadInputError, CalibBEVError, ShapeError
 from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_inverse
 
 _AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
@@ -104,11 +106,13 @@ def _times_span(frame: Frame, lid: str) -> np.ndarray | None:
 
 
 class _Registration:
-    """The rig's step to the previous sweep, ``base(t_p)_T_base(t_s)`` by GICP through the prior extrinsic,
-    computed at most once per frame: ``(step, t_p - t_s)`` or the reason there is none."""
+    """The rig's step to the previous sweep, ``base(t_p)_T_base(t_s)`` by GICP through the prior extrinsic of the
+    LiDAR that sweep is from (the frame's reference LiDAR), computed at most once per frame: ``(step, t_p - t_s)``
+    or the reason there is none. The step is the rig's: at constant velocity it moves any LiDAR's points and any
+    camera, whichever LiDAR is being calibrated."""
 
-    def __init__(self, frame: Frame, lid: str, base_T_lidar: np.ndarray) -> None:
-        self.frame, self.lid, self.base_T_lidar = frame, lid, base_T_lidar
+    def __init__(self, frame: Frame, lid: str, base_T: Callable[[str], np.ndarray]) -> None:
+        self.frame, self.lid, self.base_T = frame, lid, base_T
         self._out: tuple[np.ndarray, int] | str | None = None
 
     def get(self) -> tuple[np.ndarray, int] | str:
@@ -117,17 +121,23 @@ class _Registration:
         return self._out
 
     def _run(self) -> tuple[np.ndarray, int] | str:
-        frame, lid = self.frame, self.lid
+        frame = self.frame
         prev = (frame.meta or {}).get(PREVIOUS_SWEEP_KEY)
-        if prev is None or lid not in frame.clouds:
+        # the sweep is the reference LiDAR's; a reader that does not say which LiDAR is taken to mean this one
+        ref = getattr(prev, "lidar_id", None) or self.lid
+        if prev is None or ref not in frame.clouds:
             return "no_previous_sweep"
-        span = frame.timestamp_ns - prev.stamp_ns
+        span = frame.clouds[ref].stamp_ns - prev.stamp_ns
         if span <= 0:
             return "no_previous_sweep"
-        lp_T_lc = register_sweeps(prev.points, frame.clouds[lid].points)
+        try:
+            base_T_ref = self.base_T(ref)
+        except CalibBEVError:  # the rig does not have the reader's reference LiDAR
+            return "no_previous_sweep"
+        lp_T_lc = register_sweeps(prev.points, frame.clouds[ref].points)
         if lp_T_lc is None:
             return "registration_failed"
-        step = self.base_T_lidar @ lp_T_lc @ se3_inverse(self.base_T_lidar)  # base(t_p)_T_base(t_s)
+        step = base_T_ref @ lp_T_lc @ se3_inverse(base_T_ref)  # base(t_p)_T_base(t_ref)
         dt_s = span * 1e-9
         yaw = float(np.linalg.norm(matrix_to_axis_angle(step[:3, :3])))
         if np.linalg.norm(step[:3, 3]) > _MAX_SPEED_MPS * dt_s or yaw > _MAX_YAW_RATE * dt_s:
@@ -135,13 +145,20 @@ class _Registration:
         return step, -span
 
 
-def _camera_motion(frame: Frame, reg: _Registration | None) -> tuple[dict[str, np.ndarray], str]:
-    offsets = {c: im.stamp_ns - frame.timestamp_ns for c, im in frame.images.items()}
-    if all(abs(dt) <= _AT_SWEEP_NS for dt in offsets.values()):
+def _lidar_stamp(frame: Frame, lid: str) -> int:
+    c = frame.clouds.get(lid)
+    return int(c.stamp_ns) if c is not None else int(frame.timestamp_ns)
+
+
+def _camera_motion(frame: Frame, lid: str, reg: _Registration | None) -> tuple[dict[str, np.ndarray], str]:
+    """``({camera: base(t_c)_T_base(t_s)}, source)``: the motion from the frame's sweep instant ``t_s``; the motion
+    from LiDAR ``lid``'s sweep adds ``meta["lidar_motion"][lid]`` (:func:`calibbev.data.ego_motion.motion_of`)."""
+    t_l = _lidar_stamp(frame, lid)
+    if all(abs(im.stamp_ns - t_l) <= _AT_SWEEP_NS for im in frame.images.values()):
         return {}, "at_sweep"
     given = {c: m for c in frame.images if (m := motion_of(frame.meta, c)) is not None}
     if given:
-        return given, "odometry"
+        return given, str((frame.meta or {}).get(MOTION_SOURCE_KEY, "odometry"))
     if reg is None:
         return {}, "no_odometry"
     got = reg.get()
@@ -149,33 +166,71 @@ def _camera_motion(frame: Frame, reg: _Registration | None) -> tuple[dict[str, n
         return {}, got
     step, d = got
     # base(t_s + dt)_T_base(t_s): for dt = -span it is the step itself
-    return {c: scaled_motion(step, dt / d) for c, dt in offsets.items() if abs(dt) > _AT_SWEEP_NS}, "registration"
+    return {c: scaled_motion(step, (im.stamp_ns - frame.timestamp_ns) / d) for c, im in frame.images.items()}, \
+        "registration"
 
 
-def frame_motion(frame: Frame, lid: str, base_T_lidar: np.ndarray, register: bool = True
-                 ) -> tuple[dict[str, np.ndarray], str]:
-    """``({camera: base(t_c)_T_base(t_s)}, source)`` for one frame; source is ``odometry``, ``registration``,
-    ``at_sweep`` (no camera far from the sweep), ``no_odometry`` (and ``register`` false), ``no_previous_sweep`` or
-    ``registration_failed``."""
-    return _camera_motion(frame, _Registration(frame, lid, base_T_lidar) if register else None)
+def _lidar_motion(frame: Frame, step: np.ndarray, d: int) -> dict[str, list]:
+    """``{lidar: base(t_l)_T_base(t_s)}`` at constant velocity for the LiDARs stamped away from the frame."""
+    return {lid: scaled_motion(step, (c.stamp_ns - frame.timestamp_ns) / d).tolist()
+            for lid, c in frame.clouds.items() if abs(c.stamp_ns - frame.timestamp_ns) > _AT_SWEEP_NS}
+
+
+def frame_motion(frame: Frame, lid: str, base_T_lidar: np.ndarray, register: bool = True,
+                 base_T: Callable[[str], np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], str]:
+    """``({camera: base(t_c)_T_base(t_l)}, source)`` for one frame: each camera's motion from the sweep of ``lid``;
+    source is ``odometry``, ``registration``, ``at_sweep`` (no camera far from the sweep), ``no_odometry`` (and
+    ``register`` false), ``no_previous_sweep`` or ``registration_failed``. ``base_T`` gives the other LiDARs' prior
+    extrinsics (the registration uses the reference LiDAR's sweeps); None: this LiDAR is the reference."""
+    reg = _Registration(frame, lid, _base_T(lid, base_T_lidar, base_T)) if register else None
+    motion, source = _camera_motion(frame, lid, reg)
+    if not motion:
+        return motion, source
+    if source != "registration":  # the frame's own motion, from this LiDAR's sweep (motion_of composes it)
+        return {c: m for c in motion if (m := motion_of(frame.meta, c, lid)) is not None}, source
+    step, d = reg.get()  # type: ignore[union-attr, misc]
+    lm = _lidar_motion(frame, step, d).get(lid)
+    if lm is not None:
+        off = se3_inverse(np.asarray(lm, np.float64))
+        motion = {c: m @ off for c, m in motion.items()}
+    return motion, source
+
+
+def _base_T(lid: str, base_T_lidar: np.ndarray, base_T: Callable[[str], np.ndarray] | None
+            ) -> Callable[[str], np.ndarray]:
+    def get(sid: str) -> np.ndarray:
+        if sid == lid:
+            return base_T_lidar
+        if base_T is None:
+            raise CalibBEVError(f"no prior extrinsic for {sid!r}")
+        return base_T(sid)
+    return get
 
 
 def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mode: str = "auto",
-                deskew: bool = True) -> Counter:
-    """Put each frame's motion in its ``meta["base_motion"]`` (registering sweeps where the log had no odometry and
-    ``mode`` is ``auto``) and, with ``deskew``, the rig's motion over each sweep with per-point times in its
-    ``meta["sweep_motion"]`` (from the odometry the reader put there, else from the same registration); returns how
-    many frames got the cameras' motion from which source (``off``: none counted), and ``deskewed`` /
+                deskew: bool = True, base_T: Callable[[str], np.ndarray] | None = None) -> Counter:
+    """Put each frame's motion in its ``meta``: where the log had no odometry and ``mode`` is ``auto``, the
+    registered step gives ``meta["base_motion"]`` per camera (and ``meta["lidar_motion"]`` for the LiDARs stamped
+    away from the frame, ``meta["motion_source"] = "registration"``), so one registration serves every LiDAR of the
+    rig; with ``deskew``, the rig's motion over the sweep of ``lid`` when it has per-point times goes to
+    ``meta["sweep_motion"]`` (from the odometry the reader put there, else from the same registration). ``base_T``
+    gives the other LiDARs' prior extrinsics (the registration runs on the reference LiDAR's sweeps).
+
+    Returns how many frames got the cameras' motion from which source (``off``: none counted), and ``deskewed`` /
     ``not_deskewed``: the frames whose sweep has per-point times with / without the motion over it."""
     used: Counter = Counter()
     if mode == "off":
         return used
     for f in frames:
-        reg = _Registration(f, lid, base_T_lidar) if mode == "auto" else None
-        motion, source = _camera_motion(f, reg)
+        reg = _Registration(f, lid, _base_T(lid, base_T_lidar, base_T)) if mode == "auto" else None
+        motion, source = _camera_motion(f, lid, reg)
         used[source] += 1
         if motion and source == "registration":
+            step, d = reg.get()  # type: ignore[union-attr, misc]
             f.meta[META_KEY] = {c: m.tolist() for c, m in motion.items()}
+            f.meta[MOTION_SOURCE_KEY] = "registration"
+            if lm := _lidar_motion(f, step, d):
+                f.meta[LIDAR_MOTION_KEY] = lm
         if not deskew or _times_span(f, lid) is None:
             continue
         if sweep_motion_of(f.meta, lid) is None and reg is not None and not isinstance(got := reg.get(), str):

@@ -76,6 +76,9 @@ class CalibrationOptions(ConfigModel):
     evidence_min_gain: float = Field(0.02, ge=0)  # ... and with at least this relative held-out cost improvement
     max_bound_deg: float = Field(1.0, gt=0)  # a better candidate moves the rig only if the data pin it down to this
     max_bound_m: float = Field(0.10, gt=0)  # ... and this (its profile bound; docs/RESULTS.md)
+    # when the best candidate is not pinned down in some directions, try moving only the others (those keep the
+    # prior's values; the result's uncertainty lists them in kept_from_prior); off: such a log stays inconclusive
+    partial_update: bool = True
     same_pose_deg: float = Field(0.05, ge=0)  # a candidate this close to the prior is the prior
     same_pose_m: float = Field(0.005, ge=0)
     camera_alpha: float = Field(0.05, gt=0, lt=1)  # a camera is suspect at or below this p-value (and far)

@@ -124,6 +124,9 @@ class SimConfig(ConfigModel):
     # --- LiDARs -----------------------------------------------------------------------------------------------------
     lidar: BeamPattern = Field(default_factory=_default_pattern)  # beam pattern of every LiDAR ...
     lidar_patterns: dict[str, BeamPattern] = Field(default_factory=dict)  # ... unless overridden here by sensor id
+    # sensor id -> that LiDAR's stamp minus the frame's (LiDARs that are not phase-locked to the first): it sweeps,
+    # and is stamped and posed, that much later (|offset| < 1 s)
+    lidar_offset_ns: dict[str, int] = Field(default_factory=dict)
     range_noise_m: _NonNegative = 0.02  # Gaussian sigma of the range noise (m)
     dropout: float = Field(0.03, ge=0.0, lt=1.0)  # probability that a return is lost
     intensity_scale: _Positive = 1.0  # intensity is in [0, intensity_scale] (1 like KITTI, 255 like nuScenes)
@@ -133,6 +136,14 @@ class SimConfig(ConfigModel):
     # --- output -----------------------------------------------------------------------------------------------------
     keep_depth: bool = False  # also put per-camera z-depth maps (H, W float32, inf = sky) in frame.meta["depth"]
     scene: SceneConfig = Field(default_factory=SceneConfig)  # procedural street knobs
+
+    @field_validator("lidar_offset_ns")
+    @classmethod
+    def _lidar_offsets(cls, v: dict[str, int]) -> dict[str, int]:
+        bad = {k: o for k, o in v.items() if abs(o) >= 1_000_000_000}
+        if bad:
+            raise ValueError(f"LiDAR offsets must be under 1 s, got {bad}")
+        return v
 
     @field_validator("speed_mps")
     @classmethod

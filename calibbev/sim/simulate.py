@@ -28,13 +28,15 @@ def render_frame(
     camera_time_s: float | None = None, camera_stamp_ns: int | None = None,
     camera_at: dict[str, tuple[np.ndarray, float, int]] | None = None,
     world_T_rig_at: Callable[[float], np.ndarray] | None = None,
+    lidar_at: dict[str, tuple[np.ndarray, float, int]] | None = None,
 ) -> Frame:
     """Render every camera and LiDAR of ``rig`` at pose ``world_T_rig`` (4x4) in ``scene``.
 
     The measurement noise is drawn from generators seeded by ``(scene.seed, index, sensor)``, so the same call
     gives bit-identical output. Cameras may be captured at another instant than the LiDARs: pass
     ``camera_world_T_rig`` / ``camera_time_s`` / ``camera_stamp_ns`` (default: the LiDAR's), or per camera
-    ``camera_at = {camera id: (world_T_rig, time_s, stamp_ns)}``.
+    ``camera_at = {camera id: (world_T_rig, time_s, stamp_ns)}``; likewise a LiDAR that sweeps at another instant,
+    ``lidar_at = {lidar id: (world_T_rig, time_s, stamp_ns)}``.
 
     With ``config.rolling_sweep`` each LiDAR's sweep is measured over the frame period before the stamp
     (:func:`calibbev.sim.lidar.cast_lidar_rolling`) from the rig's pose at each instant, ``world_T_rig_at(t)`` (t in
@@ -82,13 +84,15 @@ def render_frame(
         noise = {"rng": rng, "range_noise_m": cfg.range_noise_m, "dropout": cfg.dropout,
                  "intensity_scale": cfg.intensity_scale, "intensity_falloff_m": cfg.intensity_falloff_m,
                  "ego_box_m": cfg.ego_box_m}
+        pose_l, time_l, stamp_l = (lidar_at or {}).get(lid.id, (world_T_rig, time_s, stamp_ns))
+        pose_l = np.asarray(pose_l, np.float64)
         if cfg.rolling_sweep:
-            cast = cast_lidar_rolling(scene, pose_at, rig.base_T(lid.id), cfg.pattern_for(lid.id), stamp_s=time_s,
+            cast = cast_lidar_rolling(scene, pose_at, rig.base_T(lid.id), cfg.pattern_for(lid.id), stamp_s=time_l,
                                       period_ns=period_ns, residual_m=cfg.rolling_residual_m, **noise)
         else:
-            cast = cast_lidar(scene, world_T_rig @ rig.base_T(lid.id), cfg.pattern_for(lid.id), time_s=time_s,
-                              rig_T_world=rig_T_world, **noise)
-        clouds[lid.id] = LidarSweep(cast.points, int(stamp_ns), time_ns=cast.time_ns)
+            cast = cast_lidar(scene, pose_l @ rig.base_T(lid.id), cfg.pattern_for(lid.id), time_s=time_l,
+                              rig_T_world=se3_inverse(pose_l) if lid.id in (lidar_at or {}) else rig_T_world, **noise)
+        clouds[lid.id] = LidarSweep(cast.points, int(stamp_l), time_ns=cast.time_ns)
     meta: dict[str, Any] = {
         "source": "calibbev.sim", "scene_seed": int(scene.seed), "time_s": float(time_s),
         "world_T_rig": world_T_rig.tolist(), "exposure": exposure,
@@ -96,6 +100,8 @@ def render_frame(
     if cfg.rolling_sweep and rig.lidars:
         start = np.asarray(pose_at(time_s - period_ns * 1e-9), np.float64)
         meta["sweep_start"] = {"stamp_ns": int(stamp_ns) - period_ns, "world_T_rig": start.tolist()}
+    if lidar_at:
+        meta["lidar_world_T_rig"] = {lid: np.asarray(p[0], np.float64).tolist() for lid, p in lidar_at.items()}
     if camera_at:
         meta["camera_world_T_rig"] = {c: np.asarray(p[0], np.float64).tolist() for c, p in camera_at.items()}
     elif camera_world_T_rig is not None:
@@ -163,4 +169,7 @@ def _drive(scene: StreetScene, rig: Rig, n_frames: int, cfg: SimConfig) -> Itera
                   "camera_stamp_ns": stamp + cfg.camera_offset_ns}
         if cfg.rolling_sweep:
             kw["world_T_rig_at"] = traj.pose
+        offs_l = {lid.id: cfg.lidar_offset_ns[lid.id] for lid in rig.lidars if cfg.lidar_offset_ns.get(lid.id)}
+        if offs_l:
+            kw["lidar_at"] = {lid: (traj.pose(t + o * 1e-9), t + o * 1e-9, stamp + o) for lid, o in offs_l.items()}
         yield render_frame(scene, rig, traj.pose(t), time_s=t, config=cfg, index=i, stamp_ns=stamp, **kw)

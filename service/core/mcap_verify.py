@@ -9,6 +9,8 @@ order, with mcap's record classes (``mcap.records``) and checks:
 * every record parses within its own length (a field that runs past it is damage);
 * chunks: compressed size, decompression, uncompressed size and the uncompressed CRC; the records inside parse and
   are schemas, channels or messages only; each message's log time lies in its chunk's time range;
+* the message indexes after each chunk (outside every CRC): each entry names a message of its channel at that offset
+  and log time in that chunk, none twice;
 * a message's channel and a channel's schema are defined before use; attachment CRCs;
 * the data-section CRC (``DataEnd``) and the summary CRC (``Footer``) when the writer stored them;
 * the summary agrees with the data: every chunk index and metadata index points at the record it names, and the
@@ -112,6 +114,8 @@ def verify_mcap(path: str | Path, max_record_bytes: int) -> VerifyReport:
     statistics: Any = None
     summary_start_pos: int | None = None  # where the first record after DataEnd starts
     in_summary = False
+    chunk_messages: dict[int, tuple[int, int]] | None = None  # the last chunk's messages (its message indexes follow)
+    indexed: set[int] = set()  # ... and those its indexes named so far
     with open(path, "rb") as f:
         r = _Reader(f, size)
         head = r.read(len(MAGIC))
@@ -141,6 +145,8 @@ def verify_mcap(path: str | Path, max_record_bytes: int) -> VerifyReport:
                 continue  # a user-defined record: skipped, as the spec says
             if in_summary and summary_start_pos is None and opcode != R.Opcode.FOOTER:
                 summary_start_pos = start
+            if opcode not in (R.Opcode.CHUNK, R.Opcode.MESSAGE_INDEX):
+                chunk_messages = None  # message indexes follow their chunk directly
             if opcode == R.Opcode.HEADER:
                 if rep.records != 1:
                     raise _damage(start, "bad-record", "a second header record in the middle of the log (two logs "
@@ -162,7 +168,8 @@ def verify_mcap(path: str | Path, max_record_bytes: int) -> VerifyReport:
                 if in_summary:
                     raise _damage(start, "bad-record", "a chunk after the data section ended")
                 chunk, used = _parse(R.Chunk, body, start, "chunk")
-                _verify_chunk(chunk, start, rep, schemas, channels, max_record_bytes)
+                chunk_messages = _verify_chunk(chunk, start, rep, schemas, channels, max_record_bytes)
+                indexed = set()
                 chunk_at[start] = (9 + length, len(chunk.data))
                 rep.chunks += 1
             elif opcode == R.Opcode.ATTACHMENT:
@@ -186,9 +193,11 @@ def verify_mcap(path: str | Path, max_record_bytes: int) -> VerifyReport:
                 metadata_indexes.append(_parse(R.MetadataIndex, body, start, "metadata index")[0])
             elif opcode == R.Opcode.STATISTICS:
                 statistics = _parse(R.Statistics, body, start, "statistics")[0]
-            elif opcode in (R.Opcode.MESSAGE_INDEX, R.Opcode.ATTACHMENT_INDEX, R.Opcode.SUMMARY_OFFSET):
-                cls = {R.Opcode.MESSAGE_INDEX: R.MessageIndex, R.Opcode.ATTACHMENT_INDEX: R.AttachmentIndex,
-                       R.Opcode.SUMMARY_OFFSET: R.SummaryOffset}[opcode]
+            elif opcode == R.Opcode.MESSAGE_INDEX:
+                _check_message_index(_parse(R.MessageIndex, body, start, "message index")[0], chunk_messages,
+                                     indexed, start)
+            elif opcode in (R.Opcode.ATTACHMENT_INDEX, R.Opcode.SUMMARY_OFFSET):
+                cls = {R.Opcode.ATTACHMENT_INDEX: R.AttachmentIndex, R.Opcode.SUMMARY_OFFSET: R.SummaryOffset}[opcode]
                 _parse(cls, body, start, cls.__name__)
             elif opcode == R.Opcode.FOOTER:
                 footer, _ = _parse(R.Footer, body, start, "footer")
@@ -226,7 +235,9 @@ def _count_message(rep: VerifyReport, rec: Any, channels: set[int], start: int) 
 
 
 def _verify_chunk(chunk: Any, start: int, rep: VerifyReport, schemas: set[int], channels: set[int],
-                  max_record_bytes: int) -> None:
+                  max_record_bytes: int) -> dict[int, tuple[int, int]]:
+    """Check one chunk (see the module doc); returns its messages, ``{offset in the chunk: (channel, log time)}``,
+    which the message indexes after it must name exactly."""
     from mcap import records as R
 
     if chunk.uncompressed_size > max_record_bytes:
@@ -259,6 +270,7 @@ def _verify_chunk(chunk: Any, start: int, rep: VerifyReport, schemas: set[int], 
             raise _damage(start, "crc", f"the chunk fails its CRC check (stored {chunk.uncompressed_crc:#010x}, "
                           f"computed {crc:#010x})")
     pos, n = 0, len(data)
+    messages: dict[int, tuple[int, int]] = {}
     while pos < n:
         if n - pos < 9:
             raise _damage(start, "bad-chunk", f"the chunk ends inside a record header (at {pos} of {n} bytes)")
@@ -279,6 +291,7 @@ def _verify_chunk(chunk: Any, start: int, rep: VerifyReport, schemas: set[int], 
             if not chunk.message_start_time <= log_time <= chunk.message_end_time:
                 raise _damage(start, "bad-chunk", f"a message logged at {log_time} ns lies outside its chunk's "
                               f"time range [{chunk.message_start_time}, {chunk.message_end_time}]")
+            messages[pos] = (channel_id, log_time)
             pos += 9 + length
             continue
         body = bytes(data[pos + 9:pos + 9 + length])
@@ -292,6 +305,26 @@ def _verify_chunk(chunk: Any, start: int, rep: VerifyReport, schemas: set[int], 
             raise _damage(start, "bad-chunk", f"a record with opcode {opcode:#04x} inside a chunk (only schemas, "
                           "channels and messages belong there)")
         pos += 9 + length
+    return messages
+
+
+def _check_message_index(rec: Any, chunk_messages: dict[int, tuple[int, int]] | None, indexed: set[int],
+                         start: int) -> None:
+    """A message index names messages of the chunk just before it: every entry must be a message of that channel at
+    that offset and log time (the index is outside every CRC, and readers seek and filter by it), and no message
+    may be indexed twice."""
+    if chunk_messages is None:
+        raise _damage(start, "bad-index", "a message index that follows no chunk")
+    for log_time, offset in rec.records:
+        got = chunk_messages.get(offset)
+        if got is None or got[0] != rec.channel_id or got[1] != log_time or offset in indexed:
+            what = ("names no message" if got is None else
+                    f"names a message of channel {got[0]} logged at {got[1]} ns" if offset not in indexed else
+                    "names a message already indexed")
+            raise _damage(start, "bad-index", f"the message index of channel {rec.channel_id} says a message logged "
+                          f"at {log_time} ns lies at offset {offset} of the chunk before it, but that offset "
+                          f"{what}")
+        indexed.add(offset)
 
 
 def _check_footer(f: BinaryIO, footer: Any, start: int, summary_start_pos: int | None, size: int) -> None:

@@ -52,7 +52,7 @@ def _admits_none(annotation: Any) -> bool:
 
 _UploadJobFields = create_model(
     "_UploadJobFields", __base__=_NullMeansDefault, **_derived(CalibrationOptions, *ENGINE_FIELDS),
-    **_derived(TimeWindow, "start_ns", "end_ns"), **_derived(SyncOptions, "tolerance_ns"))
+    **_derived(TimeWindow, "start_ns", "end_ns"), **_derived(SyncOptions, "tolerance_ns", "odometry_frame"))
 
 _FramesJobFields = create_model(
     "_FramesJobFields", __base__=_NullMeansDefault, **_derived(CalibrationOptions, *ENGINE_FIELDS),
@@ -69,8 +69,9 @@ class _EngineOptions:
 class JobOptions(_UploadJobFields, _EngineOptions):  # type: ignore[misc, valid-type]
     """What the engine is asked to do with an uploaded MCAP log. The fields are the engine's own
     (``calibbev.engine.CalibrationOptions``), the time window's (``TimeWindow``, MCAP log time) and the
-    synchroniser's (``SyncOptions.tolerance_ns``), with their defaults and limits. ``max_frames`` left out means the
-    engine's default, or this server's ``CALIBBEV_MAX_FRAMES_PER_JOB`` when that is lower."""
+    synchroniser's (``SyncOptions.tolerance_ns`` and ``odometry_frame``), with their defaults and limits.
+    ``max_frames`` left out means the engine's default, or this server's ``CALIBBEV_MAX_FRAMES_PER_JOB`` when that
+    is lower."""
 
     @model_validator(mode="after")
     def _window(self) -> JobOptions:
@@ -81,7 +82,8 @@ class JobOptions(_UploadJobFields, _EngineOptions):  # type: ignore[misc, valid-
     def source_spec(self, path: Path, limits: McapLimits) -> McapSource:
         """The job's log as the engine's frame source: the window applies to log time, once."""
         return McapSource(path=path, window=TimeWindow(start_ns=self.start_ns, end_ns=self.end_ns),
-                          sync=SyncOptions(tolerance_ns=self.tolerance_ns), limits=limits)
+                          sync=SyncOptions(tolerance_ns=self.tolerance_ns, odometry_frame=self.odometry_frame),
+                          limits=limits)
 
 
 class JobCreate(JobOptions):

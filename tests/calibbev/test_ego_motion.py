@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from calibbev.data.ego_motion import META_KEY, PoseTrack, base_motion, motion_of
+from calibbev.data.ego_motion import META_KEY, PoseTrack, TfBuffer, base_motion, motion_of
 from calibbev.data.mcap_frames import iter_frames
 from calibbev.data.mcap_log import open_log
 from calibbev.data.mcap_write import McapLogWriter, write_log
@@ -194,3 +194,190 @@ def test_registration_refuses_what_it_cannot_trust(rig):
     assert frame_motion(f, "lidar_top", rig.base_T("lidar_top"))[1] == "no_previous_sweep"
     at = next(iter(simulate(rig, 1, 6, SimConfig(lidar=SMALL_LIDAR))))  # cameras at the sweep: nothing to do
     assert frame_motion(at, "lidar_top", rig.base_T("lidar_top")) == ({}, "at_sweep")
+
+
+def _offset(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, yaw]))
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def test_tf_buffer_composes_a_chain_of_any_length_up_to_the_lowest_fixed_frame():
+    S = _offset(0.1, 0.0, 0.35, 0.02)  # base_footprint_T_base_link, static
+    M = [_offset(5.0, -2.0, 0.0, 0.1), _offset(5.5, -2.0, 0.0, 0.12)]  # map_T_odom at 0 s and 1 s: jumps, slowly
+    buf = TfBuffer("base_link", exclude=frozenset({"base_link", "lidar", "cam_front"}))
+    assert buf.pose_at(0) is None and buf.fixed_frame is None and len(buf) == 0
+    assert buf.add("base_footprint", "base_link", 0, S, static=True)
+    assert buf.pose_at(0) is None  # a static chain alone is not odometry
+    for k in range(11):
+        assert buf.add("odom", "base_footprint", k * 100_000_000, _arc(k * 0.1) @ se3_inverse(S))
+    for k, m in enumerate(M):
+        assert buf.add("map", "odom", k * 1_000_000_000, m)
+    assert buf.fixed_frame == "odom" and buf.describe() == "odom -> base_footprint -> base_link"
+    for t in (0.0, 0.25, 0.5):  # odom_T_base_link = odom_T_footprint . footprint_T_link: the arc itself
+        np.testing.assert_allclose(buf.pose_at(round(t * 1e9)), _arc(t), atol=4e-3)
+    assert len(buf) == 11
+    # tf2's fixed frame named: map_T_odom (interpolated: 0.5 s lies between its two samples) joins the chain
+    wide = TfBuffer("base_link", fixed_frame="map", max_gap_ns=2_000_000_000)
+    wide.add("base_footprint", "base_link", 0, S, static=True)
+    for k in range(11):
+        wide.add("odom", "base_footprint", k * 100_000_000, _arc(k * 0.1) @ se3_inverse(S))
+    for k, m in enumerate(M):
+        wide.add("map", "odom", k * 1_000_000_000, m)
+    half = _offset(5.25, -2.0, 0.0, 0.11)
+    np.testing.assert_allclose(wide.pose_at(500_000_000), half @ _arc(0.5), atol=4e-3)
+    assert wide.describe() == "map -> odom -> base_footprint -> base_link"
+    # what is refused or ignored: a second parent, a rig frame (the rig places those), a broken matrix; a cycle ends
+    # the walk; a named fixed frame the chain never reaches gives no odometry
+    assert not buf.add("other_odom", "base_footprint", 0, np.eye(4)) and buf.refused == 1
+    assert not buf.add("base_link", "lidar", 0, np.eye(4)) and buf.refused == 1
+    assert not buf.add("odom2", "odom3", 0, np.full((4, 4), np.nan)) and buf.refused == 2
+    assert buf.fixed_frame == "odom"
+    cyc = TfBuffer("b")
+    cyc.add("a", "b", 0, np.eye(4))
+    cyc.add("b", "a", 0, np.eye(4))  # accepted ("a" had no parent yet): the walk up from "b" stops at the cycle
+    assert cyc.describe() == "a -> b"
+    assert TfBuffer("base_link", fixed_frame="earth").pose_at(0) is None
+    lost = TfBuffer("base_link", fixed_frame="earth")
+    lost.add("odom", "base_link", 0, np.eye(4))
+    assert lost.chain() == [] and lost.pose_at(0) is None
+
+
+def _pose_stamps(frames) -> dict[int, np.ndarray]:
+    """The simulator's ``world_T_rig`` at every stamp it rendered (sweeps and camera captures)."""
+    out = {}
+    for f in frames:
+        out[f.timestamp_ns] = np.array(f.meta["world_T_rig"])
+        out.update({f.images[c].stamp_ns: np.array(T) for c, T in f.meta["camera_world_T_rig"].items()})
+    return out
+
+
+@pytest.mark.parametrize("layout", ["tf_chain", "nav_odometry"])
+def test_odometry_through_a_multi_hop_tree_or_nav_msgs_odometry_equals_the_direct_track(tmp_path, rig, layout):
+    """Real logs rarely publish ``odom -> base``: a vehicle's tree is ``map -> odom -> base_footprint`` on /tf with
+    ``base_footprint -> base_link`` on /tf_static, or a ``nav_msgs/Odometry`` topic. Both must give each camera the
+    same motion as the simulator's poses (the single-hop log's)."""
+    cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth")
+    frames = list(simulate(rig, 4, 5, cfg))
+    poses = _pose_stamps(frames)
+    S = _offset(-0.4, 0.05, 0.3, 0.03)  # base_footprint_T_<rig base>
+    base = rig.base_frame
+    path = tmp_path / f"{layout}.mcap"
+    with McapLogWriter(path, rig) as w:
+        w.write_transforms("/tf_static", [("base_footprint", base, S)], frames[0].timestamp_ns - 200_000_000)
+        for f in frames:
+            stamps = sorted(t for t in poses if f.timestamp_ns - 150_000_000 <= t <= f.timestamp_ns + 150_000_000)
+            for t in stamps:
+                odom_T_fp = poses[t] @ se3_inverse(S)
+                if layout == "tf_chain":
+                    w.write_transforms("/tf", [("map", "odom", _offset(3.0, 1.0, 0.0, 0.5)),
+                                               ("odom", "base_footprint", odom_T_fp)], t)
+                else:
+                    w.write_odometry("/odom", "odom", "base_footprint", odom_T_fp, t)
+            w.write_frame(f)
+    log = open_log(path)
+    got = list(iter_frames(log, rig))
+    rep = log.sync_report
+    assert rep.odometry_chain == f"odom -> base_footprint -> {base}"
+    assert rep.frames_with_motion == len(frames) and rep.odometry_samples > 0
+    n = 0
+    for g in got:
+        for c, im in g.images.items():
+            np.testing.assert_allclose(motion_of(g.meta, c), se3_inverse(poses[im.stamp_ns]) @ poses[g.timestamp_ns],
+                                       atol=1e-6)
+            n += 1
+    assert n >= len(frames) * len(rig.cameras) - 2
+    # naming a fixed frame the tree does not have: no motion, and the report says why
+    log2 = open_log(path)
+    from calibbev.data.mcap_sync import SyncOptions
+
+    none = list(iter_frames(log2, rig, SyncOptions(odometry_frame="earth")))
+    assert all(META_KEY not in g.meta for g in none)
+    assert any("odometry_frame 'earth'" in w for w in log2.sync_report.warnings)
+
+
+def test_odometry_writer_and_reader_refuse_what_they_cannot_carry(tmp_path, rig):
+    from calibbev.errors import ShapeError, UnsupportedFormatError
+
+    with McapLogWriter(tmp_path / "pb.mcap", rig, encoding="foxglove-protobuf") as w:
+        with pytest.raises(UnsupportedFormatError, match="no odometry message"):
+            w.write_odometry("/odom", "odom", "base_link", np.eye(4), 0)
+        with pytest.raises(ShapeError, match="4x4"):
+            w.write_transforms("/tf", [("odom", "base_link", np.eye(3))], 0)
+    # an odometry message with a broken pose is counted as a decode error, and the frames still come
+    frames = list(simulate(rig, 2, 1, SimConfig(lidar=SMALL_LIDAR)))
+    path = tmp_path / "bad.mcap"
+    with McapLogWriter(path, rig) as w:
+        w._backend.odometry("/odom", "odom", rig.base_frame, np.zeros(3), np.zeros(4), frames[0].timestamp_ns)
+        for f in frames:
+            w.write_frame(f)
+    log = open_log(path)
+    assert len(list(iter_frames(log, rig))) == len(frames)
+    assert log.sync_report.decode_errors.get("/odom") == 1
+    assert "all zeros" in " ".join(log.sync_report.errors)
+
+
+def _dual_lidar_rig() -> Rig:
+    """The small surround rig with a second LiDAR ahead of the first, turned 30° (so a mix-up of the two shows)."""
+    from tests.conftest import small_rig_dict
+
+    d = small_rig_dict()
+    h = math.radians(30.0) / 2
+    d["sensors"].append({"id": "lidar_front", "type": "lidar", "frame_id": "lidar_front",
+                         "topic": "/lidar_front/points",
+                         "extrinsic": {"parent": d["base_frame"], "translation": {"x": 2.2, "y": 0.3, "z": 1.9},
+                                       "rotation": {"qw": math.cos(h), "qx": 0.0, "qy": 0.0, "qz": math.sin(h)},
+                                       "source": "cad"}})
+    return Rig.parse(d)
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+@pytest.mark.parametrize("odometry", [True, False])
+def test_a_lidar_that_sweeps_at_another_instant_gets_the_motion_from_its_own_sweep(tmp_path, odometry):
+    """A second LiDAR stamped 30 ms after the reference (not phase-locked): each camera's motion for it is
+    ``base(t_c)_T_base(t_l)`` from the simulator's poses, from the log's odometry or, without odometry, from
+    registering the reference LiDAR's sweeps (never the other LiDAR's sweep against the reference's)."""
+    from calibbev.data.ego_motion import LIDAR_MOTION_KEY, PREVIOUS_SWEEP_KEY
+    from calibbev.engine.motion import fill_motion, frame_motion
+
+    rig = _dual_lidar_rig()
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5), lidar_offset_ns={"lidar_front": 30_000_000})
+    frames = list(simulate(rig, 4, 5, cfg))
+    assert all(f.clouds["lidar_front"].stamp_ns == f.timestamp_ns + 30_000_000 for f in frames)
+    poses = _pose_stamps(frames)
+    for f in frames:
+        poses[f.clouds["lidar_front"].stamp_ns] = np.array(f.meta["lidar_world_T_rig"]["lidar_front"])
+    path = write_log(tmp_path / "dual.mcap", rig, frames, odometry_frame="odom" if odometry else None)
+    got = list(iter_frames(open_log(path), rig))
+    assert len(got) == len(frames) and all(set(g.clouds) == {"lidar_top", "lidar_front"} for g in got)
+    if odometry:
+        assert all(LIDAR_MOTION_KEY in g.meta and "lidar_top" not in g.meta[LIDAR_MOTION_KEY] for g in got)
+    else:
+        assert all(g.meta[PREVIOUS_SWEEP_KEY].lidar_id == "lidar_top" for g in got[1:])
+    checked = 0
+    for g in got[1:]:
+        t_l = g.clouds["lidar_front"].stamp_ns
+        motion, source = frame_motion(g, "lidar_front", rig.base_T("lidar_front"), base_T=rig.base_T)
+        assert source == ("odometry" if odometry else "registration")
+        for c, im in g.images.items():
+            want = se3_inverse(poses[im.stamp_ns]) @ poses[t_l]  # base(t_c)_T_base(t_l)
+            assert np.linalg.norm(motion[c][:3, 3] - want[:3, 3]) < (1e-6 if odometry else 0.03), c
+            assert _angle_deg(motion[c][:3, :3].T @ want[:3, :3]) < (1e-5 if odometry else 0.1), c
+            checked += 1
+    assert checked >= 3 * len(rig.cameras) - 2
+    # filled once, the frame's motion serves both LiDARs, each from its own sweep (what edge_frames reads)
+    used = fill_motion(got, "lidar_front", rig.base_T("lidar_front"), base_T=rig.base_T)
+    assert used == ({"odometry": 4} if odometry else {"registration": 3, "no_previous_sweep": 1})
+    for g in got[1:]:
+        for lid in ("lidar_top", "lidar_front"):
+            t_l = g.clouds[lid].stamp_ns
+            for c, im in g.images.items():
+                want = se3_inverse(poses[im.stamp_ns]) @ poses[t_l]
+                assert np.linalg.norm(motion_of(g.meta, c, lid)[:3, 3] - want[:3, 3]) < 0.03, (lid, c)
+    # the 30 ms between the two LiDARs is 0.3 m at this speed: what a shared motion would get wrong
+    gap = se3_inverse(poses[got[1].clouds["lidar_front"].stamp_ns]) @ poses[got[1].timestamp_ns]
+    assert np.linalg.norm(gap[:3, 3]) > 0.28

@@ -251,6 +251,11 @@ def test_a_drifted_prior_is_calibrated_closer_to_the_truth(rig, from_drift):
     u = lr.uncertainty
     assert u.method == "evidence" and u.bound_rot_deg >= 2 * u.rot_deg - 1e-12 and u.bound_trans_m > 0
     assert e[0] <= u.bound_rot_deg and e[1] <= u.bound_trans_m  # the stated bound covers the true error here
+    # per axis: the bound holds the axes' root sum of squares, and a calibrated six-camera log pins every axis
+    assert u.profile_rot_deg is not None and u.profile_trans_m is not None
+    assert u.bound_rot_deg >= float(np.sqrt(np.sum(np.square(u.profile_rot_deg)))) - 1e-9
+    assert u.bound_trans_m >= float(np.sqrt(np.sum(np.square(u.profile_trans_m)))) - 1e-9
+    assert u.weak_directions == [] and max(u.profile_rot_deg) <= 1.0 and max(u.profile_trans_m) <= 0.1
     ea = lr.edge_alignment
     assert ea is not None and ea.applied and res.timings_s["edge_align_s"] > 0
     assert res.timings_s["per_camera_s"] == 0  # each camera's own estimate came from the edges
@@ -302,7 +307,7 @@ def test_solutions_that_cannot_be_told_apart_are_inconclusive(rig, frames, model
 
     prior = _perturbed(rig, 1.5, 0.06)
     opts = EIGHT.replace(edge_agree_deg=0.0, edge_agree_m=0.0)
-    monkeypatch.setattr(engine_edges, "profile_bound", lambda *a, **k: (0.0, 0.0))
+    monkeypatch.setattr(engine_edges, "profile_bound", lambda *a, **k: engine_edges.ProfileBound(0.0, 0.0))
     (lr,) = calibrate(prior, frames, opts, model=model).lidars
     assert lr.verdict == "inconclusive" and "cannot tell them apart" in lr.verdict_reason, lr.verdict_reason
     np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T("lidar_top"))
@@ -431,3 +436,61 @@ def test_network_estimates_outside_the_trained_range_are_not_used(rig, frames, m
     np.testing.assert_allclose(np.array(lr.network_rig_T_lidar), prior.base_T("lidar_top"), atol=1e-12)
     assert any("4 of 4 frames" in w and "±3°" in w and "prior stands in" in w for w in lr.warnings), lr.warnings
     assert load_model().trained == trained_range("mix")
+
+
+def test_directions_the_data_do_not_pin_down_keep_the_priors_values(rig, frames, model, monkeypatch):
+    """The degeneracy-aware update: when the best candidate's profile leaves the translation along the LiDAR's x
+    unpinned (forced here: the real profile is taken, and that axis's reach is set past the limit unless the
+    candidate keeps it), the engine solves again from the prior with that axis held, and that candidate, if the
+    held-out test and its own profile accept it, is the result: calibrated, with the axis at the prior's value
+    and named in the reason and in ``kept_from_prior``."""
+    from calibbev.engine import edges as engine_edges
+
+    real = engine_edges.profile_bound
+
+    def weak_x(*a, **k):
+        pb = real(*a, **k)
+        if 3 in k.get("fixed", ()):
+            return pb
+        trans = list(pb.trans_axes_m or (0.0, 0.0, 0.0))
+        trans[0] = 1.0
+        return engine_edges.ProfileBound(pb.rot_deg, float(np.linalg.norm(trans)), pb.rot_axes_deg, tuple(trans))
+
+    monkeypatch.setattr(engine_edges, "profile_bound", weak_x)
+    prior = _perturbed(rig, 1.5, 0.06)
+    (lr,) = calibrate(prior, frames, EIGHT, model=model).lidars
+    assert lr.verdict == "calibrated", lr.verdict_reason
+    assert "translation along x kept" in lr.verdict_reason and "keep the prior's values" in lr.verdict_reason
+    u = lr.uncertainty
+    assert u.kept_from_prior == ["translation along x"] and u.profile_trans_m[0] is None
+    P, T = prior.base_T("lidar_top"), np.array(lr.rig_T_lidar)
+    rel = np.linalg.inv(P) @ T
+    # held along the prior's own x (each LM step moves in the current frame, so a rotation of ~1.5° lets a trace
+    # of the other axes' motion into it: well under a millimetre here)
+    assert abs(rel[0, 3]) < 2e-3, rel[:3, 3]
+    truth = rig.base_T("lidar_top")
+    e, e_prior = _err(T, truth), _err(P, truth)
+    assert e[0] < e_prior[0] / 3, (e, e_prior)  # the rotation is corrected
+    # with the option off the same log stays inconclusive: the full candidate is not pinned down
+    (off,) = calibrate(prior, frames, EIGHT.replace(partial_update=False), model=model).lidars
+    assert off.verdict == "inconclusive" and "translation along x" in off.verdict_reason, off.verdict_reason
+
+
+def test_fixed_axes_keep_their_start_and_the_translation_fixed_is_the_rotation_only_solve(rig, frames):
+    from calibbev.edge_align import AlignConfig
+    from calibbev.engine.edges import _FUSED, _axis_words, _views, edge_frames
+
+    efs = edge_frames(rig, frames[:3], "lidar_top", use_motion=False)
+    views, _ = _views(rig, efs, [c.id for c in rig.cameras], rig.base_T("lidar_top"))
+    from calibbev.edge_align import EdgeProblem
+
+    start = _perturbed(rig, 1.0, 0.04).base_T("lidar_top")
+    prob = EdgeProblem(views)
+    a = prob.solve(start, _FUSED.replace(fixed=(3, 4, 5))).a_T_lidar
+    b = prob.solve(start, _FUSED.replace(rotation_only=True)).a_T_lidar
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(prob.solve(start, _FUSED.replace(fixed=(0, 1, 2, 3, 4, 5))).a_T_lidar, start)
+    with pytest.raises(ValueError, match="fixed axes"):
+        AlignConfig(fixed=(6,))
+    assert _axis_words((0, 3, 5)) == "rotation about x, translation along x and z"
+    assert _axis_words((3, 4, 5)) == "translation along x, y and z"

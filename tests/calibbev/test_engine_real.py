@@ -59,6 +59,14 @@ def _check(model, truth, source, deg: float, draw: int) -> None:
     print(f"{deg}° draw {draw}: {lr.verdict}: result {e[0]:.2f}° / {e[1]:.3f} m, prior {e_prior[0]:.2f}° / "
           f"{e_prior[1]:.3f} m; {lr.verdict_reason}")
     assert lr.verdict is not None and lr.verdict_reason.startswith(lr.verdict)
+    u = lr.uncertainty  # the directions named as not pinned down are the axes whose own reach passes the limits
+    if u.profile_rot_deg is not None:
+        opts = CalibrationOptions()
+        weak = {f"rotation about {a}" for a, r in zip("xyz", u.profile_rot_deg, strict=True) if r > opts.max_bound_deg}
+        weak |= {f"translation along {a}" for a, t in zip("xyz", u.profile_trans_m or (), strict=False)
+                 if t > opts.max_bound_m}
+        assert set(u.weak_directions) == weak, (u.weak_directions, u.profile_rot_deg, u.profile_trans_m)
+        assert u.bound_rot_deg >= float(np.sqrt(np.sum(np.square(u.profile_rot_deg)))) - 1e-9
     if deg == 0:
         assert not lr.drift
         assert lr.verdict != "calibrated" or (e[0] <= 0.4 and e[1] <= 0.05), (e, lr.verdict_reason)

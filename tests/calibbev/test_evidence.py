@@ -121,3 +121,18 @@ def test_views_are_the_unit_only_for_short_logs_of_several_cameras_and_no_frame_
     assert not u.consistent(a, b, counts)
     long_log = _Units.of(np.repeat(np.arange(8), 2), np.full(16, 5), 7, True)
     assert long_log.consistent(np.zeros(16), np.ones(16), np.full(16, 5))  # frames: the paired test alone decides
+
+
+def test_weak_directions_are_the_axes_past_the_limits_widest_first():
+    from calibbev.engine.evidence import ProfileBound, weak_directions
+
+    pb = ProfileBound(12.9, 1.9, (12.8, 0.4, 1.2), (1.8, 0.05, 0.3))
+    assert tuple(pb) == (12.9, 1.9)  # it unpacks as the bound
+    # reach over the limit (1° / 0.1 m): 12.8x, 18x, 3x, 1.2x; the widest relative to its limit first
+    assert weak_directions(pb, 1.0, 0.1) == ["translation along x", "rotation about x", "translation along z",
+                                             "rotation about z"]
+    assert weak_directions(pb, 20.0, 2.0) == []
+    assert weak_directions(ProfileBound(3.0, 0.0, (3.0, 0.0, 0.0), None), 1.0, 0.1) == ["rotation about x"]
+    # axes kept from the prior (None) are not profiled, so not named as weak: they are reported as kept instead
+    assert weak_directions(ProfileBound(0.5, 0.3, (0.5, None, 0.2), (None, 0.05, 0.3)), 1.0, 0.1) == \
+        ["translation along z"]

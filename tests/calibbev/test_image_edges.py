@@ -183,3 +183,26 @@ def test_coarse_maps_that_mislead_do_not_make_the_result_worse():
     r = problem.solve(start, cfg)
     assert residuals(r.a_T_lidar[None], np.eye(4))[0][0] < 0.15
     assert r.cost <= r.cost_start
+
+
+def test_histogram_median_equals_numpys_on_odd_even_and_narrow_arrays():
+    from calibbev.image_edges import median_u8
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 11, 1000, 640 * 320):
+        for narrow in (False, True):  # a narrow range makes the two middle values differ often
+            a = rng.integers(100, 103, n, dtype=np.uint8) if narrow else rng.integers(0, 256, n, dtype=np.uint8)
+            assert median_u8(a) == float(np.median(a)), (n, narrow)
+    assert np.isnan(median_u8(np.zeros(0, np.uint8)))
+
+
+def test_scan_tangent_is_cached_per_camera_and_equal_to_the_direct_computation():
+    from calibbev.image_edges import _scan_tangent, scan_tangent
+
+    K = np.array([[500.0, 0, 320], [0, 500, 160], [0, 0, 1]])
+    axis = np.array([0.1, -0.99, 0.05])
+    got = scan_tangent(K, (320, 640), axis)
+    assert np.array_equal(got, _scan_tangent(K, (320, 640), axis))
+    assert scan_tangent(K.copy(), (320, 640), axis.copy()) is got  # the same camera: the same array
+    assert not got.flags.writeable
+    assert not np.array_equal(scan_tangent(K, (320, 640), np.array([0.0, -1.0, 0.0])), got)

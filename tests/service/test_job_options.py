@@ -13,7 +13,7 @@ from calibbev.engine import CalibrationOptions, FolderSource, McapSource, TimeWi
 from service.schemas.jobs import ENGINE_FIELDS, FramesJobOptions, JobCreate, JobOptions, stored_options
 
 DERIVED = {JobOptions: {**dict.fromkeys(ENGINE_FIELDS, CalibrationOptions), "start_ns": TimeWindow,
-                        "end_ns": TimeWindow, "tolerance_ns": SyncOptions},
+                        "end_ns": TimeWindow, "tolerance_ns": SyncOptions, "odometry_frame": SyncOptions},
            FramesJobOptions: {**dict.fromkeys(ENGINE_FIELDS, CalibrationOptions), "point_fields": FolderSource}}
 
 
@@ -32,8 +32,8 @@ def test_null_means_the_default_and_limits_still_hold():
                                   "refine": None, "start_ns": None})
     assert (j.max_frames, j.tolerance_ns, j.refine, j.start_ns) == (50, None, True, None)  # None: sweep timing
     assert "max_frames" not in j.model_fields_set  # so the server's own cap applies
-    for bad in ({"max_frames": 0}, {"max_frames": 100_001}, {"tolerance_ns": -1}, {"start_ns": 5, "end_ns": 5},
-                {"lidar_ids": []}, {"surprise": 1}):
+    for bad in ({"max_frames": 0}, {"max_frames": 100_001}, {"tolerance_ns": -1}, {"odometry_frame": ""},
+                {"start_ns": 5, "end_ns": 5}, {"lidar_ids": []}, {"surprise": 1}):
         with pytest.raises(ValidationError):
             JobOptions.model_validate(bad)
     with pytest.raises(ValidationError):
@@ -42,7 +42,7 @@ def test_null_means_the_default_and_limits_still_hold():
 
 def test_a_stored_row_parses_back_into_the_same_model_and_the_engine_options(tmp_path):
     opts = JobOptions(lidar_ids=["lidar_top"], max_frames=12, start_ns=10, end_ns=20, refine=False,
-                      tolerance_ns=30_000_000)
+                      tolerance_ns=30_000_000, odometry_frame="odom")
     row = opts.model_dump(mode="json")
     again = stored_options("upload", row)
     assert again == opts
@@ -50,6 +50,7 @@ def test_a_stored_row_parses_back_into_the_same_model_and_the_engine_options(tmp
     spec = again.source_spec(tmp_path / "log.mcap", McapLimits(max_points=10))
     assert isinstance(spec, McapSource)
     assert (spec.window.start_ns, spec.window.end_ns, spec.sync.tolerance_ns) == (10, 20, 30_000_000)
+    assert spec.sync.odometry_frame == "odom"
     assert spec.limits.max_points == 10 and spec.sync.start_ns is None  # the window is given once
     # rows written before the options were derived hold nulls for unset fields: they mean the defaults
     old = stored_options("upload", {"lidar_ids": None, "max_frames": 5, "start_ns": None, "end_ns": None,

@@ -98,6 +98,44 @@ def test_every_single_bit_flip_is_caught(tmp_path, log_bytes):
     assert missed == []
 
 
+def _records(data: bytes):
+    """``(offset, opcode, length)`` of every top-level record after the opening magic, up to the footer."""
+    import struct
+
+    pos = 8
+    while pos < len(data) - 8:
+        op, length = struct.unpack_from("<BQ", data, pos)
+        yield pos, op, length
+        if op == 0x02:  # footer
+            return
+        pos += 9 + length
+
+
+@pytest.mark.parametrize("field", ["log_time", "offset"])
+def test_a_bit_flip_in_a_message_index_is_caught(tmp_path, log_bytes, field):
+    """Message indexes lie outside every CRC (the writer stores no data-section CRC), and readers seek and filter by
+    them: each index entry (log time, offset) must name a message of its channel in the chunk before it. Every
+    entry's field is damaged in turn, at one byte of it."""
+    import struct
+
+    indexes = [pos for pos, op, _ in _records(log_bytes) if op == 0x07]
+    assert len(indexes) > 10  # one per channel and chunk
+    path = tmp_path / "x.mcap"
+    missed, tried = [], 0
+    for pos in indexes[::3]:
+        n_entries = struct.unpack_from("<I", log_bytes, pos + 9 + 2)[0] // 16
+        for k in range(n_entries):
+            at = pos + 9 + 6 + 16 * k + (0 if field == "log_time" else 8)  # (log time u64, offset u64)
+            path.write_bytes(log_bytes[:at] + bytes([log_bytes[at] ^ 0x10]) + log_bytes[at + 1:])
+            tried += 1
+            try:
+                verify_mcap(path, 256 << 20)
+                missed.append(at)
+            except CorruptFileError as exc:
+                assert exc.detail["problem"] == "bad-index", exc.message
+    assert tried > 10 and missed == []
+
+
 def test_a_good_log_still_becomes_ready(client, log_bytes):
     r = _post(client, log_bytes)
     assert r.status_code == 201, r.text

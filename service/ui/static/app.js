@@ -595,6 +595,12 @@ function lidarSection(job, l, artifacts) {
       ["Uncertainty", el("span", {class: "uncertainty", text: uncertaintyText(u)})],
       u.bound_rot_deg !== null && u.bound_rot_deg !== undefined ?
         ["Bound", `${deg(u.bound_rot_deg)} / ${metres(u.bound_trans_m)} (how far from the truth it may be)`] : null,
+      u.kept_from_prior && u.kept_from_prior.length ?
+        ["Kept from prior", el("span", {class: "kept-from-prior",
+                                        text: `${u.kept_from_prior.join(", ")} (not pinned down by this log)`})] : null,
+      u.weak_directions && u.weak_directions.length ?
+        ["Not pinned down", el("span", {class: "weak-directions",
+                                        text: `${u.weak_directions.join(", ")} (the LiDAR's axes)`})] : null,
       u.bootstrap ? ["Bootstrap", `${Math.round(u.bootstrap.level * 100)} %: ±${deg(u.bootstrap.rot_deg)} / ` +
                                   `±${metres(u.bootstrap.trans_m)}`] : null,
       ["Frames", `${l.frames_used} used, ${l.frames_rejected} rejected`],
