@@ -2,7 +2,7 @@
 ``calibrate`` users run, from the dataset's calibration and from priors perturbed around it.
 
     python bench/real.py [--real-data ../shared/data/real] [--draws 5] [--perturb 1,2,5] [--out real.json]
-        [--only kitti_raw,dgp_scene_02,...] [--network]
+        [--only kitti_raw,dgp_scene_02,...] [--network] [--checkpoint CKPT]
 
 Each set is turned into the project's own input first: a time-stamped sequence into an MCAP log written by the
 project's writer (``calibbev.data.mcap_write``), a set without times into a frame folder
@@ -130,6 +130,7 @@ def main() -> None:
     ap.add_argument("--perturb", default="1,2,5")
     ap.add_argument("--only", help=f"comma-separated subset of {', '.join(SETS)}")
     ap.add_argument("--out")
+    ap.add_argument("--checkpoint", help="the network to measure (default: the shipped calibbev/weights one)")
     ap.add_argument("--network", action="store_true",
                     help="the network's aggregate alone (edge alignment off): how often it lands in the basin")
     args = ap.parse_args()
@@ -139,7 +140,7 @@ def main() -> None:
 
     from calibbev.engine import CalibrationOptions, calibrate, load_model
 
-    model = load_model()
+    model = load_model(args.checkpoint)
     opts = CalibrationOptions(overlays=False, **({"edge_align": False, "per_camera": False} if args.network else {}))
     levels = [0.0] + [float(x) for x in args.perturb.split(",")]
     runs = []

@@ -3,31 +3,28 @@ crop), its points sampled, and its LiDAR perturbed by a protocol (planar360, six
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from calibbev.data.frame import Frame
 from calibbev.data.perturb import sample_perturbations
-from calibbev.data.preprocess import CROP_PRESETS, preprocess_frame, spec_for_size
+from calibbev.data.preprocess import CROP_PRESETS, CropSpec, crop_for_image, preprocess_frame
 from calibbev.data.specs import parse_data_spec
 from calibbev.errors import BadInputError
 from calibbev.model.inputs import ModelSample, make_training_sample, select_cameras
 from calibbev.train_config import TrainConfig
 
 
-def crop_for(cfg: TrainConfig, frame: Frame) -> Any:
-    """The crop preset of the data kind (``crop`` overrides it) when it yields the model's input size; otherwise a
-    crop derived from the image size (:func:`calibbev.data.preprocess.spec_for_size`)."""
-    H, W = cfg.model.image_size
+def crop_for(cfg: TrainConfig, frame: Frame) -> CropSpec:
+    """The crop inference will use on this frame's images (:func:`calibbev.data.preprocess.crop_for_image`): the crop
+    preset of the data kind (``crop`` overrides it) where it yields the model's input size and the image covers it,
+    else one derived from the image size. Every frame of a mixed set (``real_data``) is cropped as the checkpoint's
+    inference will crop it."""
     name = cfg.crop or parse_data_spec(cfg.data).kind
-    preset = CROP_PRESETS.get(name)
-    if cfg.crop and preset is None:
+    if cfg.crop and cfg.crop not in CROP_PRESETS:
         raise BadInputError(f"unknown crop preset {cfg.crop!r}; expected one of {', '.join(CROP_PRESETS)}")
-    if preset is not None and (preset.out_h, preset.out_w) == (H, W):
-        return preset
     img = next(iter(frame.images.values()))
-    return spec_for_size(img.width, img.height, out=(H, W))
+    H, W = cfg.model.image_size
+    return crop_for_image(name, (H, W), img.width, img.height)
 
 
 def sample_rng(seed: int, epoch: int, index: int, salt: int = 0) -> np.random.Generator:

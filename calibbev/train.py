@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from calibbev.data.mixture import MixedFrames
 from calibbev.data.perturb import PROTOCOLS
 from calibbev.data.specs import FrameDataset, open_frames
 from calibbev.errors import BadInputError, ConfigMismatchError
@@ -205,9 +206,16 @@ class Trainer:
     # -- data ----------------------------------------------------------------------------------------------------------
 
     def train_frames(self) -> FrameDataset:
+        """The training frames: ``data``'s train split, with ``real_data`` mixed in at ``real_share`` of the draws."""
         if self._train_frames is None:
-            self._train_frames = open_frames(self.cfg.data, "train", synthetic=self.cfg.synthetic,
-                                             cache_dir=self.out / "cache", progress=self.log)
+            frames = open_frames(self.cfg.data, "train", synthetic=self.cfg.synthetic,
+                                 cache_dir=self.out / "cache", progress=self.log)
+            if self.cfg.real_data:
+                real = [open_frames(spec, "train") for spec in self.cfg.real_data]
+                frames = MixedFrames(frames, real, self.cfg.real_share)
+                sets = ", ".join(f"{s}: {len(r)} frames" for s, r in zip(self.cfg.real_data, real, strict=True))
+                self.log(f"training draws: {frames.n_base} from {self.cfg.data} and {frames.n_real} from {sets}")
+            self._train_frames = frames
         return self._train_frames
 
     def val_samples(self) -> list[ModelSample]:

@@ -31,6 +31,10 @@ class TrainConfig(ConfigModel):
     model: ModelConfig = Field(default_factory=ModelConfig)  # the network
     data: str = "synthetic"  # data spec (calibbev.data.specs): synthetic[:RIG], kitti:ROOT, nuscenes:ROOT, mcap:LOG
     val_data: str | None = None  # default: the same spec, held-out split
+    # real sets with a calibration (data specs, e.g. kitti_raw:DRIVE) mixed into the training draws, each frame a
+    # labelled sample for any perturbation of its calibration (calibbev.data.mixture); hold real sets out by set
+    real_data: list[str] = Field(default_factory=list)
+    real_share: float = Field(0.25, gt=0.0, lt=1.0)  # share of the training draws taken from real_data
     protocol: str = "mix"  # planar360 | sixdof | drift | mix
     batch_size: int = 4  # per process
     implicit: StageConfig = Field(default_factory=StageConfig)  # stage 1 (implicit alignment + CLIP) schedule
@@ -61,6 +65,14 @@ class TrainConfig(ConfigModel):
     def _parsable_data(cls, v: str | None) -> str | None:
         if v is not None:
             parse_data_spec(v)  # a BadInputError (a ValueError) names the accepted forms
+        return v
+
+    @field_validator("real_data")
+    @classmethod
+    def _parsable_real(cls, v: list[str]) -> list[str]:
+        for spec in v:
+            if parse_data_spec(spec).kind == "synthetic":
+                raise ValueError(f"{spec!r} is the simulator; real_data takes real sets with a calibration")
         return v
 
 

@@ -14,6 +14,10 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="lite", help="model + schedule preset: lite or paper")
     p.add_argument("--data", default="synthetic", help="data spec: synthetic[:RIG_JSON], kitti:ROOT, "
                    "nuscenes:ROOT[:VERSION], mcap:LOG[:GT_RIG_JSON]")
+    p.add_argument("--real-data", action="append", metavar="SPEC",
+                   help="a real set with a calibration mixed into the training draws (repeatable), e.g. "
+                        "kitti_raw:DRIVE or dgp:SCENE; hold real sets out by set (docs/MODEL_CARD.md, Sim-to-real)")
+    p.add_argument("--real-share", type=float, help="share of the training draws from --real-data (default 0.25)")
     p.add_argument("--protocol", default=None, help="perturbations: planar360, sixdof, drift or mix (default: mix)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl, config.json)")
     p.add_argument("--stage", default="both", choices=["implicit", "explicit", "both"])
@@ -41,6 +45,10 @@ def run_train(args: argparse.Namespace) -> int:
     overrides.update({"data": args.data})
     if args.protocol:
         overrides["protocol"] = args.protocol
+    if args.real_data:
+        overrides["real_data"] = args.real_data
+    if args.real_share is not None:
+        overrides["real_share"] = args.real_share
     overrides.update(parse_set_args(args.set))
     cfg = get_train_config(args.preset, overrides)
     path = train(cfg, args.out, stage=args.stage, resume=args.resume, device=args.device,

@@ -94,6 +94,17 @@ def spec_for_size(width: int, height: int, out: tuple[int, int] = (160, 320), to
     return CropSpec(top=top, scale=scale, out_h=out_h, out_w=out_w)
 
 
+def crop_for_image(preset: str | None, out: tuple[int, int], width: int, height: int) -> CropSpec:
+    """The crop a network trained with crop preset ``preset`` (None: none) and input ``out = (out_h, out_w)`` uses
+    on a ``width x height`` image: the preset when its output is ``out`` and the image covers it, else
+    :func:`spec_for_size`. Training and inference both take this, so a frame is cropped alike in both."""
+    p = CROP_PRESETS.get(preset or "")
+    if p is not None and (p.out_h, p.out_w) == tuple(out):
+        if round(width * p.scale) >= out[1] and round((height - p.top) * p.scale) >= out[0]:
+            return p
+    return spec_for_size(width, height, out=out)
+
+
 @dataclass(frozen=True)
 class CropInfo:
     """What :func:`preprocess_image` did: rows dropped, actual scales, resized size, crop offset and padding."""

@@ -26,7 +26,7 @@ import torch
 from calibbev import __version__
 from calibbev.data.frame import Frame
 from calibbev.data.perturb import Protocol, trained_range
-from calibbev.data.preprocess import CROP_PRESETS, PreprocessedFrame, preprocess_frame, spec_for_size
+from calibbev.data.preprocess import PreprocessedFrame, crop_for_image, preprocess_frame
 from calibbev.engine.options import InferenceSettings
 from calibbev.errors import BadInputError, CancelledError
 from calibbev.model.calibbev import CalibBEV
@@ -97,12 +97,7 @@ class LoadedModel:
 
     def crop_spec(self, width: int, height: int) -> Any:
         """The crop of the checkpoint's data kind when it fits an image of this size, else one derived from it."""
-        H, W = self.image_size
-        preset = CROP_PRESETS.get(self.crop or "")
-        if preset is not None and (preset.out_h, preset.out_w) == (H, W):
-            if round(width * preset.scale) >= W and round((height - preset.top) * preset.scale) >= H:
-                return preset
-        return spec_for_size(width, height, out=(H, W))
+        return crop_for_image(self.crop, self.image_size, width, height)
 
 
 def load_model(checkpoint: str | Path | None = None, runtime: InferenceSettings | None = None) -> LoadedModel:
