@@ -41,6 +41,11 @@ TRAIN_FRAMES=${TRAIN_FRAMES:-960}
 VAL_FRAMES=${VAL_FRAMES:-48}
 EVAL_FRAMES=${EVAL_FRAMES:-100}
 PROTOCOLS=${PROTOCOLS:-drift sixdof planar360}
+PROTOCOL=${PROTOCOL:-mix}  # the training perturbations (sixdof: the fleet checkpoint, no planar360 in its mix)
+# real sets with a calibration mixed into the draws, space-separated data specs (docs/MODEL_CARD.md, "Sim-to-real"),
+# e.g. REAL_DATA="kitti_raw:shared/data/real/kitti_raw_2011_09_26_seq" with that folder in the checkout's shared/
+REAL_DATA=${REAL_DATA:-}
+REAL_SHARE=${REAL_SHARE:-0.25}
 CPUS=$(nproc)
 # No registry, no cache: a pip that tried one would fail here anyway, after its timeouts.
 export PIP_NO_INDEX=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONUNBUFFERED=1
@@ -98,8 +103,12 @@ if [ "$TRAIN_BUDGET" -lt 30 ]; then
 fi
 LOADERS=$((CPUS > 2 ? (CPUS - 2 < 12 ? CPUS - 2 : 12) : 1))
 VAL_EVERY=$((S1 / 5 > 1 ? S1 / 5 : 1))
+REAL_ARGS=()
+for spec in $REAL_DATA; do REAL_ARGS+=(--real-data "$spec"); done
+[ -z "$REAL_DATA" ] || REAL_ARGS+=(--real-share "$REAL_SHARE")
 say "training on $DEVICE for at most $TRAIN_BUDGET s (rendering included), $LOADERS loader processes"
-"$PY" -m calibbev train --preset lite --data synthetic --protocol mix --out "$RUN" --device "$DEVICE" --no-progress \
+"$PY" -m calibbev train --preset lite --data synthetic --protocol "$PROTOCOL" --out "$RUN" --device "$DEVICE" \
+  --no-progress ${REAL_ARGS[@]+"${REAL_ARGS[@]}"} \
   --time-budget "$TRAIN_BUDGET" --set batch_size="$BATCH" \
   --set implicit.steps="$S1" --set explicit.steps="$S2" \
   --set implicit.lr_halve_every=$((S1 / 3 > 1 ? S1 / 3 : 1)) --set explicit.lr_halve_every=$((S2 / 2 > 1 ? S2 / 2 : 1)) \

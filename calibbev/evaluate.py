@@ -42,6 +42,8 @@ def summarise(rre: np.ndarray, rte: np.ndarray, geo: np.ndarray, tdiff: np.ndarr
         out[f"{name}_mean"], out[f"{name}_std"] = ms(arr)
     out["rre_median"] = float(np.median(rre)) if len(rre) else float("nan")
     out["rte_median"] = float(np.median(rte)) if len(rte) else float("nan")
+    out["rre_max"] = float(np.max(rre)) if len(rre) else float("nan")  # the worst frame (issue 17: under 20°)
+    out["rte_max"] = float(np.max(rte)) if len(rte) else float("nan")
     out["accuracy"] = 100.0 * registration_accuracy(rre, rte)
     return out
 
