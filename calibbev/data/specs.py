@@ -106,6 +106,10 @@ class SyntheticOptions(ConfigModel):
     jitter_angle_deg: float = 1.0  # ... camera angle (degrees) ...
     jitter_focal_frac: float = 0.03  # ... and focal length (fraction)
     workers: int = 1  # render processes (shard sets rendered in parallel)
+    # domain randomisation of the training split: each drive renders with its own camera / LiDAR model
+    # (calibbev.sim.randomise.randomised; beam preset, vignetting, blur, hood, noise, dropouts, intensity scale); the
+    # val and test splits stay on the default model, as they stay unjittered
+    domain_randomisation: bool = False
     cache_dir: str | None = None  # default: <run dir>/cache
 
 
@@ -179,12 +183,12 @@ def _cache_key(rig: Rig, n: int, seed: int, jitter: dict | None, sim: dict) -> s
 
 
 def _render_part(args: tuple) -> str:
-    out_dir, rig_json, n, seed, fps, fpsh, jitter = args
+    out_dir, rig_json, n, seed, fps, fpsh, jitter, randomise = args
     from calibbev.sim.shards import JitterSpec, write_shards
 
     rig = Rig.parse(rig_json)
     write_shards(out_dir, rig, n, seed, frames_per_shard=fpsh, frames_per_scene=fps,
-                 jitter=JitterSpec(**jitter) if jitter else None)
+                 jitter=JitterSpec(**jitter) if jitter else None, randomise=randomise)
     return out_dir
 
 
@@ -197,6 +201,9 @@ def synthetic_frames(rig: Rig, split: Split, opts: SyntheticOptions, cache_root:
     n = opts.train_frames if train else opts.val_frames
     seed = {"train": opts.seed, "val": opts.seed + VAL_SEED_OFFSET, "test": opts.seed + 2 * VAL_SEED_OFFSET}[split]
     jitter = asdict_jitter(opts) if train else None
+    randomise = bool(opts.domain_randomisation and train)
+    # in the cache key only when on, so the renders cached before the option existed keep their keys
+    sim_key = {"domain_randomisation": True} if randomise else {}
     workers = max(1, min(opts.workers, n // max(opts.frames_per_scene, 1) or 1))
     per = [n // workers + (1 if k < n % workers else 0) for k in range(workers)]
     jobs, dirs = [], []
@@ -204,10 +211,11 @@ def synthetic_frames(rig: Rig, split: Split, opts: SyntheticOptions, cache_root:
         if nk == 0:
             continue
         part_seed = seed * 1009 + k if workers > 1 else seed
-        d = cache_root / f"{split}-{_cache_key(rig, nk, part_seed, jitter, {})}"
+        d = cache_root / f"{split}-{_cache_key(rig, nk, part_seed, jitter, sim_key)}"
         dirs.append(d)
         if not (d / "manifest.json").is_file():
-            jobs.append((str(d), rig.to_json(), nk, part_seed, opts.frames_per_scene, opts.frames_per_shard, jitter))
+            jobs.append((str(d), rig.to_json(), nk, part_seed, opts.frames_per_scene, opts.frames_per_shard, jitter,
+                         randomise))
     if jobs:
         if progress:
             progress(f"rendering {sum(j[2] for j in jobs)} {split} frames into {cache_root} ({len(jobs)} process(es))")

@@ -13,6 +13,10 @@ primitive is tested only against the pixels inside the exact image-space boundin
 clipped) bounding box. Shading is deferred: one pass over the nearest hits computes normals, procedural albedo,
 Lambertian sun + hemispheric ambient light, a sun highlight on paint and glass, a little contact darkening at the
 foot of vertical surfaces, and aerial fog; then exposure, white balance, noise and 8-bit quantisation.
+
+Optional realism (all off by default; off gives bit-identical images): the ego vehicle's body (:class:`EgoBody`, the
+bonnet or boot, intersected exactly with every ray and painted over the scene where it is nearer), then the optics,
+in linear colour before the exposure: Gaussian blur, horizontal motion blur and vignetting (``1 - s + s cos⁴θ``).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from calibbev.errors import BadInputError, UnsupportedFormatError
@@ -31,14 +36,14 @@ from calibbev.sim.textures import SPECULAR, Material, surface
 
 NEAR_M = 0.05  # near clipping plane for culling (m)
 GROUND_FAR_M = 3000.0  # ground hits farther than this count as sky
-SKY, GROUND = -2, -1  # codes in the id buffer
+SKY, GROUND, EGO = -2, -1, -3  # codes in the id buffer (EGO: the ego vehicle's body, with EgoBody only)
 
 
 @dataclass
 class CameraRender:
     image: np.ndarray  # H, W, 3 uint8 RGB
     depth: np.ndarray  # H, W float32 z-depth (m), inf where the pixel sees sky
-    ids: np.ndarray  # H, W int32: index into `prims`, GROUND (-1) or SKY (-2)
+    ids: np.ndarray  # H, W int32: index into `prims`, GROUND (-1), SKY (-2) or EGO (-3, the ego's body)
     prims: Primitives  # the primitives that were candidates for this image
 
 
@@ -111,10 +116,176 @@ def check_renderable(intr: Intrinsics, cam_id: str = "camera") -> None:
         )
 
 
+@dataclass(frozen=True)
+class EgoBody:
+    """The ego vehicle's body in the rig frame: the solid ``x0 <= x <= x1, y0 <= y <= y1, z0 <= z <= top(y)`` with
+    ``top(y) = height_m + crown_m * (1 - ((y - (y0 + y1) / 2) / ((y1 - y0) / 2))²)`` (a top that rises towards the
+    centreline; :class:`calibbev.sim.config.HoodConfig` documents the fields), and how it is painted."""
+
+    footprint_m: tuple[float, float, float, float, float]  # x0, y0, z0, x1, y1 (rig frame, m)
+    height_m: float
+    crown_m: float
+    color: tuple[float, float, float]  # linear RGB albedo
+    highlight: float  # 0..1
+
+    def _coefficients(self) -> tuple[float, float, float]:
+        """``(y_mid, a, top_max)``: the top is ``z = top_max - a (y - y_mid)²``."""
+        y0, y1 = self.footprint_m[1], self.footprint_m[4]
+        half = (y1 - y0) / 2.0
+        return (y0 + y1) / 2.0, self.crown_m / (half * half), self.height_m + self.crown_m
+
+    def contains(self, p_rig: np.ndarray) -> bool:
+        """Whether the rig-frame point ``p_rig (3,)`` is inside the solid (a camera there cannot see it)."""
+        x0, y0, z0, x1, y1 = self.footprint_m
+        y_mid, a, top = self._coefficients()
+        x, y, z = (float(v) for v in p_rig)
+        return x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= top - a * (y - y_mid) ** 2
+
+
+def _slab(o: float, d: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ray parameters ``(t_in, t_out)`` (n,) where ``o + t d`` is between the planes ``lo`` and ``hi``; for a ray
+    parallel to them, all t or none."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta, tb = (lo - o) / d, (hi - o) / d
+    t_in, t_out = np.minimum(ta, tb), np.maximum(ta, tb)
+    par = d == 0
+    inside = lo <= o <= hi
+    t_in = np.where(par, -np.inf if inside else np.inf, t_in)
+    t_out = np.where(par, np.inf if inside else -np.inf, t_out)
+    return t_in, t_out
+
+
+def intersect_ego_body(body: EgoBody, rig_T_cam: np.ndarray, rays: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Where camera rays enter the ego body.
+
+    Args:
+        rig_T_cam: ``(4, 4)`` pose of the camera's optical frame in the rig frame.
+        rays: ``(3, n)`` optical-frame ray directions with z = 1 (:func:`pixel_rays` flattened).
+
+    Returns:
+        ``t (n,) float64``: the entry parameter along each ray, which is the z-depth since the rays have z = 1 (inf
+        where the ray misses the body), and ``normal (n, 3) float64``: the outward rig-frame normal there.
+
+    The solid is the intersection of three slabs (x, y, z >= z0) and the region under the top, ``g(t) = z(t) +
+    a (y(t) - y_mid)² - top_max <= 0``, a quadratic in t with a non-negative leading coefficient, so each ray meets
+    every part in one interval and the body in their intersection; the entry is the largest of the interval starts
+    and its normal that of the part it belongs to. The camera must be outside the solid (:meth:`EgoBody.contains`).
+    """
+    x0, y0, z0, x1, y1 = body.footprint_m
+    y_mid, a, top = body._coefficients()
+    R, o = np.asarray(rig_T_cam, np.float64)[:3, :3], np.asarray(rig_T_cam, np.float64)[:3, 3]
+    d = R @ np.asarray(rays, np.float64)  # 3, n rig frame
+    n = d.shape[1]
+    tx = _slab(o[0], d[0], x0, x1)
+    ty = _slab(o[1], d[1], y0, y1)
+    tz = _slab(o[2], d[2], z0, np.inf)
+    # under the top: A t² + B t + C <= 0
+    Y = o[1] - y_mid
+    A = a * d[1] * d[1]
+    B = d[2] + 2.0 * a * Y * d[1]
+    C = o[2] + a * Y * Y - top
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disc = B * B - 4.0 * A * C
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        q = -0.5 * (B + np.where(B >= 0, sq, -sq))  # the stable form of the two roots, q / A and C / q
+        r1, r2 = q / A, C / q
+        quad_in, quad_out = np.minimum(r1, r2), np.maximum(r1, r2)
+        lin = -C / B  # A == 0 (no crown, or a ray with no y component): B t + C <= 0
+    is_lin = A < 1e-12
+    none = (B == 0) & (C > 0)  # a ray parallel to the top, above it
+    lin_in = np.where(B < 0, lin, np.where(none, np.inf, -np.inf))
+    lin_out = np.where(B > 0, lin, np.where(none, -np.inf, np.inf))
+    t_top = (np.where(is_lin, lin_in, np.where(disc >= 0, quad_in, np.inf)),
+             np.where(is_lin, lin_out, np.where(disc >= 0, quad_out, -np.inf)))
+    starts = np.stack([tx[0], ty[0], tz[0], t_top[0]])  # 4, n
+    ends = np.stack([tx[1], ty[1], tz[1], t_top[1]])
+    t_in = starts.max(axis=0)
+    hit = (t_in <= ends.min(axis=0)) & (t_in > 0) & np.isfinite(t_in)
+    which = starts.argmax(axis=0)
+    normal = np.zeros((n, 3))
+    for axis, part in ((0, 0), (1, 1)):  # the slab faces: the side the ray comes from
+        m = which == part
+        normal[m, axis] = -np.sign(d[axis, m])
+    normal[which == 2, 2] = -1.0  # the bottom (z = z0), seen from below
+    m = which == 3
+    p = o[:, None] + d[:, m] * np.where(hit[m], t_in[m], 0.0)
+    normal[m, 1] = 2.0 * a * (p[1] - y_mid)  # gradient of g
+    normal[m, 2] = 1.0
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    return np.where(hit, t_in, np.inf), normal
+
+
+def shade_ego_body(scene: Scene, body: EgoBody, world_R_rig: np.ndarray, d_world: np.ndarray,
+                   normal_rig: np.ndarray) -> np.ndarray:
+    """Linear RGB ``(n, 3)`` float32 of the body's paint seen along world rays ``d_world (3, n)`` (any length) at
+    rig-frame normals ``normal_rig (n, 3)``: the scene's sun and ambient light on the dark albedo, plus the soft
+    highlight of car paint: the sky mirrored about the normal, weighted by Schlick's Fresnel term (strong at grazing
+    view, which is how a bonnet looks from the driver's seat), and a broad sun lobe."""
+    light = scene.lighting
+    nw = normal_rig @ np.asarray(world_R_rig, np.float64).T  # n, 3 world
+    v = (d_world / np.linalg.norm(d_world, axis=0, keepdims=True)).T  # n, 3 unit view rays
+    sun = np.asarray(light.sun_dir, np.float64)
+    sun_col = np.asarray(light.sun_color, np.float64)
+    ndl = np.clip(nw @ sun, 0.0, None)
+    base = np.asarray(body.color, np.float64) * (np.asarray(light.ambient) * (0.75 + 0.25 * nw[:, 2:3])
+                                                  + ndl[:, None] * sun_col)
+    cos_v = np.clip(-np.einsum("ij,ij->i", v, nw), 0.0, 1.0)
+    refl = v + 2.0 * cos_v[:, None] * nw  # the view ray mirrored about the normal
+    fresnel = 0.04 + 0.96 * (1.0 - cos_v) ** 5
+    h = sun[None, :] - v
+    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-9)
+    lobe = np.clip(np.einsum("ij,ij->i", nw, h), 0.0, 1.0) ** 12 * (ndl > 0)
+    sky = light.sky(refl.astype(np.float32), scene.seed).astype(np.float64)
+    glossy = body.highlight * (fresnel[:, None] * sky + 0.25 * lobe[:, None] * sun_col)
+    return (base + glossy).astype(np.float32)
+
+
+def vignetting_gain(intr: Intrinsics, strength: float) -> np.ndarray:
+    """``(H, W) float32`` light falloff ``1 - s + s cos⁴θ``, θ the angle of each pixel's ray to the optical axis
+    (``cos θ = 1 / |K⁻¹ [u, v, 1]|``): the cos⁴ law of a thin lens, scaled down by ``s`` as real, partly
+    corrected lenses are."""
+    if not 0.0 <= strength <= 1.0:
+        raise BadInputError(f"vignetting strength must be in [0, 1], got {strength}")
+    r = pixel_rays(intr)
+    cos2 = 1.0 / (r[0] * r[0] + r[1] * r[1] + 1.0)
+    return (1.0 - strength + strength * cos2 * cos2).astype(np.float32)
+
+
+def motion_kernel(length_px: float) -> np.ndarray:
+    """``(1, K) float32`` horizontal box kernel of ``length_px`` pixels (fractional ends: each tap is the overlap of
+    its pixel with the centred box), summing to 1. A length up to 1 is the identity."""
+    if length_px < 0:
+        raise BadInputError(f"motion blur length must be >= 0 px, got {length_px}")
+    L = max(float(length_px), 1.0)
+    half = int(np.ceil((L - 1.0) / 2.0))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    w = np.clip(np.minimum(x + 0.5, L / 2) - np.maximum(x - 0.5, -L / 2), 0.0, None)
+    return (w / w.sum()).astype(np.float32)[None, :]
+
+
+def apply_optics(rgb: np.ndarray, intr: Intrinsics, *, vignetting: float = 0.0, blur_sigma_px: float = 0.0,
+                 motion_blur_px: float = 0.0) -> np.ndarray:
+    """Blur (Gaussian, then horizontal motion) and vignetting of a linear ``(H, W, 3)`` float32 image, in place where
+    it can; borders reflect. Each step is skipped at its 'off' value."""
+    if blur_sigma_px < 0:
+        raise BadInputError(f"blur sigma must be >= 0 px, got {blur_sigma_px}")
+    if blur_sigma_px > 0:
+        rgb = cv2.GaussianBlur(rgb, (0, 0), sigmaX=blur_sigma_px, sigmaY=blur_sigma_px,
+                               borderType=cv2.BORDER_REFLECT)
+    if motion_blur_px > 1.0:
+        rgb = cv2.filter2D(rgb, -1, motion_kernel(motion_blur_px), borderType=cv2.BORDER_REFLECT)
+    if vignetting > 0:
+        rgb *= vignetting_gain(intr, vignetting)[:, :, None]
+    return rgb
+
+
 def render_camera(
     scene: Scene, intr: Intrinsics, world_T_cam: np.ndarray, *, time_s: float = 0.0, far_m: float = 150.0,
     rng: np.random.Generator | None = None, noise_std: float = 0.0, exposure: float = 1.0,
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0), cam_id: str = "camera",
+    vignetting: float = 0.0, blur_sigma_px: float = 0.0, motion_blur_px: float = 0.0,
+    ego_body: EgoBody | None = None, rig_T_cam: np.ndarray | None = None,
 ) -> CameraRender:
     """Render one camera.
 
@@ -127,6 +298,9 @@ def render_camera(
         rng: source of the pixel noise (required when ``noise_std > 0``).
         noise_std: Gaussian pixel noise in 8-bit units.
         exposure, white_balance: gains applied to the linear colour before quantisation.
+        vignetting, blur_sigma_px, motion_blur_px: optics (:func:`apply_optics`), 0 = off.
+        ego_body, rig_T_cam: the ego vehicle's body and the camera's pose in the rig frame (both or neither): the
+            body is painted, with its z-depth and the id EGO, where it is nearer than the scene.
 
     Returns:
         :class:`CameraRender` with ``image (H, W, 3) uint8``, ``depth (H, W) float32`` and ``ids (H, W) int32``.
@@ -137,6 +311,12 @@ def render_camera(
         raise BadInputError(f"world_T_cam must be 4x4, got {world_T_cam.shape}")
     if noise_std > 0 and rng is None:
         raise BadInputError("render_camera: noise_std > 0 needs an rng")
+    if (ego_body is None) != (rig_T_cam is None):
+        raise BadInputError("render_camera: pass both ego_body and rig_T_cam, or neither")
+    if ego_body is not None and ego_body.contains(np.asarray(rig_T_cam, np.float64)[:3, 3]):
+        raise BadInputError(f"{cam_id}: the camera is inside the ego body (hood top {ego_body.height_m} m + crown "
+                            f"{ego_body.crown_m} m over the ego box's footprint); lower SimConfig.hood.height_m or "
+                            f"leave this camera out of hood.cameras")
     H, W = intr.height, intr.width
     R = world_T_cam[:3, :3]
     origin = world_T_cam[:3, 3].copy()
@@ -150,6 +330,21 @@ def render_camera(
     cast_rects(origin, dirs, prims, rects, t, ids)
 
     rgb = shade(scene, prims, origin, dirs.reshape(3, -1), t.reshape(-1), ids.reshape(-1)).reshape(H, W, 3)
+    if ego_body is not None:
+        assert rig_T_cam is not None
+        # Painted over the shaded scene rather than shaded with it: the body is not a scene primitive (the LiDARs
+        # must not see it), and the pixels it hides cost one wasted shading, only with the option on.
+        t_body, n_body = intersect_ego_body(ego_body, rig_T_cam, pixel_rays(intr).reshape(3, -1))
+        near = np.flatnonzero(t_body < t.reshape(-1))
+        if near.size:
+            world_R_rig = R @ np.asarray(rig_T_cam, np.float64)[:3, :3].T
+            rgb.reshape(-1, 3)[near] = shade_ego_body(scene, ego_body, world_R_rig, dirs.reshape(3, -1)[:, near],
+                                                      n_body[near])
+            t.reshape(-1)[near] = t_body[near]
+            ids.reshape(-1)[near] = EGO
+    if vignetting > 0 or blur_sigma_px > 0 or motion_blur_px > 1.0:
+        rgb = apply_optics(rgb, intr, vignetting=vignetting, blur_sigma_px=blur_sigma_px,
+                           motion_blur_px=motion_blur_px)
     rgb *= np.float32(exposure) * np.asarray(white_balance, np.float32)
     out = rgb * np.float32(255.0)
     if noise_std > 0:

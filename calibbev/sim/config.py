@@ -80,6 +80,60 @@ class BeamPattern(ConfigModel):
         elev = np.where(e < 0, -e * lowest_deg, e * highest_deg)
         return cls(elevations_deg=tuple(float(v) for v in np.unique(elev)), azimuth_res_deg=azimuth_res_deg, **kw)
 
+    # --- presets of real units --------------------------------------------------------------------------------------
+    # Elevation tables from the vendors' datasheets and manuals as remembered (not copied from a calibration file): the
+    # beam counts and the vertical fields of view are the datasheet values; the spacing within a block is approximate
+    # (a real unit's per-laser table deviates by a few hundredths of a degree). Azimuth steps are at 10 Hz.
+
+    @classmethod
+    def hdl64(cls, azimuth_res_deg: float = 0.17, **kw: float) -> BeamPattern:
+        """Velodyne HDL-64E (S2/S3, KITTI's LiDAR): 64 beams over +2°..-24.9° in two blocks of 32 lasers, the upper
+        block at about 1/3° spacing (+2°..-8.33°) and the lower at about 1/2° (-8.83°..-24.9°); 120 m range,
+        about 0.17° azimuth step at 10 Hz (datasheet: 26.9° vertical FOV, "~0.4°" vertical resolution)."""
+        upper = np.linspace(2.0, -8.33, 32)
+        lower = np.linspace(-8.83, -24.9, 32)
+        return cls._preset(np.concatenate([upper, lower]), azimuth_res_deg, {"max_range_m": 120.0, **kw})
+
+    @classmethod
+    def hdl32(cls, azimuth_res_deg: float = 0.16, **kw: float) -> BeamPattern:
+        """Velodyne HDL-32E (nuScenes' LiDAR): 32 beams uniform over -30.67°..+10.67° (1.33° spacing), 100 m range,
+        about 0.16° azimuth step at 10 Hz (datasheet values; nuScenes runs it at 20 Hz, about 0.33°)."""
+        return cls._preset(np.linspace(-30.67, 10.67, 32), azimuth_res_deg, {"max_range_m": 100.0, **kw})
+
+    @classmethod
+    def vlp16(cls, azimuth_res_deg: float = 0.2, **kw: float) -> BeamPattern:
+        """Velodyne VLP-16 (Puck): 16 beams over ±15° at 2° spacing, 100 m range, 0.2° azimuth step at 10 Hz
+        (datasheet values)."""
+        return cls._preset(np.linspace(-15.0, 15.0, 16), azimuth_res_deg, {"max_range_m": 100.0, **kw})
+
+    @classmethod
+    def os1_64(cls, azimuth_res_deg: float = 360.0 / 2048, vertical_fov_deg: float = 33.2,
+               **kw: float) -> BeamPattern:
+        """Ouster OS1-64: 64 beams uniform over ±16.6° (the Gen 1 / Rev C datasheet's 33.2° vertical FOV, about
+        0.53° spacing; pass ``vertical_fov_deg=45`` for the later Rev 6 units' ±22.5°), 2048 columns at 10 Hz,
+        120 m range."""
+        if not 0.0 < vertical_fov_deg < 180.0:
+            raise BadInputError(f"vertical_fov_deg must be in (0, 180), got {vertical_fov_deg}")
+        half = vertical_fov_deg / 2.0
+        return cls._preset(np.linspace(-half, half, 64), azimuth_res_deg, {"max_range_m": 120.0, **kw})
+
+    @classmethod
+    def pandar64(cls, azimuth_res_deg: float = 0.2, **kw: float) -> BeamPattern:
+        """Hesai Pandar64-like: 64 beams over -25°..+15° with a dense centre, 1/6° spacing from -6° to +2° (49 beams),
+        five sparse beams above (about 3°, 5°, 8°, 11°, 15°) and ten below (-7°..-14° at 1°, then -19°, -25°);
+        200 m range, 0.2° azimuth step at 10 Hz. Approximate: the layout of the user manual's table as
+        remembered, not its exact angles."""
+        top = [15.0, 11.0, 8.0, 5.0, 3.0]
+        centre = np.linspace(2.0, -6.0, 49)
+        bottom = [-7.0, -8.0, -9.0, -10.0, -11.0, -12.0, -13.0, -14.0, -19.0, -25.0]
+        return cls._preset(np.concatenate([top, centre, bottom]), azimuth_res_deg, {"max_range_m": 200.0, **kw})
+
+    @classmethod
+    def _preset(cls, elev: np.ndarray, azimuth_res_deg: float, kw: dict) -> BeamPattern:
+        # sorted ascending: the firing order within a column is by elevation anyway (calibbev.sim.lidar)
+        return cls(elevations_deg=tuple(float(round(e, 4)) for e in np.sort(elev)), azimuth_res_deg=azimuth_res_deg,
+                   **kw)
+
     @property
     def n_columns(self) -> int:
         return round(360.0 / self.azimuth_res_deg)
@@ -87,6 +141,30 @@ class BeamPattern(ConfigModel):
     @property
     def n_beams(self) -> int:
         return len(self.elevations_deg)
+
+
+#: Names of the beam-pattern presets (``BeamPattern.<name>()``), as domain randomisation draws them.
+PRESETS = ("hdl64", "hdl32", "vlp16", "os1_64", "pandar64")
+
+
+class HoodConfig(ConfigModel):
+    """The ego vehicle's body as the cameras see it (the bonnet at the bottom of a forward camera, the boot in a
+    rearward one): the rig-frame solid ``x0 <= x <= x1, y0 <= y <= y1, z0 <= z <= top(y)`` over the footprint of
+    ``SimConfig.ego_box_m`` (x0, y0, z0, x1, y1 from it), whose top rises towards the centreline,
+    ``top(y) = height_m + crown_m * (1 - ((y - y_mid) / half_width)²)``, so the image edge of the hood is curved.
+    Each camera ray is intersected with the solid exactly (calibbev.sim.camera.intersect_ego_body), so the hood is
+    right for any camera pose; the LiDARs never see it (their self hits in ``ego_box_m`` are dropped as before)."""
+
+    model_config = _FROZEN
+
+    # cameras that see the body; None: every camera of the rig (the geometry decides which see any of it), except a
+    # camera whose centre the simplified solid contains (a grille or bumper camera): it sees no hood. A camera
+    # named here that the solid contains is an error.
+    cameras: tuple[str, ...] | None = None
+    height_m: float = Field(1.05, gt=0.0, le=3.0)  # top of the body at its sides (rig frame z, m): bonnet height
+    crown_m: float = Field(0.08, ge=0.0, le=0.5)  # how much higher the top is on the centreline (m)
+    color: tuple[_Prob, _Prob, _Prob] = (0.045, 0.05, 0.06)  # linear RGB albedo of the paint (dark, as most are)
+    highlight: _Prob = 0.35  # strength of the soft highlight: the sky's reflection (Fresnel) and a broad sun lobe
 
 
 def _default_pattern() -> BeamPattern:
@@ -121,6 +199,14 @@ class SimConfig(ConfigModel):
     exposure_jitter: _NonNegative = 0.12  # sigma of the log exposure gain, drawn per camera and frame
     white_balance_jitter: _NonNegative = 0.04  # sigma of the per-channel gain, drawn per camera and frame
     camera_far_m: float = Field(150.0, gt=1.0)  # primitives farther than this are not drawn (fog hides the cut)
+    # Realism options (docs/SIMULATOR.md, "Realism options and domain randomisation"); every one off by default, and
+    # off renders bit-identically to a simulator without them.
+    # vignetting strength s: a pixel's light is scaled by 1 - s + s cos⁴θ, θ its ray's angle to the optical axis
+    # (the natural cos⁴ falloff of a lens, s = 1; real lenses are partly corrected, so s < 1)
+    vignetting: _Prob = 0.0
+    blur_sigma_px: float = Field(0.0, ge=0.0, le=10.0)  # Gaussian blur (defocus, lens softness) sigma in pixels
+    motion_blur_px: float = Field(0.0, ge=0.0, le=50.0)  # horizontal box motion blur: its length in pixels
+    hood: HoodConfig | None = None  # paint the ego vehicle's body where the cameras see it; None: not rendered
     # --- LiDARs -----------------------------------------------------------------------------------------------------
     lidar: BeamPattern = Field(default_factory=_default_pattern)  # beam pattern of every LiDAR ...
     lidar_patterns: dict[str, BeamPattern] = Field(default_factory=dict)  # ... unless overridden here by sensor id
@@ -131,6 +217,16 @@ class SimConfig(ConfigModel):
     dropout: float = Field(0.03, ge=0.0, lt=1.0)  # probability that a return is lost
     intensity_scale: _Positive = 1.0  # intensity is in [0, intensity_scale] (1 like KITTI, 255 like nuScenes)
     intensity_falloff_m: _Positive = 60.0  # intensity = refl * |cos(incidence)| / (1 + (range / falloff)²) * scale
+    # Realism options of the LiDARs, all off by default (a return is kept with the product of the three survival
+    # probabilities, after the range noise is drawn, so the returns that survive are those of the run without them):
+    glass_dropout: _Prob = 0.0  # probability that a return from glass (windows, car glass) is lost (passes through)
+    range_dropout: _Prob = 0.0  # probability that a return at max_range_m is lost, rising as (range / max_range)²
+    # probability that a return at grazing incidence (90°) is lost, rising as ((incidence - 60°) / 30°)² above 60°
+    grazing_dropout: _Prob = 0.0
+    # sigma of the log of a per-beam intensity gain (per-laser calibration differences of real units): each beam's
+    # gain is exp(N(0, sigma)), fixed per (LiDAR id, beam_gain_seed), so the same beams are bright in every sweep
+    beam_gain_jitter: float = Field(0.0, ge=0.0, le=1.0)
+    beam_gain_seed: int = Field(0, ge=0)  # which "unit": another seed draws other per-beam gains for the same id
     # Rig-frame box (x_min, y_min, z_min, x_max, y_max, z_max): returns inside it are self-hits and dropped.
     ego_box_m: tuple[float, float, float, float, float, float] = (-1.2, -1.1, -0.5, 3.6, 1.1, 2.3)
     # --- output -----------------------------------------------------------------------------------------------------
@@ -159,11 +255,22 @@ class SimConfig(ConfigModel):
             raise ValueError(f"needs 6 values (x_min, y_min, z_min, x_max, y_max, z_max), got {len(v)}")
         return v
 
+    @model_validator(mode="after")
+    def _hood_fits_the_box(self) -> SimConfig:
+        if self.hood is not None:
+            x0, y0, z0, x1, y1, _ = self.ego_box_m
+            if not (x0 < x1 and y0 < y1 and z0 < self.hood.height_m):
+                raise ValueError(f"hood: the body spans the ego box's footprint from z_min to hood.height_m, so it "
+                                 f"needs x_min < x_max, y_min < y_max and z_min < height_m; got ego_box_m "
+                                 f"{self.ego_box_m} and height_m {self.hood.height_m}")
+        return self
+
     def noiseless(self) -> SimConfig:
         """The same configuration with every source of randomness in the measurements switched off (image noise,
-        exposure and white-balance jitter, range noise, dropout). The scene and the trajectory are unchanged."""
+        exposure and white-balance jitter, range noise, dropout, glass, range and grazing dropout). The scene, the
+        trajectory and the deterministic effects (vignetting, blur, hood, per-beam gains) are unchanged."""
         return self.replace(image_noise_std=0.0, exposure_jitter=0.0, white_balance_jitter=0.0, range_noise_m=0.0,
-                            dropout=0.0)
+                            dropout=0.0, glass_dropout=0.0, range_dropout=0.0, grazing_dropout=0.0)
 
     def pattern_for(self, lidar_id: str) -> BeamPattern:
         return self.lidar_patterns.get(lidar_id, self.lidar)

@@ -10,8 +10,15 @@ Per return:
 * range noise: ``r + N(0, range_noise_m)``; returns outside ``[min_range_m, max_range_m]`` are dropped;
 * dropout: each return is lost with probability ``dropout``;
 * self hits: returns whose hit point lies inside the ego box (rig frame) are dropped;
-* intensity = ``clip(reflectivity * |cos(incidence)| / (1 + (r / falloff)²), 0, 1) * intensity_scale``, where the
-  reflectivity comes from the material and its texture (lane paint and signs bright, glass and tyres dark).
+* intensity = ``clip(reflectivity * |cos(incidence)| / (1 + (r / falloff)²) * gain[beam], 0, 1) * intensity_scale``,
+  where the reflectivity comes from the material and its texture (lane paint and signs bright, glass and tyres dark)
+  and ``gain`` is the optional per-beam gain (:func:`beam_gains`, 1 by default);
+* optional realism dropouts (:class:`Realism`, all off by default), drawn after everything above so that the returns
+  that survive are exactly those of the same cast without them: a return on glass is lost with probability
+  ``glass_dropout`` (it passes through the pane, as real LiDARs' often do), one at range ``r`` with
+  ``range_dropout * (r / max_range_m)²`` (weak far echoes) and one at incidence ``θ`` with
+  ``grazing_dropout * clip((θ - 60°) / 30°, 0, 1)²`` (grazing echoes); independent, so a return survives with the
+  product of the three survival probabilities.
 
 Points are returned in the LiDAR frame in firing order: column by column (azimuth from -180°), and within a column by
 increasing elevation (``LidarCast.ring`` gives each point's index in the pattern's elevation table).
@@ -20,6 +27,7 @@ increasing elevation (``LidarCast.ring`` gives each point's index in the pattern
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -34,6 +42,7 @@ from calibbev.sim.scene import Scene
 from calibbev.sim.textures import surface
 
 GROUND = -1
+GRAZING_ONSET_DEG = 60.0  # grazing dropout starts at this incidence angle and reaches its full value at 90°
 #: A rolling sweep places the scene's moving primitives (traffic) at this many instants of the sweep, each sector at
 #: the nearest: a car is then off by its speed times at most period / (2 * MOVING_INSTANTS) (4 cm at 14 m/s and
 #: 10 Hz); the static world is cast from each sector's own pose (:func:`rolling_sectors`)
@@ -52,6 +61,37 @@ class LidarCast:
     time_ns: np.ndarray | None = None
     # P int64: the instant each point was cast from (its sector's middle) minus the stamp, for a rolling sweep
     cast_time_ns: np.ndarray | None = None
+    glass: np.ndarray | None = None  # P bool: the return is from glass (a window, a car's glass)
+
+
+@dataclass(frozen=True)
+class Realism:
+    """The optional LiDAR effects of :class:`calibbev.sim.config.SimConfig` (module docstring); the default is off."""
+
+    glass_dropout: float = 0.0  # probability that a return on glass is lost
+    range_dropout: float = 0.0  # probability that a return at the pattern's max range is lost, ∝ (r / max)²
+    grazing_dropout: float = 0.0  # probability that a grazing return (90°) is lost, rising above GRAZING_ONSET_DEG
+    beam_gain: np.ndarray | None = None  # (B,) float32 per-beam intensity gain by table index, or None (all 1)
+
+    @property
+    def drops(self) -> bool:
+        return self.glass_dropout > 0 or self.range_dropout > 0 or self.grazing_dropout > 0
+
+
+NO_REALISM = Realism()
+
+
+def beam_gains(lidar_id: str, n_beams: int, sigma: float, seed: int = 0) -> np.ndarray | None:
+    """``(n_beams,) float32`` per-beam intensity gains ``exp(N(0, sigma))``, a fixed function of ``(lidar_id, seed)``
+    (a real unit's lasers differ in power and receiver gain until calibrated, and the difference stays with the
+    laser), or None when ``sigma`` is 0. The id is hashed with CRC-32, which, unlike ``hash()``, is the same in every
+    process."""
+    if sigma < 0:
+        raise BadInputError(f"beam gain sigma must be >= 0, got {sigma}")
+    if sigma == 0:
+        return None
+    rng = np.random.default_rng([zlib.crc32(lidar_id.encode("utf-8")), int(seed), 4242])
+    return np.exp(rng.normal(0.0, sigma, int(n_beams))).astype(np.float32)
 
 
 @lru_cache(maxsize=16)
@@ -181,9 +221,16 @@ class _Sector:
 
 
 def _check_cast_args(rng: np.random.Generator | None, range_noise_m: float, dropout: float,
-                     ego_box_m: tuple | None, rig_given: bool) -> None:
-    if (range_noise_m > 0 or dropout > 0) and rng is None:
+                     ego_box_m: tuple | None, rig_given: bool, realism: Realism = NO_REALISM,
+                     pattern: BeamPattern | None = None) -> None:
+    if (range_noise_m > 0 or dropout > 0 or realism.drops) and rng is None:
         raise BadInputError("cast_lidar: range noise or dropout needs an rng")
+    for name in ("glass_dropout", "range_dropout", "grazing_dropout"):
+        if not 0.0 <= getattr(realism, name) <= 1.0:
+            raise BadInputError(f"cast_lidar: {name} must be in [0, 1], got {getattr(realism, name)}")
+    if realism.beam_gain is not None and pattern is not None and np.shape(realism.beam_gain) != (pattern.n_beams,):
+        raise BadInputError(f"cast_lidar: beam_gain must have one gain per beam ({pattern.n_beams}), got shape "
+                            f"{np.shape(realism.beam_gain)}")
     if (ego_box_m is None) != (not rig_given):
         raise BadInputError("cast_lidar: pass both ego_box_m and rig_T_world, or neither")
 
@@ -193,6 +240,7 @@ def cast_lidar(
     rng: np.random.Generator | None = None, range_noise_m: float = 0.0, dropout: float = 0.0,
     intensity_scale: float = 1.0, intensity_falloff_m: float = 60.0,
     ego_box_m: tuple[float, float, float, float, float, float] | None = None, rig_T_world: np.ndarray | None = None,
+    realism: Realism = NO_REALISM,
 ) -> LidarCast:
     """Cast one sweep.
 
@@ -202,6 +250,8 @@ def cast_lidar(
         rng: needed when ``range_noise_m > 0`` or ``dropout > 0``.
         ego_box_m, rig_T_world: self-hit box ``(x_min, y_min, z_min, x_max, y_max, z_max)`` in the rig frame and the
             transform that takes world points into it; both or neither.
+        realism: optional glass / range / grazing dropouts and per-beam gains (module docstring); the dropouts need
+            an rng.
 
     Returns:
         :class:`LidarCast` with ``points (P, 4) float32`` in the LiDAR frame (see the module docstring).
@@ -209,10 +259,11 @@ def cast_lidar(
     world_T_lidar = np.asarray(world_T_lidar, dtype=np.float64)
     if world_T_lidar.shape != (4, 4):
         raise BadInputError(f"world_T_lidar must be 4x4, got {world_T_lidar.shape}")
-    _check_cast_args(rng, range_noise_m, dropout, ego_box_m, rig_T_world is not None)
+    _check_cast_args(rng, range_noise_m, dropout, ego_box_m, rig_T_world is not None, realism, pattern)
     sector = _Sector(world_T_lidar, time_s, 0, pattern.n_columns, rig_T_world)
     return _cast(scene, pattern, [sector], rng=rng, range_noise_m=range_noise_m, dropout=dropout,
-                 intensity_scale=intensity_scale, intensity_falloff_m=intensity_falloff_m, ego_box_m=ego_box_m)
+                 intensity_scale=intensity_scale, intensity_falloff_m=intensity_falloff_m, ego_box_m=ego_box_m,
+                 realism=realism)
 
 
 def sweep_fraction(azimuth_rig: np.ndarray | float) -> np.ndarray | float:
@@ -251,7 +302,7 @@ def cast_lidar_rolling(
     stamp_s: float, period_ns: int, residual_m: float = 0.01, sectors: int | None = None,
     rng: np.random.Generator | None = None, range_noise_m: float = 0.0, dropout: float = 0.0,
     intensity_scale: float = 1.0, intensity_falloff_m: float = 60.0,
-    ego_box_m: tuple[float, float, float, float, float, float] | None = None,
+    ego_box_m: tuple[float, float, float, float, float, float] | None = None, realism: Realism = NO_REALISM,
 ) -> LidarCast:
     """Cast one sweep as a spinning LiDAR measures it on a moving rig: each column from the rig's pose at the instant
     the beam passes it (the sweep lasts ``period_ns`` and ends at ``stamp_s``; it starts behind the rig and turns
@@ -274,7 +325,7 @@ def cast_lidar_rolling(
         raise BadInputError(f"rig_T_lidar must be 4x4, got {rig_T_lidar.shape}")
     if period_ns <= 0:
         raise BadInputError(f"period_ns must be > 0, got {period_ns}")
-    _check_cast_args(rng, range_noise_m, dropout, ego_box_m, ego_box_m is not None)
+    _check_cast_args(rng, range_noise_m, dropout, ego_box_m, ego_box_m is not None, realism, pattern)
     nc = pattern.n_columns
     col_ns = column_times_ns(pattern, rig_T_lidar, period_ns)
     k = sectors if sectors is not None else rolling_sectors(world_T_rig_at, stamp_s, period_ns * 1e-9, pattern,
@@ -307,7 +358,7 @@ def cast_lidar_rolling(
     rank[fire] = np.arange(nc)
     out = _cast(scene, pattern, parts, rng=rng, range_noise_m=range_noise_m, dropout=dropout,
                 intensity_scale=intensity_scale, intensity_falloff_m=intensity_falloff_m, ego_box_m=ego_box_m,
-                column_rank=rank)
+                column_rank=rank, realism=realism)
     col = out.column.astype(np.int64)
     out.time_ns = col_ns[col]
     cast_ns = np.empty(nc, np.int64)
@@ -353,7 +404,7 @@ def _static_candidates(scene: Scene, poses: list[np.ndarray], pattern: BeamPatte
 def _cast(scene: Scene, pattern: BeamPattern, sectors: list[_Sector], *, rng: np.random.Generator | None,
           range_noise_m: float, dropout: float, intensity_scale: float, intensity_falloff_m: float,
           ego_box_m: tuple[float, float, float, float, float, float] | None,
-          column_rank: np.ndarray | None = None) -> LidarCast:
+          column_rank: np.ndarray | None = None, realism: Realism = NO_REALISM) -> LidarCast:
     """The returns of the rays of ``sectors`` (each cast from its own pose and scene time), in firing order: the
     sectors' rays column by column, reordered by ``column_rank`` (C,) when given."""
     dirs_l, _, order = _beam_grid(pattern)
@@ -424,6 +475,7 @@ def _cast(scene: Scene, pattern: BeamPattern, sectors: list[_Sector], *, rng: np
     p32 = p_w.astype(np.float32)
     refl = np.empty(len(sel), np.float32)
     normal = np.zeros((len(sel), 3), np.float32)
+    glass = np.zeros(len(sel), bool)
     g = np.flatnonzero(kid == GROUND)
     if g.size:
         _, refl[g] = scene.ground_shade(p32[g])
@@ -434,8 +486,12 @@ def _cast(scene: Scene, pattern: BeamPattern, sectors: list[_Sector], *, rng: np
         rows = o[surf.order]
         refl[rows] = surf.reflectivity
         normal[rows] = surf.normal
+        glass[rows] = surf.glass
     cos_inc = np.abs(np.einsum("ij,ji->i", normal, d_w[:, sel]))
-    intensity = np.clip(refl * cos_inc / (1.0 + (tr / np.float32(intensity_falloff_m)) ** 2), 0.0, 1.0)
+    lum = refl * cos_inc / (1.0 + (tr / np.float32(intensity_falloff_m)) ** 2)
+    if realism.beam_gain is not None:  # before the clip: a hot laser saturates on bright targets, as real ones do
+        lum = lum * np.asarray(realism.beam_gain, np.float32)[ring[sel].astype(np.int64)]
+    intensity = np.clip(lum, 0.0, 1.0)
     r_meas = tr
     if range_noise_m > 0:
         assert rng is not None
@@ -444,5 +500,21 @@ def _cast(scene: Scene, pattern: BeamPattern, sectors: list[_Sector], *, rng: np
     pts = np.empty((len(sel), 4), np.float32)
     pts[:, :3] = (d_l[:, sel] * r_meas).T  # the LiDAR frame at each point's own instant
     pts[:, 3] = intensity * np.float32(intensity_scale)
-    return LidarCast(points=pts, ring=ring[sel], column=column[sel], ids=kid, true_range=tr.astype(np.float32),
-                     prims=prims)
+    ring_sel = ring[sel]
+    column_sel = column[sel]
+    if realism.drops:
+        # Drawn last, from the same generator: the survivors are bit-identical to the same cast without these.
+        assert rng is not None
+        keep_p = np.ones(len(sel), np.float64)
+        if realism.glass_dropout > 0:
+            keep_p[glass] *= 1.0 - realism.glass_dropout
+        if realism.range_dropout > 0:
+            keep_p *= 1.0 - realism.range_dropout * np.minimum(tr / pattern.max_range_m, 1.0) ** 2
+        if realism.grazing_dropout > 0:
+            inc = np.degrees(np.arccos(np.clip(cos_inc, 0.0, 1.0)))
+            ramp = np.clip((inc - GRAZING_ONSET_DEG) / (90.0 - GRAZING_ONSET_DEG), 0.0, 1.0)
+            keep_p *= 1.0 - realism.grazing_dropout * ramp ** 2
+        k = rng.random(len(sel)) < keep_p
+        pts, ring_sel, column_sel, kid, tr, glass = pts[k], ring_sel[k], column_sel[k], kid[k], tr[k], glass[k]
+    return LidarCast(points=pts, ring=ring_sel, column=column_sel, ids=kid, true_range=tr.astype(np.float32),
+                     prims=prims, glass=glass)

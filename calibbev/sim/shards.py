@@ -20,7 +20,9 @@ file name, frame count, size in bytes and SHA-256 (checked when the shard is fir
 Frames come in sequences of ``frames_per_scene`` consecutive frames of one drive; sequence ``q`` uses scene seed
 ``derive_seed(seed, q)``, starts ``q * SEQUENCE_SPACING_NS`` (one hour) after ``config.start_time_ns`` so that stamps
 never repeat, and, with jitter, uses a rig drawn by :func:`calibbev.sim.jitter.jitter_rig` from a generator seeded
-by ``(seed, q)``.
+by ``(seed, q)``. With domain randomisation (``randomise=True``) sequence ``q`` also renders with its own
+configuration, :func:`calibbev.sim.randomise.randomised` of the given one from a generator seeded by ``(seed, q)``;
+the manifest then lists each sequence's configuration under ``sequence_configs``.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from calibbev.errors import BadInputError, CalibBEVError, CorruptFileError, NotF
 from calibbev.rig import Rig
 from calibbev.sim.config import SimConfig
 from calibbev.sim.jitter import jitter_rig
+from calibbev.sim.randomise import randomised
 from calibbev.sim.simulate import simulate
 from calibbev.util import sha256_file
 
@@ -98,6 +101,7 @@ def write_shards(
     out_dir: str | Path, rig: Rig, n_frames: int, seed: int, *, frames_per_shard: int = 32,
     frames_per_scene: int = 20, jitter: JitterSpec | None = None, config: SimConfig | None = None,
     image_codec: ImageCodec = "jpeg", jpeg_quality: int = 95, progress: Callable[[int], None] | None = None,
+    randomise: bool = False,
 ) -> Path:
     """Render ``n_frames`` frames into shards under ``out_dir``; return the manifest's path.
 
@@ -108,6 +112,8 @@ def write_shards(
         jitter: per-sequence rig jitter bounds, or None for the rig as given.
         image_codec, jpeg_quality: how images are stored ("png" is lossless).
         progress: called with the number of frames finished so far, after each frame.
+        randomise: domain randomisation: every drive draws its own configuration from ``config``
+            (:func:`calibbev.sim.randomise.randomised`, seeded by ``(seed, drive)``); off: every drive uses ``config``.
     """
     cfg = config or SimConfig()
     for name, v in (("n_frames", n_frames), ("frames_per_shard", frames_per_shard),
@@ -118,6 +124,8 @@ def write_shards(
         raise UnsupportedFormatError(f"write_shards: image_codec must be 'jpeg' or 'png', got {image_codec!r}")
     if not 1 <= jpeg_quality <= 100:
         raise BadInputError(f"write_shards: jpeg_quality must be in 1..100, got {jpeg_quality}")
+    if not isinstance(randomise, bool):
+        raise BadInputError(f"write_shards: randomise must be a bool, got {randomise!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if (out / MANIFEST).exists():
@@ -127,6 +135,7 @@ def write_shards(
     rig_index: dict[str, int] = {}
     frames_meta: list[dict[str, Any]] = []
     shards: list[dict[str, Any]] = []
+    seq_configs: list[dict[str, Any]] = []
     buf: dict[str, np.ndarray] = {}
     slot = 0
 
@@ -153,7 +162,10 @@ def write_shards(
             rig_index[key] = len(rigs)
             rigs.append(seq_rig.to_dict())
         n_here = min(frames_per_scene, n_frames - done)
-        seq_cfg = cfg.replace(start_time_ns=cfg.start_time_ns + q * SEQUENCE_SPACING_NS)
+        drive_cfg = randomised(cfg, np.random.default_rng([int(seed), int(q), 23])) if randomise else cfg
+        seq_cfg = drive_cfg.replace(start_time_ns=cfg.start_time_ns + q * SEQUENCE_SPACING_NS)
+        if randomise:
+            seq_configs.append(drive_cfg.to_dict())
         for f in simulate(seq_rig, n_here, scene_seed, seq_cfg):
             for cid, im in f.images.items():
                 buf[f"{slot}/image/{cid}"] = encode_image(im.image, image_codec, jpeg_quality)
@@ -181,6 +193,9 @@ def write_shards(
         "cameras": [s.id for s in rig.cameras], "lidars": [s.id for s in rig.lidars],
         "rigs": rigs, "shards": shards, "frames": frames_meta,
     }
+    if randomise:  # only then, so a manifest without randomisation is byte for byte what it was
+        manifest["domain_randomisation"] = True
+        manifest["sequence_configs"] = seq_configs
     _atomic_write_bytes(out / MANIFEST, json.dumps(manifest, indent=1).encode("utf-8"))
     return out / MANIFEST
 

@@ -12,14 +12,43 @@ from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.errors import BadInputError
 from calibbev.geometry import se3_inverse
 from calibbev.rig import Rig
-from calibbev.sim.camera import check_renderable, render_camera
+from calibbev.sim.camera import EgoBody, check_renderable, render_camera
 from calibbev.sim.config import SimConfig
-from calibbev.sim.lidar import cast_lidar, cast_lidar_rolling, sweep_fraction
+from calibbev.sim.lidar import Realism, beam_gains, cast_lidar, cast_lidar_rolling, sweep_fraction
 from calibbev.sim.scene import Scene, StreetScene
 
 
 def _sensor_rng(seed: int, index: int, k: int) -> np.random.Generator:
     return np.random.default_rng([int(seed) & 0xFFFFFFFFFFFFFFFF, 300, int(index), k])
+
+
+def ego_body(cfg: SimConfig) -> EgoBody | None:
+    """The ego vehicle's body that ``cfg.hood`` describes over the footprint of ``cfg.ego_box_m``, or None."""
+    if cfg.hood is None:
+        return None
+    x0, y0, z0, x1, y1, _ = cfg.ego_box_m
+    return EgoBody((x0, y0, z0, x1, y1), cfg.hood.height_m, cfg.hood.crown_m, cfg.hood.color, cfg.hood.highlight)
+
+
+def hood_cameras(rig: Rig, cfg: SimConfig, body: EgoBody | None) -> set[str]:
+    """The ids of the cameras that render the ego body: ``cfg.hood.cameras`` (each must be a camera of the rig), or
+    every camera whose centre the body does not contain. A named camera inside the body is an error (it would see
+    nothing but the body's inside)."""
+    if body is None or cfg.hood is None:
+        return set()
+    ids = {c.id for c in rig.cameras}
+    if cfg.hood.cameras is None:
+        return {c.id for c in rig.cameras if not body.contains(rig.base_T(c.id)[:3, 3])}
+    unknown = sorted(set(cfg.hood.cameras) - ids)
+    if unknown:
+        raise BadInputError(f"SimConfig.hood.cameras names {unknown}, which are not cameras of rig {rig.name!r} "
+                            f"(its cameras: {sorted(ids)})")
+    inside = [c for c in cfg.hood.cameras if body.contains(rig.base_T(c)[:3, 3])]
+    if inside:
+        raise BadInputError(f"SimConfig.hood.cameras: {inside} are inside the ego body (top {cfg.hood.height_m} m + "
+                            f"crown {cfg.hood.crown_m} m over the footprint of ego_box_m); lower hood.height_m or "
+                            f"leave them out")
+    return set(cfg.hood.cameras)
 
 
 def render_frame(
@@ -61,6 +90,8 @@ def render_frame(
     images: dict[str, CameraImage] = {}
     depth: dict[str, np.ndarray] = {}
     exposure: dict[str, float] = {}
+    body = ego_body(cfg)
+    with_body = hood_cameras(rig, cfg, body)
     for k, cam in enumerate(rig.cameras):
         assert cam.intrinsics is not None
         rng = _sensor_rng(scene.seed, index, k)
@@ -68,9 +99,11 @@ def render_frame(
         wb = tuple(np.clip(1.0 + rng.normal(0.0, cfg.white_balance_jitter, 3), 0.8, 1.25)) \
             if cfg.white_balance_jitter > 0 else (1.0, 1.0, 1.0)
         pose_c, time_c, stamp_c = (camera_at or {}).get(cam.id, (cam_pose, cam_time, cam_stamp))
+        hood = {"ego_body": body, "rig_T_cam": rig.base_T(cam.id)} if cam.id in with_body else {}
         out = render_camera(scene, cam.intrinsics, np.asarray(pose_c, np.float64) @ rig.base_T(cam.id), time_s=time_c,
                             far_m=cfg.camera_far_m, rng=rng, noise_std=cfg.image_noise_std, exposure=gain,
-                            white_balance=wb, cam_id=cam.id)  # type: ignore[arg-type]
+                            white_balance=wb, cam_id=cam.id, vignetting=cfg.vignetting,  # type: ignore[arg-type]
+                            blur_sigma_px=cfg.blur_sigma_px, motion_blur_px=cfg.motion_blur_px, **hood)
         images[cam.id] = CameraImage(out.image, int(stamp_c))
         exposure[cam.id] = gain
         if cfg.keep_depth:
@@ -81,16 +114,20 @@ def render_frame(
     pose_at = world_T_rig_at if world_T_rig_at is not None else (lambda _t: world_T_rig)
     for j, lid in enumerate(rig.lidars):
         rng = _sensor_rng(scene.seed, index, 1000 + j)
+        pattern = cfg.pattern_for(lid.id)
+        realism = Realism(glass_dropout=cfg.glass_dropout, range_dropout=cfg.range_dropout,
+                          grazing_dropout=cfg.grazing_dropout,
+                          beam_gain=beam_gains(lid.id, pattern.n_beams, cfg.beam_gain_jitter, cfg.beam_gain_seed))
         noise = {"rng": rng, "range_noise_m": cfg.range_noise_m, "dropout": cfg.dropout,
                  "intensity_scale": cfg.intensity_scale, "intensity_falloff_m": cfg.intensity_falloff_m,
-                 "ego_box_m": cfg.ego_box_m}
+                 "ego_box_m": cfg.ego_box_m, "realism": realism}
         pose_l, time_l, stamp_l = (lidar_at or {}).get(lid.id, (world_T_rig, time_s, stamp_ns))
         pose_l = np.asarray(pose_l, np.float64)
         if cfg.rolling_sweep:
-            cast = cast_lidar_rolling(scene, pose_at, rig.base_T(lid.id), cfg.pattern_for(lid.id), stamp_s=time_l,
+            cast = cast_lidar_rolling(scene, pose_at, rig.base_T(lid.id), pattern, stamp_s=time_l,
                                       period_ns=period_ns, residual_m=cfg.rolling_residual_m, **noise)
         else:
-            cast = cast_lidar(scene, pose_l @ rig.base_T(lid.id), cfg.pattern_for(lid.id), time_s=time_l,
+            cast = cast_lidar(scene, pose_l @ rig.base_T(lid.id), pattern, time_s=time_l,
                               rig_T_world=se3_inverse(pose_l) if lid.id in (lidar_at or {}) else rig_T_world, **noise)
         clouds[lid.id] = LidarSweep(cast.points, int(stamp_l), time_ns=cast.time_ns)
     meta: dict[str, Any] = {
@@ -150,6 +187,7 @@ def simulate(rig: Rig, n_frames: int, seed: int, config: SimConfig | None = None
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise BadInputError(f"seed must be an int >= 0, got {seed!r}")
     check_rig(rig)
+    hood_cameras(rig, cfg, ego_body(cfg))  # raises now, not at the first frame, for a bad hood.cameras
     scene = StreetScene(int(seed), cfg.scene, cfg.speed_mps)
     return _drive(scene, rig, int(n_frames), cfg)
 

@@ -146,7 +146,7 @@ def _frac(x: np.ndarray) -> np.ndarray:
 
 def shade_materials(
     prims: Primitives, ids: np.ndarray, p_world: np.ndarray, p_local: np.ndarray, n_local: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Albedo and reflectivity at hits on primitives.
 
     Args:
@@ -155,12 +155,14 @@ def shade_materials(
         p_world, p_local, n_local: ``(n, 3)`` hit point in world / local frame and local outward normal.
 
     Returns:
-        ``albedo (n, 3)`` float32, ``reflectivity (n,)`` float32 (LiDAR, 0..1), ``emissive (n,)`` bool.
+        ``albedo (n, 3)`` float32, ``reflectivity (n,)`` float32 (LiDAR, 0..1), ``emissive (n,)`` bool and
+        ``glass (n,)`` bool (windows of facades, the glass of car cabins: what ``SimConfig.glass_dropout`` acts on).
     """
     n = len(ids)
     albedo = np.empty((n, 3), np.float32)
     refl = prims.reflectivity[ids].astype(np.float32)
     emissive = np.zeros(n, bool)
+    glass = np.zeros(n, bool)
     mats = prims.material[ids]
     cuts = np.flatnonzero(mats[1:] != mats[:-1]) + 1
     firsts = mats[np.r_[0, cuts]].tolist() if n else []
@@ -173,12 +175,14 @@ def shade_materials(
         mat = int(mats[sel][0])
         col, col2, par, size = prims.color[k], prims.color2[k], prims.param[k], prims.f32()[2][k]
         fn = _SHADERS.get(Material(mat), _plain)
-        a, r = fn(col, col2, par, size, p_world[sel], p_local[sel], n_local[sel], k)
+        a, r, *g = fn(col, col2, par, size, p_world[sel], p_local[sel], n_local[sel], k)
         albedo[sel] = a
+        if g:  # the shaders of materials with glass in them return its mask third
+            glass[sel] = g[0]
         refl[sel] *= r
         if mat == Material.LAMP:
             emissive[sel] = True
-    return albedo, refl, emissive
+    return albedo, refl, emissive, glass
 
 
 @dataclass
@@ -191,6 +195,7 @@ class Surface:
     emissive: np.ndarray  # n bool
     normal: np.ndarray  # n, 3 float32, world frame
     material: np.ndarray  # n int16
+    glass: np.ndarray  # n bool: the hit is on glass (a window, a car's glass)
 
 
 def surface(prims: Primitives, ids: np.ndarray, p_world: np.ndarray, grouped: bool = False) -> Surface:
@@ -211,9 +216,9 @@ def surface(prims: Primitives, ids: np.ndarray, p_world: np.ndarray, grouped: bo
     rot = prims.f32()[1][k]
     pl = local_hits(prims, k, p, rot)
     nl = local_normals(prims, k, pl)
-    albedo, refl, em = shade_materials(prims, k, p, pl, nl)
+    albedo, refl, em, glass = shade_materials(prims, k, p, pl, nl)
     return Surface(order=order, albedo=albedo, reflectivity=refl, emissive=em,
-                   normal=to_world_normals(prims, k, nl, rot), material=mats if grouped else mats[order])
+                   normal=to_world_normals(prims, k, nl, rot), material=mats if grouped else mats[order], glass=glass)
 
 
 def _plain(col, col2, par, size, pw, pl, nl, k):
@@ -252,7 +257,7 @@ def _facade(col, col2, par, size, pw, pl, nl, k):
     roof = nl[:, 2] > 0.5
     out[roof] = (0.28 + 0.08 * value_noise2(pw[roof, 0], pw[roof, 1], 3))[:, None] * np.array([1.0, 0.97, 0.93])
     refl = np.where(window, 0.25, 1.0).astype(np.float32)
-    return out, refl
+    return out, refl, window
 
 
 def _car_body(col, col2, par, size, pw, pl, nl, k):
@@ -269,7 +274,7 @@ def _car_glass(col, col2, par, size, pw, pl, nl, k):
     body = pillar | belt | roof
     glass = col * (0.8 + 0.4 * np.clip(pl[:, 2] / np.maximum(size[:, 2], 1e-3), -1, 1))[:, None]
     out = np.where(body[:, None], col2, glass)
-    return out, np.where(body, 1.0, 0.3).astype(np.float32)
+    return out, np.where(body, 1.0, 0.3).astype(np.float32), ~body
 
 
 def _pavement(col, col2, par, size, pw, pl, nl, k):
