@@ -148,7 +148,7 @@ def test_train_mixes_a_real_set_into_the_draws(real_data, tmp_path, tiny_rig_pat
     from calibbev.train import Trainer
 
     drive = real_data / "kitti_raw_2011_09_26_seq"
-    sets = [f"--set={k}={json.dumps(v)}" for k, v in {
+    sets = [f"--set={k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in {
         **TINY_MODEL, "batch_size": 2, "implicit.steps": 1, "explicit.steps": 1, "val_every": 100,
         "val_frames": 2, "synthetic.train_frames": 4, "synthetic.val_frames": 2, "synthetic.frames_per_scene": 2,
         "synthetic.cache_dir": str(tmp_path / "cache")}.items()]
