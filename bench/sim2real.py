@@ -2,6 +2,7 @@
 
     python bench/sim2real.py --out runs/sim2real [--init CKPT] [--train-real kitti_raw]
         [--held-out kitti_object,dgp,nuscenes] [--steps 240,80] [--real-share 0.3] [--threads 1]
+        [--variants sim,sim+real] [--domain-randomisation] [--no-start]
 
 Two fine-tunes from the same checkpoint (default: the shipped one), identical in everything (config, seed, steps,
 simulator frames) but the real set in the training draws (``calibbev train --real-data``):
@@ -63,6 +64,10 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=5)
     ap.add_argument("--eval-frames", type=int, default=48, help="simulator frames per protocol for evaluate")
     ap.add_argument("--skip-train", action="store_true", help="measure the runs already in --out")
+    ap.add_argument("--variants", default="sim,sim+real", help="which fine-tunes: sim, sim+real or both")
+    ap.add_argument("--domain-randomisation", action="store_true",
+                    help="render the simulator's training frames with domain randomisation (runs named *_dr)")
+    ap.add_argument("--no-start", action="store_true", help="do not measure the start checkpoint again")
     args = ap.parse_args()
     if args.train_real in args.held_out.split(","):
         raise SystemExit(f"{args.train_real} is both trained on and held out: hold sets out by set")
@@ -79,18 +84,23 @@ def main() -> None:
                   "explicit.warmup_steps": 10, "explicit.lr_halve_every": max(1, exp // 2),
                   "curriculum_steps": 0, "val_every": max(imp, exp), "val_frames": 24, "ckpt_every": max(imp, exp),
                   "synthetic.train_frames": args.sim_frames, "synthetic.val_frames": 24,
-                  "synthetic.frames_per_scene": 20, "synthetic.workers": 2, "synthetic.cache_dir": cache}.items())]
+                  "synthetic.frames_per_scene": 20, "synthetic.workers": 2, "synthetic.cache_dir": cache,
+                  "synthetic.domain_randomisation": args.domain_randomisation}.items())]
     real_spec = TRAIN_SPECS[args.train_real].format(real=REAL)
-    runs = {"sim": [], "sim+real": ["--real-data", real_spec, "--real-share", str(args.real_share)]}
+    dr = "_dr" if args.domain_randomisation else ""
+    every = {"sim": [], "sim+real": ["--real-data", real_spec, "--real-share", str(args.real_share)]}
+    runs = {name + dr: every[name] for name in args.variants.split(",")}
     t0 = time.time()
     if not args.skip_train:
         # render the shared simulator frames once, before the two runs race for the cache
-        _wait({"render": _run([py, "-c", _RENDER.format(n=args.sim_frames, cache=cache)], out / "render.log", 2)})
+        render = _RENDER.format(n=args.sim_frames, cache=cache, dr=args.domain_randomisation)
+        _wait({"render": _run([py, "-c", render], out / f"render{dr}.log", 2)})
         _wait({name: _run([py, *common, "--out", str(out / name.replace("+", "_")), *extra],
                           out / f"train_{name.replace('+', '_')}.log", args.threads)
                for name, extra in runs.items()})
     train_s = time.time() - t0
-    ckpts = {"start": args.init, **{name: str(out / name.replace("+", "_") / "model.pt") for name in runs}}
+    ckpts = {**({} if args.no_start else {"start": args.init}),
+             **{name: str(out / name.replace("+", "_") / "model.pt") for name in runs}}
     sets = ",".join(dict.fromkeys([*args.held_out.split(","), args.train_real]))
     summary: dict = {"train_real": real_spec, "held_out": args.held_out.split(","), "steps": [imp, exp],
                      "real_share": args.real_share, "protocol": args.protocol, "init": args.init,
@@ -108,14 +118,14 @@ def main() -> None:
                       str(out / f"eval_{slug}_{proto}.json"), "--json"], out / f"eval_{slug}_{proto}.log", 2)
             _wait({f"evaluate {name} {proto}": p})
             summary["sim"].setdefault(name, {})[proto] = json.loads((out / f"eval_{slug}_{proto}.json").read_text())
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (out / f"summary{dr}.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(table(summary))
 
 
 _RENDER = ("from calibbev.data.specs import SyntheticOptions, open_frames\n"
            "if __name__ == '__main__':\n"
            "    o = SyntheticOptions(train_frames={n}, val_frames=24, frames_per_scene=20, workers=2, "
-           "cache_dir='{cache}')\n"
+           "cache_dir='{cache}', domain_randomisation={dr})\n"
            "    [open_frames('synthetic', s, synthetic=o, progress=print) for s in ('train', 'val')]\n")
 
 
