@@ -130,22 +130,21 @@ _RENDER = ("from calibbev.data.specs import SyntheticOptions, open_frames\n"
 
 
 def table(summary: dict) -> str:
-    """Per checkpoint and real set: draws whose network aggregate lands in the basin, median error; then the
-    simulator's drift/sixdof numbers."""
-    basin = (5.0, 0.25)
+    """Per checkpoint and real set: draws whose network aggregate lands in the basin, median error (bench/real.py's
+    grouping); then the simulator's drift/sixdof numbers."""
+    sys.path.insert(0, str(REPO / "bench"))
+    from real import BASIN, _groups, _medians
+
     rows = ["| checkpoint | set | held out | in basin (≤ 5° / 0.25 m) | network error (median) |",
             "|---|---|---|---|---|"]
-    train_key = summary["train_real"]
+    trained = summary["train_real"].split(":")[0]
     for name, runs in summary["real"].items():
-        for s in dict.fromkeys(r["set"] for r in runs):
-            rs = sorted((r for r in runs if r["set"] == s and r["perturb_deg"] == 10), key=lambda r: r["draw"])
-            if not rs:
-                continue
-            rot = sorted(r["network_rot_deg"] for r in rs)[len(rs) // 2]
-            tr = sorted(r["network_trans_m"] for r in rs)[len(rs) // 2]
-            n_in = sum(r["network_rot_deg"] <= basin[0] and r["network_trans_m"] <= basin[1] for r in rs)
-            held = "no (trained on)" if s.split(" ")[0].startswith(train_key.split(":")[0]) else "yes"
-            rows.append(f"| {name} | {s} | {held} | {n_in}/{len(rs)} | {rot:.2f}° / {tr:.3f} m |")
+        for s, rs, _prior in _groups([r for r in runs if r["perturb_deg"] == 10]):
+            med = _medians(rs, "network_rot_deg", "network_trans_m")
+            n_in = sum(r["network_rot_deg"] <= BASIN[0] and r["network_trans_m"] <= BASIN[1] for r in rs)
+            held = "no (trained on)" if s.startswith(trained) else "yes"
+            rows.append(f"| {name} | {s} | {held} | {n_in}/{len(rs)} | {med['network_rot_deg']:.2f}° / "
+                        f"{med['network_trans_m']:.3f} m |")
     rows += ["", "| checkpoint | protocol | prior RRE / RTE mean | RRE mean (°) | RTE mean (m) | RRE median | "
              "RTE median | RRE max | accuracy (%) |", "|---|---|---|---|---|---|---|---|---|"]
     for name, protos in summary["sim"].items():
