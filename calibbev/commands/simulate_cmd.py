@@ -30,6 +30,11 @@ def _configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jitter", action="store_true",
                    help="dataset mode: jitter the rig per drive (5 cm, 1 deg, 3 %% focal, 2 %% principal point)")
     p.add_argument("--beams", type=int, help="LiDAR beams (uniform from -30 to +10 deg; default 32)")
+    p.add_argument("--lidar-preset", metavar="NAME",
+                   help="the beam layout of a real unit instead: hdl64, hdl32, vlp16, os1_64 or pandar64 "
+                        "(calibbev.sim.config.PRESETS; docs/SIMULATOR.md)")
+    p.add_argument("--domain-randomisation", action="store_true",
+                   help="dataset mode: every drive draws its own camera and LiDAR model (calibbev.sim.randomise)")
     p.add_argument("--noiseless", action="store_true", help="no image noise, exposure jitter, range noise, dropout")
 
 
@@ -52,7 +57,7 @@ def _progress(total: int, label: str):  # -> rich Progress, task id
 def run(args: argparse.Namespace) -> int:
     from calibbev.errors import BadInputError, UnsupportedFormatError
     from calibbev.rig import Rig
-    from calibbev.sim.config import BeamPattern, SimConfig
+    from calibbev.sim.config import PRESETS, BeamPattern, SimConfig
     from calibbev.sim.simulate import check_rig, simulate
 
     if not (args.out or args.shards or args.preview or args.gt_rig_out):
@@ -68,6 +73,14 @@ def run(args: argparse.Namespace) -> int:
         if not 1 <= args.beams <= 512:
             raise BadInputError(f"--beams must be in 1..512, got {args.beams}")
         cfg = SimConfig(lidar=BeamPattern.uniform(args.beams))
+    if args.lidar_preset:
+        if args.beams is not None:
+            raise BadInputError("give --beams or --lidar-preset, not both")
+        if args.lidar_preset not in PRESETS:
+            raise BadInputError(f"unknown --lidar-preset {args.lidar_preset!r}; expected one of {', '.join(PRESETS)}")
+        cfg = SimConfig(lidar=getattr(BeamPattern, args.lidar_preset)())
+    if args.domain_randomisation and not args.shards:
+        raise BadInputError("--domain-randomisation draws a model per drive of a dataset: it needs --shards DIR")
     if args.noiseless:
         cfg = cfg.noiseless()
     if args.gt_rig_out:
@@ -101,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
                                     frames_per_scene=args.frames_per_scene,
                                     jitter=JitterSpec() if args.jitter else None, config=cfg,
                                     image_codec=args.shard_images, jpeg_quality=args.jpeg_quality,
-                                    progress=lambda n: prog.update(task, completed=n))
+                                    progress=lambda n: prog.update(task, completed=n),
+                                    randomise=args.domain_randomisation)
         info = json.loads(manifest.read_text())
         print(f"{args.frames} frames in {len(info['shards'])} shards -> {args.shards}", file=sys.stderr)
     if args.preview:

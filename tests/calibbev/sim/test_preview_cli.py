@@ -101,8 +101,27 @@ def test_simulate_shards_and_preview(tmp_path, rig_file):
     assert json.loads((tmp_path / "sh" / "manifest.json").read_text())["frames_per_shard"] == 2
 
 
+def test_simulate_lidar_preset_and_domain_randomisation(tmp_path, rig_file):
+    out = tmp_path / "drive.mcap"
+    assert main(["simulate", "--rig", str(rig_file), "--frames", "1", "--seed", "4", "--out", str(out),
+                 "--image-format", "raw", "--lidar-preset", "vlp16"]) == 0
+    rig = Rig.load(rig_file)
+    want = next(simulate(rig, 1, 4, SimConfig(lidar=BeamPattern.vlp16())))
+    got = next(iter_frames(open_log(out), rig))
+    np.testing.assert_array_equal(got.clouds["lidar_top"].points, want.clouds["lidar_top"].points)
+    # dataset mode: each drive has its own measurement model, listed in the manifest
+    assert main(["simulate", "--rig", str(rig_file), "--frames", "4", "--seed", "1", "--shards", str(tmp_path / "sh"),
+                 "--frames-per-scene", "2", "--domain-randomisation"]) == 0
+    manifest = json.loads((tmp_path / "sh" / "manifest.json").read_text())
+    assert manifest["domain_randomisation"] is True and len(manifest["sequence_configs"]) == 2
+    assert manifest["sequence_configs"][0] != manifest["sequence_configs"][1]
+
+
 @pytest.mark.parametrize("args, msg", [
     ([], "nothing to do"),
+    (["--lidar-preset", "hdl99", "--preview", "p.png"], "hdl99"),
+    (["--lidar-preset", "vlp16", "--beams", "8", "--preview", "p.png"], "not both"),
+    (["--domain-randomisation", "--preview", "p.png"], "needs --shards"),
     (["--out", "x.bag"], "only MCAP"),
     (["--frames", "0", "--preview", "p.png"], "--frames"),
     (["--beams", "0", "--preview", "p.png"], "--beams"),
