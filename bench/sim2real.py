@@ -119,7 +119,34 @@ def main() -> None:
             _wait({f"evaluate {name} {proto}": p})
             summary["sim"].setdefault(name, {})[proto] = json.loads((out / f"eval_{slug}_{proto}.json").read_text())
     (out / f"summary{dr}.json").write_text(json.dumps(summary, indent=1) + "\n")
+    plot_curves(out, [out / name.replace("+", "_") for name in runs], out / f"curves{dr}.png")
     print(table(summary))
+
+
+def plot_curves(out: Path, run_dirs: list[Path], png: Path) -> Path:
+    """The fine-tunes' training curves side by side: the rotation and translation losses of both stages per step
+    (stage 2's steps after stage 1's), one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for d in run_dirs:
+        rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+        rows = [r for r in rows if "loss/rot" in r]
+        last_implicit = max((r["step"] for r in rows if r["stage"] == "implicit"), default=0)
+        x = [r["step"] + (last_implicit if r["stage"] == "explicit" else 0) for r in rows]
+        for ax, key in zip(axes, ("loss/rot", "loss/trans"), strict=True):
+            ax.plot(x, [r[key] for r in rows], label=d.name.replace("_", "+", 1) if "_" in d.name else d.name)
+    for ax, key in zip(axes, ("rotation loss", "translation loss"), strict=True):
+        ax.set_xlabel("step (stage 1, then stage 2)")
+        ax.set_ylabel(key)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
 
 
 _RENDER = ("from calibbev.data.specs import SyntheticOptions, open_frames\n"
