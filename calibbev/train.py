@@ -196,9 +196,14 @@ class Trainer:
             self.log(f"--resume: no checkpoint in {self.ckpt_dir}, starting fresh")
             return None
         blob = load_checkpoint(last)
-        diff = config_differences(blob["config"], self.cfg.to_dict())
+        run_cfg = blob["config"]
+        try:  # a run from before a config field existed has that field's default (e.g. no real_data)
+            run_cfg = TrainConfig.from_dict(run_cfg).to_dict()
+        except (ValueError, TypeError):  # a field since removed or renamed: compare as stored, it differs
+            pass
+        diff = config_differences(run_cfg, self.cfg.to_dict())
         if diff:
-            fa, fb = flat_config(blob["config"]), flat_config(self.cfg.to_dict())
+            fa, fb = flat_config(run_cfg), flat_config(self.cfg.to_dict())
             shown = "; ".join(f"{k}: run {fa.get(k)!r} vs now {fb.get(k)!r}" for k in diff[:6])
             raise ConfigMismatchError(f"cannot resume {self.out}: the config differs ({shown})")
         return blob

@@ -106,6 +106,23 @@ def test_resume_refuses_a_different_config(tiny_setup, tmp_path):
     assert load_checkpoint(tmp_path / "run" / "model.pt")["stage"] == "explicit"
 
 
+def test_resume_accepts_a_run_from_before_a_field_existed(tiny_setup, tmp_path):
+    """A run whose stored config lacks a field added since (real_data, real_share) has that field's default: it
+    resumes; the same run with another value of the field does not."""
+    cfg = tiny_cfg(tiny_setup, **{"implicit.steps": 2})
+    train(cfg, tmp_path / "run", stage="implicit", progress=False)
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    blob = torch.load(last, weights_only=False)
+    for key in ("real_data", "real_share"):
+        del blob["config"][key]
+    torch.save(blob, last)
+    with pytest.raises(ConfigMismatchError, match="real_share"):
+        train(tiny_cfg(tiny_setup, **{"implicit.steps": 2, "real_share": 0.5}), tmp_path / "run", stage="explicit",
+              resume=True, progress=False)
+    train(cfg, tmp_path / "run", stage="explicit", resume=True, progress=False)
+    assert load_checkpoint(tmp_path / "run" / "model.pt")["stage"] == "explicit"
+
+
 @pytest.mark.slow
 def test_resume_may_cut_a_stage_but_not_below_the_steps_run(tiny_setup, tmp_path):
     long = tiny_cfg(tiny_setup, **{"implicit.steps": 6})
