@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from calibbev.data.frame import Frame
 from calibbev.data.specs import ConcatFrames, FrameDataset
 from calibbev.errors import BadInputError
@@ -42,7 +44,7 @@ class MixedFrames:
         self.base = base
         self.rig = base.rig
         self._real = ConcatFrames(list(real))
-        self._set_starts = self._real._starts  # first index of each real set in the concatenation
+        self._set_starts = np.cumsum([0] + [len(r) for r in real[:-1]])  # each real set's first index in _real
         self.n_base = len(base)
         self.n_real = real_draws(self.n_base, len(self._real), share)
 
@@ -58,7 +60,7 @@ class MixedFrames:
             return frame
         j = (i - self.n_base) % len(self._real)
         frame = self._real[j]
-        frame.meta[SOURCE_KEY] = max(k for k, s in enumerate(self._set_starts) if j >= s)
+        frame.meta[SOURCE_KEY] = int(np.searchsorted(self._set_starts, j, side="right")) - 1
         if frame.gt_rig is None:
             raise BadInputError(f"real frame {j} of the mixture has no calibration (gt_rig); it cannot be a label")
         return frame
