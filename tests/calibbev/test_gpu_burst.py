@@ -237,3 +237,36 @@ def test_trace_matches_the_lists():
     assert unused == set(), f"THIRD_PARTY names modules the burst does not import: {sorted(unused)}"
     dists = {m: {gb.canonical(d) for d in ds} for m, ds in res["distributions"].items()}
     assert _not_on_device(dists) == {}, "imported but neither on the device nor carried (bench/gpu_wheels.txt)"
+
+
+def _load_packer():
+    spec = importlib.util.spec_from_file_location("gpu_pack_real", REPO / "bench" / "gpu_pack_real.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_packed_real_set_is_a_kitti_raw_subset_that_fits(real_data, tmp_path):
+    """bench/gpu_pack_real.py: the packed drive opens with the same calibration, every chosen frame's sweep is the
+    original's every 3rd point and its image the original's, and it fits what may travel."""
+    import numpy as np
+
+    from calibbev.data.kitti_raw import KittiRawSource
+
+    packer = _load_packer()
+    src = real_data / packer.DRIVE
+    dst = packer.pack(src, tmp_path, frames=10, point_stride=3)
+    small, full = KittiRawSource(dst), KittiRawSource(src)
+    assert small.rig.base_T("image_02").tolist() == full.rig.base_T("image_02").tolist()
+    assert len(small) == 10 and small.frame_ids == full.frame_ids[::4][:10]
+    for i in (0, 9):
+        j = full.frame_ids.index(small.frame_ids[i])
+        np.testing.assert_array_equal(small[i].clouds["velodyne"].points, full[j].clouds["velodyne"].points[::3])
+        np.testing.assert_array_equal(small[i].images["image_02"].image, full[j].images["image_02"].image)
+    assert sum(p.stat().st_size for p in dst.rglob("*") if p.is_file()) <= packer.LIMIT_BYTES
+    assert (dst / "SOURCE.md").is_file()  # the licence travels with the data
+    with pytest.raises(SystemExit, match="over the"):
+        packer.pack(src, tmp_path / "big", frames=40, point_stride=1)
+    assert not (tmp_path / "big").exists()  # refused before anything is written
+    with pytest.raises(SystemExit, match=">= 1"):
+        packer.pack(src, tmp_path / "bad", frames=0, point_stride=3)
