@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera", default="cam_front")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--time", type=float, default=2.0, help="scene time of the frame (s)")
-    ap.add_argument("--out", default="docs/images/sim_realism.png")
+    ap.add_argument("--out", default="docs/images/sim_realism.jpg")
     args = ap.parse_args(argv)
     rig = Rig.load(args.rig)
     if args.camera not in {c.id for c in rig.cameras}:
@@ -84,7 +84,9 @@ def main(argv: list[str] | None = None) -> int:
                             np.concatenate([tiles[0][1], tiles[1][1]], axis=1)], axis=0)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), np.ascontiguousarray(sheet[:, :, ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+    params = [cv2.IMWRITE_JPEG_QUALITY, 90] if out.suffix.lower() in (".jpg", ".jpeg") else \
+        [cv2.IMWRITE_PNG_COMPRESSION, 9]
+    if not cv2.imwrite(str(out), np.ascontiguousarray(sheet[:, :, ::-1]), params):
         print(f"error: could not write {out}", file=sys.stderr)
         return 2
     print(f"wrote {out} ({sheet.shape[1]}x{sheet.shape[0]})")
