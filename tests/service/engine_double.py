@@ -23,7 +23,9 @@ environment):
 * ``crash_once``: a token; a ``calibrate`` that finds no marker for it in ``state_dir`` (``CALIBBEV_DOUBLE_STATE_DIR``)
   writes one and raises ``RuntimeError`` (a transient failure that the retry gets past). The marker's name is a hash
   of the token: the rig names no path;
-* ``load_fail`` / ``CALIBBEV_DOUBLE_LOAD_FAIL``: ``load_model`` raises (an engine that cannot load its checkpoint).
+* ``load_fail`` / ``CALIBBEV_DOUBLE_LOAD_FAIL``: ``load_model`` raises (an engine that cannot load its checkpoint);
+* ``weak_directions`` / ``kept_from_prior``: lists of direction names put in every LiDAR's uncertainty as given (what
+  the review page shows for a log that does not pin every direction down).
 """
 
 from __future__ import annotations
@@ -211,7 +213,10 @@ def _calibrate(engine: DoubleEngine, rig: Rig | None, source: Any, options: Cali
         verdict = "calibrated" if moved else "confirmed"
         lidars.append(LidarResult(lidar_id=lid, rig_T_lidar=T, translation=t, rotation=q,
                                   uncertainty=Uncertainty(rot_deg=0.0, trans_m=0.0, bound_rot_deg=0.0,
-                                                          bound_trans_m=0.0), prior_rig_T_lidar=prior.tolist(),
+                                                          bound_trans_m=0.0,
+                                                          weak_directions=list(knobs.get("weak_directions", [])),
+                                                          kept_from_prior=list(knobs.get("kept_from_prior", []))),
+                                  prior_rig_T_lidar=prior.tolist(),
                                   delta_from_prior=d, drift=moved and (d.rot_deg > 0.5 or d.trans_m > 0.05),
                                   frames_used=len(used), frames_rejected=total - len(used), cameras=cams,
                                   verdict=verdict, verdict_reason=f"{verdict}: the engine double reports the log's "

@@ -193,7 +193,12 @@ def server(servers, ui_log, driver):
 def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Path, ui_rig, tmp_path: Path):
     http = httpx.Client(base_url=server.url, timeout=30)
     prior = h.perturbed(ui_rig, "lidar_top", 2.0, 0.10)
-    assert http.post("/v1/rigs", json={"id": "van-042", "rig": prior.to_dict()}).status_code == 201
+    # the double reports these directions as the engine does for a log that does not pin them all down
+    unpinned = {"weak_directions": ["translation along z", "rotation about x"],
+                "kept_from_prior": ["translation along z"]}
+    prior_d = prior.to_dict()
+    prior_d["metadata"] = {**prior_d.get("metadata", {}), "engine_double": unpinned}
+    assert http.post("/v1/rigs", json={"id": "van-042", "rig": prior_d}).status_code == 201
     odd = {**h.small_rig(32, 24, n_cameras=1).to_dict(), "name": "<img src=x onerror=alert(1)> & co"}
     assert http.post("/v1/rigs", json={"id": "other-rig", "rig": odd}).status_code == 201
 
@@ -262,6 +267,11 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
     assert delta.text == f"{lid['delta_from_prior']['rot_deg']:.3f}° / {lid['delta_from_prior']['trans_m']:.4f} m"
     assert section.find_element("css selector", ".uncertainty").text.startswith(
         f"±{lid['uncertainty']['rot_deg']:.3f}°")
+    assert lid["uncertainty"]["weak_directions"] == unpinned["weak_directions"]
+    assert section.find_element("css selector", ".weak-directions").text == \
+        "translation along z, rotation about x (the LiDAR's axes)"
+    assert section.find_element("css selector", ".kept-from-prior").text == \
+        "translation along z (not pinned down by this log)"
     rows = section.find_elements("css selector", "table.cameras tbody tr")
     assert [(r.get_attribute("data-camera-id"), r.get_attribute("data-status")) for r in rows] == \
         [(c["camera_id"], c["status"]) for c in lid["cameras"]]
