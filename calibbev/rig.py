@@ -32,6 +32,8 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 FrameId = Annotated[str, Field(min_length=1, max_length=256, pattern=r"^[A-Za-z0-9_./\-]+$")]
 ExtrinsicSource = Literal["cad", "prior", "calibrated", "measured"]
 DISTORTION_LENGTHS = {"none": (0,), "plumb_bob": (4, 5, 8), "equidistant": (4,)}
+MAX_MASK_POLYGONS = 64  # polygons of one camera's image_mask ...
+MAX_MASK_VERTICES = 4096  # ... and vertices of each
 
 
 class _Model(BaseModel):
@@ -170,6 +172,11 @@ class Sensor(_Model):
     camera_info_topic: str | None = None
     intrinsics: Intrinsics | None = None
     extrinsic: Extrinsic
+    # a camera's pixels that are not the scene (the ego vehicle's hood or boot, a housing, a bracket): polygons of
+    # (u, v) vertices in the image of ``intrinsics`` (pixel centres at integers); their image edges and the LiDAR
+    # samples that project into them take no part in the calibration (calibbev.engine.visibility.image_mask)
+    image_mask: list[Annotated[list[tuple[Finite, Finite]], Field(min_length=3, max_length=MAX_MASK_VERTICES)]] | None \
+        = Field(None, max_length=MAX_MASK_POLYGONS)
 
     @model_validator(mode="after")
     def _check_kind(self) -> Sensor:
@@ -177,6 +184,15 @@ class Sensor(_Model):
             raise ValueError(f"camera {self.id!r} needs intrinsics")
         if self.type == "lidar" and (self.intrinsics is not None or self.camera_info_topic is not None):
             raise ValueError(f"lidar {self.id!r} must not have intrinsics or camera_info_topic")
+        if self.image_mask is not None:
+            if self.intrinsics is None:
+                raise ValueError(f"{self.type} {self.id!r}: only a camera has an image_mask")
+            w, h = self.intrinsics.width, self.intrinsics.height
+            for k, poly in enumerate(self.image_mask):
+                out = [(u, v) for u, v in poly if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5)]
+                if out:
+                    raise ValueError(f"image_mask[{k}] of camera {self.id!r} has vertices outside its {w}x{h} image "
+                                     f"(u in [-0.5, {w - 0.5}], v in [-0.5, {h - 0.5}]): {out[:3]}")
         return self
 
 

@@ -53,7 +53,7 @@ def scaled_intrinsics(intr: Intrinsics, r: int) -> Intrinsics:
 
 
 def working_rig(rig: Rig, reductions: Mapping[str, int]) -> Rig:
-    """``rig`` with each camera's intrinsics at its reduction (extrinsics untouched)."""
+    """``rig`` with each camera's intrinsics (and image mask) at its reduction (extrinsics untouched)."""
     if all(r == 1 for r in reductions.values()):
         return rig
     d = rig.to_dict()
@@ -63,6 +63,9 @@ def working_rig(rig: Rig, reductions: Mapping[str, int]) -> Rig:
             intr = rig.sensor(s["id"]).intrinsics
             assert intr is not None
             s["intrinsics"] = scaled_intrinsics(intr, r).model_dump(mode="json", exclude_none=True)
+            if s.get("image_mask"):  # the mask's vertices move with the pixel centres, as cx, cy do
+                half = (r - 1) / 2.0
+                s["image_mask"] = [[[(u - half) / r, (v - half) / r] for u, v in poly] for poly in s["image_mask"]]
     return Rig.parse(d)
 
 

@@ -56,7 +56,7 @@ from calibbev.engine.evidence import (
 )
 from calibbev.engine.motion import deskewed_sweep
 from calibbev.engine.options import CalibrationOptions
-from calibbev.engine.visibility import camera_points, hidden, near, persistent_edges
+from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
 from calibbev.results import (
     CameraEvidence,
@@ -186,7 +186,7 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
             intr = rig.sensor(cid).intrinsics
             assert intr is not None
             images.setdefault(cid, []).append(undistort(im.image, intr) if intr.is_distorted else im.image)
-    ego = {cid: persistent_edges(ims) for cid, ims in images.items()}
+    ego = {cid: _ignored(rig, cid, ims) for cid, ims in images.items()}
     seen = dict.fromkeys(images, 0)
     for k, f in enumerate(frames):
         maps = {}
@@ -210,17 +210,37 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
     return out
 
 
+def _ignored(rig: Rig, cid: str, images: Sequence[np.ndarray]) -> np.ndarray | None:
+    """The pixels of camera ``cid`` whose edges do not count: the ego vehicle's persistent edges in its ``images``
+    and the rig's ``image_mask`` (None: none)."""
+    persistent = persistent_edges(images)
+    if persistent is not None and persistent.shape != images[0].shape[:2]:
+        persistent = None
+    masked = image_mask(rig.sensor(cid), (images[0].shape[1], images[0].shape[0]))
+    if masked is None or persistent is None:
+        return masked if persistent is None else persistent
+    return masked | persistent
+
+
 def _visible(rig: Rig, ef: EdgeFrame, cid: str, lid_pose: np.ndarray) -> np.ndarray:
     """Per sample of ``ef``: visible to camera ``cid`` at the LiDAR pose ``lid_pose`` (rig frame): not hidden behind
-    a nearer return in the camera's depth buffer, not in its near field (cached per camera)."""
+    a nearer return in the camera's depth buffer, not in its near field, not projected into the rig's image mask
+    (cached per camera)."""
     if cid not in ef.visible:
-        intr = rig.sensor(cid).intrinsics
+        cam = rig.sensor(cid)
+        intr = cam.intrinsics
         assert intr is not None
         c_T_l = se3_inverse(rig.base_T(cid)) @ lid_pose
         xyz = ef.samples.xyz
         bad = near(c_T_l, xyz)
         if ef.cloud is not None and len(xyz):
             bad |= hidden(c_T_l, intr.K, (intr.width, intr.height), ef.cloud, xyz)
+        masked = image_mask(cam)
+        if masked is not None and len(xyz):
+            u, v, _, front = camera_points(c_T_l, intr.K, xyz, 0.0)
+            ui, vi = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+            inside = front & (ui >= 0) & (vi >= 0) & (ui < intr.width) & (vi < intr.height)
+            bad[inside] |= masked[vi[inside], ui[inside]]
         ef.visible[cid] = ~bad
     return ef.visible[cid]
 

@@ -14,6 +14,9 @@
   transform. Only persistent edges connected to the image's border count (the far field and the focus of expansion
   also stay put in a forward drive), and a log where more than a few percent of the edges persist gets no mask at
   all (a slow or straight drive: nothing tells the vehicle from the scene). Errs towards no mask.
+- **The rig's image mask** (:func:`image_mask`): what the persistence test cannot tell from lane lines, the rig can
+  say: a camera's ``image_mask`` polygons mark pixels that are not the scene. Their edges are removed like the
+  persistent ones, and a sample that projects into them at the prior does not vote for that camera.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import cv2
 import numpy as np
 
 from calibbev.image_edges import canny_edges
+from calibbev.rig import Sensor
 
 OCCLUSION_CELL_DEG = 0.6  # depth-buffer cell, about twice a 64-beam LiDAR's ring spacing
 OCCLUSION_REL = 0.1  # a sample is hidden when it lies this share of the nearest return's range behind it ...
@@ -108,3 +112,19 @@ def persistent_edges(images: Sequence[np.ndarray], share: float = PERSISTENT_SHA
     border = np.unique(np.r_[labels[0], labels[-1], labels[:, 0], labels[:, -1]])
     mask = np.isin(labels, border[border > 0])
     return mask if mask.any() else None
+
+
+def image_mask(sensor: Sensor, size: tuple[int, int] | None = None) -> np.ndarray | None:
+    """The camera's ``image_mask`` (rig polygons of pixels that are not the scene) as an ``(H, W)`` bool raster of
+    its image, ``size = (W, H)`` (default: its intrinsics'); None when it has none. A pixel is masked when its centre
+    lies inside a polygon or on its outline."""
+    if not sensor.image_mask or sensor.intrinsics is None:
+        return None
+    w, h = size or (sensor.intrinsics.width, sensor.intrinsics.height)
+    sx, sy = w / sensor.intrinsics.width, h / sensor.intrinsics.height
+    # fillPoly's fixed point (4 fractional bits) keeps sub-pixel vertices; pixel centres are at integers
+    shift = 4
+    polys = [np.round(np.asarray(p, np.float64) * [sx, sy] * (1 << shift)).astype(np.int32) for p in sensor.image_mask]
+    raster = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(raster, polys, 1, lineType=cv2.LINE_8, shift=shift)
+    return raster.astype(bool)

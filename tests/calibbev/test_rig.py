@@ -58,6 +58,14 @@ def test_valid_rig_parses():
         (lambda d: d["sensors"][1].update(unknown=1), "sensors[1].unknown", "Extra inputs"),
         (lambda d: d.update(sensors=[]), "sensors", "at least 1"),
         (lambda d: d.update(schema_version=2), "schema_version", "1"),
+        (lambda d: d["sensors"][0].update(image_mask=[[[0, 0], [10, 0]]]), "sensors[0].image_mask[0]",
+         "at least 3"),
+        (lambda d: d["sensors"][0].update(image_mask=[[[0, 0], [700, 0], [0, 10]]]), "sensors[0]",
+         "outside its 640x320 image"),
+        (lambda d: d["sensors"][0].update(image_mask=[[[0, 0], [1, float("inf")], [0, 10]]]),
+         "sensors[0].image_mask[0][1][1]", "finite"),
+        (lambda d: d["sensors"][1].update(image_mask=[[[0, 0], [1, 0], [0, 1]]]), "sensors[1]",
+         "only a camera has an image_mask"),
     ],
 )
 def test_broken_rigs_name_the_field(mutate, field, fragment):
@@ -219,3 +227,22 @@ def test_intrinsics_from_K_refuses_skew():
 
     with pytest.raises(BadInputError, match="no skew"):
         Intrinsics.from_K(np.array([[500.0, 3.0, 320], [0, 500, 160], [0, 0, 1]]), 640, 320)
+
+
+def test_image_mask_round_trips_and_scales_with_the_image():
+    """A camera's image_mask survives JSON; working_rig moves its vertices with the pixel centres (as cx, cy), so the
+    reduced raster is the full one averaged down."""
+    from calibbev.data.image_scale import working_rig
+    from calibbev.engine.visibility import image_mask
+
+    hood = [[-0.5, 239.5], [639.5, 239.5], [639.5, 319.5], [-0.5, 319.5]]  # the bottom quarter
+    rig = Rig.parse(rig_dict(cam() | {"image_mask": [hood]}, lidar()))
+    assert Rig.parse(json.loads(rig.to_json())) == rig
+    assert "image_mask" not in Rig.parse(rig_dict(cam(), lidar())).to_dict()["sensors"][0]  # none: not written
+    full = image_mask(rig.sensor("cam"))
+    assert full.shape == (320, 640) and full.sum() == 80 * 640 and full[240:].all() and not full[:240].any()
+    half = working_rig(rig, {"cam": 2})
+    assert half.sensor("cam").image_mask == [[(-0.5, 119.5), (319.5, 119.5), (319.5, 159.5), (-0.5, 159.5)]]
+    small = image_mask(half.sensor("cam"))
+    assert small.shape == (160, 320)
+    np.testing.assert_array_equal(small, full.reshape(160, 2, 320, 2).any(axis=(1, 3)))

@@ -80,3 +80,39 @@ def test_the_hood_is_masked_and_the_scene_is_not():
     still = [frames[0]] * 6
     assert persistent_edges(still) is None
     assert persistent_edges(frames[:3]) is None  # too few frames to tell
+
+
+def test_the_rigs_image_mask_removes_edges_and_votes(tiny_rig_path):
+    """A camera's image_mask (here the bottom third of cam_front): its edges leave the edge map at every level, and
+    the samples that project into it at the prior do not vote for that camera; the other cameras and samples are as
+    without the mask."""
+    from calibbev.engine.edges import _visible, edge_frames
+    from calibbev.engine.visibility import camera_points
+    from calibbev.geometry import se3_inverse
+    from calibbev.rig import Rig
+    from calibbev.sim.simulate import simulate
+
+    plain = Rig.load(tiny_rig_path)
+    frames = list(simulate(plain, 1, 5))
+    intr = plain.sensor("cam_front").intrinsics
+    w, h = intr.width, intr.height
+    d = plain.to_dict()
+    cam = next(s for s in d["sensors"] if s["id"] == "cam_front")
+    top = 2 * h // 3 - 0.5
+    cam["image_mask"] = [[[-0.5, top], [w - 0.5, top], [w - 0.5, h - 0.5], [-0.5, h - 0.5]]]
+    masked_rig = Rig.parse(d)
+    (ef0,) = edge_frames(plain, frames, "lidar_top", use_motion=False)
+    (ef1,) = edge_frames(masked_rig, frames, "lidar_top", use_motion=False)
+    rows = slice(2 * h // 3, h)
+    assert (ef0.maps["cam_front"].dist[rows] == 0).any()  # the scene has edges there ...
+    assert (ef1.maps["cam_front"].dist[rows] > 0).all()  # ... that the mask removes
+    for f, lv in ef1.maps["cam_front"].levels.items():
+        assert (lv[-(h // 3) // f + 1:] > 0).all(), f
+    np.testing.assert_array_equal(ef1.maps["cam_back"].dist, ef0.maps["cam_back"].dist)
+    pose = plain.base_T("lidar_top")
+    v0, v1 = _visible(plain, ef0, "cam_front", pose), _visible(masked_rig, ef1, "cam_front", pose)
+    u, v, _, front = camera_points(se3_inverse(plain.base_T("cam_front")) @ pose, intr.K, ef0.samples.xyz, 0.0)
+    inside = front & (np.round(u) >= 0) & (np.round(u) < w) & (np.round(v) >= 2 * h // 3) & (np.round(v) < h)
+    assert (inside & v0).any()  # visible samples fall in the masked rows without the mask ...
+    assert not (inside & v1).any()  # ... and none vote with it
+    np.testing.assert_array_equal(v1[~inside], v0[~inside])
