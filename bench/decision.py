@@ -2,7 +2,7 @@
 
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
-        [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30]
+        [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -26,6 +26,10 @@ both ways (the same simulated log), and the table has a row per setting.
 ``--lidar`` picks the LiDAR that is perturbed and calibrated (default: the rig's first), and ``--lidar-offset-ms``
 sweeps every LiDAR but the first that much after it (``SimConfig.lidar_offset_ns``: LiDARs that are not
 phase-locked), so a second LiDAR's motion is measured from its own sweep.
+
+``--hood unmasked`` renders the ego vehicle's hood and boot into every camera that sees them (``SimConfig.hood``);
+``--hood masked`` also gives the rig (the truth and every prior) each camera's ``image_mask`` of them, as a fleet
+engineer would draw it.
 """
 
 from __future__ import annotations
@@ -74,6 +78,9 @@ def main() -> None:
     ap.add_argument("--deskew", choices=("on", "off", "both"), default="on",
                     help="CalibrationOptions.deskew (both: each log and prior calibrated with and without)")
     ap.add_argument("--lidar", help="the LiDAR to perturb and calibrate (default: the rig's first)")
+    ap.add_argument("--hood", choices=("none", "unmasked", "masked"), default="none",
+                    help="the ego hood in the images (SimConfig.hood); masked: the rig also carries each camera's "
+                         "image_mask of it (calibbev.sim.simulate.with_hood_masks)")
     ap.add_argument("--lidar-offset-ms", type=float, default=0.0,
                     help="every LiDAR but the first sweeps this much after it (with --motion)")
     args = ap.parse_args()
@@ -85,10 +92,13 @@ def main() -> None:
     from calibbev.data.mcap_write import write_log
     from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
     from calibbev.rig import Rig
-    from calibbev.sim.config import SimConfig
-    from calibbev.sim.simulate import simulate
+    from calibbev.sim.config import HoodConfig, SimConfig
+    from calibbev.sim.simulate import simulate, with_hood_masks
 
     truth = Rig.load(args.rig)
+    hood = HoodConfig() if args.hood != "none" else None
+    if args.hood == "masked":
+        truth = with_hood_masks(truth, SimConfig(hood=hood))
     lid = args.lidar or truth.lidars[0].id
     if lid not in {s.id for s in truth.lidars}:
         ap.error(f"--lidar {lid!r}: the rig's LiDARs are {', '.join(s.id for s in truth.lidars)}")
@@ -103,8 +113,8 @@ def main() -> None:
     for i in range(args.logs):
         seed = args.seed + i
         t0 = time.perf_counter()
-        cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=args.rolling, lidar_offset_ns=offsets) \
-            if args.motion != "none" else SimConfig()
+        cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=args.rolling, lidar_offset_ns=offsets, hood=hood) \
+            if args.motion != "none" else SimConfig(hood=hood)
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         source = frames
         if args.motion != "none":

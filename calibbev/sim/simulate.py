@@ -51,6 +51,43 @@ def hood_cameras(rig: Rig, cfg: SimConfig, body: EgoBody | None) -> set[str]:
     return set(cfg.hood.cameras)
 
 
+def with_hood_masks(rig: Rig, cfg: SimConfig, margin_px: int = 2) -> Rig:
+    """``rig`` with each camera that sees ``cfg.hood`` given an ``image_mask``: the outline of the pixels whose rays
+    enter the ego body, grown by ``margin_px`` (what a fleet engineer draws for a real hood: a little more than the
+    body). Cameras that see none of it, and a rig without a hood, are returned as they are."""
+    import cv2
+
+    from calibbev.sim.camera import intersect_ego_body, pixel_rays
+
+    body = ego_body(cfg)
+    d = rig.to_dict()
+    for cid in sorted(hood_cameras(rig, cfg, body)):
+        assert body is not None
+        intr = rig.sensor(cid).intrinsics
+        assert intr is not None
+        t, _ = intersect_ego_body(body, rig.base_T(cid), pixel_rays(intr).reshape(3, -1))
+        hit = np.isfinite(t).reshape(intr.height, intr.width).astype(np.uint8)
+        if not hit.any():
+            continue
+        if margin_px > 0:
+            hit = cv2.dilate(hit, np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8))
+        contours, _ = cv2.findContours(hit, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        # findContours follows the outer pixel centres: push each vertex half a pixel out, clipped to the image
+        polys = []
+        for c in contours:
+            if len(c) < 3:
+                continue
+            xy = c[:, 0, :].astype(np.float64)
+            centre = xy.mean(axis=0)
+            xy += 0.5 * np.sign(xy - centre)
+            xy[:, 0] = np.clip(xy[:, 0], -0.5, intr.width - 0.5)
+            xy[:, 1] = np.clip(xy[:, 1], -0.5, intr.height - 0.5)
+            polys.append(xy.tolist())
+        if polys:
+            next(sd for sd in d["sensors"] if sd["id"] == cid)["image_mask"] = polys
+    return Rig.parse(d)
+
+
 def render_frame(
     scene: Scene, rig: Rig, world_T_rig: np.ndarray, *, time_s: float = 0.0, config: SimConfig | None = None,
     index: int = 0, stamp_ns: int | None = None, camera_world_T_rig: np.ndarray | None = None,

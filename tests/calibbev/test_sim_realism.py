@@ -482,3 +482,30 @@ def test_every_option_off_renders_the_default_bit_for_bit(rig):
 def test_bad_values_raise_naming_the_field(field, value):
     with pytest.raises(BadInputError, match=field):
         SimConfig(**{field: value})
+
+
+def test_hood_masks_cover_the_rendered_hood(rig, street):
+    """with_hood_masks: each hooded camera's image_mask, rasterised as the engine does, covers every hood pixel of a
+    rendered frame and only a thin margin more; cameras without hood pixels get no mask."""
+    import cv2
+
+    from calibbev.engine.visibility import image_mask
+    from calibbev.sim.simulate import with_hood_masks
+
+    cfg = SimConfig(hood=HoodConfig()).noiseless()
+    masked = with_hood_masks(rig, cfg, margin_px=2)
+    hooded = render_frame(street, rig, street.trajectory.pose(0.0), config=cfg)
+    plain = render_frame(street, rig, street.trajectory.pose(0.0), config=cfg.replace(hood=None))
+    seen = 0
+    for cam in rig.cameras:
+        hood = (hooded.images[cam.id].image != plain.images[cam.id].image).any(axis=2)
+        m = image_mask(masked.sensor(cam.id))
+        if m is None:
+            assert hood.mean() < 0.002, cam.id  # no mask only where the hood is (almost) not seen
+            continue
+        seen += 1
+        assert m[hood].all(), cam.id
+        grown = cv2.dilate(hood.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        assert not (m & ~grown).any(), cam.id
+    assert seen >= 2  # the front and the rear camera at least
+    assert with_hood_masks(rig, cfg.replace(hood=None)) == rig
