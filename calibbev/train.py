@@ -27,7 +27,7 @@ from calibbev.data.perturb import PROTOCOLS
 from calibbev.data.specs import FrameDataset, open_frames
 from calibbev.errors import BadInputError, ConfigMismatchError
 from calibbev.model.calibbev import STAGES, CalibBEV
-from calibbev.model.checkpoint import load_checkpoint, save_checkpoint
+from calibbev.model.checkpoint import config_from_checkpoint, load_checkpoint, save_checkpoint
 from calibbev.model.inputs import ModelSample, collate
 from calibbev.model.losses import LossWeights, calibbev_losses
 from calibbev.samples import build_sample, sample_rng
@@ -198,8 +198,8 @@ class Trainer:
         blob = load_checkpoint(last)
         run_cfg = blob["config"]
         try:  # a run from before a config field existed has that field's default (e.g. no real_data)
-            run_cfg = TrainConfig.from_dict(run_cfg).to_dict()
-        except (ValueError, TypeError):  # a field since removed or renamed: compare as stored, it differs
+            run_cfg = config_from_checkpoint(blob).to_dict()
+        except ValueError:  # a field since removed or renamed: compare as stored, it differs
             pass
         diff = config_differences(run_cfg, self.cfg.to_dict())
         if diff:

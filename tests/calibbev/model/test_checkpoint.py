@@ -16,7 +16,7 @@ from calibbev.model.checkpoint import (
     model_from_checkpoint,
     save_checkpoint,
 )
-from calibbev.train_config import TrainConfig, get_train_config
+from calibbev.train_config import TrainConfig, flat_config, get_train_config
 from calibbev.weights import default_checkpoint
 
 
@@ -61,7 +61,12 @@ def test_the_shipped_checkpoint_config_loads_equal():
     blob = load_checkpoint(default_checkpoint())
     cfg = config_from_checkpoint(blob)
     assert isinstance(cfg, TrainConfig)
-    assert cfg.to_dict() == blob["config"]  # nothing added, dropped or changed
+    stored, loaded = flat_config(blob["config"]), flat_config(cfg.to_dict())  # dotted keys, nested configs too
+    assert {k: loaded[k] for k in stored} == stored  # nothing dropped or changed
+    # and nothing added but the fields that came after it, at their defaults
+    defaults = flat_config(TrainConfig().to_dict())
+    later = {"real_data", "real_share", "synthetic.domain_randomisation"}
+    assert {k: loaded[k] for k in set(loaded) - set(stored)} == {k: defaults[k] for k in later}
     assert cfg == TrainConfig.from_dict(blob["config"])
     assert cfg.model.image_size == tuple(blob["config"]["model"]["image_size"])
     assert cfg.model.points.centroids == tuple(blob["config"]["model"]["points"]["centroids"])
