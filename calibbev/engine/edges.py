@@ -214,8 +214,6 @@ def _ignored(rig: Rig, cid: str, images: Sequence[np.ndarray]) -> np.ndarray | N
     """The pixels of camera ``cid`` whose edges do not count: the ego vehicle's persistent edges in its ``images``
     and the rig's ``image_mask`` (None: none)."""
     persistent = persistent_edges(images)
-    if persistent is not None and persistent.shape != images[0].shape[:2]:
-        persistent = None
     masked = image_mask(rig.sensor(cid), (images[0].shape[1], images[0].shape[0]))
     if masked is None or persistent is None:
         return masked if persistent is None else persistent

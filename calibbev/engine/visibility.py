@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import cv2
@@ -117,14 +118,22 @@ def persistent_edges(images: Sequence[np.ndarray], share: float = PERSISTENT_SHA
 def image_mask(sensor: Sensor, size: tuple[int, int] | None = None) -> np.ndarray | None:
     """The camera's ``image_mask`` (rig polygons of pixels that are not the scene) as an ``(H, W)`` bool raster of
     its image, ``size = (W, H)`` (default: its intrinsics'); None when it has none. A pixel is masked when its centre
-    lies inside a polygon or on its outline."""
+    lies inside a polygon or on its outline. Rasterised once per mask and size (the edge stage asks per frame and
+    camera); the array is read-only."""
     if not sensor.image_mask or sensor.intrinsics is None:
         return None
     w, h = size or (sensor.intrinsics.width, sensor.intrinsics.height)
-    sx, sy = w / sensor.intrinsics.width, h / sensor.intrinsics.height
+    polys = tuple(tuple(p) for p in sensor.image_mask)
+    return _raster(polys, w / sensor.intrinsics.width, h / sensor.intrinsics.height, w, h)
+
+
+@functools.lru_cache(maxsize=64)
+def _raster(polys: tuple[tuple[tuple[float, float], ...], ...], sx: float, sy: float, w: int, h: int) -> np.ndarray:
     # fillPoly's fixed point (4 fractional bits) keeps sub-pixel vertices; pixel centres are at integers
     shift = 4
-    polys = [np.round(np.asarray(p, np.float64) * [sx, sy] * (1 << shift)).astype(np.int32) for p in sensor.image_mask]
+    pts = [np.round(np.asarray(p, np.float64) * [sx, sy] * (1 << shift)).astype(np.int32) for p in polys]
     raster = np.zeros((h, w), np.uint8)
-    cv2.fillPoly(raster, polys, 1, lineType=cv2.LINE_8, shift=shift)
-    return raster.astype(bool)
+    cv2.fillPoly(raster, pts, 1, lineType=cv2.LINE_8, shift=shift)
+    out = raster.astype(bool)
+    out.flags.writeable = False
+    return out
