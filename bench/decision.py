@@ -128,12 +128,14 @@ def main() -> None:
             gt = truth.base_T(lid)
             e_res = err(np.array(res.rig_T_lidar), gt)
             e_prior = err(prior.base_T(lid), gt)
+            e_net = err(np.array(res.network_rig_T_lidar), gt)
             u = res.uncertainty
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
                    "error_rot_deg": e_res[0], "error_trans_m": e_res[1], "prior_rot_deg": e_prior[0],
-                   "prior_trans_m": e_prior[1], "bound_rot_deg": u.bound_rot_deg, "bound_trans_m": u.bound_trans_m,
+                   "prior_trans_m": e_prior[1], "network_rot_deg": e_net[0], "network_trans_m": e_net[1],
+                   "bound_rot_deg": u.bound_rot_deg, "bound_trans_m": u.bound_trans_m,
                    "p_value": res.evidence.p_value if res.evidence else None,
                    "gain": (res.evidence.prior_cost - res.evidence.result_cost) / res.evidence.prior_cost
                    if res.evidence else None,
@@ -170,9 +172,9 @@ def covered(r: dict) -> bool | None:
 
 def table(runs: list[dict], levels: list[float], by_deskew: bool = False) -> str:
     rows = ["| " + ("deskew | " if by_deskew else "") + "prior | logs | calibrated | confirmed | inconclusive | wrong "
-            "moves | drift flagged | prior error (median) | result error (median) | calibrated error (max) | bound "
-            "covers | s per log |",
-            "|---|" + ("---|" if by_deskew else "") + "---|---|---|---|---|---|---|---|---|---|---|"]
+            "moves | drift flagged | prior error (median) | network error (median) | result error (median) | "
+            "calibrated error (max) | bound covers | s per log |",
+            "|---|" + ("---|" if by_deskew else "") + "---|---|---|---|---|---|---|---|---|---|---|---|"]
     groups = [(d, k) for k in ((True, False) if by_deskew else (None,)) for d in levels]
     for deg, deskew in groups:
         rs = [r for r in runs if r["perturb_deg"] == deg and (deskew is None or r.get("deskew", True) == deskew)]
@@ -190,6 +192,7 @@ def table(runs: list[dict], levels: list[float], by_deskew: bool = False) -> str
             f"{'true rig' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | {n['calibrated']} | "
             f"{n['confirmed']} | {n['inconclusive']} | {sum(wrong(r) for r in rs)} | {sum(r['drift'] for r in rs)} | "
             f"{med('prior_rot_deg', rs):.2f}° / {med('prior_trans_m', rs):.3f} m | "
+            f"{med('network_rot_deg', rs):.2f}° / {med('network_trans_m', rs):.3f} m | "
             f"{med('error_rot_deg', rs):.3f}° / {med('error_trans_m', rs):.4f} m | {worst} | "
             f"{sum(cov)}/{len(cov)} | {med('seconds', rs):.1f} |")
     return "\n".join(rows)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from calibbev.aggregate import residuals
-from calibbev.data.frame import Frame
+from calibbev.data.frame import Frame, LidarSweep
 from calibbev.edge_align import LidarEdges
 from calibbev.engine.aggregation import aggregate_frames, in_trained_range, own_estimates, range_words
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
@@ -48,7 +48,7 @@ from calibbev.engine.inference import (
     run_network,
 )
 from calibbev.engine.motion import describe as describe_motion
-from calibbev.engine.motion import fill_motion
+from calibbev.engine.motion import deskewed_sweep, fill_motion, rolling_sweep
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, at_working_resolution, frames_of
@@ -181,7 +181,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
         frames = [frames[i] for i in spread_indices(len(frames), max(opts.work_frames, opts.edge_frames,
                                                                       opts.per_camera_frames))]
     with run.timings("preprocess_s"):
-        inputs = prepare(run.lm, run.rig, frames, lid, run.opts.seed)
+        inputs = prepare(run.lm, run.rig, frames, lid, run.opts.seed, sweeps=_network_sweeps(run, frames, lid))
     if not inputs:
         raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
     prior = run.rig.base_T(lid)
@@ -282,6 +282,22 @@ def _review_log(run: _Run, frames: list[Frame], result: CalibrationResult) -> li
             result.warnings.append(f"review log not written: {exc}")
             return []
     return [REVIEW_LOG_NAME]
+
+
+def _network_sweeps(run: _Run, frames: list[Frame], lid: str) -> dict[int, LidarSweep]:
+    """The network's input sweeps of ``lid`` moved to their stamps, by ``id(frame)``: the frames whose sweep rolls
+    (per-point times) and whose motion over it is known (the log's odometry, else the registration the edge stage
+    uses, computed once per frame and kept in its ``meta``). The network was trained on sweeps taken at one instant,
+    so a rolling sweep at speed (up to a metre of skew at 10 m/s) is moved to its stamp as the edge stage moves it."""
+    opts = run.opts
+    if not opts.deskew or opts.ego_motion == "off":
+        return {}
+    rolling = [f for f in frames if rolling_sweep(f, lid)]
+    if not rolling:
+        return {}
+    base_T_lidar = run.rig.base_T(lid)
+    fill_motion(rolling, lid, base_T_lidar, opts.ego_motion, deskew=True, base_T=run.rig.base_T)
+    return {id(f): s for f in rolling if (s := deskewed_sweep(f, lid, base_T_lidar)) is not None}
 
 
 def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid: str, warnings: list[str]

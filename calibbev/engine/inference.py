@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from calibbev import __version__
-from calibbev.data.frame import Frame
+from calibbev.data.frame import Frame, LidarSweep
 from calibbev.data.perturb import Protocol, trained_range
 from calibbev.data.preprocess import PreprocessedFrame, crop_for_image, preprocess_frame
 from calibbev.engine.options import InferenceSettings
@@ -143,8 +143,13 @@ class FrameInput:
     sample: ModelSample
 
 
-def prepare(lm: LoadedModel, rig: Rig, frames: Sequence[Frame], lidar_id: str, seed: int) -> list[FrameInput]:
-    """Centre-crop every image to the network's input, sample ``lm.num_points`` points (seeded per frame index)."""
+def prepare(lm: LoadedModel, rig: Rig, frames: Sequence[Frame], lidar_id: str, seed: int,
+            sweeps: Mapping[int, LidarSweep] | None = None) -> list[FrameInput]:
+    """Centre-crop every image to the network's input, sample ``lm.num_points`` points (seeded per frame index).
+
+    ``sweeps`` replaces the sweep of ``lidar_id`` of a frame (keyed by ``id(frame)``) in the network's input, e.g.
+    a rolling sweep moved to its stamp (:func:`calibbev.engine.motion.deskewed_sweep`); ``FrameInput.frame`` stays
+    the frame as given."""
     out = []
     for f in frames:
         if lidar_id not in f.clouds:
@@ -154,7 +159,10 @@ def prepare(lm: LoadedModel, rig: Rig, frames: Sequence[Frame], lidar_id: str, s
             intr = rig.sensor(cid).intrinsics
             assert intr is not None
             specs[cid] = lm.crop_spec(intr.width, intr.height)
-        pf = preprocess_frame(f, rig, specs, lm.num_points, mode="center", rng=seed + f.index, lidar_ids=[lidar_id])
+        sweep = (sweeps or {}).get(id(f))
+        src = f if sweep is None else dataclasses.replace(f, clouds={**f.clouds, lidar_id: sweep})
+        pf = preprocess_frame(src, rig, specs, lm.num_points, mode="center", rng=seed + f.index,
+                              lidar_ids=[lidar_id])
         out.append(FrameInput(f, pf, make_sample(pf, lidar_id)))
     return out
 

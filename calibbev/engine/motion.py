@@ -96,6 +96,12 @@ def deskew(points: np.ndarray, time_ns: np.ndarray, base_T_lidar: np.ndarray, st
     return out
 
 
+def rolling_sweep(frame: Frame, lid: str) -> bool:
+    """Whether the frame's sweep of ``lid`` has per-point times spread over more than ``_AT_SWEEP_NS`` (a sweep
+    worth deskewing)."""
+    return _times_span(frame, lid) is not None
+
+
 def _times_span(frame: Frame, lid: str) -> np.ndarray | None:
     """The sweep's per-point times when they spread over more than ``_AT_SWEEP_NS`` (a sweep worth deskewing)."""
     c = frame.clouds.get(lid)
@@ -114,6 +120,11 @@ class _Registration:
     def __init__(self, frame: Frame, lid: str, base_T: Callable[[str], np.ndarray]) -> None:
         self.frame, self.lid, self.base_T = frame, lid, base_T
         self._out: tuple[np.ndarray, int] | str | None = None
+
+    @property
+    def ran(self) -> bool:
+        """Whether this object registered (or failed to): motion read from the frame's ``meta`` did not."""
+        return self._out is not None
 
     def get(self) -> tuple[np.ndarray, int] | str:
         if self._out is None:
@@ -225,8 +236,9 @@ def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mod
         reg = _Registration(f, lid, _base_T(lid, base_T_lidar, base_T)) if mode == "auto" else None
         motion, source = _camera_motion(f, lid, reg)
         used[source] += 1
-        if motion and source == "registration":
-            step, d = reg.get()  # type: ignore[union-attr, misc]
+        # motion a registration already put in meta (an earlier call on this frame) is not computed again
+        if motion and source == "registration" and reg is not None and reg.ran:
+            step, d = reg.get()  # type: ignore[misc]
             f.meta[META_KEY] = {c: m.tolist() for c, m in motion.items()}
             f.meta[MOTION_SOURCE_KEY] = "registration"
             if lm := _lidar_motion(f, step, d):
@@ -272,4 +284,4 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
-           "scaled_motion"]
+           "rolling_sweep", "scaled_motion"]

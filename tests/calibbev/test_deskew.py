@@ -221,3 +221,63 @@ def test_the_engine_reports_deskewing_a_short_rolling_log(tmp_path, rig, tiny_ch
         T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
         assert lr.verdict != "calibrated" or (g.rotation_geodesic_deg(T, truth) <= 0.4
                                               and np.linalg.norm(T[:3, 3] - truth[:3, 3]) <= 0.05)
+
+
+def test_fill_motion_registers_a_frame_once_over_repeated_calls(tmp_path, rig, rolling, monkeypatch):
+    """The network's frames and the edge frames overlap: the second fill_motion on a frame reads the motion the first
+    put in its meta instead of registering again, and counts the same."""
+    import calibbev.engine.motion as motion
+
+    calls = []
+    real = motion.register_sweeps
+    monkeypatch.setattr(motion, "register_sweeps", lambda a, b: calls.append(len(b)) or real(a, b))
+    got = list(iter_frames(open_log(write_log(tmp_path / "once.mcap", rig, rolling)), rig))
+    L = rig.base_T("lidar_top")
+    first = fill_motion(got, "lidar_top", L)
+    assert len(calls) == 3  # the first frame has no sweep before it
+    steps = [sweep_motion_of(f.meta, "lidar_top") for f in got]
+    again = fill_motion(got, "lidar_top", L)
+    assert again == first and len(calls) == 3
+    for f, s in zip(got, steps, strict=True):
+        got_s = sweep_motion_of(f.meta, "lidar_top")
+        assert (s is None) == (got_s is None)
+        if s is not None:
+            np.testing.assert_array_equal(s[0], got_s[0])
+
+
+def test_the_network_reads_rolling_sweeps_moved_to_their_stamps(tmp_path, rig, rolling, tiny_checkpoint):
+    """calibrate() gives the network each rolling sweep deskewed (the same points the edge stage uses): the sampled
+    input points are rows of the deskewed sweep, not of the sweep as measured, and the frame itself is unchanged;
+    with deskew or ego-motion off, or a sweep taken at one instant, the network reads the sweep as it is."""
+    from calibbev.engine import CalibrationOptions, load_model
+    from calibbev.engine.calibrate import Timings, _network_sweeps, _Run
+    from calibbev.engine.inference import prepare
+
+    got = list(iter_frames(open_log(write_log(tmp_path / "net.mcap", rig, rolling, odometry_frame="odom")), rig))
+    raw = {id(f): f.clouds["lidar_top"].points.copy() for f in got}
+    lm = load_model(tiny_checkpoint)
+
+    def run_with(**kw):
+        return _Run(lm, rig, CalibrationOptions(**kw), None, None, None, Timings())
+
+    sweeps = _network_sweeps(run_with(), got, "lidar_top")
+    assert set(sweeps) == {id(f) for f in got}
+    L = rig.base_T("lidar_top")
+    for f in got:
+        want = deskewed_sweep(f, "lidar_top", L)
+        np.testing.assert_array_equal(sweeps[id(f)].points, want.points)
+        shift = np.linalg.norm(sweeps[id(f)].points[:, :3] - raw[id(f)][:, :3], axis=1)
+        assert shift.max() > 0.5  # 10 m/s over a 100 ms sweep
+    inputs = prepare(lm, rig, got, "lidar_top", 0, sweeps=sweeps)
+    plain = prepare(lm, rig, got, "lidar_top", 0)
+    for x, p, f in zip(inputs, plain, got, strict=True):
+        assert x.frame is f and f.clouds["lidar_top"].time_ns is not None
+        np.testing.assert_array_equal(f.clouds["lidar_top"].points, raw[id(f)])
+        idx = x.pf.point_indices["lidar_top"]
+        np.testing.assert_array_equal(idx, p.pf.point_indices["lidar_top"])  # the same seeded sample
+        np.testing.assert_allclose(x.pf.points["lidar_top"][:, :3], sweeps[id(f)].points[idx, :3])
+        assert not np.allclose(x.pf.points["lidar_top"][:, :3], p.pf.points["lidar_top"][:, :3], atol=0.05)
+    assert _network_sweeps(run_with(deskew=False), got, "lidar_top") == {}
+    assert _network_sweeps(run_with(ego_motion="off"), got, "lidar_top") == {}
+    still = list(simulate(rig, 2, 6, SimConfig(lidar=SMALL_LIDAR, speed_mps=(10.0, 10.5))))
+    assert _network_sweeps(run_with(), still, "lidar_top") == {}
