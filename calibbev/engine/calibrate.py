@@ -48,7 +48,7 @@ from calibbev.engine.inference import (
     run_network,
 )
 from calibbev.engine.motion import describe as describe_motion
-from calibbev.engine.motion import deskewed_sweep, fill_motion, rolling_sweep
+from calibbev.engine.motion import fill_motion, sweep_at_cameras
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, at_working_resolution, frames_of
@@ -285,19 +285,18 @@ def _review_log(run: _Run, frames: list[Frame], result: CalibrationResult) -> li
 
 
 def _network_sweeps(run: _Run, frames: list[Frame], lid: str) -> dict[int, LidarSweep]:
-    """The network's input sweeps of ``lid`` moved to their stamps, by ``id(frame)``: the frames whose sweep rolls
-    (per-point times) and whose motion over it is known (the log's odometry, else the registration the edge stage
-    uses, computed once per frame and kept in its ``meta``). The network was trained on sweeps taken at one instant,
-    so a rolling sweep at speed (up to a metre of skew at 10 m/s) is moved to its stamp as the edge stage moves it."""
+    """The network's input sweeps of ``lid`` where they differ from the sweeps as measured, by ``id(frame)``: each
+    point at the capture instant of the camera facing it (:func:`calibbev.engine.motion.sweep_at_cameras`; a
+    rolling sweep moved to its stamp first), with the motion the edge stage uses (the log's odometry, else one
+    registration per frame, kept in its ``meta`` and not repeated). The network fuses every camera over one cloud
+    and was trained on cameras that fire at the sweep's instant; at 10 m/s a camera 50 ms off sees the scene half a
+    metre from where the sweep put it."""
     opts = run.opts
-    if not opts.deskew or opts.ego_motion == "off":
-        return {}
-    rolling = [f for f in frames if rolling_sweep(f, lid)]
-    if not rolling:
+    if opts.ego_motion == "off":
         return {}
     base_T_lidar = run.rig.base_T(lid)
-    fill_motion(rolling, lid, base_T_lidar, opts.ego_motion, deskew=True, base_T=run.rig.base_T)
-    return {id(f): s for f in rolling if (s := deskewed_sweep(f, lid, base_T_lidar)) is not None}
+    fill_motion(frames, lid, base_T_lidar, opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
+    return {id(f): s for f in frames if (s := sweep_at_cameras(f, lid, run.rig, opts.deskew)) is not None}
 
 
 def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid: str, warnings: list[str]

@@ -41,6 +41,7 @@ from calibbev.data.ego_motion import (
 from calibbev.data.frame import Frame, LidarSweep
 from calibbev.errors import BadInputError, CalibBEVError, ShapeError
 from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_inverse
+from calibbev.rig import Rig
 
 _AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
 _MAX_SPEED_MPS = 60.0
@@ -268,6 +269,56 @@ def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray) -> LidarSwe
     return LidarSweep(pts, sweep.stamp_ns, sweep.ring, np.zeros(len(pts), np.int64))
 
 
+def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True) -> LidarSweep | None:
+    """The frame's sweep of ``lid`` as the network should see it: each point at the capture instant of the camera
+    that sees it, so that one point cloud agrees with every image of a rig whose cameras fire at different times.
+
+    A rolling sweep is first moved to its stamp (:func:`deskewed_sweep`, with ``deskew``). Each point then goes to
+    its camera's instant, ``p_lidar(t_c) = lidar_T_base · base(t_c)_T_base(t_l) · base_T_lidar · p``, with the
+    camera's motion from ``lid``'s sweep (``meta["base_motion"]``) and the rig's prior poses: the motion the edge
+    stage gives each camera's view; the network fuses all cameras over one cloud, so each point takes its own
+    camera's. A point's camera (of those with a known motion) is the one whose image it falls in, nearest the image
+    centre where several see it; a point no camera sees goes with the camera facing it most nearly in bearing.
+    Returns None when nothing moves (no per-point times to use and every camera at the sweep's instant, or no
+    motion known). Points keep their order and extra columns."""
+    sweep = frame.clouds.get(lid)
+    if sweep is None:
+        return None
+    L = rig.base_T(lid)
+    moved = deskewed_sweep(frame, lid, L) if deskew else None
+    t_l = _lidar_stamp(frame, lid)
+    if all(abs(im.stamp_ns - t_l) <= _AT_SWEEP_NS for im in frame.images.values()):
+        return moved  # every camera at the sweep's instant
+    motions = {c: m for c in frame.images if c in rig.sensor_ids and (m := motion_of(frame.meta, c, lid)) is not None}
+    if not motions or not len(sweep.points):
+        return moved
+    pts = (moved or sweep).points
+    p_l = pts[:, :3].astype(np.float64)
+    cams = sorted(motions)
+    at_cam = np.empty((len(cams), len(pts), 3))  # each point at each camera's instant (LiDAR frame)
+    score = np.empty((len(pts), len(cams)))  # [0, 1]: inside the image (0 at its centre); (1, 3]: outside it
+    for k, c in enumerate(cams):
+        M = se3_inverse(L) @ motions[c] @ L  # lidar(t_c)_T_lidar(t_l)
+        at_cam[k] = p_l @ M[:3, :3].T + M[:3, 3]
+        T = se3_inverse(rig.base_T(c)) @ L  # cam_T_lidar
+        intr = rig.sensor(c).intrinsics
+        assert intr is not None
+        pc = at_cam[k] @ T[:3, :3].T + T[:3, 3]
+        z = pc[:, 2]
+        zs = np.where(z > 0.1, z, 1.0)
+        K = intr.K
+        du = np.abs(pc[:, 0] / zs * K[0, 0] + K[0, 2] - intr.width / 2) / (intr.width / 2)
+        dv = np.abs(pc[:, 1] / zs * K[1, 1] + K[1, 2] - intr.height / 2) / (intr.height / 2)
+        centred = np.maximum(du, dv)
+        # bearing against the optical axis in the camera's horizontal plane (x right, z forward)
+        facing = pc[:, 2] / np.maximum(np.hypot(pc[:, 0], pc[:, 2]), 1e-9)
+        score[:, k] = np.where((z > 0.1) & (centred <= 1.0), centred, 2.0 - facing)
+    owner = np.argmin(score, axis=1)
+    out = pts.copy()
+    out[:, :3] = at_cam[owner, np.arange(len(pts))].astype(pts.dtype)
+    return LidarSweep(out, sweep.stamp_ns, sweep.ring, None)
+
+
 def describe(used: Counter) -> str | None:
     """A warning line for the result, or None when every frame was captured at its sweep (and no sweep has
     per-point times)."""
@@ -284,4 +335,4 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
-           "rolling_sweep", "scaled_motion"]
+           "rolling_sweep", "scaled_motion", "sweep_at_cameras"]

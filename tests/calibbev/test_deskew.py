@@ -245,13 +245,91 @@ def test_fill_motion_registers_a_frame_once_over_repeated_calls(tmp_path, rig, r
             np.testing.assert_array_equal(s[0], got_s[0])
 
 
-def test_the_network_reads_rolling_sweeps_moved_to_their_stamps(tmp_path, rig, rolling, tiny_checkpoint):
-    """calibrate() gives the network each rolling sweep deskewed (the same points the edge stage uses): the sampled
-    input points are rows of the deskewed sweep, not of the sweep as measured, and the frame itself is unchanged;
-    with deskew or ego-motion off, or a sweep taken at one instant, the network reads the sweep as it is."""
+def _in_image(rig, cam_id: str, points_lidar: np.ndarray) -> np.ndarray:
+    """Which points (LiDAR frame, at the true rig) fall inside the camera's image."""
+    cam = rig.sensor(cam_id)
+    T = se3_inverse(rig.base_T(cam_id)) @ rig.base_T("lidar_top")
+    pc = points_lidar[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = pc[:, 2]
+    uv = pc @ cam.intrinsics.K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uv[:, 0] / z, uv[:, 1] / z
+    return (z > 1.0) & (u >= 0) & (u < cam.intrinsics.width) & (v >= 0) & (v < cam.intrinsics.height)
+
+
+def test_the_network_sees_each_point_at_the_instant_of_the_camera_that_sees_it(tmp_path, rig, rolling):
+    """A rolling sweep with azimuth-triggered cameras and odometry: a point that exactly one camera sees (where the
+    point is at that camera's instant) ends where a LiDAR at the rig's pose then would have measured it, computed
+    from the drive's own trajectory: ``lidar_T_base · world_T_base(t_c)⁻¹ · world_T_base(t_p) · base_T_lidar · p``."""
+    from calibbev.engine.motion import sweep_at_cameras
+
+    got = list(iter_frames(open_log(write_log(tmp_path / "cams.mcap", rig, rolling, odometry_frame="odom")), rig))
+    L = rig.base_T("lidar_top")
+    assert fill_motion(got, "lidar_top", L)["deskewed"] == 4
+    traj = _trajectory()
+    t0 = SimConfig().start_time_ns
+
+    def at(points: np.ndarray, t_from: np.ndarray, t_to: float) -> np.ndarray:  # exact, point by point
+        out = np.empty((len(points), 3))
+        for i, (p, t) in enumerate(zip(points[:, :3].astype(np.float64), t_from, strict=True)):
+            M = se3_inverse(L) @ se3_inverse(traj.pose(t_to)) @ traj.pose(t) @ L
+            out[i] = M[:3, :3] @ p + M[:3, 3]
+        return out
+
+    checked = 0
+    for f in got[1:3]:
+        sweep = f.clouds["lidar_top"]
+        moved = sweep_at_cameras(f, "lidar_top", rig)
+        assert moved is not None and moved.points.shape == sweep.points.shape and moved.time_ns is None
+        np.testing.assert_array_equal(moved.points[:, 3], sweep.points[:, 3])  # intensity kept
+        sub = np.arange(0, len(sweep), 7)
+        t_p = (sweep.stamp_ns + sweep.time_ns[sub] - t0) * 1e-9
+        want = {c.id: at(sweep.points[sub], t_p, (f.images[c.id].stamp_ns - t0) * 1e-9) for c in rig.cameras}
+        seen = {c: _in_image(rig, c, w) for c, w in want.items()}
+        count = sum(m.astype(int) for m in seen.values())
+        for c, w in want.items():
+            one = seen[c] & (count == 1)
+            np.testing.assert_allclose(moved.points[sub[one], :3], w[one], atol=5e-3)
+            checked += int(one.sum())
+    assert checked > 500
+    # with deskew off, the points are taken to be at the stamp: each moves by its camera's motion alone
+    f = got[2]
+    sweep = f.clouds["lidar_top"]
+    off = sweep_at_cameras(f, "lidar_top", rig, deskew=False)
+    t_s = np.full(len(sweep), (sweep.stamp_ns - t0) * 1e-9)
+    sub = np.arange(0, len(sweep), 11)
+    want = {c.id: at(sweep.points[sub], t_s[sub], (f.images[c.id].stamp_ns - t0) * 1e-9) for c in rig.cameras}
+    seen = {c: _in_image(rig, c, w) for c, w in want.items()}
+    count = sum(m.astype(int) for m in seen.values())
+    one = seen["cam_front"] & (count == 1)
+    assert one.sum() > 50
+    np.testing.assert_allclose(off.points[sub[one], :3], want["cam_front"][one], atol=5e-3)
+
+
+def test_cameras_at_the_stamp_see_the_sweep_deskewed_and_a_still_sweep_as_it_is(tmp_path, rig):
+    from calibbev.engine.motion import sweep_at_cameras
+
+    L = rig.base_T("lidar_top")
+    cfg = SimConfig(lidar=SMALL_LIDAR, rolling_sweep=True, speed_mps=(10.0, 10.5))  # cameras at the stamp
+    got = list(iter_frames(open_log(write_log(tmp_path / "s.mcap", rig, simulate(rig, 2, 6, cfg),
+                                              odometry_frame="odom")), rig))
+    fill_motion(got, "lidar_top", L)
+    for f in got:
+        np.testing.assert_array_equal(sweep_at_cameras(f, "lidar_top", rig).points,
+                                      deskewed_sweep(f, "lidar_top", L).points)
+        assert sweep_at_cameras(f, "lidar_top", rig, deskew=False) is None
+    still = list(simulate(rig, 2, 6, SimConfig(lidar=SMALL_LIDAR, speed_mps=(10.0, 10.5))))
+    fill_motion(still, "lidar_top", L)
+    assert all(sweep_at_cameras(f, "lidar_top", rig) is None for f in still)
+
+
+def test_the_network_input_takes_the_moved_sweeps(tmp_path, rig, rolling, tiny_checkpoint):
+    """calibrate()'s network input: the sampled points are rows of the moved sweep (the same seeded sample as
+    without), the frame itself is unchanged; with ego-motion off the network reads the sweep as measured."""
     from calibbev.engine import CalibrationOptions, load_model
     from calibbev.engine.calibrate import Timings, _network_sweeps, _Run
     from calibbev.engine.inference import prepare
+    from calibbev.engine.motion import sweep_at_cameras
 
     got = list(iter_frames(open_log(write_log(tmp_path / "net.mcap", rig, rolling, odometry_frame="odom")), rig))
     raw = {id(f): f.clouds["lidar_top"].points.copy() for f in got}
@@ -262,22 +340,16 @@ def test_the_network_reads_rolling_sweeps_moved_to_their_stamps(tmp_path, rig, r
 
     sweeps = _network_sweeps(run_with(), got, "lidar_top")
     assert set(sweeps) == {id(f) for f in got}
-    L = rig.base_T("lidar_top")
     for f in got:
-        want = deskewed_sweep(f, "lidar_top", L)
+        want = sweep_at_cameras(f, "lidar_top", rig)
         np.testing.assert_array_equal(sweeps[id(f)].points, want.points)
-        shift = np.linalg.norm(sweeps[id(f)].points[:, :3] - raw[id(f)][:, :3], axis=1)
-        assert shift.max() > 0.5  # 10 m/s over a 100 ms sweep
     inputs = prepare(lm, rig, got, "lidar_top", 0, sweeps=sweeps)
     plain = prepare(lm, rig, got, "lidar_top", 0)
     for x, p, f in zip(inputs, plain, got, strict=True):
         assert x.frame is f and f.clouds["lidar_top"].time_ns is not None
         np.testing.assert_array_equal(f.clouds["lidar_top"].points, raw[id(f)])
         idx = x.pf.point_indices["lidar_top"]
-        np.testing.assert_array_equal(idx, p.pf.point_indices["lidar_top"])  # the same seeded sample
+        np.testing.assert_array_equal(idx, p.pf.point_indices["lidar_top"])
         np.testing.assert_allclose(x.pf.points["lidar_top"][:, :3], sweeps[id(f)].points[idx, :3])
-        assert not np.allclose(x.pf.points["lidar_top"][:, :3], p.pf.points["lidar_top"][:, :3], atol=0.05)
-    assert _network_sweeps(run_with(deskew=False), got, "lidar_top") == {}
+        np.testing.assert_allclose(p.pf.points["lidar_top"][:, :3], raw[id(f)][idx, :3])
     assert _network_sweeps(run_with(ego_motion="off"), got, "lidar_top") == {}
-    still = list(simulate(rig, 2, 6, SimConfig(lidar=SMALL_LIDAR, speed_mps=(10.0, 10.5))))
-    assert _network_sweeps(run_with(), still, "lidar_top") == {}
