@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from calibbev.aggregate import residuals
-from calibbev.data.frame import Frame, LidarSweep
+from calibbev.data.frame import Frame
 from calibbev.edge_align import LidarEdges
 from calibbev.engine.aggregation import aggregate_frames, in_trained_range, own_estimates, range_words
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
@@ -40,6 +40,7 @@ from calibbev.engine.edges import (
 from calibbev.engine.inference import (
     FrameInput,
     LoadedModel,
+    MovePoints,
     NetworkEstimates,
     Progress,
     ShouldCancel,
@@ -181,7 +182,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
         frames = [frames[i] for i in spread_indices(len(frames), max(opts.work_frames, opts.edge_frames,
                                                                       opts.per_camera_frames))]
     with run.timings("preprocess_s"):
-        inputs = prepare(run.lm, run.rig, frames, lid, run.opts.seed, sweeps=_network_sweeps(run, frames, lid))
+        inputs = prepare(run.lm, run.rig, frames, lid, run.opts.seed, move=_network_motion(run, frames, lid))
     if not inputs:
         raise InsufficientDataError(f"no frame has a sweep of {lid!r}")
     prior = run.rig.base_T(lid)
@@ -284,19 +285,23 @@ def _review_log(run: _Run, frames: list[Frame], result: CalibrationResult) -> li
     return [REVIEW_LOG_NAME]
 
 
-def _network_sweeps(run: _Run, frames: list[Frame], lid: str) -> dict[int, LidarSweep]:
-    """The network's input sweeps of ``lid`` where they differ from the sweeps as measured, by ``id(frame)``: each
-    point at the capture instant of the camera facing it (:func:`calibbev.engine.motion.sweep_at_cameras`; a
-    rolling sweep moved to its stamp first), with the motion the edge stage uses (the log's odometry, else one
-    registration per frame, kept in its ``meta`` and not repeated). The network fuses every camera over one cloud
-    and was trained on cameras that fire at the sweep's instant; at 10 m/s a camera 50 ms off sees the scene half a
-    metre from where the sweep put it."""
+def _network_motion(run: _Run, frames: list[Frame], lid: str) -> MovePoints | None:
+    """How the network's input points of ``lid`` move (:func:`prepare`'s ``move``): each to the capture instant of
+    the camera that sees it (:func:`calibbev.engine.motion.sweep_at_cameras`; a rolling sweep's points moved to its
+    stamp first), with the motion the edge stage uses (the log's odometry, else one registration per frame, kept in
+    its ``meta`` and not repeated). The network fuses every camera over one cloud and was trained on cameras that
+    fire at the sweep's instant; at 10 m/s a camera 50 ms off sees the scene half a metre from where the sweep put
+    it. None (the points as measured) with ego-motion off."""
     opts = run.opts
     if opts.ego_motion == "off":
-        return {}
-    base_T_lidar = run.rig.base_T(lid)
-    fill_motion(frames, lid, base_T_lidar, opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
-    return {id(f): s for f in frames if (s := sweep_at_cameras(f, lid, run.rig, opts.deskew)) is not None}
+        return None
+    fill_motion(frames, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
+    rig, deskew = run.rig, opts.deskew
+
+    def move(frame: Frame, index: np.ndarray) -> np.ndarray | None:
+        return sweep_at_cameras(frame, lid, rig, deskew, index)
+
+    return move
 
 
 def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid: str, warnings: list[str]

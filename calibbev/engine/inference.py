@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from calibbev import __version__
-from calibbev.data.frame import Frame, LidarSweep
+from calibbev.data.frame import Frame
 from calibbev.data.perturb import Protocol, trained_range
 from calibbev.data.preprocess import PreprocessedFrame, crop_for_image, preprocess_frame
 from calibbev.engine.options import InferenceSettings
@@ -38,6 +38,7 @@ from calibbev.util import sha256_file
 
 Progress = Callable[[str, float], None]
 ShouldCancel = Callable[[], bool]
+MovePoints = Callable[[Frame, np.ndarray], "np.ndarray | None"]  # (frame, sweep row indices) -> moved points or None
 
 
 def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "bf16"]:
@@ -144,12 +145,12 @@ class FrameInput:
 
 
 def prepare(lm: LoadedModel, rig: Rig, frames: Sequence[Frame], lidar_id: str, seed: int,
-            sweeps: Mapping[int, LidarSweep] | None = None) -> list[FrameInput]:
+            move: MovePoints | None = None) -> list[FrameInput]:
     """Centre-crop every image to the network's input, sample ``lm.num_points`` points (seeded per frame index).
 
-    ``sweeps`` replaces the sweep of ``lidar_id`` of a frame (keyed by ``id(frame)``) in the network's input, e.g.
-    a rolling sweep moved to its stamp (:func:`calibbev.engine.motion.deskewed_sweep`); ``FrameInput.frame`` stays
-    the frame as given."""
+    ``move(frame, indices)`` gives the sampled points (rows ``indices (n,)`` of the sweep of ``lidar_id``) where the
+    network should see them, ``(n, 4)``, or None to keep them as measured
+    (:func:`calibbev.engine.motion.sweep_at_cameras`); only the sampled points are moved."""
     out = []
     for f in frames:
         if lidar_id not in f.clouds:
@@ -159,10 +160,9 @@ def prepare(lm: LoadedModel, rig: Rig, frames: Sequence[Frame], lidar_id: str, s
             intr = rig.sensor(cid).intrinsics
             assert intr is not None
             specs[cid] = lm.crop_spec(intr.width, intr.height)
-        sweep = (sweeps or {}).get(id(f))
-        src = f if sweep is None else dataclasses.replace(f, clouds={**f.clouds, lidar_id: sweep})
-        pf = preprocess_frame(src, rig, specs, lm.num_points, mode="center", rng=seed + f.index,
-                              lidar_ids=[lidar_id])
+        pf = preprocess_frame(f, rig, specs, lm.num_points, mode="center", rng=seed + f.index, lidar_ids=[lidar_id])
+        if move is not None and (moved := move(f, pf.point_indices[lidar_id])) is not None:
+            pf.points[lidar_id] = np.asarray(moved, np.float32)
         out.append(FrameInput(f, pf, make_sample(pf, lidar_id)))
     return out
 

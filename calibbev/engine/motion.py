@@ -97,10 +97,7 @@ def deskew(points: np.ndarray, time_ns: np.ndarray, base_T_lidar: np.ndarray, st
     return out
 
 
-def rolling_sweep(frame: Frame, lid: str) -> bool:
-    """Whether the frame's sweep of ``lid`` has per-point times spread over more than ``_AT_SWEEP_NS`` (a sweep
-    worth deskewing)."""
-    return _times_span(frame, lid) is not None
+_deskew = deskew  # for functions whose ``deskew`` argument is the switch
 
 
 def _times_span(frame: Frame, lid: str) -> np.ndarray | None:
@@ -269,30 +266,36 @@ def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray) -> LidarSwe
     return LidarSweep(pts, sweep.stamp_ns, sweep.ring, np.zeros(len(pts), np.int64))
 
 
-def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True) -> LidarSweep | None:
+def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True, index: np.ndarray | None = None
+                     ) -> np.ndarray | None:
     """The frame's sweep of ``lid`` as the network should see it: each point at the capture instant of the camera
     that sees it, so that one point cloud agrees with every image of a rig whose cameras fire at different times.
 
-    A rolling sweep is first moved to its stamp (:func:`deskewed_sweep`, with ``deskew``). Each point then goes to
-    its camera's instant, ``p_lidar(t_c) = lidar_T_base · base(t_c)_T_base(t_l) · base_T_lidar · p``, with the
-    camera's motion from ``lid``'s sweep (``meta["base_motion"]``) and the rig's prior poses: the motion the edge
-    stage gives each camera's view; the network fuses all cameras over one cloud, so each point takes its own
-    camera's. A point's camera (of those with a known motion) is the one whose image it falls in, nearest the image
-    centre where several see it; a point no camera sees goes with the camera facing it most nearly in bearing.
-    Returns None when nothing moves (no per-point times to use and every camera at the sweep's instant, or no
-    motion known). Points keep their order and extra columns."""
+    A rolling sweep's points are first moved to its stamp (:func:`deskew`, with ``deskew`` and the motion over the
+    sweep known). Each point then goes to its camera's instant, ``p_lidar(t_c) = lidar_T_base · base(t_c)_T_base(t_l)
+    · base_T_lidar · p``, with the camera's motion from ``lid``'s sweep (``meta["base_motion"]``) and the rig's prior
+    poses: the motion the edge stage gives each camera's view; the network fuses all cameras over one cloud, so each
+    point takes its own camera's. A point's camera (of those with a known motion) is the one whose image it falls in
+    (where the point is at that camera's instant), nearest the image centre where several see it; a point no camera
+    sees goes with the camera facing it most nearly in bearing.
+
+    Returns the points ``(n, 4)`` (rows ``index`` of the sweep, all of them when None; extra columns kept), or None
+    when nothing moves (no per-point times to use and every camera at the sweep's instant, or no motion known)."""
     sweep = frame.clouds.get(lid)
     if sweep is None:
         return None
+    idx = np.arange(len(sweep.points)) if index is None else np.asarray(index, np.int64)
     L = rig.base_T(lid)
-    moved = deskewed_sweep(frame, lid, L) if deskew else None
+    pts, moved = sweep.points[idx], False
+    t = _times_span(frame, lid) if deskew else None
+    if t is not None and (got := sweep_motion_of(frame.meta, lid)) is not None:
+        pts, moved = _deskew(pts, t[idx], L, got[0], got[1]), True
     t_l = _lidar_stamp(frame, lid)
     if all(abs(im.stamp_ns - t_l) <= _AT_SWEEP_NS for im in frame.images.values()):
-        return moved  # every camera at the sweep's instant
+        return pts if moved else None  # every camera at the sweep's instant
     motions = {c: m for c in frame.images if c in rig.sensor_ids and (m := motion_of(frame.meta, c, lid)) is not None}
-    if not motions or not len(sweep.points):
-        return moved
-    pts = (moved or sweep).points
+    if not motions or not len(pts):
+        return pts if moved else None
     p_l = pts[:, :3].astype(np.float64)
     cams = sorted(motions)
     at_cam = np.empty((len(cams), len(pts), 3))  # each point at each camera's instant (LiDAR frame)
@@ -316,7 +319,7 @@ def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True) -> L
     owner = np.argmin(score, axis=1)
     out = pts.copy()
     out[:, :3] = at_cam[owner, np.arange(len(pts))].astype(pts.dtype)
-    return LidarSweep(out, sweep.stamp_ns, sweep.ring, None)
+    return out
 
 
 def describe(used: Counter) -> str | None:
@@ -335,4 +338,4 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
-           "rolling_sweep", "scaled_motion", "sweep_at_cameras"]
+           "scaled_motion", "sweep_at_cameras"]

@@ -280,8 +280,10 @@ def test_the_network_sees_each_point_at_the_instant_of_the_camera_that_sees_it(t
     for f in got[1:3]:
         sweep = f.clouds["lidar_top"]
         moved = sweep_at_cameras(f, "lidar_top", rig)
-        assert moved is not None and moved.points.shape == sweep.points.shape and moved.time_ns is None
-        np.testing.assert_array_equal(moved.points[:, 3], sweep.points[:, 3])  # intensity kept
+        assert moved is not None and moved.shape == sweep.points.shape
+        np.testing.assert_array_equal(moved[:, 3], sweep.points[:, 3])  # intensity kept
+        some = np.arange(3, len(sweep), 5)  # a subset moves as in the whole sweep
+        np.testing.assert_array_equal(sweep_at_cameras(f, "lidar_top", rig, index=some), moved[some])
         sub = np.arange(0, len(sweep), 7)
         t_p = (sweep.stamp_ns + sweep.time_ns[sub] - t0) * 1e-9
         want = {c.id: at(sweep.points[sub], t_p, (f.images[c.id].stamp_ns - t0) * 1e-9) for c in rig.cameras}
@@ -289,7 +291,7 @@ def test_the_network_sees_each_point_at_the_instant_of_the_camera_that_sees_it(t
         count = sum(m.astype(int) for m in seen.values())
         for c, w in want.items():
             one = seen[c] & (count == 1)
-            np.testing.assert_allclose(moved.points[sub[one], :3], w[one], atol=5e-3)
+            np.testing.assert_allclose(moved[sub[one], :3], w[one], atol=5e-3)
             checked += int(one.sum())
     assert checked > 500
     # with deskew off, the points are taken to be at the stamp: each moves by its camera's motion alone
@@ -303,7 +305,7 @@ def test_the_network_sees_each_point_at_the_instant_of_the_camera_that_sees_it(t
     count = sum(m.astype(int) for m in seen.values())
     one = seen["cam_front"] & (count == 1)
     assert one.sum() > 50
-    np.testing.assert_allclose(off.points[sub[one], :3], want["cam_front"][one], atol=5e-3)
+    np.testing.assert_allclose(off[sub[one], :3], want["cam_front"][one], atol=5e-3)
 
 
 def test_cameras_at_the_stamp_see_the_sweep_deskewed_and_a_still_sweep_as_it_is(tmp_path, rig):
@@ -315,19 +317,18 @@ def test_cameras_at_the_stamp_see_the_sweep_deskewed_and_a_still_sweep_as_it_is(
                                               odometry_frame="odom")), rig))
     fill_motion(got, "lidar_top", L)
     for f in got:
-        np.testing.assert_array_equal(sweep_at_cameras(f, "lidar_top", rig).points,
-                                      deskewed_sweep(f, "lidar_top", L).points)
+        np.testing.assert_array_equal(sweep_at_cameras(f, "lidar_top", rig), deskewed_sweep(f, "lidar_top", L).points)
         assert sweep_at_cameras(f, "lidar_top", rig, deskew=False) is None
     still = list(simulate(rig, 2, 6, SimConfig(lidar=SMALL_LIDAR, speed_mps=(10.0, 10.5))))
     fill_motion(still, "lidar_top", L)
     assert all(sweep_at_cameras(f, "lidar_top", rig) is None for f in still)
 
 
-def test_the_network_input_takes_the_moved_sweeps(tmp_path, rig, rolling, tiny_checkpoint):
-    """calibrate()'s network input: the sampled points are rows of the moved sweep (the same seeded sample as
+def test_the_network_input_takes_the_moved_points(tmp_path, rig, rolling, tiny_checkpoint):
+    """calibrate()'s network input: the sampled points are the moved rows of the sweep (the same seeded sample as
     without), the frame itself is unchanged; with ego-motion off the network reads the sweep as measured."""
     from calibbev.engine import CalibrationOptions, load_model
-    from calibbev.engine.calibrate import Timings, _network_sweeps, _Run
+    from calibbev.engine.calibrate import Timings, _network_motion, _Run
     from calibbev.engine.inference import prepare
     from calibbev.engine.motion import sweep_at_cameras
 
@@ -338,18 +339,19 @@ def test_the_network_input_takes_the_moved_sweeps(tmp_path, rig, rolling, tiny_c
     def run_with(**kw):
         return _Run(lm, rig, CalibrationOptions(**kw), None, None, None, Timings())
 
-    sweeps = _network_sweeps(run_with(), got, "lidar_top")
-    assert set(sweeps) == {id(f) for f in got}
-    for f in got:
-        want = sweep_at_cameras(f, "lidar_top", rig)
-        np.testing.assert_array_equal(sweeps[id(f)].points, want.points)
-    inputs = prepare(lm, rig, got, "lidar_top", 0, sweeps=sweeps)
+    move = _network_motion(run_with(), got, "lidar_top")
+    inputs = prepare(lm, rig, got, "lidar_top", 0, move=move)
     plain = prepare(lm, rig, got, "lidar_top", 0)
     for x, p, f in zip(inputs, plain, got, strict=True):
         assert x.frame is f and f.clouds["lidar_top"].time_ns is not None
         np.testing.assert_array_equal(f.clouds["lidar_top"].points, raw[id(f)])
         idx = x.pf.point_indices["lidar_top"]
         np.testing.assert_array_equal(idx, p.pf.point_indices["lidar_top"])
-        np.testing.assert_allclose(x.pf.points["lidar_top"][:, :3], sweeps[id(f)].points[idx, :3])
-        np.testing.assert_allclose(p.pf.points["lidar_top"][:, :3], raw[id(f)][idx, :3])
-    assert _network_sweeps(run_with(ego_motion="off"), got, "lidar_top") == {}
+        want = sweep_at_cameras(f, "lidar_top", rig)[idx]
+        np.testing.assert_allclose(x.pf.points["lidar_top"], want)
+        L = rig.base_T("lidar_top")  # the sample's points are in the rig frame, through the prior
+        np.testing.assert_allclose(x.sample.points[:, :3], want[:, :3].astype(np.float64) @ L[:3, :3].T + L[:3, 3],
+                                   atol=1e-4)
+        np.testing.assert_allclose(p.pf.points["lidar_top"], raw[id(f)][idx])
+        assert np.abs(want[:, :3] - raw[id(f)][idx, :3]).max() > 0.05
+    assert _network_motion(run_with(ego_motion="off"), got, "lidar_top") is None
