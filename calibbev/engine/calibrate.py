@@ -291,9 +291,9 @@ def _network_motion(run: _Run, frames: list[Frame], lid: str) -> MovePoints | No
     stamp first), with the motion the edge stage uses (the log's odometry, else one registration per frame, kept in
     its ``meta`` and not repeated). The network fuses every camera over one cloud and was trained on cameras that
     fire at the sweep's instant; at 10 m/s a camera 50 ms off sees the scene half a metre from where the sweep put
-    it. None (the points as measured) with ego-motion off."""
+    it. None (the points as measured) unless ``network_points`` is ``at_cameras`` and ego-motion is on."""
     opts = run.opts
-    if opts.ego_motion == "off":
+    if opts.network_points == "measured" or opts.ego_motion == "off":
         return None
     fill_motion(frames, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
     rig, deskew = run.rig, opts.deskew

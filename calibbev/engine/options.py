@@ -46,6 +46,12 @@ class CalibrationOptions(ConfigModel):
     # motion over the sweep (from the same source as ego_motion; calibbev/engine/motion.py, deskew); off: its points
     # are used as measured
     deskew: bool = True
+    # where the network sees the sweep's points: 'measured' = as the LiDAR gave them; 'at_cameras' = each at the
+    # capture instant of the camera that sees it, through the ego-motion above (a rolling sweep moved to its stamp
+    # first; calibbev/engine/motion.py, sweep_at_cameras). The shipped network was trained on cameras that fire at
+    # the sweep's instant and is still better on the points as measured, on the simulator's azimuth-triggered logs,
+    # rolling or not (docs/RESULTS.md, "The network's input points")
+    network_points: Literal["measured", "at_cameras"] = "measured"
     min_points_in_view: int = Field(300, ge=0)  # a frame needs this many sweep points inside the cameras (prior)
     per_camera: bool = True  # estimate each camera alone (diagnostics)
     # a frame's network estimate whose correction of the prior lies beyond the checkpoint's training half-ranges

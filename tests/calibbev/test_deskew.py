@@ -339,7 +339,8 @@ def test_the_network_input_takes_the_moved_points(tmp_path, rig, rolling, tiny_c
     def run_with(**kw):
         return _Run(lm, rig, CalibrationOptions(**kw), None, None, None, Timings())
 
-    move = _network_motion(run_with(), got, "lidar_top")
+    assert _network_motion(run_with(), got, "lidar_top") is None  # the default: the points as measured
+    move = _network_motion(run_with(network_points="at_cameras"), got, "lidar_top")
     inputs = prepare(lm, rig, got, "lidar_top", 0, move=move)
     plain = prepare(lm, rig, got, "lidar_top", 0)
     for x, p, f in zip(inputs, plain, got, strict=True):
@@ -354,4 +355,4 @@ def test_the_network_input_takes_the_moved_points(tmp_path, rig, rolling, tiny_c
                                    atol=1e-4)
         np.testing.assert_allclose(p.pf.points["lidar_top"], raw[id(f)][idx])
         assert np.abs(want[:, :3] - raw[id(f)][idx, :3]).max() > 0.05
-    assert _network_motion(run_with(ego_motion="off"), got, "lidar_top") is None
+    assert _network_motion(run_with(network_points="at_cameras", ego_motion="off"), got, "lidar_top") is None
