@@ -8,7 +8,10 @@ motion, scene, ego box, per-id LiDAR patterns, LiDAR offsets, ``keep_depth``) an
 * cameras: vignetting, Gaussian and motion blur, the ego's hood (on or off, its height, crown and paint), exposure and
   white-balance jitter levels, pixel noise;
 * LiDARs: range noise, dropout, glass, range and grazing dropout, per-beam gains (a new "unit" per drive) and the
-  intensity scale (the base's, times up to ±30 %) and falloff.
+  intensity scale (the base's, times up to ±30 %) and falloff;
+* timing: cameras that fire at the sweep's stamp or as the beam passes them (``camera_trigger``), and snapshot or
+  rolling sweeps (``rolling_sweep``), as real surround rigs do; the network then learns the points as a LiDAR gives
+  them with images taken at other instants (``CalibrationOptions.network_points = "measured"``).
 
 The ranges (:data:`RANGES`) are what real logs span, roughly: from a sharp, flat, well-exposed camera to a soft one
 with strong falloff; from an almost noiseless LiDAR to one that loses most glass and far returns.
@@ -45,7 +48,8 @@ RANGES: dict[str, tuple[float, float]] = {
 }
 #: Probability that an optional effect is on in a drive (otherwise it is at its 'off' value).
 P_ON: dict[str, float] = {"vignetting": 0.7, "blur_sigma_px": 0.6, "motion_blur_px": 0.3, "hood": 0.5,
-                          "glass_dropout": 0.8, "range_dropout": 0.7, "grazing_dropout": 0.7}
+                          "glass_dropout": 0.8, "range_dropout": 0.7, "grazing_dropout": 0.7,
+                          "azimuth_trigger": 0.5, "rolling_sweep": 0.5}
 # Dark paints (linear RGB): black, graphite, navy, dark red, dark green, silver-grey; a hood seen from the cabin is
 # mostly in shadow and reflection, so even a light car's looks dark.
 _PAINTS = ((0.02, 0.02, 0.025), (0.06, 0.065, 0.07), (0.02, 0.03, 0.08), (0.09, 0.015, 0.02), (0.02, 0.06, 0.035),
@@ -79,6 +83,8 @@ def randomised(base: SimConfig, rng: np.random.Generator) -> SimConfig:
                       color=_PAINTS[int(rng.integers(len(_PAINTS)))], highlight=uni("hood_highlight"))
     lo, hi = RANGES["intensity_gain"]
     intensity_gain = math.exp(float(rng.uniform(math.log(lo), math.log(hi))))
+    azimuth = rng.random() < P_ON["azimuth_trigger"]
+    rolling = rng.random() < P_ON["rolling_sweep"]
     return base.replace(
         lidar=pattern,
         vignetting=maybe("vignetting"),
@@ -97,6 +103,8 @@ def randomised(base: SimConfig, rng: np.random.Generator) -> SimConfig:
         beam_gain_seed=int(rng.integers(2**31)),
         intensity_scale=base.intensity_scale * intensity_gain,
         intensity_falloff_m=uni("intensity_falloff_m"),
+        camera_trigger="azimuth" if azimuth else "stamp",
+        rolling_sweep=rolling,
     )
 
 

@@ -410,6 +410,10 @@ def test_randomised_is_deterministic_varied_valid_and_in_range():
     for f in ("vignetting", "blur_sigma_px", "glass_dropout"):  # optional effects come out both on and off
         on = np.mean([getattr(d, f) > 0 for d in draws])
         assert abs(on - P_ON[f]) < 0.15, f
+    azimuth = np.array([d.camera_trigger == "azimuth" for d in draws])
+    rolling = np.array([d.rolling_sweep for d in draws])
+    assert abs(azimuth.mean() - P_ON["azimuth_trigger"]) < 0.15 and abs(rolling.mean() - P_ON["rolling_sweep"]) < 0.15
+    assert 0.1 < np.mean(azimuth & rolling) < 0.4  # drawn apart: every combination occurs
     with pytest.raises(BadInputError, match="numpy Generator"):
         randomised(base, 7)  # type: ignore[arg-type]
 
