@@ -46,6 +46,8 @@ PROTOCOL=${PROTOCOL:-mix}  # the training perturbations (sixdof: the fleet check
 # e.g. REAL_DATA="kitti_raw:shared/data/real/kitti_raw_2011_09_26_seq" with that folder in the checkout's shared/
 REAL_DATA=${REAL_DATA:-}
 REAL_SHARE=${REAL_SHARE:-0.25}
+# true: each training drive draws its own camera, LiDAR and timing model (docs/SIMULATOR.md, domain randomisation)
+DOMAIN_RANDOMISATION=${DOMAIN_RANDOMISATION:-false}
 CPUS=$(nproc)
 # No registry, no cache: a pip that tried one would fail here anyway, after its timeouts.
 export PIP_NO_INDEX=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONUNBUFFERED=1
@@ -115,6 +117,7 @@ say "training on $DEVICE for at most $TRAIN_BUDGET s (rendering included), $LOAD
   --set implicit.warmup_steps=$((S1 / 10 < 200 ? S1 / 10 + 1 : 200)) \
   --set explicit.warmup_steps=$((S2 / 10 < 200 ? S2 / 10 + 1 : 200)) --set curriculum_steps=$((S1 / 4)) \
   --set synthetic.workers="$CPUS" --set synthetic.train_frames="$TRAIN_FRAMES" \
+  --set synthetic.domain_randomisation="$DOMAIN_RANDOMISATION" \
   --set synthetic.val_frames="$VAL_FRAMES" --set val_frames="$VAL_FRAMES" \
   --set synthetic.cache_dir="$CACHE" --set num_workers="$LOADERS" \
   --set val_every="$VAL_EVERY" --set ckpt_every="$VAL_EVERY" --set log_every=10
