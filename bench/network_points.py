@@ -6,7 +6,9 @@
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` with azimuth-triggered cameras (each fires
 as the LiDAR's beam passes it, up to a sweep period before the stamp, at 5-12 m/s), written to MCAP with ``/tf``
 odometry and read back, as in ``bench/decision.py --motion odometry``. ``--sweeps`` picks snapshot sweeps (every
-point at the stamp), rolling sweeps (each column at its own instant, per-point times in the log) or both. Every log
+point at the stamp), rolling sweeps (each column at its own instant, per-point times in the log), both, or ``all``:
+both and a control, ``stamp``, whose cameras fire at the stamp of a snapshot sweep, as in training (nothing is
+moved there, so both modes must agree, and its errors show what the timing costs the network). Every log
 is calibrated from its true rig and from priors moved by k° / k·0.05 m (seeded), with the network alone
 (``edge_align`` and ``per_camera`` off), once per ``CalibrationOptions.network_points``: ``measured`` (the points as
 the LiDAR gave them) and ``at_cameras`` (each point at the capture instant of the camera that sees it). The same
@@ -29,6 +31,12 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 MODES = ("measured", "at_cameras")
+KINDS = ("stamp", "snapshot", "rolling")
+
+
+def _kind(run: dict) -> str:
+    """A run's sweep kind (runs written before the ``stamp`` control say ``rolling: true|false``)."""
+    return run.get("sweeps") or ("rolling" if run["rolling"] else "snapshot")
 
 
 def sign_flip_p(d: np.ndarray, draws: int = 20000, seed: int = 0) -> float:
@@ -49,11 +57,13 @@ def sign_flip_p(d: np.ndarray, draws: int = 20000, seed: int = 0) -> float:
 def summary(runs: list[dict]) -> list[dict]:
     """Per sweep kind and prior: median errors per mode, and the paired comparison."""
     out = []
-    for rolling, deg in sorted({(r["rolling"], r["perturb_deg"]) for r in runs}):
-        rs = [r for r in runs if r["rolling"] == rolling and r["perturb_deg"] == deg]
+    for kind, deg in sorted({(_kind(r), r["perturb_deg"]) for r in runs}, key=lambda k: (KINDS.index(k[0]), k[1])):
+        rs = [r for r in runs if _kind(r) == kind and r["perturb_deg"] == deg]
         by = {(r["seed"], r["mode"]): r for r in rs}
         seeds = sorted({r["seed"] for r in rs if (r["seed"], "measured") in by and (r["seed"], "at_cameras") in by})
-        row: dict = {"rolling": rolling, "perturb_deg": deg, "logs": len(seeds)}
+        if not seeds:  # no log with both modes
+            continue
+        row: dict = {"sweeps": kind, "perturb_deg": deg, "logs": len(seeds)}
         for m in MODES:
             row[f"{m}_rot_deg"] = float(np.median([by[s, m]["network_rot_deg"] for s in seeds]))
             row[f"{m}_trans_m"] = float(np.median([by[s, m]["network_trans_m"] for s in seeds]))
@@ -74,7 +84,7 @@ def table(rows: list[dict]) -> str:
         deg = r["perturb_deg"]
         prior = "true rig" if deg == 0 else f"{deg:g}° / {deg * 0.05:.2f} m"
         lines.append(
-            f"| {'rolling' if r['rolling'] else 'snapshot'} | {prior} | "
+            f"| {r['sweeps']} | {prior} | "
             f"{r['logs']} | {r['measured_rot_deg']:.2f}° / {r['measured_trans_m']:.3f} m | "
             f"{r['at_cameras_rot_deg']:.2f}° / {r['at_cameras_trans_m']:.3f} m | "
             f"{r['at_cameras_closer_rot_deg']} / {r['at_cameras_closer_trans_m']} of {r['logs']} | "
@@ -89,7 +99,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--seed", type=int, default=3600)
     ap.add_argument("--perturb", default="0,5", help="prior perturbations, degrees (and x 0.05 m)")
-    ap.add_argument("--sweeps", choices=("snapshot", "rolling", "both"), default="both")
+    ap.add_argument("--sweeps", choices=(*KINDS, "both", "all"), default="all")
     ap.add_argument("--checkpoint", default=None, help="default: the shipped model")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -110,24 +120,24 @@ def main() -> None:
     opts = CalibrationOptions(max_frames=args.frames, overlays=False, edge_align=False, per_camera=False,
                               lidar_ids=[lid])
     levels = [float(x) for x in args.perturb.split(",")]
-    kinds = {"snapshot": [False], "rolling": [True], "both": [False, True]}[args.sweeps]
+    kinds = {"both": ["snapshot", "rolling"], "all": list(KINDS)}.get(args.sweeps, [args.sweeps])
     runs = []
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="calibbev-netpoints-") as tmp:
-        for i, rolling in itertools.product(range(args.logs), kinds):
+        for i, kind in itertools.product(range(args.logs), kinds):
             seed = args.seed + i
-            cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=rolling)
-            path = write_log(Path(tmp) / f"drive{seed}_{int(rolling)}.mcap", truth,
+            cfg = SimConfig(camera_trigger="stamp" if kind == "stamp" else "azimuth", rolling_sweep=kind == "rolling")
+            path = write_log(Path(tmp) / f"drive{seed}_{kind}.mcap", truth,
                              list(simulate(truth, args.frames, seed=seed, config=cfg)), image_format="jpeg",
                              odometry_frame="odom")
             for deg, mode in itertools.product(levels, MODES):
                 prior = perturb(truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
                 res = calibrate(prior, McapSource(path=path), opts.replace(network_points=mode), model=model).lidars[0]
                 e = err(np.array(res.network_rig_T_lidar), truth.base_T(lid))
-                runs.append({"seed": seed, "rolling": rolling, "perturb_deg": deg, "mode": mode,
+                runs.append({"seed": seed, "sweeps": kind, "perturb_deg": deg, "mode": mode,
                              "network_rot_deg": e[0], "network_trans_m": e[1]})
-            done = [r for r in runs if r["seed"] == seed and r["rolling"] == rolling]
-            print(f"log {i + 1}/{args.logs} ({'rolling' if rolling else 'snapshot'}, seed {seed}): "
+            done = [r for r in runs if r["seed"] == seed and r["sweeps"] == kind]
+            print(f"log {i + 1}/{args.logs} ({kind}, seed {seed}): "
                   + ", ".join(f"{r['perturb_deg']:g}° {r['mode']} {r['network_rot_deg']:.2f}° "
                               f"{r['network_trans_m']:.3f} m" for r in done)
                   + f"  [{time.perf_counter() - t_all:.0f} s]", file=sys.stderr, flush=True)
