@@ -34,6 +34,7 @@ from calibbev.data.ego_motion import (
     MOTION_SOURCE_KEY,
     PREVIOUS_SWEEP_KEY,
     SWEEP_MOTION_KEY,
+    LazySweep,
     motion_of,
     sweep_motion_entry,
     sweep_motion_of,
@@ -43,6 +44,7 @@ from calibbev.errors import BadInputError, CalibBEVError, ShapeError
 from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_inverse
 from calibbev.rig import Rig
 
+REGISTRATION_KEY = "registration"  # Frame.meta: the reference LiDAR's sweep registered to its previous one
 _AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
 _MAX_SPEED_MPS = 60.0
 _MAX_YAW_RATE = 2.0  # rad/s
@@ -111,9 +113,9 @@ def _times_span(frame: Frame, lid: str) -> np.ndarray | None:
 
 class _Registration:
     """The rig's step to the previous sweep, ``base(t_p)_T_base(t_s)`` by GICP through the prior extrinsic of the
-    LiDAR that sweep is from (the frame's reference LiDAR), computed at most once per frame: ``(step, t_p - t_s)``
-    or the reason there is none. The step is the rig's: at constant velocity it moves any LiDAR's points and any
-    camera, whichever LiDAR is being calibrated."""
+    LiDAR that sweep is from (the frame's reference LiDAR): ``(step, t_p - t_s)`` or the reason there is none. The
+    GICP itself runs once per frame (:func:`_registered`). The step is the rig's: at constant velocity it moves any
+    LiDAR's points and any camera, whichever LiDAR is being calibrated."""
 
     def __init__(self, frame: Frame, lid: str, base_T: Callable[[str], np.ndarray]) -> None:
         self.frame, self.lid, self.base_T = frame, lid, base_T
@@ -143,7 +145,7 @@ class _Registration:
             base_T_ref = self.base_T(ref)
         except CalibBEVError:  # the rig does not have the reader's reference LiDAR
             return "no_previous_sweep"
-        lp_T_lc = register_sweeps(prev.points, frame.clouds[ref].points)
+        lp_T_lc = _registered(frame, ref, prev)
         if lp_T_lc is None:
             return "registration_failed"
         step = base_T_ref @ lp_T_lc @ se3_inverse(base_T_ref)  # base(t_p)_T_base(t_ref)
@@ -152,6 +154,20 @@ class _Registration:
         if np.linalg.norm(step[:3, 3]) > _MAX_SPEED_MPS * dt_s or yaw > _MAX_YAW_RATE * dt_s:
             return "registration_failed"
         return step, -span
+
+
+def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> np.ndarray | None:
+    """``lidar(t_p)_T_lidar(t_s)`` of the reference LiDAR ``ref``, its sweep registered to the previous one once per
+    frame: the result (or that it failed) is kept in ``meta["registration"]``, so that every LiDAR of the rig, every
+    stage and every later call reuse it. It does not depend on any extrinsic (the prior enters only when it is turned
+    into the rig's step), so a kept one is valid for any prior."""
+    kept = frame.meta.get(REGISTRATION_KEY)
+    if kept is not None and kept.get("lidar") == ref and kept.get("previous_ns") == int(prev.stamp_ns):
+        return None if kept.get("lidar_T") is None else np.asarray(kept["lidar_T"], np.float64)
+    lp_T_lc = register_sweeps(prev.points, frame.clouds[ref].points)
+    frame.meta[REGISTRATION_KEY] = {"lidar": ref, "previous_ns": int(prev.stamp_ns),
+                                    "lidar_T": None if lp_T_lc is None else lp_T_lc.tolist()}
+    return lp_T_lc
 
 
 def _lidar_stamp(frame: Frame, lid: str) -> int:
@@ -337,5 +353,5 @@ def describe(used: Counter) -> str | None:
     return line
 
 
-__all__ = ["describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
+__all__ = ["REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
            "scaled_motion", "sweep_at_cameras"]

@@ -381,3 +381,47 @@ def test_a_lidar_that_sweeps_at_another_instant_gets_the_motion_from_its_own_swe
     # the 30 ms between the two LiDARs is 0.3 m at this speed: what a shared motion would get wrong
     gap = se3_inverse(poses[got[1].clouds["lidar_front"].stamp_ns]) @ poses[got[1].timestamp_ns]
     assert np.linalg.norm(gap[:3, 3]) > 0.28
+
+
+def test_a_frame_is_registered_once_for_every_lidar_and_prior(tmp_path, monkeypatch):
+    """Two rolling LiDARs out of phase, no odometry: filling the motion for one LiDAR and then the other registers
+    each frame's reference sweeps once (the second LiDAR's motion over its sweep comes from the kept registration),
+    and a kept registration gives the same step through another prior as a fresh one."""
+    import calibbev.engine.motion as motion
+    from calibbev.data.ego_motion import sweep_motion_of
+
+    calls = []
+    real = motion.register_sweeps
+    monkeypatch.setattr(motion, "register_sweeps", lambda a, b: calls.append(1) or real(a, b))
+    rig = _dual_lidar_rig()
+    cfg = SimConfig(lidar=BeamPattern.uniform(16, -30, 10, 0.8), camera_trigger="azimuth", rolling_sweep=True,
+                    speed_mps=(10.0, 10.5), lidar_offset_ns={"lidar_front": 30_000_000})
+    path = write_log(tmp_path / "dual_roll.mcap", rig, simulate(rig, 4, 5, cfg))
+    got = list(iter_frames(open_log(path), rig))
+    motion.fill_motion(got, "lidar_top", rig.base_T("lidar_top"), base_T=rig.base_T)
+    assert len(calls) == 3  # the first frame has no sweep before it
+    used = motion.fill_motion(got, "lidar_front", rig.base_T("lidar_front"), base_T=rig.base_T)
+    assert len(calls) == 3 and used["deskewed"] == 3
+    assert all(sweep_motion_of(g.meta, "lidar_front") is not None for g in got[1:])
+    # the kept registration through another prior of the reference LiDAR: the step a fresh registration gives
+    other = rig.with_sensor_pose("lidar_top", rig.base_T("lidar_top") @ _offset(2.0, 0.1), "prior")
+    g = got[2]
+    g.meta = {k: v for k, v in g.meta.items() if k in (motion.REGISTRATION_KEY, "previous_sweep")}
+    kept, _ = motion.frame_motion(g, "lidar_front", other.base_T("lidar_front"), base_T=other.base_T)
+    assert len(calls) == 3
+    fresh_frames = list(iter_frames(open_log(path), rig))
+    fresh, _ = motion.frame_motion(fresh_frames[2], "lidar_front", other.base_T("lidar_front"), base_T=other.base_T)
+    assert len(calls) == 4
+    for c in kept:
+        np.testing.assert_allclose(kept[c], fresh[c], atol=1e-9)
+    # a registration kept for another previous sweep is not reused
+    g.meta[motion.REGISTRATION_KEY]["previous_ns"] -= 1
+    motion.frame_motion(g, "lidar_front", rig.base_T("lidar_front"), base_T=rig.base_T)
+    assert len(calls) == 5
+
+
+def _offset(deg: float, m: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(np.array([math.radians(deg), 0.0, 0.0]))
+    T[:3, 3] = [m, 0.0, 0.0]
+    return T
