@@ -121,11 +121,6 @@ class _Registration:
         self.frame, self.lid, self.base_T = frame, lid, base_T
         self._out: tuple[np.ndarray, int] | str | None = None
 
-    @property
-    def ran(self) -> bool:
-        """Whether this object registered (or failed to): motion read from the frame's ``meta`` did not."""
-        return self._out is not None
-
     def get(self) -> tuple[np.ndarray, int] | str:
         if self._out is None:
             self._out = self._run()
@@ -181,7 +176,11 @@ def _camera_motion(frame: Frame, lid: str, reg: _Registration | None) -> tuple[d
     t_l = _lidar_stamp(frame, lid)
     if all(abs(im.stamp_ns - t_l) <= _AT_SWEEP_NS for im in frame.images.values()):
         return {}, "at_sweep"
-    given = {c: m for c in frame.images if (m := motion_of(frame.meta, c)) is not None}
+    # the reader's odometry; motion an earlier registration put in meta went through that call's prior: derived again
+    if (frame.meta or {}).get(MOTION_SOURCE_KEY) == "registration":
+        given = {}
+    else:
+        given = {c: m for c in frame.images if (m := motion_of(frame.meta, c)) is not None}
     if given:
         return given, str((frame.meta or {}).get(MOTION_SOURCE_KEY, "odometry"))
     if reg is None:
@@ -232,6 +231,20 @@ def _base_T(lid: str, base_T_lidar: np.ndarray, base_T: Callable[[str], np.ndarr
     return get
 
 
+def _forget_registered_motion(frame: Frame) -> None:
+    """Drop the motion an earlier :func:`fill_motion` derived from a registration: it went through that call's
+    prior (and mode). It is derived again from the kept registration (``meta["registration"]``: no second GICP);
+    the reader's odometry stays."""
+    meta = frame.meta
+    if meta.get(MOTION_SOURCE_KEY) == "registration":
+        for key in (META_KEY, LIDAR_MOTION_KEY, MOTION_SOURCE_KEY):
+            meta.pop(key, None)
+    sweeps = meta.get(SWEEP_MOTION_KEY)
+    if sweeps:
+        for lid in [k for k, v in sweeps.items() if v.get("source") == "registration"]:
+            del sweeps[lid]
+
+
 def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mode: str = "auto",
                 deskew: bool = True, base_T: Callable[[str], np.ndarray] | None = None) -> Counter:
     """Put each frame's motion in its ``meta``: where the log had no odometry and ``mode`` is ``auto``, the
@@ -247,12 +260,12 @@ def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mod
     if mode == "off":
         return used
     for f in frames:
+        _forget_registered_motion(f)
         reg = _Registration(f, lid, _base_T(lid, base_T_lidar, base_T)) if mode == "auto" else None
         motion, source = _camera_motion(f, lid, reg)
         used[source] += 1
-        # motion a registration already put in meta (an earlier call on this frame) is not computed again
-        if motion and source == "registration" and reg is not None and reg.ran:
-            step, d = reg.get()  # type: ignore[misc]
+        if motion and source == "registration":
+            step, d = reg.get()  # type: ignore[union-attr, misc]
             f.meta[META_KEY] = {c: m.tolist() for c, m in motion.items()}
             f.meta[MOTION_SOURCE_KEY] = "registration"
             if lm := _lidar_motion(f, step, d):

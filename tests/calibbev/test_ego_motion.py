@@ -404,9 +404,9 @@ def test_a_frame_is_registered_once_for_every_lidar_and_prior(tmp_path, monkeypa
     assert len(calls) == 3 and used["deskewed"] == 3
     assert all(sweep_motion_of(g.meta, "lidar_front") is not None for g in got[1:])
     # the kept registration through another prior of the reference LiDAR: the step a fresh registration gives
-    other = rig.with_sensor_pose("lidar_top", rig.base_T("lidar_top") @ _offset(2.0, 0.1), "prior")
+    moved = rig.base_T("lidar_top") @ _offset(0.1, 0.0, 0.0, math.radians(2.0))
+    other = rig.with_sensor_pose("lidar_top", moved, "prior")
     g = got[2]
-    g.meta = {k: v for k, v in g.meta.items() if k in (motion.REGISTRATION_KEY, "previous_sweep")}
     kept, _ = motion.frame_motion(g, "lidar_front", other.base_T("lidar_front"), base_T=other.base_T)
     assert len(calls) == 3
     fresh_frames = list(iter_frames(open_log(path), rig))
@@ -414,14 +414,19 @@ def test_a_frame_is_registered_once_for_every_lidar_and_prior(tmp_path, monkeypa
     assert len(calls) == 4
     for c in kept:
         np.testing.assert_allclose(kept[c], fresh[c], atol=1e-9)
+    # ... and fill_motion with that prior replaces what it derived through the first one, the sweep's motion too
+    motion.fill_motion(got, "lidar_front", other.base_T("lidar_front"), base_T=other.base_T)
+    motion.fill_motion(fresh_frames, "lidar_front", other.base_T("lidar_front"), base_T=other.base_T)
+    assert len(calls) == 6  # only the fresh frames' two others were registered
+    for c in kept:
+        np.testing.assert_allclose(motion_of(g.meta, c, "lidar_front"), kept[c], atol=1e-9)
+    np.testing.assert_allclose(sweep_motion_of(g.meta, "lidar_front")[0],
+                               sweep_motion_of(fresh_frames[2].meta, "lidar_front")[0], atol=1e-9)
+    # odometry only: what a registration gave is not kept as if the log had it
+    assert motion.fill_motion(got, "lidar_front", rig.base_T("lidar_front"), mode="odometry",
+                              base_T=rig.base_T) == {"no_odometry": 4, "not_deskewed": 4}
+    assert all(motion_of(f.meta, "cam_front") is None for f in got)
     # a registration kept for another previous sweep is not reused
     g.meta[motion.REGISTRATION_KEY]["previous_ns"] -= 1
     motion.frame_motion(g, "lidar_front", rig.base_T("lidar_front"), base_T=rig.base_T)
-    assert len(calls) == 5
-
-
-def _offset(deg: float, m: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = axis_angle_to_matrix(np.array([math.radians(deg), 0.0, 0.0]))
-    T[:3, 3] = [m, 0.0, 0.0]
-    return T
+    assert len(calls) == 7
