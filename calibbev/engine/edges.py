@@ -19,6 +19,7 @@ camera's own estimate (docs/RESULTS.md, "Decision by evidence").
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -57,7 +58,7 @@ from calibbev.engine.evidence import (
 from calibbev.engine.motion import deskewed_sweep
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
-from calibbev.geometry import euler_zyx_to_matrix, make_se3, se3_inverse
+from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
 from calibbev.results import (
     CameraEvidence,
     CandidateScore,
@@ -585,16 +586,52 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
                        chosen.kept if verdict == "calibrated" else ())
     if chosen.fixed and source is not None and verdict == "calibrated":
         # the held axes' wrong values bend the moved ones (a translation held off by centimetres tilts the rotation
-        # that fits best): the bound reaches the candidate that moved every axis, which the data prefer no less firmly
+        # that fits best): the bound reaches the candidate that moved every axis, which the data prefer no less
+        # firmly, and adds how far the moved axes follow the held ones over the reach the data leave them
         d = _dist(chosen.pose, source.pose)
-        unc = unc.model_copy(update={"bound_rot_deg": max(unc.bound_rot_deg or 0.0, d[0]),
-                                     "bound_trans_m": max(unc.bound_trans_m or 0.0, d[1])})
+        c_r, c_t = held_axes_coupling(problem, chosen.pose, chosen.fixed, profile(source))
+        unc = unc.model_copy(update={
+            "bound_rot_deg": max(float(np.hypot(unc.bound_rot_deg or 0.0, c_r)), d[0]),
+            "bound_trans_m": max(float(np.hypot(unc.bound_trans_m or 0.0, c_t)), d[1])})
     if chosen.rotation_only or {3, 4, 5} <= set(chosen.kept):  # it claims nothing about the translation
         unc = unc.model_copy(update={"bound_trans_m": None, "profile_trans_m": None})
     evidence = _evidence(cands, chosen, vs_prior, counts, views, prior, scored_frames, samples, fold, units.unit,
                          opts)
     return _Decision(verdict, reason, chosen, unc, evidence, distinct[0], float(sols[0][1].cost_start), base,
                      (texture, texture_gain))
+
+
+def held_axes_coupling(problem: EdgeProblem, pose: np.ndarray, fixed: tuple[int, ...], reach: ProfileBound
+                       ) -> tuple[float, float]:
+    """How far a partial update's moved axes follow its held ones: for each held axis, the pose solved again with
+    that axis moved both ways by the reach the data leave it (``reach``: the profile of the candidate that moved
+    every axis; a rotation or translation along the LiDAR's own axes), the others held as before. Returns the root
+    sum of squares over the held axes of the larger move of the free components, ``(deg, m)`` (the held components
+    themselves are left out: they are the displacement, not its effect)."""
+    free_r = [a for a in range(3) if a not in fixed]
+    free_t = [a for a in range(3) if 3 + a not in fixed]
+    sum_r = sum_t = 0.0
+    for k in fixed:
+        if k < 3:
+            r = reach.rot_axes_deg[k]
+            delta = math.radians(r) if r is not None else 0.0
+        else:
+            r = reach.trans_axes_m[k - 3] if reach.trans_axes_m is not None else None
+            delta = r if r is not None else 0.0
+        if delta <= 0:
+            continue
+        worst_r = worst_t = 0.0
+        for sign in (1.0, -1.0):
+            xi = np.zeros(6)
+            xi[k] = sign * delta
+            sol = problem.solve(pose @ exp_se3(xi), _FUSED.replace(fixed=fixed)).a_T_lidar
+            rel = se3_inverse(pose) @ sol  # in the LiDAR's own axes
+            w = np.degrees(np.asarray(matrix_to_axis_angle(np.ascontiguousarray(rel[:3, :3])), np.float64))
+            worst_r = max(worst_r, float(np.linalg.norm(w[free_r])) if free_r else 0.0)
+            worst_t = max(worst_t, float(np.linalg.norm(rel[:3, 3][free_t])) if free_t else 0.0)
+        sum_r += worst_r**2
+        sum_t += worst_t**2
+    return math.sqrt(sum_r), math.sqrt(sum_t)
 
 
 def _unpinned(bound: ProfileBound, c: Candidate, opts: CalibrationOptions) -> tuple[int, ...]:

@@ -494,3 +494,34 @@ def test_fixed_axes_keep_their_start_and_the_translation_fixed_is_the_rotation_o
         AlignConfig(fixed=(6,))
     assert _axis_words((0, 3, 5)) == "rotation about x, translation along x and z"
     assert _axis_words((3, 4, 5)) == "translation along x, y and z"
+
+
+def test_the_held_axes_coupling_bounds_how_far_the_moved_axes_follow_a_held_one(rig, frames):
+    """held_axes_coupling: with the translation along the LiDAR's x held, a solve whose held value is off by up to
+    the reach given moves the free components by no more than the coupling reported for that reach; a reach of zero
+    (or of a free axis) couples nothing."""
+    from calibbev.edge_align import EdgeProblem
+    from calibbev.edge_align import _exp as exp_se3
+    from calibbev.engine.edges import _FUSED, _views, edge_frames, held_axes_coupling
+    from calibbev.engine.evidence import ProfileBound
+
+    truth = rig.base_T("lidar_top")
+    efs = edge_frames(rig, frames, "lidar_top")
+    views, _ = _views(rig, efs, [c.id for c in rig.cameras], truth)
+    problem = EdgeProblem(views)
+    held = (3,)
+    base = problem.solve(truth, _FUSED.replace(fixed=held)).a_T_lidar
+    reach = ProfileBound(0.0, 0.2, (0.0, 0.0, 0.0), (0.2, 0.0, 0.0))
+    c_r, c_t = held_axes_coupling(problem, base, held, reach)
+    assert c_r > 0 or c_t > 0
+    assert held_axes_coupling(problem, base, held, ProfileBound(0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.3, 0.3))) == \
+        (0.0, 0.0)  # no reach along the held axis; the free axes' reach does not count
+    for delta in (0.1, -0.15):
+        xi = np.zeros(6)
+        xi[3] = delta
+        sol = problem.solve(base @ exp_se3(xi), _FUSED.replace(fixed=held)).a_T_lidar
+        rel = np.linalg.inv(base) @ sol
+        assert abs(rel[0, 3] - delta) < 2e-3  # held
+        moved_r = g.rotation_geodesic_deg(sol, base)
+        moved_t = float(np.linalg.norm(rel[1:3, 3]))
+        assert moved_r <= c_r + 0.02 and moved_t <= c_t + 0.002, (delta, moved_r, moved_t, c_r, c_t)
