@@ -94,20 +94,30 @@ class LidarEdges:
     1 = intensity jump); how its neighbours were found (``method``: ``ring_field``, ``elevation_histogram``,
     ``sector_clusters``, ``scan_rows``, ``firing_columns``, ``range_image``; "" when the sweep was too small), the
     number of rings (0 for the range image) and the viewpoint the geometry was computed about (``origin (3,)``, the
-    sensor's position in the cloud's frame: given, estimated, or the cloud's origin)."""
+    sensor's position in the cloud's frame: given, estimated, or the cloud's origin).
+
+    Samples of a rolling sweep can carry, per sample, where the LiDAR measured it (``measured (N, 3)``, in the
+    LiDAR's frame at the sample's own instant ``t_i``) and the rig's motion from that instant to the sweep's stamp
+    (``motion (N, 4, 4)``, ``base(t_s)_T_base(t_i)``), ``xyz`` then being the sample moved to the stamp through an
+    extrinsic: a solve moves each sample through the pose it is solving for instead (:class:`View`'s ``sample_T``;
+    :func:`calibbev.engine.motion.timed_samples`)."""
 
     xyz: np.ndarray
     kind: np.ndarray
     method: str = ""
     rings: int = 0
     origin: np.ndarray | None = None
+    measured: np.ndarray | None = None
+    motion: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
 
     def subset(self, keep: np.ndarray) -> LidarEdges:
         """The samples where ``keep (N,)`` is true (same method, rings and origin)."""
-        return LidarEdges(self.xyz[keep], self.kind[keep], self.method, self.rings, self.origin)
+        return LidarEdges(self.xyz[keep], self.kind[keep], self.method, self.rings, self.origin,
+                          None if self.measured is None else self.measured[keep],
+                          None if self.motion is None else self.motion[keep])
 
 
 @dataclass
@@ -851,13 +861,24 @@ def _range_image_edges(xyz: np.ndarray, inten: np.ndarray | None, cfg: EdgeConfi
 @dataclass
 class View:
     """One camera in one frame: ``c_T_a`` (4x4; the camera from the frame ``a`` whose pose is solved for), pinhole
-    ``K`` (3x3) of the (undistorted) image, its edge map, and the frame's LiDAR edge samples."""
+    ``K`` (3x3) of the (undistorted) image, its edge map, and the frame's LiDAR edge samples.
+
+    ``sample_T (N, 4, 4)``, when given: per sample, ``a(t)_T_a(t_i)``, the motion of the frame ``a`` from the
+    instant the sample was measured at to the instant ``c_T_a`` refers to (a rolling sweep), so that sample ``i``
+    projects through ``c_T_a · sample_T[i] · a_T_lidar``: the motion acts after the pose being solved, and the pose
+    moves every sample the way it moves the LiDAR at that sample's instant."""
 
     c_T_a: np.ndarray
     K: np.ndarray
     edges: EdgeMap
     samples: LidarEdges
     camera_id: str = ""
+    sample_T: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.sample_T is not None and np.shape(self.sample_T) != (len(self.samples), 4, 4):
+            raise ShapeError(f"View.sample_T must be ({len(self.samples)}, 4, 4), one per sample, got "
+                             f"{np.shape(self.sample_T)}")
 
 
 class CoarseStage(ConfigModel):
@@ -951,7 +972,10 @@ class _Stack:
         maps = [v.edges.level(reduce) for v in views]
         poses: list[np.ndarray] = []
         group = []
-        for v in views:
+        # views with a motion per sample (View.sample_T): every sample has its own c_T_a · sample_T[i], applied after
+        # one common group (the identity) in _project
+        per_sample = any(v.sample_T is not None for v in views)
+        for v in views if not per_sample else ():
             for k, P in enumerate(poses):
                 if np.array_equal(P, v.c_T_a):
                     group.append(k)
@@ -959,12 +983,22 @@ class _Stack:
             else:
                 poses.append(np.asarray(v.c_T_a, np.float64))
                 group.append(len(poses) - 1)
+        if per_sample:
+            poses, group = [np.eye(4)], [0] * len(views)
         self.c_T_a = np.stack(poses)  # G, 4, 4
         view_group = np.array(group)
         p = np.concatenate([v.samples.xyz for v in views])
         view = np.concatenate([np.full(len(v.samples), k) for k, v in enumerate(views)]).astype(np.int64)
         order = np.argsort(view_group[view], kind="stable")
         self.all_p, self.all_view = p[order], view[order]
+        # per sample (N, 3, 3) and (N, 3): the camera from the solved frame at the sample's instant (None: by group)
+        self._all_R: np.ndarray | None = None
+        self._all_t: np.ndarray | None = None
+        if per_sample:
+            T = np.concatenate([np.broadcast_to(np.asarray(v.c_T_a, np.float64), (len(v.samples), 4, 4))
+                                if v.sample_T is None else np.asarray(v.c_T_a, np.float64) @ v.sample_T
+                                for v in views])[order]
+            self._all_R, self._all_t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
         self.view_group = view_group
         shapes = {m.shape for m in maps}
         self.size = np.array([[m.shape[1], m.shape[0]] for m in maps], np.float64)  # W, H per view
@@ -994,10 +1028,13 @@ class _Stack:
         if keep.all():  # every sample: the arrays themselves (never written to)
             self.p, self.view, group, attr, self.flat0 = (self.all_p, self.all_view, self._all_group, self._all_attr,
                                                           self._all_flat0)
+            self.R, self.t = self._all_R, self._all_t
         else:  # (integer takes: several times faster than boolean masks over these sizes)
             i = np.flatnonzero(keep)
             self.p, self.view, group = self.all_p.take(i, 0), self.all_view.take(i), self._all_group.take(i)
             attr, self.flat0 = self._all_attr.take(i, 1), self._all_flat0.take(i)
+            self.R = None if self._all_R is None else self._all_R.take(i, 0)
+            self.t = None if self._all_t is None else self._all_t.take(i, 0)
         self.n_out = len(keep) - len(self.p)
         self.bounds = np.searchsorted(group, np.arange(len(self.c_T_a) + 1))  # group k = [bounds[k], bounds[k+1])
         self.fx, self.fy, self.cx, self.cy = attr[0], attr[1], attr[2], attr[3]
@@ -1028,6 +1065,8 @@ class _Stack:
         for k in range(len(c_T_l)):
             s = slice(self.bounds[k], self.bounds[k + 1])
             pc[s] = self.p[s] @ c_T_l[k, :3, :3].T + c_T_l[k, :3, 3]
+        if self.R is not None:  # each sample's own motion and camera, after the pose (View.sample_T)
+            pc = np.einsum("nij,nj->ni", self.R, pc) + self.t
         z = pc[:, 2]
         zs = np.maximum(z, 1e-3)
         u = self.scale * self.fx * pc[:, 0] / zs + self.cx
@@ -1106,6 +1145,8 @@ class _Stack:
         fx, fy = e.scale * self.fx[idx], e.scale * self.fy[idx]
         # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
         gp = np.stack([gu * fx / Z, gv * fy / Z, -(gu * fx * X + gv * fy * Y) / (Z * Z)], -1)  # n, 3
+        if self.R is not None:  # through each sample's own rotation first (pc = R_i · pc_group + t_i)
+            gp = np.einsum("ni,nij->nj", gp, self.R[idx])
         # d(pc)/dξ = R [-[p]x | I]: translation rows gp R, rotation rows p x (gp R)
         gl = np.empty_like(gp)
         for k, (lo, hi) in enumerate(e.lohi):

@@ -55,7 +55,7 @@ from calibbev.engine.evidence import (
     score_fixed,
     weak_directions,
 )
-from calibbev.engine.motion import deskewed_sweep
+from calibbev.engine.motion import deskewed_sweep, timed_samples
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
@@ -171,14 +171,18 @@ def samples_in_view(rig: Rig, samples: LidarEdges, lid: str, min_depth: float = 
 
 
 def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = True,
-                samples: Sequence[LidarEdges | None] | None = None, deskew: bool = True) -> list[EdgeFrame]:
+                samples: Sequence[LidarEdges | None] | None = None, deskew: bool = True,
+                per_sample: bool = True) -> list[EdgeFrame]:
     """Edge frames of ``frames``: each sweep's edge samples (``samples``, where already computed) and returns, and
     each camera's edge map (undistorted image; the pyramid's crossing edges follow the LiDAR's spin axis at the
     rig's pose; the edges that persist at the same pixels through a moving log are the ego vehicle's and are left
     out, :mod:`calibbev.engine.visibility`), with the rig's motion to each camera's capture when ``use_motion`` and
     the frame carries it. With ``use_motion`` and ``deskew``, a sweep with per-point times whose frame carries the
     rig's motion over it is first moved to its stamp through the prior extrinsic
-    (:func:`calibbev.engine.motion.deskewed_sweep`; its samples are then computed from the deskewed points)."""
+    (:func:`calibbev.engine.motion.deskewed_sweep`) for the cameras' depth test. Its edge samples are then, with
+    ``per_sample`` (the default), those of the sweep as measured, each keeping its own instant, and the solve moves
+    each through the pose being solved for (:func:`calibbev.engine.motion.timed_samples`); without, those of the
+    deskewed sweep, moved through the prior once (exact only at the prior)."""
     out = []
     base_T_lidar = rig.base_T(lid)
     images: dict[str, list[np.ndarray]] = {}
@@ -202,7 +206,9 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
                                  else None)
         known = None if samples is None else samples[k]
         sweep = deskewed_sweep(f, lid, base_T_lidar) if use_motion and deskew else None
-        if sweep is not None:  # the points at the sweep's stamp (samples computed on the skewed sweep are not used)
+        if sweep is not None and per_sample:  # edges of the sweep as measured, each sample moved in the solve
+            known = timed_samples(f, lid, known if known is not None else frame_edges(f, lid), base_T_lidar)
+        elif sweep is not None:  # edges of the points at the sweep's stamp (those of the skewed sweep are not used)
             known = lidar_edges(sweep.points, ring=sweep.ring)
         cloud = (sweep if sweep is not None else f.clouds[lid]).points[:, :3].astype(np.float32)
         out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps, cloud=cloud))
@@ -267,7 +273,15 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                     c_T_a = np.eye(4) if M is None else c_T_base @ M @ rig.base_T(cid)
                 else:
                     c_T_a = c_T_base if M is None else c_T_base @ M
-                out.append(View(c_T_a, intr.K, ef.maps[cid], samples, cid))
+                sample_T = None
+                if samples.measured is not None and samples.motion is not None:
+                    # each sample as measured, moved from its instant to the sweep's by the rig's motion after the
+                    # solved pose (alone: that motion seen from the camera, c_T_base · S · base_T_c)
+                    sample_T = samples.motion if not alone else \
+                        c_T_base @ samples.motion @ rig.base_T(cid)
+                    samples = LidarEdges(samples.measured, samples.kind, samples.method, samples.rings,
+                                         samples.origin)
+                out.append(View(c_T_a, intr.K, ef.maps[cid], samples, cid, sample_T))
                 frame_of.append(k)
     return out, frame_of
 

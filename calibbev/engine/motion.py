@@ -23,6 +23,7 @@ between them is nearly unbiased; docs/RESULTS.md, "Ego-motion and surround timin
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Callable, Sequence
 
@@ -40,6 +41,7 @@ from calibbev.data.ego_motion import (
     sweep_motion_of,
 )
 from calibbev.data.frame import Frame, LidarSweep
+from calibbev.edge_align import LidarEdges
 from calibbev.errors import BadInputError, CalibBEVError, ShapeError
 from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_inverse
 from calibbev.rig import Rig
@@ -293,6 +295,38 @@ def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray) -> LidarSwe
     frame.meta.setdefault("deskewed", {})[lid] = {"points": len(pts), "max_shift_m": round(shift, 4),
                                                   "source": source}
     return LidarSweep(pts, sweep.stamp_ns, sweep.ring, np.zeros(len(pts), np.int64))
+
+
+def timed_samples(frame: Frame, lid: str, samples: LidarEdges, base_T_lidar: np.ndarray) -> LidarEdges:
+    """``samples``, the edge samples of the frame's sweep of ``lid`` as the LiDAR measured it (a rolling sweep: each
+    return in the LiDAR's frame at its own instant), each with that instant's motion, so that the edge solve moves
+    it through the pose it solves for rather than through ``base_T_lidar`` (docs/RESULTS.md, "Rolling sweeps": a
+    prior 5° off turns a 1 m deskew by 9 cm).
+
+    The edges are found on the sweep as measured: neighbours of a ring are measured microseconds apart, so the local
+    geometry an edge is found from is the one the LiDAR saw, and no extrinsic enters it. A sample's instant ``t_i``
+    is that of its nearest return (a sample lies on a return's ray, between two neighbours of one ring). Returned:
+    ``measured`` = the samples as given, ``motion`` = ``base(t_s)_T_base(t_i)`` per sample, and ``xyz`` the samples
+    moved to the stamp through ``base_T_lidar`` (:func:`deskew`: what needs the sweep in one frame, the cameras'
+    visibility and depth test, the overlays). ``samples`` unchanged when the sweep has no per-point times or the frame
+    no motion over it."""
+    from scipy.spatial import cKDTree  # (a k-d tree over the sweep's returns: one query per sample)
+
+    t = _times_span(frame, lid)
+    got = sweep_motion_of(frame.meta, lid)
+    if t is None or got is None or not len(samples):
+        return samples
+    step, d, _ = got
+    raw = frame.clouds[lid].points
+    nearest = cKDTree(np.asarray(raw[:, :3], np.float64)).query(samples.xyz)[1]
+    ti = t[nearest]
+    M = scaled_motion(step, ti.astype(np.float64) / float(d))  # N, 4, 4: base(t_i)_T_base(t_s)
+    motion = np.zeros_like(M)  # base(t_s)_T_base(t_i) = M⁻¹
+    motion[:, :3, :3] = M[:, :3, :3].transpose(0, 2, 1)
+    motion[:, :3, 3] = -np.einsum("nji,nj->ni", M[:, :3, :3], M[:, :3, 3])
+    motion[:, 3, 3] = 1.0
+    xyz = deskew(samples.xyz, ti, base_T_lidar, step, d)
+    return dataclasses.replace(samples, xyz=xyz, measured=samples.xyz, motion=motion)
 
 
 def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True, index: np.ndarray | None = None

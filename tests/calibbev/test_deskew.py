@@ -203,6 +203,89 @@ def test_deskewed_edge_frames_fit_the_true_rig_better(tmp_path, rig):
     assert moved[False][0] > 2 * moved[True][0] or moved[False][1] > 0.05, moved
 
 
+def test_each_edge_sample_keeps_its_instant_and_moves_through_the_pose_solved_for(tmp_path, rig, rolling):
+    """timed_samples on a rolling sweep with a prior 5° / 0.25 m off: a sample that is one of the sweep's returns
+    keeps where the LiDAR measured it, its ``xyz`` is that return deskewed through the prior, and its motion after any
+    pose X puts it where deskewing through X itself puts the return (X · deskew(p; X) = motion · X · p): the solve
+    deskews through the pose it is at. A sample between two returns takes the instant of one of them."""
+    from calibbev.data.perturb import offset_pose
+    from calibbev.edge_align import LidarEdges
+    from calibbev.engine.motion import timed_samples
+
+    got = list(iter_frames(open_log(write_log(tmp_path / "inst.mcap", rig, rolling, odometry_frame="odom")), rig))
+    truth = rig.base_T("lidar_top")
+    prior = truth @ offset_pose(5.0, 0.25, np.random.default_rng(1))
+    fill_motion(got, "lidar_top", prior)
+    f = got[2]
+    raw = f.clouds["lidar_top"]
+    pts = raw.points[:, :3].astype(np.float64)
+    step, d, _ = sweep_motion_of(f.meta, "lidar_top")
+    idx = np.random.default_rng(2).choice(len(pts), 500, replace=False)
+    samples = LidarEdges(pts[idx], np.zeros(500, np.uint8))
+    out = timed_samples(f, "lidar_top", samples, prior)
+    assert out.measured.shape == (500, 3) and out.motion.shape == (500, 4, 4)
+    np.testing.assert_array_equal(out.measured, samples.xyz)
+    np.testing.assert_allclose(out.xyz, deskew(pts[idx], raw.time_ns[idx], prior, step, d), atol=1e-9)
+    for X in (truth, prior, truth @ offset_pose(3.0, 0.3, np.random.default_rng(3))):
+        want = deskew(pts[idx], raw.time_ns[idx], X, step, d) @ X[:3, :3].T + X[:3, 3]
+        Xp = out.measured @ X[:3, :3].T + X[:3, 3]
+        moved = np.einsum("nij,nj->ni", out.motion[:, :3, :3], Xp) + out.motion[:, :3, 3]
+        np.testing.assert_allclose(moved, want, atol=1e-6)
+    # the prior's deskew seen from a pose 5° away is off by centimetres at these ranges: what moving per sample fixes
+    wrong = out.xyz @ truth[:3, :3].T + truth[:3, 3]
+    right = deskew(pts[idx], raw.time_ns[idx], truth, step, d) @ truth[:3, :3].T + truth[:3, 3]
+    assert np.percentile(np.linalg.norm(wrong - right, axis=1), 90) > 0.02
+    # halfway between a return and its nearest neighbour (a sample between two returns): the instant of one of the two
+    pair = cKDTree(pts).query(pts[idx], k=2)[1][:, 1]
+    mid = timed_samples(f, "lidar_top", LidarEdges(0.5 * (pts[idx] + pts[pair]), np.zeros(500, np.uint8)), prior)
+
+    def stamp_shift(t):  # the translation of base(t_s)_T_base(t_i) for returns at times t
+        M = scaled_motion(step, t.astype(np.float64) / d)
+        return -np.einsum("nji,nj->ni", M[:, :3, :3], M[:, :3, 3])
+
+    gap = np.minimum(np.linalg.norm(mid.motion[:, :3, 3] - stamp_shift(raw.time_ns[idx]), axis=1),
+                     np.linalg.norm(mid.motion[:, :3, 3] - stamp_shift(raw.time_ns[pair]), axis=1))
+    assert gap.max() < 1e-9
+    # nothing to time: a sweep without times, a frame without the motion over it, no samples
+    assert timed_samples(f, "lidar_top", samples.subset(np.zeros(500, bool)), prior).measured is None
+    bare = got[0]
+    bare.meta.pop(SWEEP_MOTION_KEY, None)
+    assert timed_samples(bare, "lidar_top", samples, prior) is samples
+    plain = got[1]
+    plain.clouds["lidar_top"] = LidarSweep(plain.clouds["lidar_top"].points, plain.timestamp_ns)
+    assert timed_samples(plain, "lidar_top", samples, prior) is samples
+
+
+def test_edge_frames_from_a_prior_5_degrees_off_fit_the_true_rig_as_well_as_from_the_true_rig(tmp_path, rig):
+    """Edge frames of a rolling, azimuth-triggered log with odometry, built through a prior 5° / 0.25 m off: with the
+    edges of the sweep as measured, each sample moved through the pose solved for (per_sample, the default), the
+    solution started at the true rig lands where it does when the frames are built through the true rig (the prior
+    enters only the cameras' visibility test); with the samples of the sweep deskewed through the prior it walks off
+    several times farther."""
+    from calibbev.data.perturb import offset_pose
+    from calibbev.edge_align import EdgeProblem
+    from calibbev.engine.edges import _views, edge_frames
+
+    cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=True, speed_mps=(10.0, 12.0))
+    path = write_log(tmp_path / "p.mcap", rig, simulate(rig, 4, 21, cfg), odometry_frame="odom")
+    truth = rig.base_T("lidar_top")
+    prior_rig = rig.with_sensor_pose("lidar_top", truth @ offset_pose(5.0, 0.25, np.random.default_rng(4)), "prior")
+    moved = {}
+    for name, built_on, per_sample in (("true rig", rig, True), ("per sample", prior_rig, True),
+                                       ("through the prior", prior_rig, False)):
+        frames = list(iter_frames(open_log(path), rig))
+        fill_motion(frames, "lidar_top", built_on.base_T("lidar_top"))
+        efs = edge_frames(built_on, frames, "lidar_top", per_sample=per_sample)
+        assert all((ef.samples.motion is not None) == per_sample for ef in efs)
+        views, _ = _views(rig, efs, [c.id for c in rig.cameras], truth)
+        assert all((v.sample_T is not None) == per_sample for v in views)
+        sol = EdgeProblem(views).solve(truth).a_T_lidar
+        moved[name] = (g.rotation_geodesic_deg(sol, truth), float(np.linalg.norm(sol[:3, 3] - truth[:3, 3])))
+    assert moved["per sample"][0] < 0.1 and moved["per sample"][1] < 0.015, moved
+    assert abs(moved["per sample"][1] - moved["true rig"][1]) < 0.003, moved
+    assert moved["through the prior"][1] > 3 * moved["per sample"][1], moved
+
+
 @pytest.mark.slow
 def test_the_engine_reports_deskewing_a_short_rolling_log(tmp_path, rig, tiny_checkpoint):
     """calibrate() on a short rolling log with odometry: every edge frame is deskewed (the ego-motion line says so),

@@ -24,7 +24,7 @@ from calibbev.edge_align import (
     lidar_edges,
     ring_order,
 )
-from calibbev.errors import BadInputError
+from calibbev.errors import BadInputError, ShapeError
 from calibbev.rig import Rig
 from calibbev.sim.simulate import simulate
 
@@ -178,18 +178,14 @@ def test_edge_map_is_the_distance_to_the_nearest_edge():
     np.testing.assert_allclose(D[32, 10:30], np.abs(np.arange(10, 30) - edge_col), atol=1.0)
 
 
-def test_jacobian_matches_finite_differences():
-    rng = np.random.default_rng(2)
-    img = np.zeros((120, 160, 3), np.uint8)
-    for _ in range(6):
-        x, y = rng.integers(0, 140), rng.integers(0, 100)
-        img[y:y + 20, x:x + 30] = rng.integers(60, 255)
-    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
-    pts = np.c_[rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)]
-    view = View(g.make_se3(g.euler_zyx_to_matrix(np.radians([2.0, -1.0, 0.5])), np.array([0.1, 0.0, -0.2])), K,
-                edge_map(img), LidarEdges(pts, np.zeros(len(pts), np.uint8)))
-    st = _Stack([view])
-    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([1.0, 0.5, -0.5])), np.array([0.05, -0.02, 0.1]))
+def _motions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` random rigid motions (N, 4, 4): up to 3° and 0.6 m, the size of a rolling sweep's motion."""
+    return np.stack([g.make_se3(g.euler_zyx_to_matrix(np.radians(rng.uniform(-3, 3, 3))), rng.uniform(-0.6, 0.6, 3))
+                     for _ in range(n)])
+
+
+def _finite_difference_agreement(st: _Stack, T: np.ndarray) -> float:
+    """The share of in-view samples whose (N, 7) Jacobian agrees with central differences of the distances."""
     _, d, inside, J = st.evaluate(T, 4.0, 0.5, True)
     assert J is not None and inside.sum() > 300
     h = 1e-7
@@ -210,8 +206,62 @@ def test_jacobian_matches_finite_differences():
             fd[:, k] = (dp - dm) / (2 * h)
     ok = inside & np.all(np.isfinite(fd), axis=1)
     # the interpolant is smooth inside a pixel cell: agreement everywhere but at the rare cell-boundary crossings
-    close = np.all(np.abs(fd[ok] - J[ok]) <= 1e-4 * (1 + np.abs(J[ok])), axis=1)
-    assert close.mean() > 0.97
+    return float(np.all(np.abs(fd[ok] - J[ok]) <= 1e-4 * (1 + np.abs(J[ok])), axis=1).mean())
+
+
+def test_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    img = np.zeros((120, 160, 3), np.uint8)
+    for _ in range(6):
+        x, y = rng.integers(0, 140), rng.integers(0, 100)
+        img[y:y + 20, x:x + 30] = rng.integers(60, 255)
+    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    pts = np.c_[rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)]
+    c_T_a = g.make_se3(g.euler_zyx_to_matrix(np.radians([2.0, -1.0, 0.5])), np.array([0.1, 0.0, -0.2]))
+    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([1.0, 0.5, -0.5])), np.array([0.05, -0.02, 0.1]))
+    samples = LidarEdges(pts, np.zeros(len(pts), np.uint8))
+    assert _finite_difference_agreement(_Stack([View(c_T_a, K, edge_map(img), samples)]), T) > 0.97
+    # every sample with its own motion after the pose (View.sample_T): the chain rule through it
+    moving = View(c_T_a, K, edge_map(img), samples, sample_T=_motions(rng, len(pts)))
+    assert _finite_difference_agreement(_Stack([moving]), T) > 0.97
+
+
+def test_a_motion_per_sample_projects_as_that_motion_in_the_views_pose():
+    """A view whose samples each carry a motion (``sample_T``, applied after the solved pose) costs, sample for
+    sample, what views of the same samples with that motion folded into ``c_T_a`` cost, next to a view without one;
+    the solve and the per-view costs see the same; a ``sample_T`` of the wrong shape is refused."""
+    rng = np.random.default_rng(5)
+    base = _blocks_view(3)
+    n = len(base.samples)
+    S = _motions(rng, 4)
+    which = rng.integers(0, 4, n)  # four groups of samples, one motion each
+    moving = View(base.c_T_a, base.K, base.edges, base.samples, "moving", sample_T=S[which])
+    folded = [View(base.c_T_a @ S[k], base.K, base.edges, base.samples.subset(which == k), "moving")
+              for k in range(4)]
+    still = _blocks_view(4)
+    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([0.8, -0.4, 0.3])), np.array([0.04, 0.02, -0.05]))
+    got = _Stack([still, moving]).evaluate(T, 4.0, 0.5, False)
+    want_still = _Stack([still]).evaluate(T, 4.0, 0.5, False)
+    want = [_Stack([v]).evaluate(T, 4.0, 0.5, False) for v in folded]
+    for k in range(3):  # rho, d, inside
+        moved = np.empty(n, got[k].dtype)
+        for grp in range(4):
+            moved[which == grp] = want[grp][k]
+        np.testing.assert_allclose(got[k], np.concatenate([want_still[k], moved]), atol=1e-9)
+    costs, counts = EdgeProblem([still, moving]).view_costs(T, T)
+    folded_costs, folded_counts = EdgeProblem([still, *folded]).view_costs(T, T)
+    assert counts[1] == folded_counts[1:].sum() and counts[0] == folded_counts[0]
+    assert costs[1] == pytest.approx(np.sum(folded_costs[1:] * folded_counts[1:]) / folded_counts[1:].sum())
+    a = EdgeProblem([still, moving]).solve(T, AlignConfig(taus_px=(8.0, 4.0), iterations=8)).a_T_lidar
+    b = EdgeProblem([still, *folded]).solve(T, AlignConfig(taus_px=(8.0, 4.0), iterations=8)).a_T_lidar
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    with pytest.raises(ShapeError, match="one per sample"):
+        View(base.c_T_a, base.K, base.edges, base.samples, sample_T=S)
+    # a subset keeps each sample's measured position and motion with it
+    e = LidarEdges(base.samples.xyz, base.samples.kind, measured=base.samples.xyz + 1.0, motion=S[which])
+    sub = e.subset(which == 2)
+    np.testing.assert_array_equal(sub.measured, base.samples.xyz[which == 2] + 1.0)
+    np.testing.assert_array_equal(sub.motion, S[which][which == 2])
 
 
 @pytest.fixture(scope="module")
