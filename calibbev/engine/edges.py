@@ -19,6 +19,7 @@ camera's own estimate (docs/RESULTS.md, "Decision by evidence").
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ from typing import Literal
 import numpy as np
 
 from calibbev.aggregate import residuals
-from calibbev.data.ego_motion import motion_of
+from calibbev.data.ego_motion import MOTION_SOURCE_KEY, motion_of, sweep_motion_of
 from calibbev.data.frame import Frame
 from calibbev.data.preprocess import undistort
 from calibbev.edge_align import (
@@ -55,7 +56,7 @@ from calibbev.engine.evidence import (
     score_fixed,
     weak_directions,
 )
-from calibbev.engine.motion import deskewed_sweep, timed_samples
+from calibbev.engine.motion import deskewed_sweep, own_registration, scaled_motion, timed_samples
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
@@ -108,8 +109,11 @@ class EdgeFrame:
     samples: LidarEdges
     maps: dict[str, EdgeMap]  # camera id -> its image's edge map (undistorted image, so the rig's K applies)
     # camera id -> base(t_c)_T_base(t_s), the rig's motion from the sweep to the camera's capture (odometry,
-    # calibbev.data.ego_motion); cameras without it are taken as captured at the sweep
+    # calibbev.data.ego_motion); cameras without it are taken as captured at the sweep. With motion_frame "lidar":
+    # lidar(t_c)_T_lidar(t_s), the motion in the LiDAR's own frame (registered from its own sweeps), which acts before
+    # the LiDAR's pose, and the samples' xyz are then exact at the sweep's stamp
     motion: dict[str, np.ndarray] = field(default_factory=dict)
+    motion_frame: Literal["base", "lidar"] = "base"
     # the sweep's returns (P, 3) float32, for the cameras' depth buffers (None: no occlusion test)
     cloud: np.ndarray | None = None
     # camera id -> per sample: visible to that camera at the rig's pose (not hidden, not in the near field); filled by
@@ -205,15 +209,30 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
             maps[cid] = edge_map(im, intr.K, axis, ignore=mask if mask is not None and mask.shape == im.shape[:2]
                                  else None)
         known = None if samples is None else samples[k]
-        sweep = deskewed_sweep(f, lid, base_T_lidar) if use_motion and deskew else None
+        # the motion registered from this LiDAR's own sweeps is known in its frame: exact for any pose
+        own = own_registration(f, lid) if use_motion and per_sample else None
+        over_sweep = own is not None and (sm := sweep_motion_of(f.meta, lid)) is not None and sm[2] == "registration"
+        L, over = (np.eye(4), own) if over_sweep else (base_T_lidar, None)
+        sweep = deskewed_sweep(f, lid, L, over) if use_motion and deskew else None
         if sweep is not None and per_sample:  # edges of the sweep as measured, each sample moved in the solve
-            known = timed_samples(f, lid, known if known is not None else frame_edges(f, lid), base_T_lidar)
+            known = timed_samples(f, lid, known if known is not None else frame_edges(f, lid), L, over)
+            if over_sweep:  # deskewed in the LiDAR's own frame: exact, nothing left to move per sample
+                known = dataclasses.replace(known, measured=None, motion=None)
         elif sweep is not None:  # edges of the points at the sweep's stamp (those of the skewed sweep are not used)
             known = lidar_edges(sweep.points, ring=sweep.ring)
         cloud = (sweep if sweep is not None else f.clouds[lid]).points[:, :3].astype(np.float32)
         out.append(EdgeFrame(known if known is not None else frame_edges(f, lid), maps, cloud=cloud))
-        if use_motion:
-            out[-1].motion = {c: m for c in maps if (m := motion_of(f.meta, c, lid)) is not None}
+        if not use_motion:
+            continue
+        moved = {c: m for c in maps if (m := motion_of(f.meta, c, lid)) is not None}
+        if own is not None and (f.meta or {}).get(MOTION_SOURCE_KEY) == "registration" and \
+                out[-1].samples.motion is None:  # (no sample left to move in the rig's frame)
+            # the cameras' motion in the LiDAR's frame, from the same registration
+            t_l = int(f.clouds[lid].stamp_ns)
+            out[-1].motion = {c: scaled_motion(own[0], (f.images[c].stamp_ns - t_l) / own[1]) for c in moved}
+            out[-1].motion_frame = "lidar"
+        else:
+            out[-1].motion = moved
     return out
 
 
@@ -269,6 +288,10 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                 samples = ef.samples.subset(keep)
                 c_T_base = se3_inverse(rig.base_T(cid))
                 M = ef.motion.get(cid)  # points from the sweep's instant to the camera's (ego-motion)
+                if ef.motion_frame == "lidar":  # in the LiDAR's frame, before its pose: the samples themselves move
+                    xyz = samples.xyz if M is None else samples.xyz @ M[:3, :3].T + M[:3, 3]
+                    samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
+                    M = None
                 if alone:  # c_T_base M base_T_lidar = (c_T_base M base_T_c) c_T_lidar
                     c_T_a = np.eye(4) if M is None else c_T_base @ M @ rig.base_T(cid)
                 else:

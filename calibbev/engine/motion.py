@@ -167,6 +167,29 @@ def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> np.ndar
     return lp_T_lc
 
 
+def own_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
+    """``(lidar(t_p)_T_lidar(t_l), t_p - t_l)``: the step of LiDAR ``lid`` to its previous sweep, when the frame's
+    motion (the cameras', or the motion over the sweep) was derived from registering ``lid``'s own sweeps; None
+    otherwise (odometry, no motion, or another LiDAR's registration).
+
+    The motion is then known in the LiDAR's own frame, free of any extrinsic: at constant velocity, camera ``c`` sees
+    the sweep's points moved by ``lidar(t_c)_T_lidar(t_l) = scaled_motion(step, (t_c - t_l) / d)`` *before* the
+    LiDAR's pose, ``c_T_base · base_T_lidar · lidar(t_c)_T_lidar(t_l) · p``, exact for any ``base_T_lidar``; the rig's
+    motion the registration gives in ``meta`` goes through the prior (``base_T_lidar · step · lidar_T_base``), which
+    5° off turns a 1 m step by 9 cm."""
+    meta = frame.meta or {}
+    kept = meta.get(REGISTRATION_KEY)
+    sweep = sweep_motion_of(meta, lid)
+    derived = meta.get(MOTION_SOURCE_KEY) == "registration" or (sweep is not None and sweep[2] == "registration")
+    if not derived or kept is None or kept.get("lidar") != lid or kept.get("lidar_T") is None \
+            or lid not in frame.clouds:
+        return None
+    span = int(frame.clouds[lid].stamp_ns) - int(kept["previous_ns"])
+    if span <= 0:
+        return None
+    return np.asarray(kept["lidar_T"], np.float64), -span
+
+
 def _lidar_stamp(frame: Frame, lid: str) -> int:
     c = frame.clouds.get(lid)
     return int(c.stamp_ns) if c is not None else int(frame.timestamp_ns)
@@ -280,15 +303,17 @@ def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mod
     return used
 
 
-def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray) -> LidarSweep | None:
+def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray, over: tuple[np.ndarray, int] | None = None
+                   ) -> LidarSweep | None:
     """The frame's sweep of ``lid`` moved to its stamp (:func:`deskew`), when it has per-point times and the frame
-    the rig's motion over it (``meta["sweep_motion"]``); None otherwise. Records ``meta["deskewed"][lid]``: the
-    points moved, the largest move (m) and the motion's source."""
+    the rig's motion over it (``meta["sweep_motion"]``; ``over``: this ``(step, d)`` instead, see
+    :func:`timed_samples`); None otherwise. Records ``meta["deskewed"][lid]``: the points moved, the largest move (m)
+    and the motion's source."""
     t = _times_span(frame, lid)
     got = sweep_motion_of(frame.meta, lid)
     if t is None or got is None:
         return None
-    step, d, source = got
+    step, d, source = got if over is None else (*over, got[2])
     sweep = frame.clouds[lid]
     pts = deskew(sweep.points, t, base_T_lidar, step, d)
     shift = float(np.linalg.norm(pts[:, :3] - sweep.points[:, :3], axis=1).max()) if len(pts) else 0.0
@@ -297,7 +322,8 @@ def deskewed_sweep(frame: Frame, lid: str, base_T_lidar: np.ndarray) -> LidarSwe
     return LidarSweep(pts, sweep.stamp_ns, sweep.ring, np.zeros(len(pts), np.int64))
 
 
-def timed_samples(frame: Frame, lid: str, samples: LidarEdges, base_T_lidar: np.ndarray) -> LidarEdges:
+def timed_samples(frame: Frame, lid: str, samples: LidarEdges, base_T_lidar: np.ndarray,
+                  over: tuple[np.ndarray, int] | None = None) -> LidarEdges:
     """``samples``, the edge samples of the frame's sweep of ``lid`` as the LiDAR measured it (a rolling sweep: each
     return in the LiDAR's frame at its own instant), each with that instant's motion, so that the edge solve moves
     it through the pose it solves for rather than through ``base_T_lidar`` (docs/RESULTS.md, "Rolling sweeps": a
@@ -309,11 +335,14 @@ def timed_samples(frame: Frame, lid: str, samples: LidarEdges, base_T_lidar: np.
     ``measured`` = the samples as given, ``motion`` = ``base(t_s)_T_base(t_i)`` per sample, and ``xyz`` the samples
     moved to the stamp through ``base_T_lidar`` (:func:`deskew`: what needs the sweep in one frame, the cameras'
     visibility and depth test, the overlays). ``samples`` unchanged when the sweep has no per-point times or the frame
-    no motion over it."""
+    no motion over it.
+
+    ``over``: the motion over the sweep ``(step, d)`` to use instead of the frame's, e.g. the LiDAR's own
+    (:func:`own_registration`) with ``base_T_lidar = I``: every frame is then the LiDAR's, and ``xyz`` is exact."""
     from scipy.spatial import cKDTree  # (a k-d tree over the sweep's returns: one query per sample)
 
     t = _times_span(frame, lid)
-    got = sweep_motion_of(frame.meta, lid)
+    got = sweep_motion_of(frame.meta, lid) if over is None else (*over, "")
     if t is None or got is None or not len(samples):
         return samples
     step, d, _ = got

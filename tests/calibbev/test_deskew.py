@@ -286,6 +286,57 @@ def test_edge_frames_from_a_prior_5_degrees_off_fit_the_true_rig_as_well_as_from
     assert moved["through the prior"][1] > 3 * moved["per sample"][1], moved
 
 
+def test_motion_registered_from_the_lidars_own_sweeps_moves_the_samples_in_its_frame(tmp_path, rig, rolling):
+    """Without odometry the motion comes from registering the LiDAR's own sweeps: known in the LiDAR's frame, it is
+    applied before the pose, so the edge frames are the same whatever prior they are built through (the samples
+    deskewed in the LiDAR's frame, each camera's motion lidar(t_c)_T_lidar(t_s)); composed with the true pose it is
+    the rig's motion derived through the true extrinsic (frame_motion), which the prior's differs from by
+    centimetres."""
+    from calibbev.data.perturb import offset_pose
+    from calibbev.engine.edges import edge_frames
+    from calibbev.engine.motion import frame_motion
+
+    truth = rig.base_T("lidar_top")
+    prior_rig = rig.with_sensor_pose("lidar_top", truth @ offset_pose(5.0, 0.25, np.random.default_rng(6)), "prior")
+    path = write_log(tmp_path / "own.mcap", rig, rolling)  # no /tf
+    built = {}
+    for name, r in (("truth", rig), ("prior", prior_rig)):
+        frames = list(iter_frames(open_log(path), rig))
+        fill_motion(frames, "lidar_top", r.base_T("lidar_top"))
+        built[name] = (frames, edge_frames(r, frames, "lidar_top"))
+    frames, efs = built["prior"]
+    assert [ef.motion_frame for ef in efs] == ["base", "lidar", "lidar", "lidar"]  # the first: no sweep before it
+    for k in (1, 2, 3):
+        a, b = built["truth"][1][k], efs[k]
+        np.testing.assert_allclose(a.samples.xyz, b.samples.xyz, atol=1e-9)
+        assert a.samples.motion is None and b.samples.motion is None  # exact at the stamp: nothing per sample
+        assert a.motion.keys() == b.motion.keys() == set(frames[k].images)
+        through_truth, _ = frame_motion(frames[k], "lidar_top", truth)
+        through_prior, _ = frame_motion(frames[k], "lidar_top", prior_rig.base_T("lidar_top"))
+        worst = 0.0
+        for c, A in b.motion.items():
+            np.testing.assert_allclose(A, a.motion[c], atol=1e-12)
+            # c_T_base · X · lidar(t_c)_T_lidar(t_s) = c_T_base · base(t_c)_T_base(t_s) [through X] · X
+            np.testing.assert_allclose(truth @ A, through_truth[c] @ truth, atol=2e-4)
+            worst = max(worst, float(np.linalg.norm((through_prior[c] @ truth - truth @ A)[:3, 3])))
+        assert worst > 0.01  # what the rig's motion through a 5° prior is off by, for the camera farthest in time
+    # the views the solve sees: the samples moved in the LiDAR's frame, the camera's rig pose alone
+    from calibbev.engine.edges import _views
+
+    views, frame_of = _views(rig, efs, [c.id for c in rig.cameras], truth)
+    for v, k in zip(views, frame_of, strict=True):
+        if k == 0:
+            continue
+        np.testing.assert_allclose(v.c_T_a, se3_inverse(rig.base_T(v.camera_id)), atol=1e-12)
+        seen = efs[k].visible[v.camera_id]
+        A = efs[k].motion[v.camera_id]
+        np.testing.assert_allclose(v.samples.xyz, efs[k].samples.xyz[seen] @ A[:3, :3].T + A[:3, 3], atol=1e-9)
+    # without per-sample motion the old path: the rig's motion through the prior
+    frames = list(iter_frames(open_log(path), rig))
+    fill_motion(frames, "lidar_top", prior_rig.base_T("lidar_top"))
+    assert {ef.motion_frame for ef in edge_frames(prior_rig, frames, "lidar_top", per_sample=False)} == {"base"}
+
+
 @pytest.mark.slow
 def test_the_engine_reports_deskewing_a_short_rolling_log(tmp_path, rig, tiny_checkpoint):
     """calibrate() on a short rolling log with odometry: every edge frame is deskewed (the ego-motion line says so),
