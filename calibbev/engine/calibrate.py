@@ -214,6 +214,13 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
                 contours[i] = frame_edges(inputs[i].frame, lid)
         cams = [camera_diagnostics(run.lm, run.rig, inputs, diag_idx, net.features, c.id, lid, pose, own.get(c.id),
                                    run.opts, outcome.cameras.get(c.id), contours) for c in run.rig.cameras]
+        # a camera whose every edge-frame view was left out for want of its motion has no evidence either way
+        used = {c for ef in edges for c in ef.maps}
+        for c in cams:
+            if c.camera_id not in used and any(c.camera_id in ef.unmoved for ef in edges):
+                c.status, c.message = "insufficient_data", (
+                    "every image of this camera was captured away from the sweep's instant with the rig's motion "
+                    "unknown (no odometry, no usable registration): it cannot be checked")
         flag_relative(cams, run.opts)
     artifacts = _overlays(run, inputs[diag_idx[len(diag_idx) // 2]].frame, lid, prior, pose, cams)
     uncertainty = outcome.uncertainty or agg.uncertainty
@@ -328,6 +335,11 @@ def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid
             warnings.append(line)
         frames = edge_frames(run.rig, chosen, lid, use_motion=opts.ego_motion != "off",
                              samples=[known.get(i) for i in idx], deskew=opts.deskew)
+        if unmoved := sum(len(ef.unmoved) for ef in frames):
+            total = unmoved + sum(len(ef.maps) for ef in frames)
+            warnings.append(f"ego-motion unknown for {unmoved} of {total} edge-frame views (cameras that fire away "
+                            "from the sweep's instant, in frames without odometry or a usable registration): left "
+                            "out of the edge alignment and the evidence; odometry in the log (/tf) would let them in")
     by_frame = {id(x.frame): k for k, x in enumerate(inputs)}
     contours = {by_frame[id(f)]: ef.samples for f, ef in zip(chosen, frames, strict=True) if id(f) in by_frame}
     n_samples = sum(len(ef.samples) for ef in frames)

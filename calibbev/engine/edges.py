@@ -56,7 +56,7 @@ from calibbev.engine.evidence import (
     score_fixed,
     weak_directions,
 )
-from calibbev.engine.motion import deskewed_sweep, own_registration, scaled_motion, timed_samples
+from calibbev.engine.motion import AT_SWEEP_NS, deskewed_sweep, own_registration, scaled_motion, timed_samples
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
@@ -119,6 +119,8 @@ class EdgeFrame:
     # camera id -> per sample: visible to that camera at the rig's pose (not hidden, not in the near field); filled by
     # _views on first use
     visible: dict[str, np.ndarray] = field(default_factory=dict)
+    # cameras of the frame left out: captured away from the sweep's instant with no motion known (edge_frames)
+    unmoved: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -225,10 +227,16 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
         if not use_motion:
             continue
         moved = {c: m for c in maps if (m := motion_of(f.meta, c, lid)) is not None}
+        # a camera that fired away from the sweep with no motion known (no odometry, no usable registration) is left
+        # out: at speed its view is off by an unknown amount that every such frame shares, a bias the held-out
+        # evidence cannot see (docs/RESULTS.md, "Ego-motion and surround timing")
+        t_l = int(f.clouds[lid].stamp_ns)
+        out[-1].unmoved = [c for c in maps if c not in moved and abs(f.images[c].stamp_ns - t_l) > AT_SWEEP_NS]
+        for c in out[-1].unmoved:
+            del maps[c]
         if own is not None and (f.meta or {}).get(MOTION_SOURCE_KEY) == "registration" and \
                 out[-1].samples.motion is None:  # (no sample left to move in the rig's frame)
             # the cameras' motion in the LiDAR's frame, from the same registration
-            t_l = int(f.clouds[lid].stamp_ns)
             out[-1].motion = {c: scaled_motion(own[0], (f.images[c].stamp_ns - t_l) / own[1]) for c in moved}
             out[-1].motion_frame = "lidar"
         else:

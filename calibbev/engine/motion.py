@@ -8,7 +8,7 @@ extrinsic that is the rig's step ``base(t_p)_T_base(t_s)`` (a prior off by a few
 much: a few centimetres); at constant velocity over the step, the motion to a camera that fired ``dt`` from the
 sweep is the step's screw scaled by ``-dt / (t_s - t_p)``.
 
-Frames whose cameras all fire within ``_AT_SWEEP_NS`` of the sweep need none. A registration that does not converge,
+Frames whose cameras all fire within ``AT_SWEEP_NS`` of the sweep need none. A registration that does not converge,
 or moves more than a vehicle can (``_MAX_SPEED_MPS``, ``_MAX_YAW_RATE``), gives no motion for that frame. Which
 source was used is counted per frame and reported in the result's warnings.
 
@@ -47,25 +47,52 @@ from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_in
 from calibbev.rig import Rig
 
 REGISTRATION_KEY = "registration"  # Frame.meta: the reference LiDAR's sweep registered to its previous one
-_AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
+AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
 _MAX_SPEED_MPS = 60.0
 _MAX_YAW_RATE = 2.0  # rad/s
 _VOXEL_M = 0.3  # GICP downsampling
+_AMBIGUITY_START_M = 0.5  # register_sweeps: the two extra starts along the least constrained direction ...
+_AMBIGUITY_TOL_M = 0.05  # ... must end this close to the first solution
 
 
-def register_sweeps(previous: np.ndarray, current: np.ndarray) -> np.ndarray | None:
-    """``prev_T_cur`` (4x4) aligning ``current (P, >=3)`` onto ``previous (Q, >=3)`` by GICP, or None when it does
-    not converge."""
+def register_sweeps(previous: np.ndarray, current: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """``(prev_T_cur (4x4), "ok")`` aligning ``current (P, >=3)`` onto ``previous (Q, >=3)`` by GICP, or ``(None,
+    reason)``: ``registration_failed`` when it does not converge, ``registration_degenerate`` when the scene does
+    not pin the translation down (a tunnel, a corridor of walls, an open road).
+
+    The degeneracy test starts GICP again from the solution moved ±``_AMBIGUITY_START_M`` along the direction its
+    Hessian constrains least (translation, the rotation marginalised out) and calls the solution ambiguous when
+    either start ends more than ``_AMBIGUITY_TOL_M`` away. The Hessian alone cannot tell: on a simulated street of
+    uniform walls GICP stops 0.6 m short of the true 0.7-1 m step with a curvature as high as on a good street, but
+    its two extra starts end 1.2-1.3 m apart; on good streets and the KITTI raw sequence they end within 2 mm
+    (docs/RESULTS.md, "Ego-motion and surround timing")."""
     import small_gicp
 
     a = np.ascontiguousarray(previous[:, :3], np.float64)
     b = np.ascontiguousarray(current[:, :3], np.float64)
     if len(a) < 100 or len(b) < 100:
-        return None
-    r = small_gicp.align(a, b, registration_type="GICP", downsampling_resolution=_VOXEL_M, num_threads=2)
+        return None, "registration_failed"
+    # (downsampled and with their covariances once, for the three starts)
+    ta, tree = small_gicp.preprocess_points(a, downsampling_resolution=_VOXEL_M, num_threads=2)
+    tb, _ = small_gicp.preprocess_points(b, downsampling_resolution=_VOXEL_M, num_threads=2)
+    r = small_gicp.align(ta, tb, tree, registration_type="GICP", num_threads=2)
     if not r.converged:
-        return None
-    return np.asarray(r.T_target_source, np.float64)
+        return None, "registration_failed"
+    T = np.asarray(r.T_target_source, np.float64)
+    H = np.asarray(r.H, np.float64)  # 6x6, rotation then translation
+    try:
+        S = H[3:, 3:] - H[3:, :3] @ np.linalg.solve(H[:3, :3], H[:3, 3:])
+    except np.linalg.LinAlgError:
+        return None, "registration_degenerate"
+    weakest = np.linalg.eigh(S)[1][:, 0]
+    for sign in (-1.0, 1.0):
+        start = T.copy()
+        start[:3, 3] += sign * _AMBIGUITY_START_M * weakest
+        again = small_gicp.align(ta, tb, tree, init_T_target_source=start, registration_type="GICP", num_threads=2)
+        if not again.converged or \
+                np.linalg.norm(np.asarray(again.T_target_source)[:3, 3] - T[:3, 3]) > _AMBIGUITY_TOL_M:
+            return None, "registration_degenerate"
+    return T, "ok"
 
 
 def scaled_motion(step: np.ndarray, fraction: float | np.ndarray) -> np.ndarray:
@@ -105,10 +132,10 @@ _deskew = deskew  # for functions whose ``deskew`` argument is the switch
 
 
 def _times_span(frame: Frame, lid: str) -> np.ndarray | None:
-    """The sweep's per-point times when they spread over more than ``_AT_SWEEP_NS`` (a sweep worth deskewing)."""
+    """The sweep's per-point times when they spread over more than ``AT_SWEEP_NS`` (a sweep worth deskewing)."""
     c = frame.clouds.get(lid)
     t = None if c is None else c.time_ns
-    if t is None or not t.size or int(t.max()) - int(t.min()) <= _AT_SWEEP_NS:
+    if t is None or not t.size or int(t.max()) - int(t.min()) <= AT_SWEEP_NS:
         return None
     return t
 
@@ -142,9 +169,9 @@ class _Registration:
             base_T_ref = self.base_T(ref)
         except CalibBEVError:  # the rig does not have the reader's reference LiDAR
             return "no_previous_sweep"
-        lp_T_lc = _registered(frame, ref, prev)
+        lp_T_lc, why = _registered(frame, ref, prev)
         if lp_T_lc is None:
-            return "registration_failed"
+            return why
         step = base_T_ref @ lp_T_lc @ se3_inverse(base_T_ref)  # base(t_p)_T_base(t_ref)
         dt_s = span * 1e-9
         yaw = float(np.linalg.norm(matrix_to_axis_angle(step[:3, :3])))
@@ -153,18 +180,23 @@ class _Registration:
         return step, -span
 
 
-def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> np.ndarray | None:
-    """``lidar(t_p)_T_lidar(t_s)`` of the reference LiDAR ``ref``, its sweep registered to the previous one once per
-    frame: the result (or that it failed) is kept in ``meta["registration"]``, so that every LiDAR of the rig, every
-    stage and every later call reuse it. It does not depend on any extrinsic (the prior enters only when it is turned
-    into the rig's step), so a kept one is valid for any prior."""
+def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> tuple[np.ndarray | None, str]:
+    """``(lidar(t_p)_T_lidar(t_s), "ok")`` of the reference LiDAR ``ref``, its sweep registered to the previous one
+    once per frame, or ``(None, why)`` (:func:`register_sweeps`): the result (or why there is none) is kept in
+    ``meta["registration"]``, so that every LiDAR of the rig, every stage and every later call reuse it. It does not
+    depend on any extrinsic (the prior enters only when it is turned into the rig's step), so a kept one is valid
+    for any prior."""
     kept = frame.meta.get(REGISTRATION_KEY)
     if kept is not None and kept.get("lidar") == ref and kept.get("previous_ns") == int(prev.stamp_ns):
-        return None if kept.get("lidar_T") is None else np.asarray(kept["lidar_T"], np.float64)
-    lp_T_lc = register_sweeps(prev.points, frame.clouds[ref].points)
+        if kept.get("lidar_T") is None:
+            return None, str(kept.get("failure", "registration_failed"))
+        return np.asarray(kept["lidar_T"], np.float64), "ok"
+    lp_T_lc, why = register_sweeps(prev.points, frame.clouds[ref].points)
     frame.meta[REGISTRATION_KEY] = {"lidar": ref, "previous_ns": int(prev.stamp_ns),
                                     "lidar_T": None if lp_T_lc is None else lp_T_lc.tolist()}
-    return lp_T_lc
+    if lp_T_lc is None:
+        frame.meta[REGISTRATION_KEY]["failure"] = why
+    return lp_T_lc, why
 
 
 def own_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
@@ -199,7 +231,7 @@ def _camera_motion(frame: Frame, lid: str, reg: _Registration | None) -> tuple[d
     """``({camera: base(t_c)_T_base(t_s)}, source)``: the motion from the frame's sweep instant ``t_s``; the motion
     from LiDAR ``lid``'s sweep adds ``meta["lidar_motion"][lid]`` (:func:`calibbev.data.ego_motion.motion_of`)."""
     t_l = _lidar_stamp(frame, lid)
-    if all(abs(im.stamp_ns - t_l) <= _AT_SWEEP_NS for im in frame.images.values()):
+    if all(abs(im.stamp_ns - t_l) <= AT_SWEEP_NS for im in frame.images.values()):
         return {}, "at_sweep"
     # the reader's odometry; motion an earlier registration put in meta went through that call's prior: derived again
     if (frame.meta or {}).get(MOTION_SOURCE_KEY) == "registration":
@@ -222,15 +254,16 @@ def _camera_motion(frame: Frame, lid: str, reg: _Registration | None) -> tuple[d
 def _lidar_motion(frame: Frame, step: np.ndarray, d: int) -> dict[str, list]:
     """``{lidar: base(t_l)_T_base(t_s)}`` at constant velocity for the LiDARs stamped away from the frame."""
     return {lid: scaled_motion(step, (c.stamp_ns - frame.timestamp_ns) / d).tolist()
-            for lid, c in frame.clouds.items() if abs(c.stamp_ns - frame.timestamp_ns) > _AT_SWEEP_NS}
+            for lid, c in frame.clouds.items() if abs(c.stamp_ns - frame.timestamp_ns) > AT_SWEEP_NS}
 
 
 def frame_motion(frame: Frame, lid: str, base_T_lidar: np.ndarray, register: bool = True,
                  base_T: Callable[[str], np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], str]:
     """``({camera: base(t_c)_T_base(t_l)}, source)`` for one frame: each camera's motion from the sweep of ``lid``;
     source is ``odometry``, ``registration``, ``at_sweep`` (no camera far from the sweep), ``no_odometry`` (and
-    ``register`` false), ``no_previous_sweep`` or ``registration_failed``. ``base_T`` gives the other LiDARs' prior
-    extrinsics (the registration uses the reference LiDAR's sweeps); None: this LiDAR is the reference."""
+    ``register`` false), ``no_previous_sweep``, ``registration_failed`` or ``registration_degenerate``. ``base_T``
+    gives the other LiDARs' prior extrinsics (the registration uses the reference LiDAR's sweeps); None: this LiDAR
+    is the reference."""
     reg = _Registration(frame, lid, _base_T(lid, base_T_lidar, base_T)) if register else None
     motion, source = _camera_motion(frame, lid, reg)
     if not motion:
@@ -383,7 +416,7 @@ def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True, inde
     if t is not None and (got := sweep_motion_of(frame.meta, lid)) is not None:
         pts, moved = _deskew(pts, t[idx], L, got[0], got[1]), True
     t_l = _lidar_stamp(frame, lid)
-    if all(abs(im.stamp_ns - t_l) <= _AT_SWEEP_NS for im in frame.images.values()):
+    if all(abs(im.stamp_ns - t_l) <= AT_SWEEP_NS for im in frame.images.values()):
         return pts if moved else None  # every camera at the sweep's instant
     motions = {c: m for c in frame.images if c in rig.sensor_ids and (m := motion_of(frame.meta, c, lid)) is not None}
     if not motions or not len(pts):
@@ -429,5 +462,5 @@ def describe(used: Counter) -> str | None:
     return line
 
 
-__all__ = ["REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion", "register_sweeps",
-           "scaled_motion", "sweep_at_cameras"]
+__all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion",
+           "own_registration", "register_sweeps", "scaled_motion", "sweep_at_cameras", "timed_samples"]

@@ -430,3 +430,98 @@ def test_a_frame_is_registered_once_for_every_lidar_and_prior(tmp_path, monkeypa
     g.meta[motion.REGISTRATION_KEY]["previous_ns"] -= 1
     motion.frame_motion(g, "lidar_front", rig.base_T("lidar_front"), base_T=rig.base_T)
     assert len(calls) == 7
+
+
+def _surfaces(rng: np.random.Generator, features: bool) -> np.ndarray:
+    """World points (n, 3) of a straight street seen along x: two uniform walls 4 m either side and the ground;
+    with ``features``, also poles and boxes along it (what pins the motion along the street down)."""
+    n = 40_000
+    x = rng.uniform(-40, 40, n)
+    side = rng.integers(0, 3, n)
+    y = np.where(side == 0, -4.0, np.where(side == 1, 4.0, rng.uniform(-4, 4, n)))
+    z = np.where(side == 2, -1.7, rng.uniform(-1.7, 3.0, n))
+    pts = [np.c_[x, y, z]]
+    if features:
+        for k, px in enumerate(np.linspace(-35, 35, 9)):  # boxes against the walls, a pole beside each
+            py = 3.2 if k % 2 else -3.2
+            b = rng.uniform(-0.4, 0.4, (600, 3)) + np.array([px, py, -1.3])
+            pts += [b, np.c_[np.full(300, px + 1.5), np.full(300, 0.5 * py), rng.uniform(-1.7, 3, 300)]]
+    return np.concatenate(pts)
+
+
+@pytest.mark.parametrize("features", [True, False])
+def test_registration_in_a_street_of_uniform_walls_is_degenerate(features):
+    """Two scans of a straight street 1 m apart along it: with poles and boxes GICP recovers the 1 m; between
+    uniform walls nothing pins the motion along the street, and register_sweeps says so instead of returning the
+    wrong step it converges to."""
+    from calibbev.engine.motion import register_sweeps
+
+    rng = np.random.default_rng(0)
+    world = _surfaces(rng, features)
+    prev = world[rng.choice(len(world), 30_000, replace=False)]
+    cur = world[rng.choice(len(world), 30_000, replace=False)] - [1.0, 0.0, 0.0]  # seen from 1 m further on
+    T, why = register_sweeps(prev, cur)
+    if features:
+        assert why == "ok" and T is not None
+        np.testing.assert_allclose(T[:3, 3], [1.0, 0.0, 0.0], atol=0.03)
+    else:
+        assert (T, why) == (None, "registration_degenerate")
+    assert register_sweeps(prev[:50], cur) == (None, "registration_failed")  # too few points
+
+
+def test_cameras_away_from_the_sweep_without_a_known_motion_are_left_out(tmp_path, rig, monkeypatch):
+    """A log without odometry whose registrations are degenerate: fill_motion counts it (and keeps why, so a second
+    call does not register again), and the edge frames leave out every camera that fired away from the sweep's
+    instant, keeping those at it; with the motion known nothing is left out."""
+    import calibbev.engine.motion as motion
+    from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
+    from calibbev.engine.edges import _views, edge_frames
+    from calibbev.engine.motion import AT_SWEEP_NS, REGISTRATION_KEY, fill_motion
+
+    cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth", speed_mps=(10.0, 10.5))
+    path = write_log(tmp_path / "noodom.mcap", rig, simulate(rig, 4, 5, cfg))
+    calls = []
+    monkeypatch.setattr(motion, "register_sweeps", lambda a, b: calls.append(1) or (None, "registration_degenerate"))
+    got = list(iter_frames(open_log(path), rig))
+    L = rig.base_T("lidar_top")
+    assert fill_motion(got, "lidar_top", L) == {"registration_degenerate": 3, "no_previous_sweep": 1}
+    assert fill_motion(got, "lidar_top", L) == {"registration_degenerate": 3, "no_previous_sweep": 1}
+    assert len(calls) == 3 and all(g.meta[REGISTRATION_KEY]["failure"] == "registration_degenerate"
+                                   for g in got if PREVIOUS_SWEEP_KEY in g.meta)
+    efs = edge_frames(rig, got, "lidar_top")
+    for g, ef in zip(got, efs, strict=True):
+        away = {c for c, im in g.images.items() if abs(im.stamp_ns - g.clouds["lidar_top"].stamp_ns) > AT_SWEEP_NS}
+        assert away and set(ef.unmoved) == away and set(ef.maps) == set(g.images) - away and not ef.motion
+    views, _ = _views(rig, efs, [c.id for c in rig.cameras], L)
+    assert views and not {v.camera_id for v in views} & set(efs[1].unmoved)
+    # the registration as it should be: every camera moved, none left out
+    monkeypatch.undo()
+    fresh = list(iter_frames(open_log(path), rig))
+    assert fill_motion(fresh, "lidar_top", L) == {"registration": 3, "no_previous_sweep": 1}
+    efs = edge_frames(rig, fresh, "lidar_top")
+    assert all(not ef.unmoved for ef in efs[1:]) and efs[0].unmoved  # the first frame has no sweep before it
+    assert not any(ef.unmoved for ef in edge_frames(rig, fresh, "lidar_top", use_motion=False))
+
+
+def test_the_engine_says_which_views_it_left_out_and_cannot_check_their_cameras(tmp_path, rig, monkeypatch,
+                                                                                 tiny_checkpoint):
+    """calibrate() on an azimuth-triggered log without odometry whose registrations are degenerate: the result's
+    warnings say the registration was degenerate and how many views were left out, a camera every one of whose
+    views was left out is ``insufficient_data`` with the reason, and the prior is not moved by the rest."""
+    import calibbev.engine.motion as motion
+    from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
+
+    cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth", speed_mps=(10.0, 10.5))
+    source = McapSource(path=write_log(tmp_path / "deg.mcap", rig, simulate(rig, 4, 5, cfg)))
+    monkeypatch.setattr(motion, "register_sweeps", lambda a, b: (None, "registration_degenerate"))
+    opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, overlays=False)
+    (lr,) = calibrate(rig, source, opts, model=load_model(tiny_checkpoint)).lidars
+    line = next(w for w in lr.warnings if w.startswith("ego-motion of the edge frames"))
+    assert "registration degenerate 3" in line and "no previous sweep 1" in line
+    left = next(w for w in lr.warnings if w.startswith("ego-motion unknown for"))
+    n_left, n_all = (int(x) for x in left.split()[3:6:2])
+    assert 0 < n_left < n_all
+    out = [c for c in lr.cameras if c.status == "insufficient_data"]
+    assert out and all("captured away from the sweep's instant" in c.message for c in out)
+    T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
+    assert lr.verdict != "calibrated" or np.linalg.norm(T[:3, 3] - truth[:3, 3]) <= 0.05
