@@ -110,7 +110,9 @@ SETS: dict[str, Callable[[Path], list]] = {"kitti_raw": _kitti_raw, "kitti_objec
 
 
 def as_source(name: str, rig, frames: list, tmp: Path):
-    """The set as the project's own input: an MCAP log when its frames carry distinct stamps, else a frame folder."""
+    """The set as the project's own input: an MCAP log when its frames carry distinct stamps (with the dataset's ego
+    poses as ``/tf`` odometry when every frame has them), else a frame folder."""
+    from calibbev.data.ego_motion import POSE_KEY
     from calibbev.data.files import write_frame_folder
     from calibbev.data.mcap_write import write_log
     from calibbev.engine import FolderSource, McapSource
@@ -118,7 +120,9 @@ def as_source(name: str, rig, frames: list, tmp: Path):
     stamps = [f.timestamp_ns for f in frames]
     slug = "".join(ch if ch.isalnum() else "_" for ch in name)[:60]
     if len(set(stamps)) == len(stamps) and all(s > 0 for s in stamps):
-        return McapSource(path=write_log(tmp / f"{slug}.mcap", rig, frames, image_format="jpeg", jpeg_quality=95))
+        odometry = "odom" if all(POSE_KEY in (f.meta or {}) for f in frames) else None
+        return McapSource(path=write_log(tmp / f"{slug}.mcap", rig, frames, image_format="jpeg", jpeg_quality=95,
+                                         odometry_frame=odometry))
     return FolderSource(path=write_frame_folder(tmp / slug, frames))
 
 
@@ -163,7 +167,8 @@ def main() -> None:
                                "prior_rot_deg": ep[0], "prior_trans_m": ep[1], "bound_rot_deg": u.bound_rot_deg,
                                "bound_trans_m": u.bound_trans_m, "frames": res.frames_total,
                                "seconds": time.perf_counter() - t0, "reason": lr.verdict_reason,
-                               "cameras": {c.camera_id: c.status for c in lr.cameras}}
+                               "cameras": {c.camera_id: c.status for c in lr.cameras},
+                               "motion": [w for w in lr.warnings if w.startswith("ego-motion")]}
                         if lr.network_rig_T_lidar is not None:
                             en = err(np.array(lr.network_rig_T_lidar), gt)
                             run.update(network_rot_deg=en[0], network_trans_m=en[1],

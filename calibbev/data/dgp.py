@@ -48,7 +48,7 @@ import calendar
 import datetime as _dt
 import json
 import re
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal
@@ -56,6 +56,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import ValidationError
 
+from calibbev.data.ego_motion import CAMERA_POSE_KEY, LIDAR_POSE_KEY, POSE_KEY
 from calibbev.data.files import DecodeLimits, read_image, read_image_size, read_npz_array
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.errors import (
@@ -66,7 +67,7 @@ from calibbev.errors import (
     NotFoundError,
     UnsupportedFormatError,
 )
-from calibbev.geometry import make_se3, quat_to_matrix
+from calibbev.geometry import make_se3, quat_to_matrix, se3_inverse
 from calibbev.rig import Extrinsic, Intrinsics, Rig, Rotation, Sensor, Translation
 
 DATASET_LIMITS = DecodeLimits(max_bytes=1 << 30, max_points=20_000_000)
@@ -461,10 +462,27 @@ class DgpSceneSource:
                 "world_T_sensor": {d.name: _pose_matrix(d.pose, d.name).tolist() for d in used if d.pose is not None},
                 "missing_cameras": [c for c in self.cameras if c not in images],
                 "nonfinite_dropped": dropped,
+                **_ego_poses(rig, s.lidars, cams),
             },
         )
         frame.check_against(rig)
         return frame
+
+
+def _ego_poses(rig: Rig, lidars: Sequence[_Datum], cams: Sequence[_Datum]) -> dict[str, Any]:
+    """The vehicle's world pose at each datum's own stamp, ``world_T_sensor · inverse(vehicle_T_sensor)`` through the
+    scene's calibration (how DGP composed the datum's pose from the ego pose: the log's odometry), as the frame
+    meta's ``world_T_rig`` (at the first LiDAR's sweep), ``camera_world_T_rig`` and ``lidar_world_T_rig``
+    (:data:`calibbev.data.ego_motion.POSE_KEY`): the engine then moves each camera's view to the sweep's instant.
+    Empty when the first LiDAR's datum has no pose; a camera without one gets none."""
+    def at(d: _Datum) -> list | None:
+        return None if d.pose is None else (_pose_matrix(d.pose, d.name) @ se3_inverse(rig.base_T(d.name))).tolist()
+
+    ref = at(lidars[0])
+    if ref is None:
+        return {}
+    return {POSE_KEY: ref, CAMERA_POSE_KEY: {c.name: T for c in cams if (T := at(c)) is not None},
+            LIDAR_POSE_KEY: {d.name: T for d in lidars[1:] if (T := at(d)) is not None}}
 
 
 def read_dgp_cloud(path: Path, point_format: tuple[str, ...], limits: DecodeLimits = DATASET_LIMITS

@@ -290,19 +290,44 @@ def sweep_motion_of(meta: Mapping, lidar_id: str) -> tuple[np.ndarray, int, str]
     return np.asarray(m["step"], np.float64), int(m["dt_ns"]), str(m.get("source", "odometry"))
 
 
+#: ``frame.meta`` keys of the rig's world pose a reader (a dataset's ego poses, the simulator) knows: at the frame's
+#: sweep, at each camera's capture (one 4x4 for every camera, or camera id -> 4x4) and at each LiDAR stamped away
+#: from the frame (LiDAR id -> 4x4); nested lists. :func:`motion_of` derives the motion from them when the frame has
+#: no ``base_motion``, and the MCAP writer turns them into ``/tf`` odometry.
+POSE_KEY, CAMERA_POSE_KEY, LIDAR_POSE_KEY = "world_T_rig", "camera_world_T_rig", "lidar_world_T_rig"
+
+
+def _pose_motion(meta: Mapping, key: str, sensor_id: str) -> np.ndarray | None:
+    """``inverse(world_T_rig(t_x)) · world_T_rig(t_s)`` from the reader's poses (``key``: the camera or LiDAR poses)."""
+    at_sweep, poses = meta.get(POSE_KEY), meta.get(key)
+    if at_sweep is None or poses is None:
+        return None
+    at = poses.get(sensor_id) if isinstance(poses, Mapping) else poses
+    if at is None:
+        return None
+    return se3_inverse(np.asarray(at, np.float64)) @ np.asarray(at_sweep, np.float64)
+
+
 def motion_of(meta: Mapping, camera_id: str, lidar_id: str | None = None) -> np.ndarray | None:
     """A frame's ``base(t_c)_T_base(t_s)`` for ``camera_id`` (4x4), or None when the frame has none. With
     ``lidar_id``, the motion from that LiDAR's sweep instead, ``base(t_c)_T_base(t_l) = base(t_c)_T_base(t_s) ·
-    inverse(base(t_l)_T_base(t_s))`` when the LiDAR is stamped away from the frame (``meta["lidar_motion"]``)."""
-    m = (meta or {}).get(META_KEY, {}).get(camera_id)
-    if m is None:
+    inverse(base(t_l)_T_base(t_s))`` when the LiDAR is stamped away from the frame (``meta["lidar_motion"]``).
+    Without ``meta["base_motion"]``, from the rig's world poses the reader put in ``meta`` (:data:`POSE_KEY`)."""
+    meta = meta or {}
+    m = meta.get(META_KEY, {}).get(camera_id)
+    out = _pose_motion(meta, CAMERA_POSE_KEY, camera_id) if m is None and META_KEY not in meta else \
+        (None if m is None else np.asarray(m, np.float64))
+    if out is None:
         return None
-    out = np.asarray(m, np.float64)
-    if lidar_id is not None and (lm := (meta or {}).get(LIDAR_MOTION_KEY, {}).get(lidar_id)) is not None:
+    lm = meta.get(LIDAR_MOTION_KEY, {}).get(lidar_id) if lidar_id is not None else None
+    if lm is None and lidar_id is not None and LIDAR_MOTION_KEY not in meta:
+        lm = _pose_motion(meta, LIDAR_POSE_KEY, lidar_id)
+    if lm is not None:
         out = out @ se3_inverse(np.asarray(lm, np.float64))
     return out
 
 
-__all__ = ["FIXED_FRAMES", "LIDAR_MOTION_KEY", "META_KEY", "MOTION_SOURCE_KEY", "PREVIOUS_SWEEP_KEY",
+__all__ = ["CAMERA_POSE_KEY", "FIXED_FRAMES", "LIDAR_MOTION_KEY", "LIDAR_POSE_KEY", "META_KEY", "MOTION_SOURCE_KEY",
+           "POSE_KEY", "PREVIOUS_SWEEP_KEY",
            "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "TfBuffer", "base_motion", "motion_of", "sweep_motion_entry",
            "sweep_motion_of", "sweep_step"]

@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from calibbev.data.ego_motion import CAMERA_POSE_KEY, LIDAR_POSE_KEY, POSE_KEY
 from calibbev.data.frame import Frame
 from calibbev.errors import BadInputError, ShapeError, UnsupportedFormatError
 from calibbev.rig import Rig, Sensor
@@ -172,16 +173,16 @@ def _frame_poses(frame: Frame) -> list[tuple[int, np.ndarray]]:
     (meta ``lidar_world_T_rig``: LiDAR id -> 4x4) and where a rolling sweep began (meta ``sweep_start``:
     ``stamp_ns`` and ``world_T_rig``)."""
     meta = frame.meta or {}
-    if "world_T_rig" not in meta:
+    if POSE_KEY not in meta:
         return []
-    out = {int(frame.timestamp_ns): np.asarray(meta["world_T_rig"], np.float64)}
+    out = {int(frame.timestamp_ns): np.asarray(meta[POSE_KEY], np.float64)}
     start = meta.get("sweep_start")
     if isinstance(start, dict) and "stamp_ns" in start and "world_T_rig" in start:
         out.setdefault(int(start["stamp_ns"]), np.asarray(start["world_T_rig"], np.float64))
-    for lid, T in (meta.get("lidar_world_T_rig") or {}).items():  # LiDARs stamped away from the frame
+    for lid, T in (meta.get(LIDAR_POSE_KEY) or {}).items():  # LiDARs stamped away from the frame
         if lid in frame.clouds:
             out[int(frame.clouds[lid].stamp_ns)] = np.asarray(T, np.float64)
-    cams = meta.get("camera_world_T_rig")
+    cams = meta.get(CAMERA_POSE_KEY)
     if cams is not None:
         per = cams if isinstance(cams, dict) else {c: cams for c in frame.images}
         for c, T in per.items():

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from calibbev.data.ego_motion import CAMERA_POSE_KEY, POSE_KEY
 from calibbev.data.files import DecodeLimits, read_cloud, read_image, read_image_size
 from calibbev.data.frame import CameraImage, Frame, LidarSweep
 from calibbev.errors import BadInputError, CorruptFileError, InsufficientDataError, NotFoundError
@@ -369,6 +370,10 @@ class NuScenesSource:
                 "missing_cameras": [c for c in self.cameras if c not in cams],
                 "nonfinite_dropped": {NUSCENES_LIDAR: dc.n_nonfinite},
                 "global_T_ego": global_T_ego,
+                # the ego poses at the LiDAR's and each camera's own stamp: the engine moves each camera's view to
+                # the sweep's instant with them (calibbev.data.ego_motion.POSE_KEY)
+                POSE_KEY: global_T_ego[NUSCENES_LIDAR],
+                CAMERA_POSE_KEY: {ch: global_T_ego[ch] for ch in cams},
             },
         )
         frame.check_against(rig)

@@ -56,7 +56,14 @@ from calibbev.engine.evidence import (
     score_fixed,
     weak_directions,
 )
-from calibbev.engine.motion import AT_SWEEP_NS, deskewed_sweep, own_registration, scaled_motion, timed_samples
+from calibbev.engine.motion import (
+    AT_SWEEP_NS,
+    deskewed_sweep,
+    own_registration,
+    registration_refused,
+    scaled_motion,
+    timed_samples,
+)
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
@@ -227,11 +234,13 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
         if not use_motion:
             continue
         moved = {c: m for c in maps if (m := motion_of(f.meta, c, lid)) is not None}
-        # a camera that fired away from the sweep with no motion known (no odometry, no usable registration) is left
-        # out: at speed its view is off by an unknown amount that every such frame shares, a bias the held-out
-        # evidence cannot see (docs/RESULTS.md, "Ego-motion and surround timing")
+        # where the registration that should have given the motion failed or was degenerate (the scene does not pin
+        # the motion down), a camera that fired away from the sweep is left out: at speed its view is off by an
+        # unknown amount that every such frame shares, a bias the held-out evidence cannot see (docs/RESULTS.md,
+        # "Ego-motion and surround timing")
         t_l = int(f.clouds[lid].stamp_ns)
-        out[-1].unmoved = [c for c in maps if c not in moved and abs(f.images[c].stamp_ns - t_l) > AT_SWEEP_NS]
+        out[-1].unmoved = [c for c in maps if c not in moved and abs(f.images[c].stamp_ns - t_l) > AT_SWEEP_NS] \
+            if registration_refused(f) else []
         for c in out[-1].unmoved:
             del maps[c]
         if own is not None and (f.meta or {}).get(MOTION_SOURCE_KEY) == "registration" and \

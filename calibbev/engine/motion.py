@@ -199,6 +199,13 @@ def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> tuple[n
     return lp_T_lc, why
 
 
+def registration_refused(frame: Frame) -> bool:
+    """Whether the frame's sweep was registered to the previous one and the registration refused (it did not
+    converge, or the scene does not pin the motion down: :func:`register_sweeps`)."""
+    kept = (frame.meta or {}).get(REGISTRATION_KEY)
+    return kept is not None and kept.get("lidar_T") is None
+
+
 def own_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
     """``(lidar(t_p)_T_lidar(t_l), t_p - t_l)``: the step of LiDAR ``lid`` to its previous sweep, when the frame's
     motion (the cameras', or the motion over the sweep) was derived from registering ``lid``'s own sweeps; None
@@ -463,4 +470,5 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion",
-           "own_registration", "register_sweeps", "scaled_motion", "sweep_at_cameras", "timed_samples"]
+           "own_registration", "register_sweeps", "registration_refused", "scaled_motion", "sweep_at_cameras",
+           "timed_samples"]

@@ -210,19 +210,13 @@ def _finite_difference_agreement(st: _Stack, T: np.ndarray) -> float:
 
 
 def test_jacobian_matches_finite_differences():
-    rng = np.random.default_rng(2)
-    img = np.zeros((120, 160, 3), np.uint8)
-    for _ in range(6):
-        x, y = rng.integers(0, 140), rng.integers(0, 100)
-        img[y:y + 20, x:x + 30] = rng.integers(60, 255)
-    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
-    pts = np.c_[rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)]
+    base = _blocks_view(2)
     c_T_a = g.make_se3(g.euler_zyx_to_matrix(np.radians([2.0, -1.0, 0.5])), np.array([0.1, 0.0, -0.2]))
     T = g.make_se3(g.euler_zyx_to_matrix(np.radians([1.0, 0.5, -0.5])), np.array([0.05, -0.02, 0.1]))
-    samples = LidarEdges(pts, np.zeros(len(pts), np.uint8))
-    assert _finite_difference_agreement(_Stack([View(c_T_a, K, edge_map(img), samples)]), T) > 0.97
+    assert _finite_difference_agreement(_Stack([View(c_T_a, base.K, base.edges, base.samples)]), T) > 0.97
     # every sample with its own motion after the pose (View.sample_T): the chain rule through it
-    moving = View(c_T_a, K, edge_map(img), samples, sample_T=_motions(rng, len(pts)))
+    moving = View(c_T_a, base.K, base.edges, base.samples,
+                  sample_T=_motions(np.random.default_rng(7), len(base.samples)))
     assert _finite_difference_agreement(_Stack([moving]), T) > 0.97
 
 

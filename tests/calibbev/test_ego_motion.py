@@ -188,6 +188,7 @@ def test_registration_refuses_what_it_cannot_trust(rig):
 
     cfg = SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth")
     f = next(iter(simulate(rig, 1, 6, cfg)))
+    f.meta.pop("world_T_rig")  # the simulator's poses would be the frame's odometry
     f.meta[PREVIOUS_SWEEP_KEY] = LidarSweep(np.zeros((20, 4), np.float32) + 1, f.timestamp_ns - 100_000_000)
     assert frame_motion(f, "lidar_top", rig.base_T("lidar_top")) == ({}, "registration_failed")  # too few points
     f.meta.pop(PREVIOUS_SWEEP_KEY)
@@ -471,8 +472,9 @@ def test_registration_in_a_street_of_uniform_walls_is_degenerate(features):
 
 def test_cameras_away_from_the_sweep_without_a_known_motion_are_left_out(tmp_path, rig, monkeypatch):
     """A log without odometry whose registrations are degenerate: fill_motion counts it (and keeps why, so a second
-    call does not register again), and the edge frames leave out every camera that fired away from the sweep's
-    instant, keeping those at it; with the motion known nothing is left out."""
+    call does not register again), and the edge frames of those frames leave out every camera that fired away from
+    the sweep's instant, keeping those at it; the first frame, with no sweep before it to register, keeps its
+    cameras as before, and with the motion known nothing is left out."""
     import calibbev.engine.motion as motion
     from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
     from calibbev.engine.edges import _views, edge_frames
@@ -489,25 +491,27 @@ def test_cameras_away_from_the_sweep_without_a_known_motion_are_left_out(tmp_pat
     assert len(calls) == 3 and all(g.meta[REGISTRATION_KEY]["failure"] == "registration_degenerate"
                                    for g in got if PREVIOUS_SWEEP_KEY in g.meta)
     efs = edge_frames(rig, got, "lidar_top")
-    for g, ef in zip(got, efs, strict=True):
+    for g, ef in zip(got[1:], efs[1:], strict=True):
         away = {c for c, im in g.images.items() if abs(im.stamp_ns - g.clouds["lidar_top"].stamp_ns) > AT_SWEEP_NS}
         assert away and set(ef.unmoved) == away and set(ef.maps) == set(g.images) - away and not ef.motion
-    views, _ = _views(rig, efs, [c.id for c in rig.cameras], L)
-    assert views and not {v.camera_id for v in views} & set(efs[1].unmoved)
+    assert not efs[0].unmoved and set(efs[0].maps) == set(got[0].images)  # no registration tried: kept as it is
+    views, frame_of = _views(rig, efs, [c.id for c in rig.cameras], L)
+    assert all(v.camera_id not in efs[k].unmoved for v, k in zip(views, frame_of, strict=True))
+    assert {v.camera_id for v, k in zip(views, frame_of, strict=True) if k == 0} == set(got[0].images)
     # the registration as it should be: every camera moved, none left out
     monkeypatch.undo()
     fresh = list(iter_frames(open_log(path), rig))
     assert fill_motion(fresh, "lidar_top", L) == {"registration": 3, "no_previous_sweep": 1}
     efs = edge_frames(rig, fresh, "lidar_top")
-    assert all(not ef.unmoved for ef in efs[1:]) and efs[0].unmoved  # the first frame has no sweep before it
+    assert not any(ef.unmoved for ef in efs)
     assert not any(ef.unmoved for ef in edge_frames(rig, fresh, "lidar_top", use_motion=False))
 
 
 def test_the_engine_says_which_views_it_left_out_and_cannot_check_their_cameras(tmp_path, rig, monkeypatch,
                                                                                  tiny_checkpoint):
     """calibrate() on an azimuth-triggered log without odometry whose registrations are degenerate: the result's
-    warnings say the registration was degenerate and how many views were left out, a camera every one of whose
-    views was left out is ``insufficient_data`` with the reason, and the prior is not moved by the rest."""
+    warnings say the registration was degenerate and how many views were left out, the prior is not moved by the
+    rest, and a camera every one of whose views was left out is ``insufficient_data`` with the reason."""
     import calibbev.engine.motion as motion
     from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
 
@@ -521,7 +525,14 @@ def test_the_engine_says_which_views_it_left_out_and_cannot_check_their_cameras(
     left = next(w for w in lr.warnings if w.startswith("ego-motion unknown for"))
     n_left, n_all = (int(x) for x in left.split()[3:6:2])
     assert 0 < n_left < n_all
-    out = [c for c in lr.cameras if c.status == "insufficient_data"]
-    assert out and all("captured away from the sweep's instant" in c.message for c in out)
+    assert not any(c.status == "insufficient_data" for c in lr.cameras)  # the first frame has every camera
     T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
     assert lr.verdict != "calibrated" or np.linalg.norm(T[:3, 3] - truth[:3, 3]) <= 0.05
+    # the first frame refused too: the cameras away from the sweep have no view left, and say why
+    import calibbev.engine.edges as edges
+
+    monkeypatch.setattr(edges, "registration_refused", lambda frame: True)
+    (lr,) = calibrate(rig, source, opts, model=load_model(tiny_checkpoint)).lidars
+    out = [c for c in lr.cameras if c.status == "insufficient_data"]
+    assert out and all("captured away from the sweep's instant" in c.message for c in out)
+    assert {c.camera_id for c in lr.cameras} - {c.camera_id for c in out}  # those at the sweep are checked

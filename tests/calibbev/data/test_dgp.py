@@ -405,3 +405,46 @@ def test_selection_datasets_and_arguments(tmp_path):
                                                 for s in d["samples"]])
     with pytest.raises(InsufficientDataError, match="no sample has a point cloud"):
         DgpSceneSource(scene)
+
+
+@pytest.mark.realdata
+def test_real_cameras_get_the_vehicles_motion_from_the_datum_poses(scene02):
+    """Each camera of a DDAD sample fires ~9 ms before the LiDAR: its motion from the sweep, from the datums' own
+    poses through the calibration, is a step along the vehicle's heading (+x: the camera saw the scene from behind
+    where the LiDAR did), of 3-5 cm. That is less than half of the vehicle's speed between samples times 9 ms (the
+    LiDAR poses of consecutive samples: 12.7 m/s), as measured on this scene (docs/DATA_MCAP.md, "Readers' own
+    poses")."""
+    from calibbev.data.ego_motion import POSE_KEY, motion_of
+
+    frames = list(scene02)
+    lidar_at = [np.asarray(f.meta["world_T_sensor"]["LIDAR"]) for f in frames]
+    for k, f in enumerate(frames[:-1]):
+        speed = np.linalg.norm(lidar_at[k + 1][:3, 3] - lidar_at[k][:3, 3]) / \
+            ((frames[k + 1].timestamp_ns - f.timestamp_ns) * 1e-9)
+        for cam in SIX:
+            dt = (f.timestamp_ns - f.images[cam].stamp_ns) * 1e-9
+            t = motion_of(f.meta, cam)[:3, 3]
+            assert dt > 0.005 and 0.02 < t[0] < 0.5 * speed * dt and np.abs(t[1:]).max() < 0.002, (cam, t, speed)
+    assert all(POSE_KEY in f.meta for f in frames)
+
+
+def test_a_datum_without_a_pose_gives_no_motion(tmp_path):
+    """The synthetic scene's datums carry poses: each camera's motion is the one they imply; a LiDAR datum without a
+    pose leaves the frame without any, a camera without one leaves that camera without."""
+    from calibbev.data.ego_motion import POSE_KEY, motion_of
+
+    scene = _make_scene(tmp_path)
+    f = DgpSceneSource(scene)[1]
+    rig = f.gt_rig
+    W = {k: np.asarray(v) for k, v in f.meta["world_T_sensor"].items()}
+    for cam in CAMS:  # the vehicle's pose at the camera's stamp against the one at the sweep
+        want = np.linalg.inv(W[cam] @ np.linalg.inv(rig.base_T(cam))) @ W["LIDAR"] @ np.linalg.inv(rig.base_T("LIDAR"))
+        np.testing.assert_allclose(motion_of(f.meta, cam), want, atol=1e-9)
+    path = next(scene.glob("scene_*.json"))
+    doc = json.loads(path.read_text())
+    for d in doc["data"]:
+        if d["id"]["name"] in ("LIDAR", "CAMERA_05"):
+            d["datum"][next(iter(d["datum"]))].pop("pose", None)
+    path.write_text(json.dumps(doc))
+    for g in DgpSceneSource(scene):
+        assert POSE_KEY not in g.meta and motion_of(g.meta, "CAMERA_01") is None

@@ -279,3 +279,30 @@ def test_path_traversal_in_filename_is_refused(tree):
     src = NuScenesSource(root, VERSION)
     with pytest.raises(CorruptFileError, match="relative path"):
         next(iter(src))
+
+
+@pytest.mark.realdata
+def test_each_camera_gets_the_rigs_motion_from_the_ego_poses(tree):
+    """The ego pose at a camera's own stamp, 0.5 m ahead of the LiDAR's (the car drove on): the camera's motion from
+    the sweep is the closed form ``inverse(ego(t_c)) · ego(t_l)``, a 0.5 m step back along the car's heading in
+    its own frame; the cameras whose ego pose equals the LiDAR's get the identity."""
+    from calibbev.data.ego_motion import motion_of
+
+    root, calib = tree
+    E = np.array(calib["ego2global"])
+    moved = _tok("ego_pose", "scene-0061", "CAM_FRONT")
+
+    def shift(recs):
+        for r in recs:
+            if r["token"] == moved:
+                r["translation"] = (np.array(r["translation"]) + E[:3, :3] @ [0.5, 0.0, 0.0]).tolist()
+        return recs
+
+    _rewrite(root, "ego_pose", shift)
+    frame = next(iter(NuScenesSource(root, VERSION, split="mini_train")))
+    M = motion_of(frame.meta, "CAM_FRONT")
+    np.testing.assert_allclose(M[:3, :3], np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(M[:3, 3], [-0.5, 0.0, 0.0], atol=1e-6)
+    for cam in calib["cameras"]:
+        if cam != "CAM_FRONT":
+            np.testing.assert_allclose(motion_of(frame.meta, cam), np.eye(4), atol=1e-9)
