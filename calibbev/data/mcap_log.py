@@ -27,6 +27,7 @@ could be read before (or around) the damage they are used, and a :class:`McapSal
 
 from __future__ import annotations
 
+import hashlib
 import io
 import re
 import struct
@@ -585,6 +586,10 @@ def _parse_rig_metadata(md: dict[str, str], path: Path) -> Rig:
     text = md.get("rig")
     if text is None:
         raise CorruptFileError(f"{path}: metadata {RIG_METADATA_NAME!r} has no 'rig' key (keys: {sorted(md)})")
+    digest = md.get("sha256")  # (records written before the digest have none: taken as they are)
+    if digest is not None and hashlib.sha256(text.encode()).hexdigest() != digest.strip().lower():
+        raise CorruptFileError(f"{path}: the embedded rig ({RIG_METADATA_NAME!r} metadata) does not match its "
+                               "sha256: the record was altered or damaged after it was written")
     try:
         return Rig.parse(text)
     except RigValidationError as exc:

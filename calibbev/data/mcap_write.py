@@ -17,6 +17,7 @@ so it uses ``mcap.writer.Writer`` directly, with JSON Schemas derived from the s
 from __future__ import annotations
 
 import base64
+import hashlib
 import json
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -571,8 +572,12 @@ _BACKENDS = {"ros2": _Ros2Backend, "foxglove-protobuf": _ProtobufBackend, "foxgl
 
 
 def rig_metadata(rig: Rig, role: str = "ground_truth") -> dict[str, str]:
-    """The key/value map of the ``calibbev.rig`` metadata record (MCAP metadata values are strings)."""
-    return {"rig": rig.to_json(indent=None), "role": role, "schema_version": str(rig.schema_version)}
+    """The key/value map of the ``calibbev.rig`` metadata record (MCAP metadata values are strings), with the
+    SHA-256 of the rig's text: MCAP covers a metadata record with no CRC, and a rig altered in place (a digit of an
+    extrinsic) would still parse (the reader checks it, :func:`calibbev.data.mcap_log.McapLog.embedded_rig`)."""
+    text = rig.to_json(indent=None)
+    return {"rig": text, "role": role, "schema_version": str(rig.schema_version),
+            "sha256": hashlib.sha256(text.encode()).hexdigest()}
 
 
 class McapLogWriter:

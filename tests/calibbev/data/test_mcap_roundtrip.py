@@ -310,3 +310,26 @@ def test_ring_index_round_trip(tmp_path, rig, encoding):
             assert g.clouds["lidar_top"].ring is None
         else:
             np.testing.assert_array_equal(g.clouds["lidar_top"].ring, ring)
+
+
+def test_an_embedded_rig_altered_in_place_is_caught_by_its_digest(tmp_path, rig, frames):
+    """MCAP gives a metadata record no CRC: a digit of the embedded rig changed in the file still parses as a rig,
+    but no longer matches the record's sha256, and reading it says so; a record written without a digest (older
+    logs) is read as it is."""
+    from calibbev.errors import CorruptFileError
+
+    path = write_log(tmp_path / "d.mcap", rig, frames)
+    assert read_rig_metadata(path) == rig and "sha256" in open_log(path).metadata()[RIG_METADATA_NAME]
+    data = path.read_bytes()
+    text = rig.to_json(indent=None).encode()
+    at = data.index(text)
+    i = at + text.index(b'"translation"') + text[text.index(b'"translation"'):].index(b"0")  # a digit of an extrinsic
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data[:i] + (b"1" if data[i:i + 1] != b"1" else b"2") + data[i + 1:])
+    with pytest.raises(CorruptFileError, match="sha256"):
+        read_rig_metadata(bad)
+    with McapLogWriter(tmp_path / "old.mcap", rig, embed_rig=False) as w:
+        w.write_metadata(RIG_METADATA_NAME, {"rig": rig.to_json(indent=None), "role": "ground_truth"})
+        for f in frames:
+            w.write_frame(f)
+    assert read_rig_metadata(tmp_path / "old.mcap") == rig
