@@ -173,10 +173,6 @@ class _Registration:
         if lp_T_lc is None:
             return why
         step = base_T_ref @ lp_T_lc @ se3_inverse(base_T_ref)  # base(t_p)_T_base(t_ref)
-        dt_s = span * 1e-9
-        yaw = float(np.linalg.norm(matrix_to_axis_angle(step[:3, :3])))
-        if np.linalg.norm(step[:3, 3]) > _MAX_SPEED_MPS * dt_s or yaw > _MAX_YAW_RATE * dt_s:
-            return "registration_failed"
         return step, -span
 
 
@@ -192,6 +188,13 @@ def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> tuple[n
             return None, str(kept.get("failure", "registration_failed"))
         return np.asarray(kept["lidar_T"], np.float64), "ok"
     lp_T_lc, why = register_sweeps(prev.points, frame.clouds[ref].points)
+    dt_s = (int(frame.clouds[ref].stamp_ns) - int(prev.stamp_ns)) * 1e-9
+    # more than a vehicle can move: refused. (Checked in the LiDAR's frame: the angle is the rig's, and the step's
+    # length differs from the rig's by the turn times the LiDAR's lever arm, centimetres against the 6 m per 100 ms
+    # of the limit.)
+    if lp_T_lc is not None and (np.linalg.norm(lp_T_lc[:3, 3]) > _MAX_SPEED_MPS * dt_s or
+                                np.linalg.norm(matrix_to_axis_angle(lp_T_lc[:3, :3])) > _MAX_YAW_RATE * dt_s):
+        lp_T_lc, why = None, "registration_failed"
     frame.meta[REGISTRATION_KEY] = {"lidar": ref, "previous_ns": int(prev.stamp_ns),
                                     "lidar_T": None if lp_T_lc is None else lp_T_lc.tolist()}
     if lp_T_lc is None:
@@ -201,7 +204,7 @@ def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> tuple[n
 
 def registration_refused(frame: Frame) -> bool:
     """Whether the frame's sweep was registered to the previous one and the registration refused (it did not
-    converge, or the scene does not pin the motion down: :func:`register_sweeps`)."""
+    converge, it moves more than a vehicle can, or the scene does not pin the motion down: :func:`register_sweeps`)."""
     kept = (frame.meta or {}).get(REGISTRATION_KEY)
     return kept is not None and kept.get("lidar_T") is None
 

@@ -191,10 +191,35 @@ def test_registration_refuses_what_it_cannot_trust(rig):
     f.meta.pop("world_T_rig")  # the simulator's poses would be the frame's odometry
     f.meta[PREVIOUS_SWEEP_KEY] = LidarSweep(np.zeros((20, 4), np.float32) + 1, f.timestamp_ns - 100_000_000)
     assert frame_motion(f, "lidar_top", rig.base_T("lidar_top")) == ({}, "registration_failed")  # too few points
+    from calibbev.engine.motion import registration_refused
+
+    assert registration_refused(f)
     f.meta.pop(PREVIOUS_SWEEP_KEY)
+    f.meta.pop("registration")
     assert frame_motion(f, "lidar_top", rig.base_T("lidar_top"))[1] == "no_previous_sweep"
+    assert not registration_refused(f)
     at = next(iter(simulate(rig, 1, 6, SimConfig(lidar=SMALL_LIDAR))))  # cameras at the sweep: nothing to do
     assert frame_motion(at, "lidar_top", rig.base_T("lidar_top")) == ({}, "at_sweep")
+
+
+@pytest.mark.parametrize(("step", "refused"), [((2.0, 0.0), False), ((7.0, 0.0), True), ((0.5, 0.25), True)])
+def test_a_registration_that_moves_more_than_a_vehicle_can_is_refused_and_kept_so(rig, monkeypatch, step, refused):
+    """A registered step of 7 m, or 0.25 rad, over the 0.1 s between sweeps (70 m/s, 2.5 rad/s: more than a vehicle
+    does) gives no motion, and the frame records it as refused, so its cameras away from the sweep are left out; 2 m
+    (20 m/s) is a motion."""
+    import calibbev.engine.motion as motion
+    from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
+    from calibbev.data.frame import LidarSweep
+    from calibbev.engine.motion import frame_motion, registration_refused
+
+    f = next(iter(simulate(rig, 1, 6, SimConfig(lidar=SMALL_LIDAR, camera_trigger="azimuth"))))
+    f.meta.pop("world_T_rig")
+    f.meta[PREVIOUS_SWEEP_KEY] = LidarSweep(f.clouds["lidar_top"].points, f.timestamp_ns - 100_000_000)
+    T = _offset(step[0], 0.0, 0.0, step[1])
+    monkeypatch.setattr(motion, "register_sweeps", lambda a, b: (T, "ok"))
+    moved, source = frame_motion(f, "lidar_top", rig.base_T("lidar_top"))
+    assert (source == "registration_failed") == refused and bool(moved) != refused
+    assert registration_refused(f) == refused
 
 
 def _offset(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
