@@ -393,10 +393,7 @@ def timed_samples(frame: Frame, lid: str, samples: LidarEdges, base_T_lidar: np.
     nearest = cKDTree(np.asarray(raw[:, :3], np.float64)).query(samples.xyz)[1]
     ti = t[nearest]
     M = scaled_motion(step, ti.astype(np.float64) / float(d))  # N, 4, 4: base(t_i)_T_base(t_s)
-    motion = np.zeros_like(M)  # base(t_s)_T_base(t_i) = M⁻¹
-    motion[:, :3, :3] = M[:, :3, :3].transpose(0, 2, 1)
-    motion[:, :3, 3] = -np.einsum("nji,nj->ni", M[:, :3, :3], M[:, :3, 3])
-    motion[:, 3, 3] = 1.0
+    motion = np.asarray(se3_inverse(M), np.float64)  # base(t_s)_T_base(t_i)
     xyz = deskew(samples.xyz, ti, base_T_lidar, step, d)
     return dataclasses.replace(samples, xyz=xyz, measured=samples.xyz, motion=motion)
 
