@@ -398,12 +398,35 @@ def point_time_span(data: bytes | bytearray | memoryview, layout: CloudLayout, s
 # Raw and compressed images
 # ----------------------------------------------------------------------------------------------------------------------
 
-#: Raw image encodings we convert to RGB: encoding -> (bytes per pixel, channels, converter name).
+#: Raw image encodings we convert to RGB: encoding -> (bytes per pixel, converter name). ROS (sensor_msgs
+#: image_encodings) and Foxglove names; ``yuv422`` is UYVY in both.
 _RAW_ENCODINGS: dict[str, tuple[int, str]] = {
     "rgb8": (3, "rgb"), "bgr8": (3, "bgr"), "rgba8": (4, "rgba"), "bgra8": (4, "bgra"),
     "mono8": (1, "mono8"), "8uc1": (1, "mono8"), "8uc3": (3, "bgr"), "8uc4": (4, "bgra"),
     "mono16": (2, "mono16"), "16uc1": (2, "mono16"),
+    "rgb16": (6, "rgb16"), "bgr16": (6, "bgr16"), "rgba16": (8, "rgba16"), "bgra16": (8, "bgra16"),
+    "16uc3": (6, "bgr16"), "16uc4": (8, "bgra16"),
+    "yuv422": (2, "uyvy"), "uyvy": (2, "uyvy"), "yuv422_yuy2": (2, "yuyv"), "yuyv": (2, "yuyv"), "yuy2": (2, "yuyv"),
+    **{
+        f"bayer_{pat}{bits}": (bits // 8, f"bayer_{pat}")
+        for pat in ("rggb", "bggr", "gbrg", "grbg")
+        for bits in (8, 16)
+    },
 }
+
+#: OpenCV names a Bayer pattern by the 2x2 block starting at pixel (1, 1), ROS by the one at (0, 0): ROS ``rggb``
+#: is OpenCV's ``BG`` (checked against a hand-made mosaic in the tests).
+_BAYER_TO_RGB = {"rggb": "COLOR_BayerBG2RGB", "bggr": "COLOR_BayerRG2RGB", "gbrg": "COLOR_BayerGR2RGB",
+                 "grbg": "COLOR_BayerGB2RGB"}
+
+
+def _to_8bit(px: np.ndarray) -> np.ndarray:
+    """16-bit samples -> uint8 by the image's own bit depth: ``v >> (bits(max) - 8)``. A full 16-bit image keeps its
+    high byte; a 10- or 12-bit sensor in a 16-bit container (values below 1024 / 4096) is scaled to the full 8-bit
+    range instead of coming out black."""
+    top = int(px.max()) if px.size else 0
+    shift = max(0, top.bit_length() - 8)
+    return (px >> shift).astype(np.uint8)
 
 
 def raw_image_to_rgb(data: bytes | bytearray | memoryview, width: int, height: int, encoding: str, step: int,
@@ -411,8 +434,10 @@ def raw_image_to_rgb(data: bytes | bytearray | memoryview, width: int, height: i
     """A raw image buffer -> ``(H, W, 3) uint8`` RGB (a fresh, writable array).
 
     Honours ``step`` (row padding). Encodings: rgb8, bgr8, rgba8, bgra8 (alpha dropped), mono8 / 8UC1 (grey
-    replicated), mono16 / 16UC1 (the high byte, i.e. ``v >> 8``, so a full 16-bit range maps to 0..255), 8UC3 / 8UC4
-    (BGR order, as cv_bridge reads them).
+    replicated), 8UC3 / 8UC4 (BGR order, as cv_bridge reads them); 16-bit mono16 / 16UC1, rgb16, bgr16, rgba16,
+    bgra16, 16UC3 / 16UC4 (scaled to 8 bits by the image's bit depth, :func:`_to_8bit`); YUV 4:2:2 ``yuv422`` /
+    ``uyvy`` (UYVY) and ``yuyv`` / ``yuy2`` / ``yuv422_yuy2`` (YUYV), converted by OpenCV (BT.601); Bayer mosaics
+    ``bayer_{rggb,bggr,gbrg,grbg}{8,16}``, demosaiced by OpenCV (bilinear).
     """
     where = f"image on {topic or '?'}"
     spec = _RAW_ENCODINGS.get(encoding.lower())
@@ -424,6 +449,11 @@ def raw_image_to_rgb(data: bytes | bytearray | memoryview, width: int, height: i
     width, height, step = int(width), int(height), int(step) or int(width) * spec[0]
     if width <= 0 or height <= 0:
         raise MessageDecodeError(f"{where}: image is {width}x{height}")
+    if conv in ("uyvy", "yuyv") and width % 2:
+        raise MessageDecodeError(f"{where}: a {encoding} image needs an even width (two pixels share U and V), got "
+                                 f"{width}")
+    if conv.startswith("bayer") and (width < 2 or height < 2):
+        raise MessageDecodeError(f"{where}: a {encoding} mosaic needs at least 2x2 pixels, got {width}x{height}")
     if step < width * bpp:
         raise MessageDecodeError(f"{where}: step {step} < width {width} * {bpp} bytes per pixel ({encoding})")
     need = (height - 1) * step + width * bpp
@@ -431,11 +461,29 @@ def raw_image_to_rgb(data: bytes | bytearray | memoryview, width: int, height: i
         raise MessageDecodeError(
             f"{where}: data has {len(data)} bytes, a {width}x{height} {encoding} image with step {step} needs {need}"
         )
-    if conv == "mono16":
+    if conv.startswith("bayer"):
+        import cv2
+
+        if bpp == 2:
+            raw = np.ndarray((height, width), dtype=np.dtype(">u2" if big_endian else "<u2"), buffer=data,
+                             strides=(step, 2))
+            mosaic = _to_8bit(raw)
+        else:
+            mosaic = np.ascontiguousarray(np.ndarray((height, width), dtype=np.uint8, buffer=data, strides=(step, 1)))
+        return cv2.cvtColor(mosaic, getattr(cv2, _BAYER_TO_RGB[conv.split("_", 1)[1]]))
+    if conv in ("uyvy", "yuyv"):
+        import cv2
+
+        yuv = np.ascontiguousarray(np.ndarray((height, width, 2), dtype=np.uint8, buffer=data, strides=(step, 2, 1)))
+        return cv2.cvtColor(yuv, cv2.COLOR_YUV2RGB_UYVY if conv == "uyvy" else cv2.COLOR_YUV2RGB_YUYV)
+    if bpp in (2, 6, 8) and conv != "mono8":  # 16-bit samples
+        ch = bpp // 2
         dt = np.dtype(">u2" if big_endian else "<u2")
-        px = np.ndarray((height, width), dtype=dt, buffer=data, strides=(step, 2))
-        grey = (px >> 8).astype(np.uint8)
-        return np.repeat(grey[:, :, None], 3, axis=2)
+        px16 = np.ndarray((height, width, ch), dtype=dt, buffer=data, strides=(step, bpp, 2))
+        px8 = _to_8bit(px16)
+        if conv == "mono16":
+            return np.repeat(px8[:, :, :1], 3, axis=2)
+        return np.ascontiguousarray(px8[:, :, :3] if conv.startswith("rgb") else px8[:, :, 2::-1])
     ch = bpp
     px = np.ndarray((height, width, ch), dtype=np.uint8, buffer=data, strides=(step, ch, 1))
     if conv == "rgb":
@@ -449,8 +497,22 @@ def raw_image_to_rgb(data: bytes | bytearray | memoryview, width: int, height: i
     return np.repeat(px[:, :, :1], 3, axis=2)  # mono8
 
 
+def _webp_size(b: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a WebP file's first chunk (RFC 9649: ``VP8 `` key frame, ``VP8L`` or ``VP8X``)."""
+    kind = b[12:16]
+    if kind == b"VP8 " and len(b) >= 30 and b[23:26] == b"\x9d\x01\x2a":
+        w, h = struct.unpack("<HH", b[26:30])
+        return int(w & 0x3FFF), int(h & 0x3FFF)
+    if kind == b"VP8L" and len(b) >= 25 and b[20] == 0x2F:
+        v = int.from_bytes(b[21:25], "little")
+        return int((v & 0x3FFF) + 1), int(((v >> 14) & 0x3FFF) + 1)
+    if kind == b"VP8X" and len(b) >= 30:
+        return int.from_bytes(b[24:27], "little") + 1, int.from_bytes(b[27:30], "little") + 1
+    return None
+
+
 def compressed_image_size(data: bytes | bytearray | memoryview) -> tuple[int, int] | None:
-    """``(width, height)`` read from a PNG or JPEG header without decoding pixels, or ``None`` if not found.
+    """``(width, height)`` read from a PNG, JPEG or WebP header without decoding pixels, or ``None`` if not found.
 
     Hand-written because OpenCV has no header-only query; it lets the dimension limit be checked before
     ``cv2.imdecode`` allocates the pixels.
@@ -459,6 +521,8 @@ def compressed_image_size(data: bytes | bytearray | memoryview) -> tuple[int, in
     if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24 and b[12:16] == b"IHDR":
         w, h = struct.unpack(">II", b[16:24])
         return int(w), int(h)
+    if b[:4] == b"RIFF" and b[8:12] == b"WEBP":
+        return _webp_size(b)
     if b[:2] == b"\xff\xd8":
         i = 2
         while i + 4 <= len(b):
@@ -481,7 +545,7 @@ def compressed_image_size(data: bytes | bytearray | memoryview) -> tuple[int, in
 
 def compressed_image_to_rgb(data: bytes | bytearray | memoryview, fmt: str, *, topic: str = "",
                             limits: McapLimits = DEFAULT_LIMITS, reduce: int = 1) -> np.ndarray:
-    """JPEG / PNG bytes -> ``(H, W, 3) uint8`` RGB with ``cv2.imdecode`` (BGR converted to RGB), reduced by
+    """JPEG / PNG / WebP bytes -> ``(H, W, 3) uint8`` RGB with ``cv2.imdecode`` (BGR converted to RGB), reduced by
     ``reduce`` (1, 2, 4, 8; JPEG while decoding, see :mod:`calibbev.data.image_scale`).
 
     The dimensions are checked against ``limits`` from the file header before decoding.
@@ -791,6 +855,8 @@ def _compressed_format(fmt: str, data: bytes | bytearray | memoryview) -> str:
         return "png"
     if "jpeg" in f or "jpg" in f or bytes(data[:2]) == b"\xff\xd8":
         return "jpeg"
+    if "webp" in f or (bytes(data[:4]) == b"RIFF" and bytes(data[8:12]) == b"WEBP"):
+        return "webp"
     return f
 
 
@@ -798,8 +864,9 @@ def _compressed_image(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
     frame_id, stamp = _header(msg)
     data = _bytes(_get(msg, "data"), topic)
     fmt = _compressed_format(str(_get(msg, "format", "") or ""), data)
-    if fmt not in ("jpeg", "png"):
-        raise UnsupportedFormatError(f"compressed image on {topic}: format {fmt!r} is not supported (jpeg, png)")
+    if fmt not in ("jpeg", "png", "webp"):
+        raise UnsupportedFormatError(f"compressed image on {topic}: format {fmt!r} is not supported "
+                                     "(jpeg, png, webp)")
     size = compressed_image_size(data)
     w, h = size if size is not None else (0, 0)
     if size is not None:

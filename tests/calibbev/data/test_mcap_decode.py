@@ -278,11 +278,11 @@ def test_raw_image_errors():
         raw_image_to_rgb(b"\0" * 20, 4, 2, "rgb8", 12)
     with pytest.raises(MessageDecodeError, match="step"):
         raw_image_to_rgb(b"\0" * 100, 4, 2, "rgb8", 8)
-    with pytest.raises(UnsupportedFormatError, match="yuv422"):
-        raw_image_to_rgb(b"\0" * 100, 4, 2, "yuv422", 8)
+    with pytest.raises(UnsupportedFormatError, match="nv21"):
+        raw_image_to_rgb(b"\0" * 100, 4, 2, "nv21", 8)
 
 
-@pytest.mark.parametrize("ext", [".png", ".jpg"])
+@pytest.mark.parametrize("ext", [".png", ".jpg", ".webp"])
 def test_compressed_header_size_and_decode(ext):
     rng = np.random.default_rng(2)
     rgb = (np.add.outer(np.arange(37), np.arange(53))[:, :, None] * np.array([1, 2, 3])).astype(np.uint8)
@@ -291,9 +291,16 @@ def test_compressed_header_size_and_decode(ext):
     assert ok
     data = buf.tobytes()
     assert compressed_image_size(data) == (53, 37)
-    msg = ImageMessage("/c", "cam", 0, True, "jpeg" if ext == ".jpg" else "png", data, 53, 37)
+    msg = ImageMessage("/c", "cam", 0, True, {".jpg": "jpeg", ".png": "png", ".webp": "webp"}[ext], data, 53, 37)
     got = msg.to_rgb()
-    if ext == ".png":
+    if ext == ".webp":  # lossless (VP8L) and lossy (VP8, quality < 101) WebP have different headers
+        ok, lossy = cv2.imencode(ext, rgb[:, :, ::-1], [cv2.IMWRITE_WEBP_QUALITY, 90])
+        assert ok and lossy.tobytes()[12:16] == b"VP8 " and compressed_image_size(lossy.tobytes()) == (53, 37)
+        lossy_rgb = ImageMessage("/c", "cam", 0, True, "webp", lossy.tobytes(), 53, 37).to_rgb()
+        assert np.abs(lossy_rgb.astype(int) - rgb.astype(int)).mean() < 6
+        assert data[12:16] == b"VP8L"
+        np.testing.assert_array_equal(got, rgb)
+    elif ext == ".png":
         np.testing.assert_array_equal(got, rgb)
     else:
         assert np.abs(got.astype(int) - rgb.astype(int)).mean() < 4
@@ -370,3 +377,145 @@ def test_single_foxglove_frame_transform_on_a_static_topic(tmp_path):
     assert [(s.parent, s.child) for s in t.transforms] == [("base_link", "lidar")]
     rig = draft_rig_from_log(path)
     np.testing.assert_allclose(rig.base_T("lidar"), M, atol=1e-12)
+
+
+# ---- Bayer, YUV 4:2:2 and 16-bit colour (real camera drivers) ----
+
+
+def _smooth_rgb(h: int, w: int) -> np.ndarray:
+    """A smooth colour image: a demosaicer recovers it to within a few grey levels away from the border."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    r = 128 + 100 * np.sin(x / 9.0)
+    g = 128 + 100 * np.cos(y / 11.0)
+    b = 128 + 80 * np.sin((x + y) / 13.0)
+    return np.clip(np.stack([r, g, b], 2), 0, 255).round().astype(np.uint8)
+
+
+def _mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:
+    """The Bayer mosaic of ``rgb`` written by hand: ``pattern`` names the colours of the 2x2 block at (0, 0) in
+    reading order (ROS naming), e.g. ``rggb`` = R at (0,0), G at (0,1) and (1,0), B at (1,1)."""
+    idx = {"r": 0, "g": 1, "b": 2}
+    out = np.zeros(rgb.shape[:2], np.uint8)
+    for k, (dy, dx) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
+        out[dy::2, dx::2] = rgb[dy::2, dx::2, idx[pattern[k]]]
+    return out
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+def test_bayer_mosaics_demosaic_to_the_image_they_were_made_from(pattern):
+    rgb = _smooth_rgb(24, 32)
+    mosaic = _mosaic(rgb, pattern)
+    step = 32 + 6
+    got = raw_image_to_rgb(_padded(mosaic, step), 32, 24, f"bayer_{pattern}8", step)
+    assert got.shape == (24, 32, 3) and got.flags.writeable
+    inner = (slice(2, -2), slice(2, -2))
+    err = np.abs(got[inner].astype(int) - rgb[inner].astype(int))
+    assert err.mean() < 3 and err.max() < 20, (err.mean(), err.max())
+    # a wrong pattern (another ROS name for the same bytes) gives channels swapped or green shifted: far off
+    other = {"rggb": "bggr", "bggr": "rggb", "gbrg": "grbg", "grbg": "gbrg"}[pattern]
+    wrong = raw_image_to_rgb(_padded(mosaic, step), 32, 24, f"bayer_{other}8", step)
+    assert np.abs(wrong[inner].astype(int) - rgb[inner].astype(int)).mean() > 10
+    # 16-bit: a 12-bit sensor's mosaic in 16-bit words (values up to 4095) gives the same picture
+    m16 = (mosaic.astype(np.uint16) << 4) | 0x7
+    got16 = raw_image_to_rgb(_padded(m16.astype("<u2"), 64 + 4), 32, 24, f"bayer_{pattern}16", 64 + 4)
+    assert np.abs(got16.astype(int) - got.astype(int)).max() <= 1
+
+
+def _yuv422(rgb: np.ndarray, order: str) -> np.ndarray:
+    """BT.601 studio-range YUV 4:2:2 of ``rgb`` written by hand (U, V averaged over each pixel pair), bytes in
+    ``order`` (``uyvy`` or ``yuyv``)."""
+    f = rgb.astype(np.float64)
+    y = 16 + (65.481 * f[..., 0] + 128.553 * f[..., 1] + 24.966 * f[..., 2]) / 255
+    u = 128 + (-37.797 * f[..., 0] - 74.203 * f[..., 1] + 112.0 * f[..., 2]) / 255
+    v = 128 + (112.0 * f[..., 0] - 93.786 * f[..., 1] - 18.214 * f[..., 2]) / 255
+    u2, v2 = (u[:, 0::2] + u[:, 1::2]) / 2, (v[:, 0::2] + v[:, 1::2]) / 2
+    h, w = rgb.shape[:2]
+    out = np.zeros((h, w, 2), np.float64)
+    if order == "uyvy":
+        out[:, :, 1] = y
+        out[:, 0::2, 0], out[:, 1::2, 0] = u2, v2
+    else:
+        out[:, :, 0] = y
+        out[:, 0::2, 1], out[:, 1::2, 1] = u2, v2
+    return np.clip(out.round(), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("encoding,order", [("yuv422", "uyvy"), ("uyvy", "uyvy"), ("yuyv", "yuyv"),
+                                            ("yuv422_yuy2", "yuyv"), ("yuy2", "yuyv")])
+def test_yuv422_images_convert_back_to_their_rgb(encoding, order):
+    rgb = _smooth_rgb(10, 16)
+    rgb[:, :4] = [220, 30, 40]  # flat colour patches: a swapped U/V or a wrong byte order is far off there
+    rgb[:, 4:8] = [30, 60, 220]
+    step = 16 * 2 + 4
+    got = raw_image_to_rgb(_padded(_yuv422(rgb, order), step), 16, 10, encoding, step)
+    err = np.abs(got.astype(int) - rgb.astype(int))
+    assert err[:, :8].max() <= 3, err[:, :8].max()
+    assert err.mean() < 4
+    swapped = raw_image_to_rgb(_padded(_yuv422(rgb, order), step), 16, 10, "yuyv" if order == "uyvy" else "uyvy",
+                               step)
+    assert np.abs(swapped[:, :8].astype(int) - rgb[:, :8].astype(int)).mean() > 30
+
+
+def test_yuv422_odd_width_and_tiny_bayer_are_refused_by_name():
+    with pytest.raises(MessageDecodeError, match="even width"):
+        raw_image_to_rgb(b"\0" * 200, 5, 4, "yuv422", 10, topic="/cam")
+    with pytest.raises(MessageDecodeError, match="2x2"):
+        raw_image_to_rgb(b"\0" * 8, 8, 1, "bayer_rggb8", 8)
+    with pytest.raises(MessageDecodeError, match="needs"):
+        raw_image_to_rgb(b"\0" * 10, 8, 4, "bayer_rggb16", 16)
+
+
+@pytest.mark.parametrize("encoding", ["rgb16", "bgr16", "rgba16", "bgra16", "16UC3"])
+def test_16_bit_colour_images(encoding):
+    rgb = _smooth_rgb(6, 9)
+    px = rgb.astype(np.uint16) * 256 + 200  # full 16-bit range: the high byte is the picture
+    if encoding in ("bgr16", "bgra16", "16UC3"):
+        px = px[:, :, ::-1]
+    if encoding.endswith("a16"):
+        px = np.concatenate([px, np.full((6, 9, 1), 65535, np.uint16)], 2)
+    ch = px.shape[2]
+    step = 9 * ch * 2 + 2
+    got = raw_image_to_rgb(_padded(px.astype("<u2"), step), 9, 6, encoding, step)
+    np.testing.assert_array_equal(got, rgb)
+    big = raw_image_to_rgb(_padded(px.astype(">u2"), step), 9, 6, encoding, step, big_endian=True)
+    np.testing.assert_array_equal(big, rgb)
+
+
+def test_12_bit_mono16_is_scaled_to_the_full_8_bit_range():
+    grey = np.arange(0, 256, 4, dtype=np.uint16).reshape(8, 8)
+    v12 = grey << 4  # 12-bit values in 16-bit words: >> 8 would make it 0..15, nearly black
+    got = raw_image_to_rgb(v12.astype("<u2").tobytes(), 8, 8, "mono16", 16)
+    np.testing.assert_array_equal(got[:, :, 0], grey.astype(np.uint8))
+    assert got.max() == 252
+
+
+def test_a_bayer_ros2_image_and_a_webp_foxglove_image_decode_from_a_log(tmp_path):
+    rgb = _smooth_rgb(16, 20)
+    mosaic = _mosaic(rgb, "grbg")
+    img = {"header": {"stamp": {"sec": 2, "nanosec": 0}, "frame_id": "cam"}, "height": 16, "width": 20,
+           "encoding": "bayer_grbg8", "is_bigendian": 0, "step": 20, "data": mosaic.tobytes()}
+    _write_ros2(tmp_path / "b.mcap", [("/cam/image_raw", "sensor_msgs/msg/Image", img, 5)])
+    [(_, msg)] = _decode_all(tmp_path / "b.mcap")
+    inner = (slice(2, -2), slice(2, -2))
+    assert np.abs(msg.to_rgb()[inner].astype(int) - rgb[inner].astype(int)).mean() < 3
+    ok, buf = cv2.imencode(".webp", rgb[:, :, ::-1], [cv2.IMWRITE_WEBP_QUALITY, 101])
+    assert ok
+    d = {"timestamp": {"sec": 1, "nsec": 0}, "frame_id": "cam", "format": "webp", "data": buf.tobytes()}
+    _write_foxglove(tmp_path / "w.mcap", "protobuf", "foxglove.CompressedImage", "/cam/compressed", d)
+    [(_, cmsg)] = _decode_all(tmp_path / "w.mcap")
+    assert (cmsg.encoding, cmsg.width, cmsg.height) == ("webp", 20, 16)
+    np.testing.assert_array_equal(cmsg.to_rgb(), rgb)
+
+
+def test_broken_and_oversized_webp_are_refused_before_decoding():
+    from calibbev.data.mcap_decode import McapLimits
+    from calibbev.errors import LimitExceededError
+
+    with pytest.raises(MessageDecodeError, match="imdecode"):
+        ImageMessage("/c", "cam", 0, True, "webp", b"RIFF\x20\0\0\0WEBPVP8 garbage-garbage-garbage", 0, 0).to_rgb()
+    # a VP8X (extended) header announcing 40000 x 30000 pixels: refused from the header, nothing is allocated
+    vp8x = b"RIFF" + (100).to_bytes(4, "little") + b"WEBPVP8X" + (10).to_bytes(4, "little") + b"\0" * 4 \
+        + (40000 - 1).to_bytes(3, "little") + (30000 - 1).to_bytes(3, "little") + b"\0" * 40
+    assert compressed_image_size(vp8x) == (40000, 30000)
+    with pytest.raises(LimitExceededError, match="40000"):
+        ImageMessage("/c", "cam", 0, True, "webp", vp8x, 0, 0).to_rgb(McapLimits())
