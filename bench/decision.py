@@ -3,6 +3,7 @@
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
+        [--image-format jpeg|h264]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -16,6 +17,7 @@ one sweep period before the sweep's stamp, while the rig drives at 5-12 m/s), an
 and calibrated from it with the default sync: ``uncompensated`` without odometry and ``ego_motion="off"``,
 ``registration`` without odometry (the engine registers each edge frame's sweep to the one before), ``odometry``
 with ``/tf`` from the simulator's poses; the engine moves each camera's view to the sweep's instant.
+``--image-format h264`` writes the cameras as ``CompressedVideo`` streams instead (a keyframe every 10 images).
 
 With ``--rolling`` (needs ``--motion``) the LiDAR's sweep rolls too (``SimConfig(rolling_sweep=True)``): each column is
 measured from the rig's pose when the beam passes it, over the 100 ms before the stamp, and reported in the LiDAR
@@ -83,6 +85,8 @@ def main() -> None:
                          "image_mask of it (calibbev.sim.simulate.with_hood_masks)")
     ap.add_argument("--lidar-offset-ms", type=float, default=0.0,
                     help="every LiDAR but the first sweeps this much after it (with --motion)")
+    ap.add_argument("--image-format", choices=("jpeg", "h264"), default="jpeg",
+                    help="how the MCAP log stores the images (with --motion)")
     args = ap.parse_args()
     if args.rolling and args.motion == "none":
         ap.error("--rolling needs --motion (the rolling sweep is read back from an MCAP log)")
@@ -118,7 +122,8 @@ def main() -> None:
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         source = frames
         if args.motion != "none":
-            source = McapSource(path=write_log(Path(tmp.name) / f"drive{seed}.mcap", truth, frames, image_format="jpeg",
+            source = McapSource(path=write_log(Path(tmp.name) / f"drive{seed}.mcap", truth, frames,
+                                               image_format=args.image_format,
                                                odometry_frame="odom" if args.motion == "odometry" else None))
         t_sim = time.perf_counter() - t0
         for deg, deskew in ((d, k) for d in levels for k in deskews):
@@ -132,6 +137,7 @@ def main() -> None:
             u = res.uncertainty
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
+                   "image_format": args.image_format if args.motion != "none" else None,
                    "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
                    "error_rot_deg": e_res[0], "error_trans_m": e_res[1], "prior_rot_deg": e_prior[0],
                    "prior_trans_m": e_prior[1], "network_rot_deg": e_net[0], "network_trans_m": e_net[1],

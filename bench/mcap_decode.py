@@ -1,6 +1,7 @@
 """Benchmark: decode + synchronise an MCAP log (ROS 2, zstd) and print MB/s of file per core and frames/s.
 
     .venv/bin/python bench/mcap_decode.py [--frames 50] [--points 30000] [--repeat 3] [--images smooth|noise]
+        [--image-format raw|jpeg|png|h264] [--video-hd 60]
 
 Writes a log of N frames (6 cameras 640x320 raw rgb8 + one 30k-point cloud, the synthetic surround rig) into a
 temporary directory, then times, on one process (single-threaded: mcap, zstd and numpy here use one core):
@@ -11,7 +12,9 @@ temporary directory, then times, on one process (single-threaded: mcap, zstd and
 
 MB/s is file bytes divided by CPU time of the pass (``time.process_time``), i.e. per core. ``smooth`` images are
 gradients with mild noise (zstd shrinks them, like camera images); ``noise`` images are uniform random (incompressible,
-so the file is as big as the raw data).
+so the file is as big as the raw data). ``--image-format h264`` writes the cameras as ``CompressedVideo`` streams
+(a keyframe every 10 images); ``--video-hd N`` also times the video decoder alone on N 1920x1080 pictures (decode
+of every packet, which a video topic needs, and RGB conversion, which only kept pictures pay).
 """
 
 from __future__ import annotations
@@ -59,6 +62,29 @@ def timed(fn):
     return out, time.process_time() - c0, time.perf_counter() - w0
 
 
+def video_hd(n: int) -> None:
+    """Per-picture cost of the video path at 1920x1080: encode (the writer), decode of every packet, RGB."""
+    from calibbev.data.mcap_decode import DEFAULT_LIMITS, ImageMessage
+    from calibbev.data.video import VideoDecoder, VideoEncoder
+
+    h, w = 1080, 1920
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = np.stack([xx * 255 // w, yy * 255 // h, (xx + yy) * 127 // (w + h)], -1).astype(np.int16)
+    rng = np.random.default_rng(0)
+    enc = VideoEncoder("/hd", keyframe_interval=30)
+    pics = [np.clip(np.roll(base, 9 * i, axis=1) + rng.integers(-6, 7, (h, w, 3)), 0, 255).astype(np.uint8)
+            for i in range(n)]
+    packets, c_enc, _ = timed(lambda: [enc.encode(p) for p in pics])
+    dec = VideoDecoder("/hd", "h264", DEFAULT_LIMITS)
+    msgs = [ImageMessage("/hd", "cam", i, True, "h264", p) for i, p in enumerate(packets)]
+    _, c_dec, w_dec = timed(lambda: [dec.push(m) for m in msgs])
+    rgb, c_rgb, _ = timed(lambda: [dec.rgb(m) for m in msgs])
+    err = float(np.mean([np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(rgb, pics, strict=True)]))
+    print(f"h264 1920x1080, {n} pictures, {sum(map(len, packets)) / n / 1e3:.0f} kB a packet: encode "
+          f"{c_enc / n * 1e3:.1f} ms, decode {c_dec / n * 1e3:.1f} ms cpu ({w_dec / n * 1e3:.1f} ms wall), "
+          f"to RGB {c_rgb / n * 1e3:.1f} ms a picture; mean abs error {err:.2f} / 255")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=50)
@@ -66,7 +92,11 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="timed passes; the best is reported")
     ap.add_argument("--images", choices=["smooth", "noise", "both"], default="both")
     ap.add_argument("--no-crc", action="store_true", help="skip chunk CRC validation")
+    ap.add_argument("--image-format", choices=["raw", "jpeg", "png", "h264"], default="raw")
+    ap.add_argument("--video-hd", type=int, default=0, metavar="N", help="time the video decoder on N 1080p pictures")
     args = ap.parse_args()
+    if args.video_hd:
+        video_hd(args.video_hd)
 
     from calibbev.data.mcap_frames import iter_frames, sync
     from calibbev.data.mcap_log import open_log
@@ -81,7 +111,7 @@ def main() -> None:
             path = Path(tmp) / f"bench_{kind}.mcap"
             frames = make_frames(rig, args.frames, args.points, kind)
             _, _, w_write = timed(lambda p=path, f=frames: write_log(p, rig, f, encoding="ros2", compression="zstd",
-                                                                     image_format="raw"))
+                                                                     image_format=args.image_format))
             size = path.stat().st_size
             raw_bytes = args.frames * (len(rig.cameras) * 640 * 320 * 3 + args.points * 16)
             best: dict[str, tuple[float, float, int]] = {}

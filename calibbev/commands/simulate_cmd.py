@@ -11,14 +11,17 @@ from calibbev.cli import command
 
 
 def _configure(p: argparse.ArgumentParser) -> None:
+    from calibbev.data.mcap_write import IMAGE_FORMATS
+
     p.add_argument("--rig", required=True, help="rig JSON to simulate (its extrinsics are the ground truth)")
     p.add_argument("--frames", type=int, default=10, help="number of frames (default 10)")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default 0); the same seed gives the same output")
     p.add_argument("--out", help="write the drive to this MCAP log (must end in .mcap)")
     p.add_argument("--encoding", default="ros2", choices=("ros2", "foxglove-protobuf", "foxglove-json"),
                    help="MCAP message encoding (default ros2)")
-    p.add_argument("--image-format", default="jpeg", choices=("raw", "jpeg", "png"),
-                   help="how images are stored in the MCAP log (default jpeg; raw is exact)")
+    p.add_argument("--image-format", default="jpeg", choices=IMAGE_FORMATS,
+                   help="how images are stored in the MCAP log (default jpeg; raw is exact; h264 writes each camera "
+                        "as a CompressedVideo stream, a keyframe every 10 images)")
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality for logs and shards (default 95)")
     p.add_argument("--gt-rig-out", help="write the ground-truth rig JSON here")
     p.add_argument("--preview", help="write a PNG contact sheet of the first frame (images + LiDAR by depth)")

@@ -29,6 +29,7 @@ from pydantic import ConfigDict, Field
 
 from calibbev.config_model import ConfigModel
 from calibbev.data.frame import MAX_POINT_TIME_NS
+from calibbev.data.video import VIDEO_DECODERS, VideoDecoder, video_format
 from calibbev.errors import CorruptFileError, LimitExceededError, UnsupportedFormatError
 
 MiB = 1024 * 1024
@@ -77,6 +78,8 @@ SCHEMA_KINDS: dict[str, MessageKind] = {
     "sensor_msgs/CompressedImage": "image",
     "foxglove.RawImage": "image",
     "foxglove.CompressedImage": "image",
+    "foxglove.CompressedVideo": "image",  # one packet a message, decoded in order (calibbev.data.video)
+    "foxglove_msgs/CompressedVideo": "image",  # the same message in ROS 2 / ROS 1 (foxglove_msgs package)
     "sensor_msgs/CameraInfo": "camera_info",
     "foxglove.CameraCalibration": "camera_info",
     "tf2_msgs/TFMessage": "tf",
@@ -637,24 +640,41 @@ class CloudMessage:
 
 @dataclass
 class ImageMessage:
-    """An image message (raw or compressed): header fields now, pixels on demand (:meth:`to_rgb`)."""
+    """An image message (raw, compressed or one video packet): header fields now, pixels on demand (:meth:`to_rgb`).
+
+    A video packet's picture is decoded when the message is (its channel's :class:`~calibbev.data.video.VideoDecoder`
+    must see every packet in order) and kept in ``frame`` until the message is dropped.
+    """
 
     topic: str
     frame_id: str
     stamp_ns: int
     compressed: bool
-    encoding: str  # raw encoding (rgb8, ...) or compressed format (jpeg, png)
+    encoding: str  # raw encoding (rgb8, ...), compressed format (jpeg, png, webp) or video format (h264, ...)
     data: bytes | bytearray | memoryview = field(repr=False)
-    width: int = 0  # 0 when unknown (compressed without a parsable header)
+    width: int = 0  # 0 when unknown (compressed without a parsable header, video not decoded yet)
     height: int = 0
     step: int = 0
     big_endian: bool = False
+    video: Any = field(default=None, repr=False, compare=False)  # the VideoDecoder of a video packet's channel
+    frame: Any = field(default=None, repr=False, compare=False)  # its decoded picture (av.VideoFrame)
+    video_error: str | None = None  # why its picture cannot be used (known once decoded)
+
+    @property
+    def is_video(self) -> bool:
+        return self.compressed and self.encoding in VIDEO_DECODERS
 
     def to_rgb(self, limits: McapLimits = DEFAULT_LIMITS, reduce: int = 1) -> np.ndarray:
         """``(H, W, 3) uint8`` RGB, reduced by ``reduce`` (:mod:`calibbev.data.image_scale`)."""
+        from calibbev.data.image_scale import reduce_image
+
+        if self.is_video:
+            if self.video is None:
+                raise MessageDecodeError(f"video on {self.topic}: this packet was read without its stream "
+                                         "(MessageDecoder(decode_video=False)); its picture is unknown")
+            return reduce_image(self.video.rgb(self), reduce)
         if self.compressed:
             return compressed_image_to_rgb(self.data, self.encoding, topic=self.topic, limits=limits, reduce=reduce)
-        from calibbev.data.image_scale import reduce_image
 
         return reduce_image(raw_image_to_rgb(self.data, self.width, self.height, self.encoding, self.step,
                                              self.big_endian, topic=self.topic), reduce)
@@ -874,6 +894,19 @@ def _compressed_image(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
     return ImageMessage(topic, frame_id, stamp, True, fmt, data, w, h)
 
 
+def _compressed_video(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
+    frame_id, stamp = _header(msg)
+    data = _bytes(_get(msg, "data"), topic)
+    raw = str(_get(msg, "format", "") or "")
+    fmt = video_format(raw)
+    if fmt not in VIDEO_DECODERS:
+        raise UnsupportedFormatError(f"video on {topic}: format {raw!r} is not supported "
+                                     f"({', '.join(sorted(VIDEO_DECODERS))})")
+    if not data:
+        raise MessageDecodeError(f"video on {topic}: empty packet")
+    return ImageMessage(topic, frame_id, stamp, True, fmt, data)
+
+
 def _camera_info(msg: Any, topic: str, limits: McapLimits) -> CameraInfoMessage:
     frame_id, stamp = _header(msg)
     K = list(_first(msg, "k", "K", default=[]) or [])
@@ -929,6 +962,8 @@ CONVERTERS: dict[str, _Converter] = {
     "foxglove.RawImage": _ros_image,
     "sensor_msgs/CompressedImage": _compressed_image,
     "foxglove.CompressedImage": _compressed_image,
+    "foxglove.CompressedVideo": _compressed_video,
+    "foxglove_msgs/CompressedVideo": _compressed_video,
     "sensor_msgs/CameraInfo": _camera_info,
     "foxglove.CameraCalibration": _camera_info,
     "tf2_msgs/TFMessage": _ros_tf,
@@ -952,12 +987,18 @@ class MessageDecoder:
     ``decode(schema, channel, message)`` returns a :data:`Decoded` message, ``None`` for schemas this module does not
     handle, and raises :class:`UnsupportedFormatError` for a supported schema in an encoding we cannot read
     (e.g. ``ros2idl``) and :class:`MessageDecodeError` for a malformed payload.
+
+    Video packets are decoded as they are met, one :class:`~calibbev.data.video.VideoDecoder` per channel, so every
+    packet of a video channel must pass through :meth:`decode` in file order. ``decode_video=False`` skips that (a
+    pass that reads stamps only); the messages then have no pictures.
     """
 
-    def __init__(self, limits: McapLimits = DEFAULT_LIMITS) -> None:
+    def __init__(self, limits: McapLimits = DEFAULT_LIMITS, decode_video: bool = True) -> None:
         self.limits = limits
+        self.decode_video = decode_video
         self._factories: list[Any] | None = None
         self._cache: dict[int, tuple[Callable[[bytes], Any], _Converter] | None] = {}
+        self._video: dict[int, VideoDecoder] = {}
 
     def _load_factories(self) -> list[Any]:
         if self._factories is None:
@@ -1029,7 +1070,7 @@ class MessageDecoder:
                 f"{type(exc).__name__}: {exc}"
             ) from None
         try:
-            return conv(obj, channel.topic, self.limits)
+            out = conv(obj, channel.topic, self.limits)
         except (LimitExceededError, UnsupportedFormatError, MessageDecodeError):
             raise
         except (AttributeError, TypeError, ValueError, KeyError, IndexError) as exc:
@@ -1037,6 +1078,17 @@ class MessageDecoder:
                 f"topic {channel.topic}: malformed {schema.name} message at log time {message.log_time}: "
                 f"{type(exc).__name__}: {exc}"
             ) from None
+        if isinstance(out, ImageMessage) and out.is_video and self.decode_video:
+            self._video_decoder(channel, out.encoding).push(out)
+        return out
+
+    def _video_decoder(self, channel: Any, fmt: str) -> VideoDecoder:
+        dec = self._video.get(channel.id)
+        if dec is None:
+            dec = self._video[channel.id] = VideoDecoder(channel.topic, fmt, self.limits)
+        elif dec.fmt != fmt:
+            raise MessageDecodeError(f"video on {channel.topic}: format changed from {dec.fmt} to {fmt} mid-stream")
+        return dec
 
 
 def message_stamp(decoded: Decoded, log_time_ns: int, source: Literal["header", "log_time"] = "header") -> tuple[

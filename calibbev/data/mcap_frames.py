@@ -89,7 +89,7 @@ class _FramePass:
         self.reduce = dict(image_reduce or {})  # camera id -> decode reduction (calibbev.data.image_scale)
         self.report = SyncReport(reference_lidar=ref, tolerance_ns=opt.tolerance_ns)
         log.sync_report = self.report
-        self.decoder = MessageDecoder(log.limits)
+        self.decoder = MessageDecoder(log.limits, decode_video=materialize)  # a dry run reads stamps only
         self.sensor_kind = {s.id: ("camera" if s.type == "camera" else "lidar") for s in rig.sensors}
         self.by_topic: dict[str, str] = {}
         for s in rig.sensors:

@@ -6,7 +6,8 @@ with every ``parent_T_frame`` of the rig, one camera-info message (``sensor_msgs
 JSON as an MCAP metadata record named ``calibbev.rig`` (the ground truth, for simulated logs).
 
 Topics come from the rig (``Sensor.topic``, ``Sensor.camera_info_topic``); when a sensor has none, the defaults are
-``/<id>/image`` (raw) or ``/<id>/image/compressed`` (jpeg/png), ``/<id>/camera_info`` and ``/<id>/points``.
+``/<id>/image`` (raw), ``/<id>/image/compressed`` (jpeg/png) or ``/<id>/video`` (h264: ``foxglove.CompressedVideo`` or
+``foxglove_msgs/msg/CompressedVideo``, one packet per image), ``/<id>/camera_info`` and ``/<id>/points``.
 
 The ROS 2 path uses ``mcap_ros2.writer.Writer`` with the hand-written message definitions below (nested types are
 named ``std_msgs/Header``, not ``std_msgs/msg/Header``: the library's parser needs that form). The protobuf path uses
@@ -28,14 +29,15 @@ import numpy as np
 
 from calibbev.data.ego_motion import CAMERA_POSE_KEY, LIDAR_POSE_KEY, POSE_KEY
 from calibbev.data.frame import Frame
+from calibbev.data.video import VIDEO_ENCODERS, VideoEncoder
 from calibbev.errors import BadInputError, ShapeError, UnsupportedFormatError
 from calibbev.rig import Rig, Sensor
 
 Encoding = Literal["ros2", "foxglove-protobuf", "foxglove-json"]
-ImageFormat = Literal["raw", "jpeg", "png"]
+ImageFormat = Literal["raw", "jpeg", "png", "h264"]
 Compression = Literal["zstd", "lz4", "none"]
 ENCODINGS: tuple[str, ...] = ("ros2", "foxglove-protobuf", "foxglove-json")
-IMAGE_FORMATS: tuple[str, ...] = ("raw", "jpeg", "png")
+IMAGE_FORMATS: tuple[str, ...] = ("raw", "jpeg", "png", *VIDEO_ENCODERS)
 COMPRESSIONS: tuple[str, ...] = ("zstd", "lz4", "none")
 
 #: Name of the MCAP metadata record that holds a rig (the ground truth of a simulated log).
@@ -48,9 +50,12 @@ TF_STATIC_TOPIC = "/tf_static"
 
 
 def image_topic(sensor: Sensor, image_format: str = "raw") -> str:
-    """The topic a camera's images go to: the rig's ``topic``, else ``/<id>/image`` or ``/<id>/image/compressed``."""
+    """The topic a camera's images go to: the rig's ``topic``, else ``/<id>/image``, ``/<id>/image/compressed`` or
+    ``/<id>/video``."""
     if sensor.topic:
         return sensor.topic
+    if image_format in VIDEO_ENCODERS:
+        return f"/{sensor.id}/video"
     return f"/{sensor.id}/image" + ("" if image_format == "raw" else "/compressed")
 
 
@@ -78,6 +83,9 @@ ROS2_MSGDEFS: dict[str, str] = {
     ]),
     "sensor_msgs/msg/CompressedImage": _SEP.join([
         "std_msgs/Header header\nstring format\nuint8[] data", _HEADER, _TIME,
+    ]),
+    "foxglove_msgs/msg/CompressedVideo": _SEP.join([
+        "builtin_interfaces/Time timestamp\nstring frame_id\nuint8[] data\nstring format", _TIME,
     ]),
     "sensor_msgs/msg/CameraInfo": _SEP.join([
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\n"
@@ -346,6 +354,11 @@ class _Ros2Backend:
             msg = {"header": header, "format": image_format, "data": _encode_image(rgb, image_format, jpeg_quality)}
             self._write(topic, "sensor_msgs/msg/CompressedImage", msg, stamp_ns)
 
+    def video(self, topic: str, frame_id: str, packet: bytes, stamp_ns: int, fmt: str) -> None:
+        sec, nsec = _split_ns(stamp_ns)
+        msg = {"timestamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame_id, "data": packet, "format": fmt}
+        self._write(topic, "foxglove_msgs/msg/CompressedVideo", msg, stamp_ns)
+
     def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int,
               ring: np.ndarray | None = None, time_ns: np.ndarray | None = None) -> None:
         n = int(points.shape[0])
@@ -416,11 +429,13 @@ class _FoxgloveBase:
 def _pb_classes() -> dict[str, Any]:
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
     return {"foxglove.CameraCalibration": CameraCalibration, "foxglove.CompressedImage": CompressedImage,
+            "foxglove.CompressedVideo": CompressedVideo,
             "foxglove.FrameTransforms": FrameTransforms, "foxglove.PointCloud": PointCloud,
             "foxglove.RawImage": RawImage}
 
@@ -468,6 +483,10 @@ class _ProtobufBackend(_FoxgloveBase):
               jpeg_quality: int) -> None:
         schema, d = self._image_dict(frame_id, rgb, stamp_ns, image_format, jpeg_quality)
         self._write(topic, schema, d, stamp_ns)
+
+    def video(self, topic: str, frame_id: str, packet: bytes, stamp_ns: int, fmt: str) -> None:
+        d = {"timestamp": self._ts(stamp_ns), "frame_id": frame_id, "data": packet, "format": fmt}
+        self._write(topic, "foxglove.CompressedVideo", d, stamp_ns)
 
     def cloud(self, topic: str, frame_id: str, points: np.ndarray, stamp_ns: int,
               ring: np.ndarray | None = None, time_ns: np.ndarray | None = None) -> None:
@@ -555,6 +574,7 @@ class _JsonBackend(_FoxgloveBase):
     tf = _ProtobufBackend.tf
     camera_info = _ProtobufBackend.camera_info
     image = _ProtobufBackend.image
+    video = _ProtobufBackend.video
     cloud = _ProtobufBackend.cloud
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
@@ -596,7 +616,7 @@ class McapLogWriter:
     def __init__(self, path: str | Path, rig: Rig, *, encoding: Encoding = "ros2", compression: Compression = "zstd",
                  image_format: ImageFormat = "raw", jpeg_quality: int = 95, chunk_size: int = 4 * 1024 * 1024,
                  embed_rig: bool = True, gt_rig: Rig | None = None, log_delay_ns: int = 0,
-                 odometry_frame: str | None = None) -> None:
+                 odometry_frame: str | None = None, video_keyframe_interval: int = 10) -> None:
         if encoding not in ENCODINGS:
             raise BadInputError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
         if image_format not in IMAGE_FORMATS:
@@ -608,6 +628,10 @@ class McapLogWriter:
         self.encoding = encoding
         self.image_format = image_format
         self.jpeg_quality = jpeg_quality
+        if video_keyframe_interval < 1:
+            raise BadInputError(f"video_keyframe_interval must be >= 1, got {video_keyframe_interval}")
+        self.video_keyframe_interval = int(video_keyframe_interval)
+        self._video: dict[str, VideoEncoder] = {}  # one encoder (one stream) per camera topic
         self._embed = (gt_rig or rig) if embed_rig else None
         # with a fixed frame name (e.g. "odom"), frames that carry their poses (the simulator's meta "world_T_rig",
         # and "camera_world_T_rig" per camera when cameras fire at other instants) are written as /tf odometry
@@ -673,10 +697,17 @@ class McapLogWriter:
                     raise ShapeError(f"cloud {sid}: points must be (P, 4), got {pts.shape}")
                 self._backend.cloud(cloud_topic(s), s.frame_id, pts, stamp, getattr(obj, "ring", None),
                                     getattr(obj, "time_ns", None))
+                continue
+            topic = image_topic(s, self.image_format)
+            if self.image_format in VIDEO_ENCODERS:
+                enc = self._video.get(topic)
+                if enc is None:
+                    enc = self._video[topic] = VideoEncoder(topic, self.image_format,
+                                                            keyframe_interval=self.video_keyframe_interval)
+                self._backend.video(topic, s.frame_id, enc.encode(obj.image), stamp, self.image_format)
             else:
-                self._backend.image(image_topic(s, self.image_format), s.frame_id, obj.image, stamp,
-                                    self.image_format, self.jpeg_quality)
-                self._backend.camera_info(camera_info_topic(s), s, stamp)
+                self._backend.image(topic, s.frame_id, obj.image, stamp, self.image_format, self.jpeg_quality)
+            self._backend.camera_info(camera_info_topic(s), s, stamp)
         self.frames_written += 1
 
     def _write_odometry(self, world_T_base: np.ndarray, stamp_ns: int) -> None:

@@ -1,0 +1,236 @@
+"""Video camera topics (``foxglove.CompressedVideo`` / ``foxglove_msgs/msg/CompressedVideo``): written by the MCAP
+writer, decoded in stream order, each message given its own picture (also with B-frames), and damaged or cut streams
+refused picture by picture rather than concealed."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from calibbev.data.mcap_decode import ImageMessage, MessageDecodeError, MessageDecoder
+from calibbev.data.mcap_frames import iter_frames
+from calibbev.data.mcap_log import open_log
+from calibbev.data.mcap_rig import draft_rig_from_log
+from calibbev.data.mcap_write import ENCODINGS, McapLogWriter, write_log
+from calibbev.data.video import VideoEncoder, video_format
+from calibbev.errors import BadInputError, LimitExceededError, UnsupportedFormatError
+from tests.calibbev.data.mcap_testlib import make_frames, small_rig
+
+av = pytest.importorskip("av")
+W, H = 96, 64
+
+
+def _picture(i: int, w: int = W, h: int = H) -> np.ndarray:
+    """A smooth image that differs from frame to frame (a bar that moves, a level that changes): codecs keep it
+    close, and frame i is told from frame j by its bar."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.stack([xx * 2, yy * 3, np.full_like(xx, 9 * i % 250)], -1).astype(np.uint8)
+    x0 = (3 * i) % (w - 16)  # (unique for i < 26 at 96 px)
+    img[:, x0:x0 + 12] = (250, 250, 250)
+    return img
+
+
+def _identify(rgb: np.ndarray, n: int) -> int:
+    """Which ``_picture(i)`` (i < n) ``rgb`` is closest to."""
+    return int(np.argmin([np.abs(rgb.astype(int) - _picture(i, rgb.shape[1], rgb.shape[0])).mean()
+                          for i in range(n)]))
+
+
+def _packets(n: int, *, b_frames: int = 0, gop: int = 10) -> list[tuple[bytes, int]]:
+    """``(packet, picture index)`` in decode order from libx264 (``b_frames`` > 0 reorders them)."""
+    enc = av.CodecContext.create("libx264", "w")
+    enc.width, enc.height, enc.pix_fmt = W, H, "yuv420p"
+    enc.time_base = Fraction(1, 30)
+    enc.gop_size, enc.max_b_frames = gop, b_frames
+    enc.options = {"preset": "veryfast"} if b_frames else {"tune": "zerolatency", "preset": "veryfast"}
+    out = []
+    for i in range(n):
+        f = av.VideoFrame.from_ndarray(_picture(i), format="rgb24")
+        f.pts = i
+        out += [(bytes(p), int(p.pts)) for p in enc.encode(f)]
+    out += [(bytes(p), int(p.pts)) for p in enc.encode(None)]
+    return out
+
+
+def _write_video(path, packets, *, encoding="protobuf", fmt="h264", topic="/cam/video"):
+    """One ``foxglove.CompressedVideo`` message per packet, in the order given, stamped by picture index."""
+    from calibbev.data import mcap_write as mw
+
+    with open(path, "wb") as f:
+        backend = (mw._ProtobufBackend if encoding == "protobuf" else mw._JsonBackend)(f, "zstd", 1 << 20)
+        for k, (data, pts) in enumerate(packets):
+            backend._write(topic, "foxglove.CompressedVideo", {
+                "timestamp": {"sec": 100 + pts, "nsec": 0}, "frame_id": "cam", "data": data, "format": fmt,
+            }, k + 1)
+        backend.finish()
+    return path
+
+
+def _decode(path, decoder: MessageDecoder | None = None):
+    """``(ImageMessage | MessageDecodeError)`` per message, in file order."""
+    from mcap.reader import make_reader
+
+    dec = decoder or MessageDecoder()
+    out = []
+    with open(path, "rb") as f:
+        for schema, ch, msg in make_reader(f).iter_messages(log_time_order=False):
+            try:
+                out.append(dec.decode(schema, ch, msg))
+            except MessageDecodeError as exc:
+                out.append(exc)
+    return out
+
+
+def _refusal(m) -> str | None:
+    """Why a message's picture is refused (at decode or at ``to_rgb``), or None when it decodes."""
+    if isinstance(m, MessageDecodeError):
+        return str(m)
+    try:
+        m.to_rgb()
+    except MessageDecodeError as exc:
+        return str(exc)
+    return None
+
+
+def test_video_format_names():
+    assert [video_format(f) for f in ("h264", "H.264", "AVC", "h265", "HEVC", "vp9", "AV1", "")] == [
+        "h264", "h264", "h264", "h265", "hevc", "vp9", "av1", None]
+
+
+@pytest.mark.parametrize("encoding", ["protobuf", "json"])
+def test_each_message_gets_its_own_picture(tmp_path, encoding):
+    pk = _packets(14, gop=5)
+    got = _decode(_write_video(tmp_path / "v.mcap", pk, encoding=encoding))
+    assert len(got) == 14
+    for (_, pts), m in zip(pk, got, strict=True):
+        assert isinstance(m, ImageMessage) and m.is_video and m.encoding == "h264"
+        assert (m.width, m.height) == (W, H)  # known once decoded (no decoder delay without B-frames)
+        assert m.stamp_ns == (100 + pts) * 1_000_000_000
+        rgb = m.to_rgb()
+        assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8
+        assert np.abs(rgb.astype(int) - _picture(pts).astype(int)).mean() < 4
+        assert _identify(rgb, 14) == pts
+
+
+def test_b_frames_are_matched_to_their_own_packets(tmp_path):
+    pk = _packets(12, b_frames=2)
+    assert [p for _, p in pk] != sorted(p for _, p in pk)  # the encoder really reordered them
+    dec = MessageDecoder()
+    got = _decode(_write_video(tmp_path / "b.mcap", pk), dec)
+    # pictures the decoder still holds at the end come out when asked for (it is drained)
+    for (_, pts), m in zip(pk, got, strict=True):
+        assert isinstance(m, ImageMessage)
+        assert _identify(m.to_rgb(), 12) == pts
+
+
+def test_a_stream_read_from_mid_gop_decodes_from_its_next_keyframe(tmp_path):
+    pk = _packets(20, gop=10)
+    got = _decode(_write_video(tmp_path / "cut.mcap", pk[3:]))
+    # packets 3..9 reference the lost keyframe: refused (no parameter sets yet) or, decoded, refused as pictures
+    for m in got[:7]:
+        assert "keyframe" in (_refusal(m) or "decoded")
+    for (_, pts), m in zip(pk[10:], got[7:], strict=True):
+        assert isinstance(m, ImageMessage) and _identify(m.to_rgb(), 20) == pts
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_a_damaged_packet_and_the_pictures_that_reference_it_are_refused(tmp_path, damage):
+    pk = _packets(20, gop=10)
+    data, pts = pk[4]
+    bad = bytes(np.random.default_rng(0).integers(0, 256, len(data), dtype=np.uint8)) if damage == "garbage" \
+        else data[: len(data) // 2]
+    got = _decode(_write_video(tmp_path / "d.mcap", [*pk[:4], (bad, pts), *pk[5:]]))
+    for (_, p), m in zip(pk[:4], got[:4], strict=True):
+        assert _identify(m.to_rgb(), 20) == p
+    for m in got[4:10]:  # the damaged one and every P-frame up to the next keyframe
+        assert _refusal(m) is not None
+    for (_, p), m in zip(pk[10:], got[10:], strict=True):
+        assert _identify(m.to_rgb(), 20) == p
+
+
+def test_unsupported_and_empty_video_messages(tmp_path):
+    pk = _packets(2)
+    with pytest.raises(UnsupportedFormatError, match="mjpeg2000"):
+        _decode(_write_video(tmp_path / "u.mcap", pk, fmt="mjpeg2000"))
+    got = _decode(_write_video(tmp_path / "e.mcap", [(b"", 0), *pk]))
+    assert isinstance(got[0], MessageDecodeError) and "empty packet" in str(got[0])
+    assert _identify(got[1].to_rgb(), 2) == 0
+
+
+def test_stamps_only_decoder_skips_pictures(tmp_path):
+    got = _decode(_write_video(tmp_path / "s.mcap", _packets(3)), MessageDecoder(decode_video=False))
+    assert all(isinstance(m, ImageMessage) and m.width == 0 for m in got)
+    with pytest.raises(MessageDecodeError, match="without its stream"):
+        got[0].to_rgb()
+
+
+def test_a_picture_over_the_limits_is_refused(tmp_path):
+    from calibbev.data.mcap_decode import McapLimits
+
+    with pytest.raises(LimitExceededError, match="96x64"):
+        _decode(_write_video(tmp_path / "l.mcap", _packets(2)),
+                MessageDecoder(McapLimits(max_image_width=64, max_image_height=64)))
+
+
+@pytest.fixture(scope="module")
+def rig(rigs_dir):
+    return small_rig(rigs_dir, width=W, height=H, n_cameras=3)
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_writer_round_trip_through_frames_and_the_drafted_rig(tmp_path, rig, encoding):
+    frames = make_frames(rig, 7, seed=2)
+    for i, f in enumerate(frames):
+        for k, img in enumerate(f.images.values()):
+            img.image[:] = _picture(i + 3 * k)
+    with McapLogWriter(tmp_path / "v.mcap", rig, encoding=encoding, image_format="h264",
+                       video_keyframe_interval=3) as w:
+        for f in frames:
+            w.write_frame(f)
+    log = open_log(tmp_path / "v.mcap")
+    kinds = {t.name: (t.kind, t.schema) for t in log.inventory().topics}
+    for c in rig.cameras:
+        assert kinds[c.topic][0] == "image" and "CompressedVideo" in kinds[c.topic][1]
+    got = list(iter_frames(log, rig))
+    assert [g.timestamp_ns for g in got] == [f.timestamp_ns for f in frames]
+    for g, f in zip(got, frames, strict=True):
+        for cid, img in f.images.items():
+            assert g.images[cid].stamp_ns == img.stamp_ns
+            assert np.abs(g.images[cid].image.astype(int) - img.image.astype(int)).mean() < 4
+    assert log.sync_report.frames_synced == 7 and log.sync_report.complete
+    drafted = draft_rig_from_log(tmp_path / "v.mcap")
+    assert {(s.intrinsics.width, s.intrinsics.height) for s in drafted.cameras} == {(W, H)}
+
+
+def test_writer_refuses_what_video_cannot_hold(tmp_path, rigs_dir):
+    odd = small_rig(rigs_dir, width=W + 1, height=H, n_cameras=1)
+    with pytest.raises(BadInputError, match="even width"):
+        write_log(tmp_path / "o.mcap", odd, make_frames(odd, 1), image_format="h264")
+    with pytest.raises(BadInputError, match="keyframe_interval"):
+        McapLogWriter(tmp_path / "k.mcap", odd, image_format="h264", video_keyframe_interval=0)
+    enc = VideoEncoder("/x", keyframe_interval=2)
+    enc.encode(_picture(0))
+    with pytest.raises(BadInputError, match="the stream is 96x64"):
+        enc.encode(_picture(0, 64, 48))
+    with pytest.raises(BadInputError, match="cannot be written"):
+        VideoEncoder("/x", "vp9")
+
+
+def test_dry_run_sync_of_a_video_log_reads_stamps_without_decoding(tmp_path, rig, monkeypatch):
+    from calibbev.data import video
+    from calibbev.data.mcap_frames import sync
+
+    frames = make_frames(rig, 3, seed=4)
+    for f in frames:
+        for img in f.images.values():
+            img.image[:] = _picture(1)
+    write_log(tmp_path / "v.mcap", rig, frames, image_format="h264")
+
+    def no_decoding(self, msg):
+        raise AssertionError("a dry run decoded a video packet")
+
+    monkeypatch.setattr(video.VideoDecoder, "push", no_decoding)
+    report = sync(open_log(tmp_path / "v.mcap"), rig)
+    assert report.frames_synced == 3
