@@ -80,6 +80,7 @@ SCHEMA_KINDS: dict[str, MessageKind] = {
     "foxglove.CompressedImage": "image",
     "foxglove.CompressedVideo": "image",  # one packet a message, decoded in order (calibbev.data.video)
     "foxglove_msgs/CompressedVideo": "image",  # the same message in ROS 2 / ROS 1 (foxglove_msgs package)
+    "ffmpeg_image_transport_msgs/FFMPEGPacket": "image",  # ROS ffmpeg_image_transport (encoder name, size, pts)
     "sensor_msgs/CameraInfo": "camera_info",
     "foxglove.CameraCalibration": "camera_info",
     "tf2_msgs/TFMessage": "tf",
@@ -907,6 +908,24 @@ def _compressed_video(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
     return ImageMessage(topic, frame_id, stamp, True, fmt, data)
 
 
+def _ffmpeg_packet(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
+    """``ffmpeg_image_transport_msgs/FFMPEGPacket``: ``encoding`` names the FFmpeg encoder that wrote it (libx264,
+    h264_nvenc, hevc_vaapi, libsvtav1, ...); the codec is read from that name."""
+    frame_id, stamp = _header(msg)
+    data = _bytes(_get(msg, "data"), topic)
+    enc = str(_get(msg, "encoding", "") or "").lower()
+    fmt = next((f for key, f in (("264", "h264"), ("265", "h265"), ("hevc", "h265"), ("vp9", "vp9"), ("av1", "av1"))
+                if key in enc), None)
+    if fmt is None:
+        raise UnsupportedFormatError(f"video on {topic}: FFMPEGPacket encoder {enc!r} is not a supported codec "
+                                     f"({', '.join(sorted(VIDEO_DECODERS))})")
+    if not data:
+        raise MessageDecodeError(f"video on {topic}: empty packet")
+    w, h = int(_get(msg, "width", 0) or 0), int(_get(msg, "height", 0) or 0)
+    check_image_size(w, h, topic, limits)
+    return ImageMessage(topic, frame_id, stamp, True, fmt, data, w, h)
+
+
 def _camera_info(msg: Any, topic: str, limits: McapLimits) -> CameraInfoMessage:
     frame_id, stamp = _header(msg)
     K = list(_first(msg, "k", "K", default=[]) or [])
@@ -964,6 +983,7 @@ CONVERTERS: dict[str, _Converter] = {
     "foxglove.CompressedImage": _compressed_image,
     "foxglove.CompressedVideo": _compressed_video,
     "foxglove_msgs/CompressedVideo": _compressed_video,
+    "ffmpeg_image_transport_msgs/FFMPEGPacket": _ffmpeg_packet,
     "sensor_msgs/CameraInfo": _camera_info,
     "foxglove.CameraCalibration": _camera_info,
     "tf2_msgs/TFMessage": _ros_tf,

@@ -234,3 +234,35 @@ def test_dry_run_sync_of_a_video_log_reads_stamps_without_decoding(tmp_path, rig
     monkeypatch.setattr(video.VideoDecoder, "push", no_decoding)
     report = sync(open_log(tmp_path / "v.mcap"), rig)
     assert report.frames_synced == 3
+
+
+_FFMPEG_PACKET = ("std_msgs/Header header\nint32 width\nint32 height\nstring encoding\nuint64 pts\nuint8 flags\n"
+                  "bool is_bigendian\nuint8[] data\n" + "=" * 80 + "\nMSG: std_msgs/Header\nbuiltin_interfaces/Time "
+                  "stamp\nstring frame_id\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec")
+
+
+def _write_ffmpeg_packets(path, packets, encoder="libx264", width=W, height=H):
+    from mcap_ros2.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        schema = w.register_msgdef("ffmpeg_image_transport_msgs/msg/FFMPEGPacket", _FFMPEG_PACKET)
+        for k, (data, pts) in enumerate(packets):
+            w.write_message("/cam/image_raw/ffmpeg", schema, {
+                "header": {"stamp": {"sec": 100 + pts, "nanosec": 0}, "frame_id": "cam"}, "width": width,
+                "height": height, "encoding": encoder, "pts": pts, "flags": 0, "is_bigendian": False, "data": data,
+            }, log_time=k + 1, publish_time=k + 1)
+        w.finish()
+    return path
+
+
+def test_ros_ffmpeg_image_transport_packets(tmp_path):
+    pk = _packets(6, gop=3)
+    got = _decode(_write_ffmpeg_packets(tmp_path / "f.mcap", pk))
+    for (_, pts), m in zip(pk, got, strict=True):
+        assert isinstance(m, ImageMessage) and m.encoding == "h264" and (m.width, m.height) == (W, H)
+        assert _identify(m.to_rgb(), 6) == pts
+    with pytest.raises(UnsupportedFormatError, match="mjpeg"):
+        _decode(_write_ffmpeg_packets(tmp_path / "m.mcap", pk, encoder="mjpeg"))
+    with pytest.raises(LimitExceededError):
+        _decode(_write_ffmpeg_packets(tmp_path / "l.mcap", pk, width=100_000))
