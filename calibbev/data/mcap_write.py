@@ -6,8 +6,9 @@ with every ``parent_T_frame`` of the rig, one camera-info message (``sensor_msgs
 JSON as an MCAP metadata record named ``calibbev.rig`` (the ground truth, for simulated logs).
 
 Topics come from the rig (``Sensor.topic``, ``Sensor.camera_info_topic``); when a sensor has none, the defaults are
-``/<id>/image`` (raw), ``/<id>/image/compressed`` (jpeg/png) or ``/<id>/video`` (h264: ``foxglove.CompressedVideo`` or
-``foxglove_msgs/msg/CompressedVideo``, one packet per image), ``/<id>/camera_info`` and ``/<id>/points``.
+``/<id>/image`` (raw), ``/<id>/image/compressed`` (jpeg/png) or ``/<id>/video`` (h264, h265, vp9:
+``foxglove.CompressedVideo`` or ``foxglove_msgs/msg/CompressedVideo``, one packet per image), ``/<id>/camera_info`` and
+``/<id>/points``.
 
 The ROS 2 path uses ``mcap_ros2.writer.Writer`` with the hand-written message definitions below (nested types are
 named ``std_msgs/Header``, not ``std_msgs/msg/Header``: the library's parser needs that form). The protobuf path uses
@@ -34,7 +35,7 @@ from calibbev.errors import BadInputError, ShapeError, UnsupportedFormatError
 from calibbev.rig import Rig, Sensor
 
 Encoding = Literal["ros2", "foxglove-protobuf", "foxglove-json"]
-ImageFormat = Literal["raw", "jpeg", "png", "h264"]
+ImageFormat = Literal["raw", "jpeg", "png", "h264", "h265", "vp9"]
 Compression = Literal["zstd", "lz4", "none"]
 ENCODINGS: tuple[str, ...] = ("ros2", "foxglove-protobuf", "foxglove-json")
 IMAGE_FORMATS: tuple[str, ...] = ("raw", "jpeg", "png", *VIDEO_ENCODERS)

@@ -33,15 +33,24 @@ if TYPE_CHECKING:
     from calibbev.data.mcap_decode import ImageMessage, McapLimits
 
 #: ``CompressedVideo.format`` -> FFmpeg decoders to try, in order (the first one PyAV's FFmpeg build has is used).
+#: Each must flag its keyframes on the pictures it returns (libvpx's VP9 wrapper does not, FFmpeg's own does) and
+#: return a picture per packet (dav1d with a frame delay of 1). FFmpeg's native ``av1`` decodes only on hardware.
 VIDEO_DECODERS: dict[str, tuple[str, ...]] = {
     "h264": ("h264",),
     "h265": ("hevc",),
     "hevc": ("hevc",),
-    "vp9": ("libvpx-vp9", "vp9"),
-    "av1": ("libdav1d", "libaom-av1", "av1"),
+    "vp9": ("vp9",),
+    "av1": ("libdav1d",),
 }
-#: Video formats the writer can record (an encoder that returns each picture as one packet, no B-frames).
-VIDEO_ENCODERS: dict[str, str] = {"h264": "libx264"}
+_DECODER_OPTIONS: dict[str, dict[str, str]] = {"libdav1d": {"max_frame_delay": "1"}}
+#: Video formats the writer can record -> (FFmpeg encoder, its options): each returns every picture at once as one
+#: packet, with no B-frames (SVT-AV1 holds pictures back, so AV1 is read but not written).
+VIDEO_ENCODERS: dict[str, tuple[str, dict[str, str]]] = {
+    "h264": ("libx264", {"tune": "zerolatency", "preset": "veryfast"}),
+    "h265": ("libx265", {"tune": "zerolatency", "preset": "veryfast", "x265-params": "bframes=0:log-level=error"}),
+    "vp9": ("libvpx-vp9", {"deadline": "realtime", "lag-in-frames": "0", "cpu-used": "8"}),
+}
+_CRF = {"h264": 18, "h265": 20, "vp9": 24}  # visually near-lossless for each codec's scale
 
 
 def _av() -> Any:
@@ -88,6 +97,7 @@ class VideoDecoder:
     def _restart(self, why: str) -> None:
         av = _av()
         self._ctx = av.CodecContext.create(self._codec, "r")
+        self._ctx.options = dict(_DECODER_OPTIONS.get(self._codec, {}))
         # one picture out per packet in: frame threading would hold pictures back by its thread count
         self._ctx.thread_type = "SLICE"
         self._damaged(why)
@@ -175,14 +185,16 @@ class VideoDecoder:
 
 class VideoEncoder:
     """Encodes one camera's images as a video stream for the MCAP writer: one packet per image, no B-frames
-    (``tune=zerolatency``), a keyframe every ``keyframe_interval`` images, as camera encoders record."""
+    (:data:`VIDEO_ENCODERS`), a keyframe every ``keyframe_interval`` images, as camera encoders record. ``crf``
+    (quality; lower is better) defaults to a near-lossless value per codec."""
 
-    def __init__(self, topic: str, fmt: str = "h264", *, keyframe_interval: int = 30, crf: int = 18) -> None:
+    def __init__(self, topic: str, fmt: str = "h264", *, keyframe_interval: int = 30, crf: int | None = None) -> None:
         if fmt not in VIDEO_ENCODERS:
             raise BadInputError(f"video format {fmt!r} cannot be written (writable: {', '.join(VIDEO_ENCODERS)})")
         if keyframe_interval < 1:
             raise BadInputError(f"keyframe_interval must be >= 1, got {keyframe_interval}")
-        self.topic, self.fmt, self.keyframe_interval, self.crf = topic, fmt, int(keyframe_interval), int(crf)
+        self.topic, self.fmt, self.keyframe_interval = topic, fmt, int(keyframe_interval)
+        self.crf = int(_CRF[fmt] if crf is None else crf)
         self._ctx: Any = None
         self._size: tuple[int, int] | None = None
         self._n = 0
@@ -196,12 +208,15 @@ class VideoEncoder:
         if self._size is None:
             if w % 2 or h % 2:
                 raise BadInputError(f"video on {self.topic}: 4:2:0 video needs an even width and height, got {w}x{h}")
-            ctx = av.CodecContext.create(VIDEO_ENCODERS[self.fmt], "w")
+            codec, options = VIDEO_ENCODERS[self.fmt]
+            ctx = av.CodecContext.create(codec, "w")
             ctx.width, ctx.height, ctx.pix_fmt = w, h, "yuv420p"
             ctx.time_base = Fraction(1, 1000)
             ctx.gop_size = self.keyframe_interval
             ctx.max_b_frames = 0
-            ctx.options = {"tune": "zerolatency", "preset": "veryfast", "crf": str(self.crf)}
+            ctx.options = {**options, "crf": str(self.crf)}
+            if self.fmt == "vp9":
+                ctx.options["b"] = "0"  # constant quality: crf alone, no bitrate target
             self._ctx, self._size = ctx, (w, h)
         elif (w, h) != self._size:
             raise BadInputError(f"video on {self.topic}: image is {w}x{h}, the stream is {self._size[0]}x"
@@ -211,7 +226,7 @@ class VideoEncoder:
         self._n += 1
         packets = self._ctx.encode(frame)
         if len(packets) != 1:  # zerolatency returns each picture at once; anything else would break the message map
-            raise BadInputError(f"video on {self.topic}: the {VIDEO_ENCODERS[self.fmt]} encoder returned "
+            raise BadInputError(f"video on {self.topic}: the {VIDEO_ENCODERS[self.fmt][0]} encoder returned "
                                 f"{len(packets)} packets for one image")
         return bytes(packets[0])
 

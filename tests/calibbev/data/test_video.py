@@ -150,6 +150,26 @@ def test_a_damaged_packet_and_the_pictures_that_reference_it_are_refused(tmp_pat
         assert _identify(m.to_rgb(), 20) == p
 
 
+def test_av1_streams_decode_picture_by_picture(tmp_path):
+    # SVT-AV1 returns its packets late (so the writer does not record AV1); the reader gets them one per message
+    enc = av.CodecContext.create("libsvtav1", "w")
+    enc.width, enc.height, enc.pix_fmt = W, H, "yuv420p"
+    enc.time_base, enc.gop_size = Fraction(1, 30), 4
+    enc.options = {"preset": "12"}
+    pk = []
+    for i in range(9):
+        f = av.VideoFrame.from_ndarray(_picture(i), format="rgb24")
+        f.pts = i
+        pk += [(bytes(p), int(p.pts)) for p in enc.encode(f)]
+    pk += [(bytes(p), int(p.pts)) for p in enc.encode(None)]
+    got = _decode(_write_video(tmp_path / "a.mcap", pk, fmt="av1"))
+    for (_, pts), m in zip(pk, got, strict=True):
+        assert isinstance(m, ImageMessage) and m.encoding == "av1" and (m.width, m.height) == (W, H)
+        assert _identify(m.to_rgb(), 9) == pts
+    cut = _decode(_write_video(tmp_path / "c.mcap", pk[1:], fmt="av1"))  # no sequence header, no keyframe
+    assert all(_refusal(m) is not None for m in cut[:3])
+
+
 def test_unsupported_and_empty_video_messages(tmp_path):
     pk = _packets(2)
     with pytest.raises(UnsupportedFormatError, match="mjpeg2000"):
@@ -179,13 +199,14 @@ def rig(rigs_dir):
     return small_rig(rigs_dir, width=W, height=H, n_cameras=3)
 
 
-@pytest.mark.parametrize("encoding", ENCODINGS)
-def test_writer_round_trip_through_frames_and_the_drafted_rig(tmp_path, rig, encoding):
+@pytest.mark.parametrize(("encoding", "fmt"), [*((e, "h264") for e in ENCODINGS), ("foxglove-protobuf", "h265"),
+                                               ("ros2", "vp9")])
+def test_writer_round_trip_through_frames_and_the_drafted_rig(tmp_path, rig, encoding, fmt):
     frames = make_frames(rig, 7, seed=2)
     for i, f in enumerate(frames):
         for k, img in enumerate(f.images.values()):
             img.image[:] = _picture(i + 3 * k)
-    with McapLogWriter(tmp_path / "v.mcap", rig, encoding=encoding, image_format="h264",
+    with McapLogWriter(tmp_path / "v.mcap", rig, encoding=encoding, image_format=fmt,
                        video_keyframe_interval=3) as w:
         for f in frames:
             w.write_frame(f)
@@ -215,7 +236,7 @@ def test_writer_refuses_what_video_cannot_hold(tmp_path, rigs_dir):
     with pytest.raises(BadInputError, match="the stream is 96x64"):
         enc.encode(_picture(0, 64, 48))
     with pytest.raises(BadInputError, match="cannot be written"):
-        VideoEncoder("/x", "vp9")
+        VideoEncoder("/x", "av1")
 
 
 def test_dry_run_sync_of_a_video_log_reads_stamps_without_decoding(tmp_path, rig, monkeypatch):
