@@ -2,7 +2,7 @@
 ``calibrate`` users run, from the dataset's calibration and from priors perturbed around it.
 
     python bench/real.py [--real-data ../shared/data/real] [--draws 5] [--perturb 1,2,5] [--out real.json]
-        [--only kitti_raw,dgp_scene_02,...] [--network] [--checkpoint CKPT]
+        [--only kitti_raw,dgp_scene_02,...] [--network] [--checkpoint CKPT] [--image-format jpeg|h264|h265|vp9]
 
 Each set is turned into the project's own input first: a time-stamped sequence into an MCAP log written by the
 project's writer (``calibbev.data.mcap_write``), a set without times into a frame folder
@@ -11,6 +11,7 @@ default ``CalibrationOptions`` (only ``overlays`` off). Frames of a set whose ca
 frame 000000, the OpenCalib tools' samples) are separate sets. Priors: the dataset's calibration, then k° / k·0.05 m
 in random directions (seeded) for each k of ``--perturb``, ``--draws`` each. Errors are against the dataset's
 calibration (itself good to a few tenths of a degree). docs/RESULTS.md, "Real data", keeps the table.
+``--image-format`` says how the MCAP logs store the images: JPEG (quality 95, the default) or a video stream.
 
 ``--network`` measures the network alone, the coarse stage that must bring a prior into the edge stage's basin:
 ``edge_align`` and ``per_camera`` off, and the table counts the draws whose network aggregate
@@ -109,7 +110,7 @@ SETS: dict[str, Callable[[Path], list]] = {"kitti_raw": _kitti_raw, "kitti_objec
                                           "nuscenes": _nuscenes, "dgp": _dgp, "opencalib": _opencalib}
 
 
-def as_source(name: str, rig, frames: list, tmp: Path):
+def as_source(name: str, rig, frames: list, tmp: Path, image_format: str = "jpeg"):
     """The set as the project's own input: an MCAP log when its frames carry distinct stamps (with the dataset's ego
     poses as ``/tf`` odometry when every frame has them), else a frame folder."""
     from calibbev.data.ego_motion import POSE_KEY
@@ -121,8 +122,8 @@ def as_source(name: str, rig, frames: list, tmp: Path):
     slug = "".join(ch if ch.isalnum() else "_" for ch in name)[:60]
     if len(set(stamps)) == len(stamps) and all(s > 0 for s in stamps):
         odometry = "odom" if all(POSE_KEY in (f.meta or {}) for f in frames) else None
-        return McapSource(path=write_log(tmp / f"{slug}.mcap", rig, frames, image_format="jpeg", jpeg_quality=95,
-                                         odometry_frame=odometry))
+        return McapSource(path=write_log(tmp / f"{slug}.mcap", rig, frames, image_format=image_format,
+                                         jpeg_quality=95, odometry_frame=odometry))
     return FolderSource(path=write_frame_folder(tmp / slug, frames))
 
 
@@ -137,12 +138,14 @@ def main() -> None:
     ap.add_argument("--checkpoint", help="the network to measure (default: the shipped calibbev/weights one)")
     ap.add_argument("--network", action="store_true",
                     help="the network's aggregate alone (edge alignment off): how often it lands in the basin")
+    ap.add_argument("--image-format", choices=("jpeg", "h264", "h265", "vp9"), default="jpeg",
+                    help="how the MCAP logs store the images (sets with times)")
     args = ap.parse_args()
     real = Path(args.real_data)
     if not real.is_dir():
         raise SystemExit(f"no real data at {real} (set --real-data or CALIBBEV_REAL_DATA)")
 
-    from calibbev.engine import CalibrationOptions, calibrate, load_model
+    from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
 
     model = load_model(args.checkpoint)
     opts = CalibrationOptions(overlays=False, **({"edge_align": False, "per_camera": False} if args.network else {}))
@@ -151,7 +154,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmpdir:
         for key in (args.only.split(",") if args.only else SETS):
             for name, truth, frames in SETS[key](real):
-                source = as_source(name, truth, frames, Path(tmpdir))
+                source = as_source(name, truth, frames, Path(tmpdir), args.image_format)
                 lid = truth.lidars[0].id
                 for deg in levels:
                     for draw in range(1 if deg == 0 else args.draws):
@@ -163,6 +166,7 @@ def main() -> None:
                         e, ep = err(np.array(lr.rig_T_lidar), gt), err(prior.base_T(lid), gt)
                         u = lr.uncertainty
                         run = {"set": name, "perturb_deg": deg, "draw": draw, "verdict": lr.verdict,
+                               "image_format": args.image_format if isinstance(source, McapSource) else None,
                                "drift": lr.drift, "error_rot_deg": e[0], "error_trans_m": e[1],
                                "prior_rot_deg": ep[0], "prior_trans_m": ep[1], "bound_rot_deg": u.bound_rot_deg,
                                "bound_trans_m": u.bound_trans_m, "frames": res.frames_total,

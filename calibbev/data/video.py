@@ -206,11 +206,10 @@ class VideoEncoder:
             raise BadInputError(f"video on {self.topic}: expected (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}")
         h, w = rgb.shape[:2]
         if self._size is None:
-            if w % 2 or h % 2:
-                raise BadInputError(f"video on {self.topic}: 4:2:0 video needs an even width and height, got {w}x{h}")
             codec, options = VIDEO_ENCODERS[self.fmt]
             ctx = av.CodecContext.create(codec, "w")
-            ctx.width, ctx.height, ctx.pix_fmt = w, h, "yuv420p"
+            # 4:2:0 halves the chroma both ways and needs an even size; an odd one (KITTI's 1242x375) is stored 4:4:4
+            ctx.width, ctx.height, ctx.pix_fmt = w, h, "yuv444p" if w % 2 or h % 2 else "yuv420p"
             ctx.time_base = Fraction(1, 1000)
             ctx.gop_size = self.keyframe_interval
             ctx.max_b_frames = 0

@@ -225,10 +225,22 @@ def test_writer_round_trip_through_frames_and_the_drafted_rig(tmp_path, rig, enc
     assert {(s.intrinsics.width, s.intrinsics.height) for s in drafted.cameras} == {(W, H)}
 
 
+@pytest.mark.parametrize("fmt", ["h264", "h265", "vp9"])
+def test_odd_sized_images_are_written_as_4_4_4(tmp_path, rigs_dir, fmt):
+    odd = small_rig(rigs_dir, width=W + 1, height=H - 1, n_cameras=1)
+    frames = make_frames(odd, 2)
+    for i, f in enumerate(frames):
+        for img in f.images.values():
+            img.image[:] = _picture(i, W + 1, H - 1)
+    got = list(iter_frames(open_log(write_log(tmp_path / "o.mcap", odd, frames, image_format=fmt)), odd))
+    for i, g in enumerate(got):
+        (img,) = g.images.values()
+        assert img.image.shape == (H - 1, W + 1, 3)
+        assert np.abs(img.image.astype(int) - _picture(i, W + 1, H - 1).astype(int)).mean() < 4
+
+
 def test_writer_refuses_what_video_cannot_hold(tmp_path, rigs_dir):
     odd = small_rig(rigs_dir, width=W + 1, height=H, n_cameras=1)
-    with pytest.raises(BadInputError, match="even width"):
-        write_log(tmp_path / "o.mcap", odd, make_frames(odd, 1), image_format="h264")
     with pytest.raises(BadInputError, match="keyframe_interval"):
         McapLogWriter(tmp_path / "k.mcap", odd, image_format="h264", video_keyframe_interval=0)
     enc = VideoEncoder("/x", keyframe_interval=2)
