@@ -301,6 +301,8 @@ class _FramePass:
         before = opt.start_ns is not None and log_time < opt.start_ns
         after = opt.end_ns is not None and log_time >= opt.end_ns
         if b.sensor == self.ref and (before or after):
+            if before:  # the sweep before the window's first: what that frame's sweep is registered to
+                self._keep_sweep(message_stamp(d, log_time, opt.stamp_source)[0], d)
             return []  # read only as context for the window's edge
         if b.kind == "camera":
             intr = self.rig.sensor(b.sensor).intrinsics
@@ -314,14 +316,19 @@ class _FramePass:
         stamp, source = message_stamp(d, log_time, opt.stamp_source)
         rep.stamp_sources[source] += 1
         entry = Entry(stamp, log_time, d)
-        if b.sensor == self.ref and self.materialize and isinstance(d, CloudMessage):
-            self.recent_sweeps[stamp] = d
-            while len(self.recent_sweeps) > self.opt.max_pending_sweeps + 4:
-                del self.recent_sweeps[min(self.recent_sweeps)]
+        if b.sensor == self.ref:
+            self._keep_sweep(stamp, d)
         if b.sensor == self.ref and self.sync.timing is None and isinstance(d, CloudMessage):
             span = point_time_span(d.data, d.layout, stamp)  # where the sweep begins, for the timing model
             entry.span_start_ns = None if span is None else span[0]
         return self.sync.add(b.sensor, entry)
+
+    def _keep_sweep(self, stamp: int, d: Decoded) -> None:
+        """Remember a reference sweep (the latest few) for :meth:`_previous_sweep`."""
+        if self.materialize and isinstance(d, CloudMessage):
+            self.recent_sweeps[stamp] = d
+            while len(self.recent_sweeps) > self.opt.max_pending_sweeps + 4:
+                del self.recent_sweeps[min(self.recent_sweeps)]
 
     def _emit(self, synced: SyncedSet) -> Frame | bool | None:
         """Frame for a completed set (None in dry-run mode), or False when the set had to be skipped."""

@@ -181,6 +181,25 @@ def test_registration_measures_the_motion_when_the_log_has_no_odometry(tmp_path,
     assert fill_motion(bare, "lidar_top", L, "odometry") == {"no_odometry": 4}
 
 
+def test_a_windows_first_frame_is_registered_to_the_sweep_before_the_window(tmp_path, rig):
+    """The sweep logged just before a time window is read as context: the window's first frame gets it as its
+    previous sweep (and so its motion), as it would reading the whole log."""
+    from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
+    from calibbev.data.mcap_sync import SyncOptions
+    from calibbev.engine.motion import fill_motion
+
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5))
+    frames = list(simulate(rig, 4, 5, cfg))
+    log = open_log(write_log(tmp_path / "w.mcap", rig, frames))
+    start = frames[1].timestamp_ns - 1_000_000  # log time = stamp: the window opens just before sweep 1
+    got = list(iter_frames(log, rig, SyncOptions(start_ns=start)))
+    assert [g.timestamp_ns for g in got] == [f.timestamp_ns for f in frames[1:]]
+    for g in got:
+        assert g.meta[PREVIOUS_SWEEP_KEY].stamp_ns == g.timestamp_ns - 100_000_000
+    np.testing.assert_array_equal(got[0].meta[PREVIOUS_SWEEP_KEY].points, frames[0].clouds["lidar_top"].points)
+    assert fill_motion(got, "lidar_top", rig.base_T("lidar_top")) == {"registration": 3}
+
+
 def test_registration_refuses_what_it_cannot_trust(rig):
     from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
     from calibbev.data.frame import LidarSweep
