@@ -98,6 +98,15 @@ SUPPORTED_ENCODINGS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: Schemas whose messages are packets of a video stream (decoded in order, :mod:`calibbev.data.video`).
+VIDEO_SCHEMAS = frozenset({"foxglove.CompressedVideo", "foxglove_msgs/CompressedVideo",
+                           "ffmpeg_image_transport_msgs/FFMPEGPacket"})
+
+
+def is_video_schema(name: str | None) -> bool:
+    return bool(name) and normalise_schema_name(str(name)) in VIDEO_SCHEMAS
+
+
 def normalise_schema_name(name: str) -> str:
     """``sensor_msgs/msg/Image`` -> ``sensor_msgs/Image`` (ROS 2 and ROS 1 spellings compare equal)."""
     return name.replace("/msg/", "/")
@@ -1140,6 +1149,7 @@ __all__ = [
     "compressed_image_size",
     "compressed_image_to_rgb",
     "is_static_tf_topic",
+    "is_video_schema",
     "kind_of",
     "message_stamp",
     "normalise_schema_name",

@@ -15,6 +15,7 @@ Reading, limits and damage handling are :class:`~calibbev.data.mcap_log.McapLog`
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,7 @@ from calibbev.data.mcap_decode import (
     MessageDecoder,
     TransformsMessage,
     is_static_tf_topic,
+    is_video_schema,
     kind_of,
     message_stamp,
     point_time_span,
@@ -210,7 +212,11 @@ class _FramePass:
         tol = opt.tolerance_ns if opt.tolerance_ns is not None else _CONTEXT_NS
         start = None if opt.start_ns is None else opt.start_ns - tol
         end = None if opt.end_ns is None else opt.end_ns + tol
-        for schema, ch, msg in self.log._iter_records(state, self._wanted_topics(), start, end, opt.strict):
+        wanted = self._wanted_topics()
+        read_from = start
+        if start is not None and self.materialize and self._may_hold_video(wanted):
+            read_from = min(start, opt.start_ns - opt.video_preroll_ns)
+        for schema, ch, msg in self.log._iter_records(state, wanted, read_from, end, opt.strict):
             rep.messages_read = state.messages
             if ch.id not in self.bindings:  # bind every channel seen so far, topic matches before frame ids
                 for cid, c in list(state.channels.items()):
@@ -221,6 +227,11 @@ class _FramePass:
                 self._odometry(schema, ch, msg)
                 continue
             if b is None and ch.id not in self.pending_frame_check:
+                continue
+            if start is not None and msg.log_time < start:  # video preroll: feed the stream, use nothing
+                if b is not None and schema is not None and is_video_schema(schema.name):
+                    with contextlib.suppress(MessageDecodeError, UnsupportedFormatError):  # (the window's own
+                        self.decoder.decode(schema, ch, msg)  # packets report them)
                 continue
             try:
                 d = self.decoder.decode(schema, ch, msg)
@@ -265,6 +276,14 @@ class _FramePass:
             frame = self._emit(synced)
             if frame is not False:
                 yield frame
+
+    def _may_hold_video(self, wanted: set[str] | None) -> bool:
+        """Whether a wanted channel is a video stream (True when the log has no summary to tell)."""
+        s = self.log.summary
+        if s is None:
+            return True
+        return any(is_video_schema(getattr(s.schemas.get(ch.schema_id), "name", None))
+                   for ch in s.channels.values() if wanted is None or ch.topic in wanted)
 
     def _odometry(self, schema: Any, ch: Any, msg: Any) -> None:
         """Feed a transform message to the tf buffer that gives ``fixed_T_base`` (see

@@ -61,6 +61,9 @@ class SyncOptions(ConfigModel):
     start_ns: int | None = None  # window on MCAP log time, inclusive (reference sweeps logged before are ignored)
     end_ns: int | None = None  # window on MCAP log time, exclusive; not before start_ns
     max_frames: int | None = Field(None, ge=0)  # stop after this many frames
+    # video topics are decoded from this far before a window's start (nothing from there is used): their stream must
+    # reach a keyframe before the window, or its first pictures cannot be decoded (calibbev.data.video)
+    video_preroll_ns: int = Field(4_000_000_000, ge=0)
     stamp_source: Literal["header", "log_time"] = "header"  # header stamp when non-zero, else log time
     max_pending_sweeps: int = Field(16, ge=1)  # reference sweeps waiting for their images
     max_buffered: int = Field(64, ge=1)  # messages buffered per sensor

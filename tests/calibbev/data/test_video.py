@@ -299,3 +299,30 @@ def test_ros_ffmpeg_image_transport_packets(tmp_path):
         _decode(_write_ffmpeg_packets(tmp_path / "m.mcap", pk, encoder="mjpeg"))
     with pytest.raises(LimitExceededError):
         _decode(_write_ffmpeg_packets(tmp_path / "l.mcap", pk, width=100_000))
+
+
+@pytest.mark.parametrize("preroll_ns", [0, None])
+def test_a_window_that_opens_mid_gop_decodes_from_the_keyframe_before_it(tmp_path, rig, preroll_ns):
+    from calibbev.data.mcap_sync import SyncOptions
+
+    frames = make_frames(rig, 12, seed=5, cam_offsets_ns={c.id: 0 for c in rig.cameras})
+    for i, f in enumerate(frames):
+        for img in f.images.values():
+            img.image[:] = _picture(i)
+    with McapLogWriter(tmp_path / "g.mcap", rig, image_format="h264", video_keyframe_interval=10) as w:
+        for f in frames:
+            w.write_frame(f)
+    opts = SyncOptions(tolerance_ns=20_000_000, start_ns=frames[5].timestamp_ns - 1_000_000,
+                       **({} if preroll_ns is None else {"video_preroll_ns": preroll_ns}))
+    log = open_log(tmp_path / "g.mcap")
+    got = {g.timestamp_ns: g for g in iter_frames(log, rig, opts)}
+    # keyframes at images 0 and 10: without a preroll, images 5-9 follow no keyframe the reader has seen
+    decoded = [i for i in range(5, 12) if frames[i].timestamp_ns in got]
+    if preroll_ns == 0:
+        assert decoded == [10, 11]
+        assert log.sync_report.skipped_images or log.sync_report.sweeps_skipped
+    else:
+        assert decoded == list(range(5, 12))
+        for i in decoded:
+            for img in got[frames[i].timestamp_ns].images.values():
+                assert _identify(img.image, 12) == i
