@@ -40,6 +40,9 @@ SWEEP_MOTION_KEY = "sweep_motion"
 #: ``frame.meta`` key of the reference LiDAR's previous sweep (``stamp_ns`` and ``points``, e.g. a LidarSweep or a
 #: :class:`LazySweep` that also names its ``lidar_id``), when the reader has it
 PREVIOUS_SWEEP_KEY = "previous_sweep"
+#: Frame.meta: the next sweep of the reference LiDAR, for a frame with no previous one (a log's first, or the first
+#: after a gap); the engine links it from the next frame (calibbev.engine.motion.link_next_sweeps)
+NEXT_SWEEP_KEY = "next_sweep"
 #: ``frame.meta`` key of ``{lidar id: base(t_l)_T_base(t_s)}`` (4x4 nested lists) for the LiDARs whose sweep is
 #: stamped ``t_l`` away from the frame's (the reference LiDAR's) ``t_s``: LiDARs that are not phase-locked
 LIDAR_MOTION_KEY = "lidar_motion"
@@ -328,6 +331,6 @@ def motion_of(meta: Mapping, camera_id: str, lidar_id: str | None = None) -> np.
 
 
 __all__ = ["CAMERA_POSE_KEY", "FIXED_FRAMES", "LIDAR_MOTION_KEY", "LIDAR_POSE_KEY", "META_KEY", "MOTION_SOURCE_KEY",
-           "POSE_KEY", "PREVIOUS_SWEEP_KEY",
+           "NEXT_SWEEP_KEY", "POSE_KEY", "PREVIOUS_SWEEP_KEY",
            "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "TfBuffer", "base_motion", "motion_of", "sweep_motion_entry",
            "sweep_motion_of", "sweep_step"]

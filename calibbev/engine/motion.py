@@ -6,7 +6,9 @@ Without odometry, the motion over the sweep before is measured from the data: th
 previous sweep of the same LiDAR (GICP, ``small_gicp``), giving ``lidar(t_p)_T_lidar(t_s)``; through the prior
 extrinsic that is the rig's step ``base(t_p)_T_base(t_s)`` (a prior off by a few degrees turns a 1 m step by as
 much: a few centimetres); at constant velocity over the step, the motion to a camera that fired ``dt`` from the
-sweep is the step's screw scaled by ``-dt / (t_s - t_p)``.
+sweep is the step's screw scaled by ``-dt / (t_s - t_p)``. A frame with no sweep before it (a log's first, or the
+first after a gap) is registered forward to the next sweep instead, when the next frame holds it
+(:func:`link_next_sweeps`): the same constant velocity, the step's sign reversed.
 
 Frames whose cameras all fire within ``AT_SWEEP_NS`` of the sweep need none. A registration that does not converge,
 or moves more than a vehicle can (``_MAX_SPEED_MPS``, ``_MAX_YAW_RATE``), gives no motion for that frame. Which
@@ -24,6 +26,7 @@ between them is nearly unbiased; docs/RESULTS.md, "Ego-motion and surround timin
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections import Counter
 from collections.abc import Callable, Sequence
 
@@ -33,6 +36,7 @@ from calibbev.data.ego_motion import (
     LIDAR_MOTION_KEY,
     META_KEY,
     MOTION_SOURCE_KEY,
+    NEXT_SWEEP_KEY,
     PREVIOUS_SWEEP_KEY,
     SWEEP_MOTION_KEY,
     LazySweep,
@@ -157,13 +161,16 @@ class _Registration:
 
     def _run(self) -> tuple[np.ndarray, int] | str:
         frame = self.frame
-        prev = (frame.meta or {}).get(PREVIOUS_SWEEP_KEY)
+        meta = frame.meta or {}
+        # the sweep before, else (linked by the engine) the one after: either gives the step at constant velocity
+        forward = PREVIOUS_SWEEP_KEY not in meta
+        prev = meta.get(NEXT_SWEEP_KEY) if forward else meta[PREVIOUS_SWEEP_KEY]
         # the sweep is the reference LiDAR's; a reader that does not say which LiDAR is taken to mean this one
         ref = getattr(prev, "lidar_id", None) or self.lid
         if prev is None or ref not in frame.clouds:
             return "no_previous_sweep"
-        span = frame.clouds[ref].stamp_ns - prev.stamp_ns
-        if span <= 0:
+        span = frame.clouds[ref].stamp_ns - prev.stamp_ns  # > 0 for the sweep before, < 0 for the one after
+        if span == 0 or (span < 0) != forward:
             return "no_previous_sweep"
         try:
             base_T_ref = self.base_T(ref)
@@ -188,7 +195,7 @@ def _registered(frame: Frame, ref: str, prev: LazySweep | LidarSweep) -> tuple[n
             return None, str(kept.get("failure", "registration_failed"))
         return np.asarray(kept["lidar_T"], np.float64), "ok"
     lp_T_lc, why = register_sweeps(prev.points, frame.clouds[ref].points)
-    dt_s = (int(frame.clouds[ref].stamp_ns) - int(prev.stamp_ns)) * 1e-9
+    dt_s = abs(int(frame.clouds[ref].stamp_ns) - int(prev.stamp_ns)) * 1e-9
     # more than a vehicle can move: refused. (Checked in the LiDAR's frame: the angle is the rig's, and the step's
     # length differs from the rig's by the turn times the LiDAR's lever arm, centimetres against the 6 m per 100 ms
     # of the limit.)
@@ -226,10 +233,31 @@ def own_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
     if not derived or kept is None or kept.get("lidar") != lid or kept.get("lidar_T") is None \
             or lid not in frame.clouds:
         return None
-    span = int(frame.clouds[lid].stamp_ns) - int(kept["previous_ns"])
-    if span <= 0:
+    span = int(frame.clouds[lid].stamp_ns) - int(kept["previous_ns"])  # (< 0: registered to the next sweep)
+    if span == 0:
         return None
     return np.asarray(kept["lidar_T"], np.float64), -span
+
+
+def link_next_sweeps(frames: Sequence[Frame]) -> int:
+    """Give each frame that has no previous sweep (a log's first, the first after a gap) the next frame's sweep as
+    ``meta["next_sweep"]``, when that frame's previous sweep is this frame's own (so the two are consecutive sweeps of
+    the reference LiDAR): its motion is then registered forward. ``frames`` in time order; returns how many were
+    linked."""
+    n = 0
+    for a, b in itertools.pairwise(frames):
+        if a.meta is None or PREVIOUS_SWEEP_KEY in a.meta:
+            continue
+        after = (b.meta or {}).get(PREVIOUS_SWEEP_KEY)
+        ref = getattr(after, "lidar_id", None)
+        if after is None or ref is None or ref not in a.clouds or ref not in b.clouds:
+            continue
+        if int(after.stamp_ns) != int(a.clouds[ref].stamp_ns):
+            continue
+        nxt = b.clouds[ref]
+        a.meta[NEXT_SWEEP_KEY] = LazySweep(nxt.stamp_ns, lambda c=nxt: c.points, lidar_id=ref)
+        n += 1
+    return n
 
 
 def _lidar_stamp(frame: Frame, lid: str) -> int:
@@ -470,5 +498,5 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion",
-           "own_registration", "register_sweeps", "registration_refused", "scaled_motion", "sweep_at_cameras",
-           "timed_samples"]
+           "link_next_sweeps", "own_registration", "register_sweeps", "registration_refused", "scaled_motion",
+           "sweep_at_cameras", "timed_samples"]

@@ -181,6 +181,36 @@ def test_registration_measures_the_motion_when_the_log_has_no_odometry(tmp_path,
     assert fill_motion(bare, "lidar_top", L, "odometry") == {"no_odometry": 4}
 
 
+def test_a_logs_first_frame_is_registered_forward_to_the_next_sweep(tmp_path, rig):
+    """The first frame has no sweep before it; linked to the next frame's sweep, its motion is registered forward and
+    matches the simulator's poses as closely as the others' does backward."""
+    from calibbev.data.ego_motion import NEXT_SWEEP_KEY
+    from calibbev.engine.motion import fill_motion, frame_motion, link_next_sweeps
+
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5))
+    frames = list(simulate(rig, 3, 5, cfg))
+    got = list(iter_frames(open_log(write_log(tmp_path / "first.mcap", rig, frames)), rig))
+    L = rig.base_T("lidar_top")
+    assert frame_motion(got[0], "lidar_top", L)[1] == "no_previous_sweep"
+    assert link_next_sweeps([got[0], got[2]]) == 0  # not consecutive sweeps: nothing linked
+    assert link_next_sweeps(got) == 1 and NEXT_SWEEP_KEY in got[0].meta
+    assert got[0].meta[NEXT_SWEEP_KEY].stamp_ns == got[1].timestamp_ns
+    pose_at = {f.timestamp_ns: np.array(f.meta["world_T_rig"]) for f in frames}
+    for f in frames:
+        pose_at.update({f.images[c].stamp_ns: np.array(T) for c, T in f.meta["camera_world_T_rig"].items()})
+    motion, source = frame_motion(got[0], "lidar_top", L)
+    assert source == "registration" and len(motion) == len(rig.cameras)
+    moved = 0.0
+    for c, M in motion.items():
+        want = se3_inverse(pose_at[got[0].images[c].stamp_ns]) @ pose_at[got[0].timestamp_ns]
+        moved = max(moved, float(np.linalg.norm(want[:3, 3])))
+        assert np.linalg.norm(M[:3, 3] - want[:3, 3]) < 0.03, (c, M[:3, 3], want[:3, 3])
+        d = M[:3, :3].T @ want[:3, :3]
+        assert math.degrees(math.acos(np.clip((np.trace(d) - 1) / 2, -1, 1))) < 0.1
+    assert moved > 0.3  # cameras really fired away from the sweep
+    assert fill_motion(got, "lidar_top", L) == {"registration": 3}
+
+
 def test_a_windows_first_frame_is_registered_to_the_sweep_before_the_window(tmp_path, rig):
     """The sweep logged just before a time window is read as context: the window's first frame gets it as its
     previous sweep (and so its motion), as it would reading the whole log."""
@@ -565,18 +595,14 @@ def test_the_engine_says_which_views_it_left_out_and_cannot_check_their_cameras(
     opts = CalibrationOptions(max_frames=4, per_camera_frames=2, bootstrap=10, overlays=False)
     (lr,) = calibrate(rig, source, opts, model=load_model(tiny_checkpoint)).lidars
     line = next(w for w in lr.warnings if w.startswith("ego-motion of the edge frames"))
-    assert "registration degenerate 3" in line and "no previous sweep 1" in line
+    # every frame is registered, the first one forward to the next sweep, and every registration refused
+    assert "registration degenerate 4" in line and "no previous sweep" not in line
     left = next(w for w in lr.warnings if w.startswith("ego-motion unknown for"))
     n_left, n_all = (int(x) for x in left.split()[3:6:2])
     assert 0 < n_left < n_all
-    assert not any(c.status == "insufficient_data" for c in lr.cameras)  # the first frame has every camera
     T, truth = np.array(lr.rig_T_lidar), rig.base_T("lidar_top")
     assert lr.verdict != "calibrated" or np.linalg.norm(T[:3, 3] - truth[:3, 3]) <= 0.05
-    # the first frame refused too: the cameras away from the sweep have no view left, and say why
-    import calibbev.engine.edges as edges
-
-    monkeypatch.setattr(edges, "registration_refused", lambda frame: True)
-    (lr,) = calibrate(rig, source, opts, model=load_model(tiny_checkpoint)).lidars
+    # the cameras away from the sweep have no view left, and say why; those at the sweep are checked
     out = [c for c in lr.cameras if c.status == "insufficient_data"]
     assert out and all("captured away from the sweep's instant" in c.message for c in out)
-    assert {c.camera_id for c in lr.cameras} - {c.camera_id for c in out}  # those at the sweep are checked
+    assert {c.camera_id for c in lr.cameras} - {c.camera_id for c in out}
