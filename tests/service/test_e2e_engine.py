@@ -84,6 +84,20 @@ def test_real_engine_from_an_upload_matches_the_engine_in_process(client, drive)
     assert [c["status"] for c in lid["cameras"]] == [c.status for c in direct.cameras]
 
 
+def test_real_engine_from_a_log_with_video_cameras(client, drive, tmp_path):
+    """The same drive with every camera recorded as an H.264 stream (foxglove.CompressedVideo), as fleet recorders
+    store them: the upload is accepted and calibrated to the same tolerance."""
+    from calibbev.data.mcap_write import write_log
+
+    gt, frames, _, prior = drive
+    log = write_log(tmp_path / "video.mcap", gt, frames, encoding="foxglove-protobuf", image_format="h264")
+    upload_id = h.upload(client, log)
+    job = client.post("/v1/calibration-jobs", json={"upload_id": upload_id, "rig": prior.to_dict(),
+                                                     "max_frames": FRAMES})
+    assert job.status_code == 202, job.text
+    _check(client, job.json()["id"], gt, prior)
+
+
 def test_real_engine_from_frames(client, drive):
     gt, frames, _, prior = drive
     parts = [("files", (n, x, "application/octet-stream")) for n, x in h.frame_files(frames)]
