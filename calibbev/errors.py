@@ -45,6 +45,13 @@ class CorruptFileError(BadInputError):
     code = "corrupt-file"
 
 
+class MessageDecodeError(CorruptFileError):
+    """One message of a log could not be decoded (malformed payload, inconsistent sizes, an undecodable video
+    picture). Readers count and skip these."""
+
+    code = "message-decode-error"
+
+
 class UnsupportedFormatError(BadInputError):
     """A format, encoding or schema that CalibBEV does not read (or write)."""
 

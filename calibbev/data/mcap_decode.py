@@ -30,7 +30,7 @@ from pydantic import ConfigDict, Field
 from calibbev.config_model import ConfigModel
 from calibbev.data.frame import MAX_POINT_TIME_NS
 from calibbev.data.video import VIDEO_DECODERS, VideoDecoder, video_format
-from calibbev.errors import CorruptFileError, LimitExceededError, UnsupportedFormatError
+from calibbev.errors import LimitExceededError, MessageDecodeError, UnsupportedFormatError
 
 MiB = 1024 * 1024
 
@@ -56,12 +56,6 @@ class McapLimits(ConfigModel):
 
 
 DEFAULT_LIMITS = McapLimits()
-
-
-class MessageDecodeError(CorruptFileError):
-    """One message could not be decoded (malformed payload, inconsistent sizes). Readers count and skip these."""
-
-    code = "message-decode-error"
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -894,9 +888,12 @@ def _compressed_image(msg: Any, topic: str, limits: McapLimits) -> ImageMessage:
     frame_id, stamp = _header(msg)
     data = _bytes(_get(msg, "data"), topic)
     fmt = _compressed_format(str(_get(msg, "format", "") or ""), data)
+    if fmt not in ("jpeg", "png", "webp") and video_format(fmt) in VIDEO_DECODERS:
+        # some drivers publish video packets as CompressedImage (format "h264"): decoded as a stream
+        return _compressed_video(msg, topic, limits)
     if fmt not in ("jpeg", "png", "webp"):
         raise UnsupportedFormatError(f"compressed image on {topic}: format {fmt!r} is not supported "
-                                     "(jpeg, png, webp)")
+                                     f"(jpeg, png, webp, or video: {', '.join(sorted(VIDEO_DECODERS))})")
     size = compressed_image_size(data)
     w, h = size if size is not None else (0, 0)
     if size is not None:

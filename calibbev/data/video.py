@@ -23,14 +23,30 @@ from __future__ import annotations
 
 import weakref
 from fractions import Fraction
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from calibbev.errors import BadInputError, LimitExceededError, UnsupportedFormatError
+from calibbev.errors import BadInputError, LimitExceededError, MessageDecodeError, UnsupportedFormatError
 
-if TYPE_CHECKING:
-    from calibbev.data.mcap_decode import ImageMessage, McapLimits
+
+class McapLimits(Protocol):
+    """The image-size part of :class:`calibbev.data.mcap_decode.McapLimits` (this module sits below that one)."""
+
+    max_image_width: int
+    max_image_height: int
+
+
+class ImageMessage(Protocol):
+    """What a decoder needs of :class:`calibbev.data.mcap_decode.ImageMessage`: the packet, and where its picture
+    (or why there is none) and size go."""
+
+    data: bytes | bytearray | memoryview
+    width: int
+    height: int
+    video: Any
+    frame: Any
+    video_error: str | None
 
 #: ``CompressedVideo.format`` -> FFmpeg decoders to try, in order (the first one PyAV's FFmpeg build has is used).
 #: Each must flag its keyframes on the pictures it returns (libvpx's VP9 wrapper does not, FFmpeg's own does) and
@@ -105,8 +121,6 @@ class VideoDecoder:
     def push(self, msg: ImageMessage) -> None:
         """Decode ``msg.data`` (one packet); pictures that come out go to the messages they belong to. Raises
         :class:`MessageDecodeError` when FFmpeg refuses the packet or when the picture is known to be unusable now."""
-        from calibbev.data.mcap_decode import MessageDecodeError
-
         av = _av()
         self.packets += 1
         self._seq += 1
@@ -174,8 +188,6 @@ class VideoDecoder:
 
     def rgb(self, msg: ImageMessage) -> np.ndarray:
         """``(H, W, 3) uint8`` RGB of ``msg``'s picture (draining the decoder when it still holds it back)."""
-        from calibbev.data.mcap_decode import MessageDecodeError
-
         if msg.frame is None and msg.video_error is None:
             self.drain()
         if msg.video_error is not None:

@@ -326,3 +326,19 @@ def test_a_window_that_opens_mid_gop_decodes_from_the_keyframe_before_it(tmp_pat
         for i in decoded:
             for img in got[frames[i].timestamp_ns].images.values():
                 assert _identify(img.image, 12) == i
+
+
+def test_video_packets_published_as_compressed_image(tmp_path):
+    """Some drivers publish H.264 packets as ``CompressedImage`` with format ``h264``: read as a stream too."""
+    from calibbev.data import mcap_write as mw
+
+    pk = _packets(5, gop=3)
+    with open(tmp_path / "ci.mcap", "wb") as f:
+        backend = mw._ProtobufBackend(f, "zstd", 1 << 20)
+        for k, (data, pts) in enumerate(pk):
+            backend._write("/cam/compressed", "foxglove.CompressedImage", {
+                "timestamp": {"sec": 100 + pts, "nsec": 0}, "frame_id": "cam", "data": data, "format": "h264"}, k + 1)
+        backend.finish()
+    got = _decode(tmp_path / "ci.mcap")
+    for (_, pts), m in zip(pk, got, strict=True):
+        assert isinstance(m, ImageMessage) and m.is_video and _identify(m.to_rgb(), 5) == pts
