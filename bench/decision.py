@@ -3,7 +3,7 @@
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
-        [--image-format jpeg|h264]
+        [--image-format jpeg|h264] [--source mcap|folder]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -18,6 +18,8 @@ and calibrated from it with the default sync: ``uncompensated`` without odometry
 ``registration`` without odometry (the engine registers each edge frame's sweep to the one before), ``odometry``
 with ``/tf`` from the simulator's poses; the engine moves each camera's view to the sweep's instant.
 ``--image-format h264`` writes the cameras as ``CompressedVideo`` streams instead (a keyframe every 10 images).
+``--source folder`` writes a frame folder instead (``write_frame_folder``: PNG images, no poses, as the frames API
+takes them), so with ``--motion registration`` the engine links consecutive frames itself.
 
 With ``--rolling`` (needs ``--motion``) the LiDAR's sweep rolls too (``SimConfig(rolling_sweep=True)``): each column is
 measured from the rig's pose when the beam passes it, over the 100 ms before the stamp, and reported in the LiDAR
@@ -87,14 +89,21 @@ def main() -> None:
                     help="every LiDAR but the first sweeps this much after it (with --motion)")
     ap.add_argument("--image-format", choices=("jpeg", "h264"), default="jpeg",
                     help="how the MCAP log stores the images (with --motion)")
+    ap.add_argument("--source", choices=("mcap", "folder"), default="mcap",
+                    help="with --motion: an MCAP log, or a frame folder without poses (--motion registration only)")
     args = ap.parse_args()
+    if args.source == "folder" and (args.motion not in ("registration", "uncompensated") or args.rolling):
+        ap.error("--source folder has no odometry and no per-point times: use --motion registration or "
+                 "uncompensated, without --rolling")
     if args.rolling and args.motion == "none":
         ap.error("--rolling needs --motion (the rolling sweep is read back from an MCAP log)")
 
     import tempfile
 
+    from calibbev.data.ego_motion import CAMERA_POSE_KEY, LIDAR_POSE_KEY, POSE_KEY
+    from calibbev.data.files import write_frame_folder
     from calibbev.data.mcap_write import write_log
-    from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
+    from calibbev.engine import CalibrationOptions, FolderSource, McapSource, calibrate, load_model
     from calibbev.rig import Rig
     from calibbev.sim.config import HoodConfig, SimConfig
     from calibbev.sim.simulate import simulate, with_hood_masks
@@ -121,7 +130,12 @@ def main() -> None:
             if args.motion != "none" else SimConfig(hood=hood)
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         source = frames
-        if args.motion != "none":
+        if args.motion != "none" and args.source == "folder":
+            for f in frames:  # a folder carries no poses
+                for key in (POSE_KEY, CAMERA_POSE_KEY, LIDAR_POSE_KEY):
+                    f.meta.pop(key, None)
+            source = FolderSource(path=write_frame_folder(Path(tmp.name) / f"drive{seed}", frames))
+        elif args.motion != "none":
             source = McapSource(path=write_log(Path(tmp.name) / f"drive{seed}.mcap", truth, frames,
                                                image_format=args.image_format,
                                                odometry_frame="odom" if args.motion == "odometry" else None))
@@ -138,6 +152,7 @@ def main() -> None:
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "image_format": args.image_format if args.motion != "none" else None,
+                   "source": args.source if args.motion != "none" else "memory",
                    "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
                    "error_rot_deg": e_res[0], "error_trans_m": e_res[1], "prior_rot_deg": e_prior[0],
                    "prior_trans_m": e_prior[1], "network_rot_deg": e_net[0], "network_trans_m": e_net[1],

@@ -41,7 +41,7 @@ SWEEP_MOTION_KEY = "sweep_motion"
 #: :class:`LazySweep` that also names its ``lidar_id``), when the reader has it
 PREVIOUS_SWEEP_KEY = "previous_sweep"
 #: Frame.meta: the next sweep of the reference LiDAR, for a frame with no previous one (a log's first, or the first
-#: after a gap); the engine links it from the next frame (calibbev.engine.motion.link_next_sweeps)
+#: after a gap); the engine links it from the next frame (calibbev.engine.motion.link_sweeps)
 NEXT_SWEEP_KEY = "next_sweep"
 #: ``frame.meta`` key of ``{lidar id: base(t_l)_T_base(t_s)}`` (4x4 nested lists) for the LiDARs whose sweep is
 #: stamped ``t_l`` away from the frame's (the reference LiDAR's) ``t_s``: LiDARs that are not phase-locked

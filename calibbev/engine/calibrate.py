@@ -49,7 +49,7 @@ from calibbev.engine.inference import (
     run_network,
 )
 from calibbev.engine.motion import describe as describe_motion
-from calibbev.engine.motion import fill_motion, link_next_sweeps, sweep_at_cameras
+from calibbev.engine.motion import fill_motion, link_sweeps, sweep_at_cameras
 from calibbev.engine.options import CalibrationOptions, InferenceSettings
 from calibbev.engine.selection import select_frames, spread_indices
 from calibbev.engine.sources import FolderSource, McapSource, OpenedSource, at_working_resolution, frames_of
@@ -177,7 +177,7 @@ def _calibrate_lidar(run: _Run, frames: list[Frame], lid: str) -> tuple[LidarRes
     """The stages for one LiDAR; returns its result and the overlay files written."""
     warnings: list[str] = []
     opts = run.opts
-    link_next_sweeps(frames)  # a first frame's motion registered forward (the frames are in time order)
+    link_sweeps(frames, lid)  # neighbours to register to where the reader gave none (the frames are in time order)
     selected = frames  # the edge stage may use more of them than the network (edge_samples)
     if opts.work_frames is not None:
         frames = [frames[i] for i in spread_indices(len(frames), max(opts.work_frames, opts.edge_frames,

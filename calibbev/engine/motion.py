@@ -8,7 +8,8 @@ extrinsic that is the rig's step ``base(t_p)_T_base(t_s)`` (a prior off by a few
 much: a few centimetres); at constant velocity over the step, the motion to a camera that fired ``dt`` from the
 sweep is the step's screw scaled by ``-dt / (t_s - t_p)``. A frame with no sweep before it (a log's first, or the
 first after a gap) is registered forward to the next sweep instead, when the next frame holds it
-(:func:`link_next_sweeps`): the same constant velocity, the step's sign reversed.
+(:func:`link_sweeps`, which also links the frames of a folder or of the frames API, whose reader gives none): the
+same constant velocity, the step's sign reversed.
 
 Frames whose cameras all fire within ``AT_SWEEP_NS`` of the sweep need none. A registration that does not converge,
 or moves more than a vehicle can (``_MAX_SPEED_MPS``, ``_MAX_YAW_RATE``), gives no motion for that frame. Which
@@ -57,6 +58,7 @@ _MAX_YAW_RATE = 2.0  # rad/s
 _VOXEL_M = 0.3  # GICP downsampling
 _AMBIGUITY_START_M = 0.5  # register_sweeps: the two extra starts along the least constrained direction ...
 _AMBIGUITY_TOL_M = 0.05  # ... must end this close to the first solution
+_LINK_MAX_GAP_NS = 300_000_000  # link_sweeps: frames farther apart than this are not registered to each other
 
 
 def register_sweeps(previous: np.ndarray, current: np.ndarray) -> tuple[np.ndarray | None, str]:
@@ -239,11 +241,45 @@ def own_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
     return np.asarray(kept["lidar_T"], np.float64), -span
 
 
-def link_next_sweeps(frames: Sequence[Frame]) -> int:
-    """Give each frame that has no previous sweep (a log's first, the first after a gap) the next frame's sweep as
-    ``meta["next_sweep"]``, when that frame's previous sweep is this frame's own (so the two are consecutive sweeps of
-    the reference LiDAR): its motion is then registered forward. ``frames`` in time order; returns how many were
-    linked."""
+def link_sweeps(frames: Sequence[Frame], lid: str) -> int:
+    """Give frames that have no previous sweep a neighbouring sweep to register to, from ``frames`` (time order):
+
+    * frames from a reader that links them (an MCAP log: ``meta["previous_sweep"]`` where the sweep before is at most
+      1.5 periods earlier): a frame without one (a log's first, the first after a gap) gets the next frame's sweep as
+      ``meta["next_sweep"]`` when the reader gave that frame this one's sweep as its previous, so the two are
+      consecutive sweeps of the reference LiDAR;
+    * frames no reader linked (a frame folder, the frames API, frames in memory): each gets the previous frame's sweep
+      of ``lid`` (the first frame, the next one's) when the two are at most 1.5 times the list's median spacing apart,
+      and at most ``_LINK_MAX_GAP_NS``: consecutive sweeps of a drive sent whole, not frames picked far apart.
+
+    Its motion is then registered (forward, to a next sweep: the same constant velocity, the step's sign reversed).
+    Returns how many frames were linked."""
+    if any(PREVIOUS_SWEEP_KEY in (f.meta or {}) for f in frames):
+        return _link_next_to_reader_linked(frames)
+    stamps = [int(f.clouds[lid].stamp_ns) if lid in f.clouds else None for f in frames]
+    gaps = [b - a for a, b in itertools.pairwise(stamps) if a is not None and b is not None and b > a]
+    if not gaps:
+        return 0
+    limit = min(1.5 * float(np.median(gaps)), _LINK_MAX_GAP_NS)
+    n = 0
+    for i, f in enumerate(frames):
+        t = stamps[i]
+        if f.meta is None or t is None or NEXT_SWEEP_KEY in f.meta:
+            continue
+        before = i - 1 if i > 0 and stamps[i - 1] is not None and 0 < t - stamps[i - 1] <= limit else None
+        after = i + 1 if i + 1 < len(frames) and stamps[i + 1] is not None and 0 < stamps[i + 1] - t <= limit \
+            else None
+        k = before if before is not None else after
+        if k is None:
+            continue
+        c = frames[k].clouds[lid]
+        f.meta[PREVIOUS_SWEEP_KEY if k == before else NEXT_SWEEP_KEY] = \
+            LazySweep(c.stamp_ns, lambda c=c: c.points, lidar_id=lid)
+        n += 1
+    return n
+
+
+def _link_next_to_reader_linked(frames: Sequence[Frame]) -> int:
     n = 0
     for a, b in itertools.pairwise(frames):
         if a.meta is None or PREVIOUS_SWEEP_KEY in a.meta:
@@ -498,5 +534,5 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion",
-           "link_next_sweeps", "own_registration", "register_sweeps", "registration_refused", "scaled_motion",
+           "link_sweeps", "own_registration", "register_sweeps", "registration_refused", "scaled_motion",
            "sweep_at_cameras", "timed_samples"]

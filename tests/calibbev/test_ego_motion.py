@@ -185,15 +185,15 @@ def test_a_logs_first_frame_is_registered_forward_to_the_next_sweep(tmp_path, ri
     """The first frame has no sweep before it; linked to the next frame's sweep, its motion is registered forward and
     matches the simulator's poses as closely as the others' does backward."""
     from calibbev.data.ego_motion import NEXT_SWEEP_KEY
-    from calibbev.engine.motion import fill_motion, frame_motion, link_next_sweeps
+    from calibbev.engine.motion import fill_motion, frame_motion, link_sweeps
 
     cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5))
     frames = list(simulate(rig, 3, 5, cfg))
     got = list(iter_frames(open_log(write_log(tmp_path / "first.mcap", rig, frames)), rig))
     L = rig.base_T("lidar_top")
     assert frame_motion(got[0], "lidar_top", L)[1] == "no_previous_sweep"
-    assert link_next_sweeps([got[0], got[2]]) == 0  # not consecutive sweeps: nothing linked
-    assert link_next_sweeps(got) == 1 and NEXT_SWEEP_KEY in got[0].meta
+    assert link_sweeps([got[0], got[2]], "lidar_top") == 0  # not consecutive sweeps: nothing linked
+    assert link_sweeps(got, "lidar_top") == 1 and NEXT_SWEEP_KEY in got[0].meta
     assert got[0].meta[NEXT_SWEEP_KEY].stamp_ns == got[1].timestamp_ns
     pose_at = {f.timestamp_ns: np.array(f.meta["world_T_rig"]) for f in frames}
     for f in frames:
@@ -209,6 +209,33 @@ def test_a_logs_first_frame_is_registered_forward_to_the_next_sweep(tmp_path, ri
         assert math.degrees(math.acos(np.clip((np.trace(d) - 1) / 2, -1, 1))) < 0.1
     assert moved > 0.3  # cameras really fired away from the sweep
     assert fill_motion(got, "lidar_top", L) == {"registration": 3}
+
+
+def test_frames_no_reader_linked_are_registered_to_their_neighbours(rig):
+    """Frames of a folder or of the frames API carry no previous sweep: consecutive ones are linked to each other
+    (the first forward), and each camera's motion is registered; frames sent far apart are not linked."""
+    from calibbev.data.ego_motion import CAMERA_POSE_KEY, LIDAR_POSE_KEY, NEXT_SWEEP_KEY, POSE_KEY, \
+        PREVIOUS_SWEEP_KEY
+    from calibbev.engine.motion import frame_motion, link_sweeps
+
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5))
+    frames = list(simulate(rig, 5, 6, cfg))
+    poses = [dict(f.meta) for f in frames]
+    for f in frames:  # as a folder without poses gives them
+        for key in (POSE_KEY, CAMERA_POSE_KEY, LIDAR_POSE_KEY):
+            f.meta.pop(key, None)
+    L = rig.base_T("lidar_top")
+    assert frame_motion(frames[1], "lidar_top", L)[1] == "no_previous_sweep"
+    assert link_sweeps([frames[0], frames[4]], "lidar_top") == 0  # 0.4 s apart, the only spacing: too far
+    assert link_sweeps(frames, "lidar_top") == 5
+    assert frames[0].meta[NEXT_SWEEP_KEY].stamp_ns == frames[1].timestamp_ns
+    assert [f.meta[PREVIOUS_SWEEP_KEY].stamp_ns for f in frames[1:]] == [f.timestamp_ns for f in frames[:-1]]
+    for f, p in zip(frames, poses, strict=True):
+        motion, source = frame_motion(f, "lidar_top", L)
+        assert source == "registration"
+        for c, M in motion.items():
+            want = se3_inverse(np.array(p[CAMERA_POSE_KEY][c])) @ np.array(p[POSE_KEY])
+            assert np.linalg.norm(M[:3, 3] - want[:3, 3]) < 0.03, (c, M[:3, 3], want[:3, 3])
 
 
 def test_a_windows_first_frame_is_registered_to_the_sweep_before_the_window(tmp_path, rig):
