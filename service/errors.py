@@ -53,6 +53,7 @@ TITLES: dict[str, str] = {
     "bad-shape": "Array of the wrong shape",
     "invalid-rig": "Invalid rig",
     "corrupt-file": "Corrupt or truncated file",
+    "message-decode-error": "Undecodable message in a log",
     "unsupported-format": "Unsupported format",
     "unsupported-media-type": "Unsupported media type",
     "limit-exceeded": "Limit exceeded",

@@ -214,8 +214,13 @@ def test_a_logs_first_frame_is_registered_forward_to_the_next_sweep(tmp_path, ri
 def test_frames_no_reader_linked_are_registered_to_their_neighbours(rig):
     """Frames of a folder or of the frames API carry no previous sweep: consecutive ones are linked to each other
     (the first forward), and each camera's motion is registered; frames sent far apart are not linked."""
-    from calibbev.data.ego_motion import CAMERA_POSE_KEY, LIDAR_POSE_KEY, NEXT_SWEEP_KEY, POSE_KEY, \
-        PREVIOUS_SWEEP_KEY
+    from calibbev.data.ego_motion import (
+        CAMERA_POSE_KEY,
+        LIDAR_POSE_KEY,
+        NEXT_SWEEP_KEY,
+        POSE_KEY,
+        PREVIOUS_SWEEP_KEY,
+    )
     from calibbev.engine.motion import frame_motion, link_sweeps
 
     cfg = SimConfig(camera_trigger="azimuth", speed_mps=(10.0, 10.5))

@@ -23,6 +23,7 @@ SVC = defined_in(svc)
 #: Every class's status, as the API has always answered.
 EXPECTED = {
     "CalibBEVError": 500, "BadInputError": 422, "ShapeError": 422, "RigValidationError": 422, "CorruptFileError": 422,
+    "MessageDecodeError": 422,
     "UnsupportedFormatError": 415, "LimitExceededError": 413, "InsufficientDataError": 422, "NotFoundError": 404,
     "ConfigMismatchError": 409, "ConflictError": 409, "CancelledError": 409,
     "UnauthorizedError": 401, "ForbiddenError": 403, "UnsupportedMediaTypeError": 415, "PayloadTooLargeError": 413,
