@@ -59,6 +59,9 @@ VIDEO_DECODERS: dict[str, tuple[str, ...]] = {
     "av1": ("libdav1d",),
 }
 _DECODER_OPTIONS: dict[str, dict[str, str]] = {"libdav1d": {"max_frame_delay": "1"}}
+#: A packet this many packets older than the latest picture out will give none (a packet of parameter sets alone,
+#: which some recorders write as a message of its own): H.264/H.265 reorder by at most 16 pictures.
+_MAX_DELAY = 16
 #: Video formats the writer can record -> (FFmpeg encoder, its options): each returns every picture at once as one
 #: packet, with no B-frames (SVT-AV1 holds pictures back, so AV1 is read but not written).
 VIDEO_ENCODERS: dict[str, tuple[str, dict[str, str]]] = {
@@ -75,6 +78,19 @@ def _av() -> Any:
     except ImportError:  # pragma: no cover - av is a dependency; a trimmed install refuses with the fix
         raise UnsupportedFormatError("video topics need PyAV (pip install av)") from None
     return av
+
+
+def carries_picture(fmt: str, data: bytes) -> bool:
+    """Whether an H.264 / H.265 packet (Annex B) holds a coded slice, not only parameter sets, SEI, delimiters or
+    end-of-sequence units; True for other formats and for data without start codes (nothing to tell by)."""
+    if fmt not in ("h264", "h265", "hevc"):
+        return True
+    types = [data[i + 3] for i in range(len(data) - 3) if data[i:i + 3] == b"\x00\x00\x01"]
+    if not types:
+        return True
+    if fmt == "h264":
+        return any(1 <= (t & 0x1F) <= 5 for t in types)  # non-IDR and IDR slices (and their partitions)
+    return any(((t >> 1) & 0x3F) < 32 for t in types)  # H.265 VCL units are types 0-31
 
 
 def video_format(fmt: str) -> str | None:
@@ -101,7 +117,7 @@ class VideoDecoder:
         self.topic, self.fmt, self.limits, self._codec = topic, fmt, limits, names[0]
         self._ctx: Any = None
         self._seq = 0
-        self._ctx = None
+        self._latest = 0  # the highest sequence number the decoder has returned a picture for
         self._keyed = False  # a keyframe has come out since the decoder (re)started or a packet was damaged
         self._unkeyed_why = ""
         self._waiting: dict[int, weakref.ref[ImageMessage]] = {}
@@ -134,7 +150,8 @@ class VideoDecoder:
         except av.error.FFmpegError as exc:
             self._waiting.pop(self._seq, None)
             hint = "" if self._keyed else "; no keyframe decoded yet: a stream decodes from its keyframes"
-            self._damaged("after a packet the decoder refused")
+            if carries_picture(self.fmt, bytes(msg.data)):  # (a unit without a slice loses no picture)
+                self._damaged("after a packet the decoder refused")
             raise MessageDecodeError(f"video on {self.topic}: FFmpeg's {self._codec} decoder refused a "
                                      f"{len(msg.data)}-byte packet ({exc}){hint}") from None
         self._deliver(frames)
@@ -170,6 +187,13 @@ class VideoDecoder:
                                  "keyframe the decoder conceals what it lacks, so the picture is not the camera's")
             else:
                 m.frame = fr
+        if frames:
+            self._latest = max(self._latest, max(int(fr.pts) for fr in frames if fr.pts is not None))
+        for seq in [q for q in self._waiting if q < self._latest - _MAX_DELAY]:
+            m = self._waiting.pop(seq)()
+            if m is not None and m.frame is None and m.video_error is None:
+                m.video_error = (f"video on {self.topic}: the decoder returned no picture for this packet (one of "
+                                 "parameter sets alone, or one it skipped)")
 
     def drain(self) -> None:
         """Return every picture the decoder holds back, then start again (from the next keyframe)."""
@@ -242,4 +266,4 @@ class VideoEncoder:
         return bytes(packets[0])
 
 
-__all__ = ["VIDEO_DECODERS", "VIDEO_ENCODERS", "VideoDecoder", "VideoEncoder", "video_format"]
+__all__ = ["VIDEO_DECODERS", "VIDEO_ENCODERS", "VideoDecoder", "VideoEncoder", "carries_picture", "video_format"]

@@ -342,3 +342,54 @@ def test_video_packets_published_as_compressed_image(tmp_path):
     got = _decode(tmp_path / "ci.mcap")
     for (_, pts), m in zip(pk, got, strict=True):
         assert isinstance(m, ImageMessage) and m.is_video and _identify(m.to_rgb(), 5) == pts
+
+
+def _nal_units(packet: bytes) -> list[bytes]:
+    """An Annex B packet's NAL units, each with its 4-byte start code."""
+    starts = [i for i in range(len(packet) - 3) if packet[i:i + 3] == b"\x00\x00\x01"]
+    starts = [i - 1 if i and packet[i - 1] == 0 else i for i in starts]
+    return [b"\x00\x00\x00\x01" + packet[a:b].lstrip(b"\x00")[1:] if packet[a:b].startswith(b"\x00\x00\x00\x01")
+            else b"\x00\x00\x00\x01" + packet[a + 3:b] for a, b in zip(starts, [*starts[1:], len(packet)],
+                                                                         strict=True)]
+
+
+def test_a_message_of_parameter_sets_alone_does_not_stall_the_stream(tmp_path):
+    """Some recorders write the SPS/PPS of a keyframe as a message of its own: it gets no picture (refused once the
+    decoder is past it, without draining), and every other message still gets its own."""
+    pk = _packets(24, gop=30)
+    nals = _nal_units(pk[0][0])
+    kinds = [n[4] & 0x1F for n in nals]
+    assert 7 in kinds and 8 in kinds and 5 in kinds  # SPS, PPS, IDR
+    config = b"".join(n for n, k in zip(nals, kinds, strict=True) if k in (7, 8))
+    picture = b"".join(n for n, k in zip(nals, kinds, strict=True) if k not in (7, 8))
+    got = _decode(_write_video(tmp_path / "ps.mcap", [(config, 0), (picture, 0), *pk[1:]]))
+    assert _refusal(got[0]) is not None  # (FFmpeg refuses a packet with no picture in it)
+    for (_, pts), m in zip([(picture, 0), *pk[1:]], got[1:], strict=True):
+        assert _identify(m.to_rgb(), 24) == pts
+
+
+@pytest.mark.parametrize("unit", [b"\x00\x00\x00\x01\x09\xf0", b"\x00\x00\x00\x01\x06\x05\x01\x00\x80",
+                                  b"\x00\x00\x00\x01\x0a"], ids=["delimiter", "sei", "end_of_sequence"])
+def test_a_message_without_a_slice_mid_gop_loses_no_picture(tmp_path, unit):
+    """An access-unit delimiter, an SEI or an end-of-sequence unit alone in a message mid-GOP: that message has no
+    picture (refused by FFmpeg, or given none and refused once the decoder is 16 packets past it, without draining
+    it), and the P-frames after it still decode; a damaged slice in its place would have stopped them."""
+    from mcap.reader import make_reader
+
+    from calibbev.data.video import carries_picture
+
+    pk = _packets(30, gop=40)
+    assert not carries_picture("h264", unit) and carries_picture("h264", pk[3][0])
+    path = _write_video(tmp_path / "u.mcap", [*pk[:4], (unit, 3), *pk[4:]])
+    dec, got = MessageDecoder(), []
+    with open(path, "rb") as f:
+        for k, (schema, ch, msg) in enumerate(make_reader(f).iter_messages(log_time_order=False)):
+            try:
+                got.append(dec.decode(schema, ch, msg))
+            except MessageDecodeError as exc:
+                got.append(exc)
+            if k == 24:  # asked for while the stream goes on: refused without draining the decoder
+                assert _refusal(got[4]) is not None
+    rest = [m for k, m in enumerate(got) if k != 4]
+    for (_, pts), m in zip(pk, rest, strict=True):  # (a drain at message 24 would have cost the P-frames after it)
+        assert _identify(m.to_rgb(), 30) == pts
