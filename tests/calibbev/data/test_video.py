@@ -393,3 +393,26 @@ def test_a_message_without_a_slice_mid_gop_loses_no_picture(tmp_path, unit):
     rest = [m for k, m in enumerate(got) if k != 4]
     for (_, pts), m in zip(pk, rest, strict=True):  # (a drain at message 24 would have cost the P-frames after it)
         assert _identify(m.to_rgb(), 30) == pts
+
+
+def test_real_hd_surround_frames_through_the_video_path(tmp_path, real_data):
+    """The DDAD scene's six 1936x1216 cameras written as H.264 streams and read back through the frame reader: every
+    image comes back with its stamp and close to the original (real texture, not the smooth test pictures)."""
+    from calibbev.data.dgp import DgpSceneSource
+
+    scene = real_data / "dgp_ddad_test_scene" / "scene_02"
+    if not scene.is_dir():
+        pytest.skip(f"{scene} is absent")
+    src = DgpSceneSource(scene)
+    frames = list(src)
+    path = write_log(tmp_path / "ddad.mcap", src.rig, frames, encoding="foxglove-protobuf", image_format="h264")
+    got = list(iter_frames(open_log(path), src.rig))
+    assert [g.timestamp_ns for g in got] == [f.timestamp_ns for f in frames]
+    for g, f in zip(got, frames, strict=True):
+        assert set(g.images) == set(f.images) and len(f.images) == 6
+        for cid, img in f.images.items():
+            assert g.images[cid].stamp_ns == img.stamp_ns
+            a, b = g.images[cid].image.astype(np.float64), img.image.astype(np.float64)
+            assert a.shape == b.shape == (1216, 1936, 3)
+            psnr = 10 * np.log10(255.0 ** 2 / np.mean((a - b) ** 2))
+            assert psnr > 30, (cid, psnr)  # crf 18 on real texture: 32-35 dB measured; another frame's is far lower
