@@ -92,15 +92,6 @@ SUPPORTED_ENCODINGS: dict[str, tuple[str, ...]] = {
 }
 
 
-#: Schemas whose messages are packets of a video stream (decoded in order, :mod:`calibbev.data.video`).
-VIDEO_SCHEMAS = frozenset({"foxglove.CompressedVideo", "foxglove_msgs/CompressedVideo",
-                           "ffmpeg_image_transport_msgs/FFMPEGPacket"})
-
-
-def is_video_schema(name: str | None) -> bool:
-    return bool(name) and normalise_schema_name(str(name)) in VIDEO_SCHEMAS
-
-
 def normalise_schema_name(name: str) -> str:
     """``sensor_msgs/msg/Image`` -> ``sensor_msgs/Image`` (ROS 2 and ROS 1 spellings compare equal)."""
     return name.replace("/msg/", "/")
@@ -997,6 +988,13 @@ CONVERTERS: dict[str, _Converter] = {
     "foxglove.FrameTransforms": _foxglove_tf,
     "nav_msgs/Odometry": _ros_odometry,
 }
+
+#: Schemas whose messages are packets of a video stream (decoded in order, :mod:`calibbev.data.video`).
+VIDEO_SCHEMAS = frozenset(name for name, conv in CONVERTERS.items() if conv in (_compressed_video, _ffmpeg_packet))
+
+
+def is_video_schema(name: str | None) -> bool:
+    return bool(name) and normalise_schema_name(str(name)) in VIDEO_SCHEMAS
 
 # ----------------------------------------------------------------------------------------------------------------------
 # The decoder

@@ -121,8 +121,6 @@ class VideoDecoder:
         self._keyed = False  # a keyframe has come out since the decoder (re)started or a packet was damaged
         self._unkeyed_why = ""
         self._waiting: dict[int, weakref.ref[ImageMessage]] = {}
-        self.packets = 0
-        self.pictures = 0
         self._restart("before the stream's first keyframe (the log starts mid-GOP, or was read from a window's "
                       "start)")
 
@@ -138,7 +136,6 @@ class VideoDecoder:
         """Decode ``msg.data`` (one packet); pictures that come out go to the messages they belong to. Raises
         :class:`MessageDecodeError` when FFmpeg refuses the packet or when the picture is known to be unusable now."""
         av = _av()
-        self.packets += 1
         self._seq += 1
         msg.video = self
         pkt = av.Packet(bytes(msg.data))
@@ -172,7 +169,6 @@ class VideoDecoder:
             m = None if ref is None else ref()
             if m is None:  # dropped already (or a picture without our sequence number)
                 continue
-            self.pictures += 1
             if fr.width > self.limits.max_image_width or fr.height > self.limits.max_image_height:
                 raise LimitExceededError(
                     f"image on {self.topic} is {fr.width}x{fr.height}, over the limit of "
@@ -187,8 +183,7 @@ class VideoDecoder:
                                  "keyframe the decoder conceals what it lacks, so the picture is not the camera's")
             else:
                 m.frame = fr
-        if frames:
-            self._latest = max(self._latest, max(int(fr.pts) for fr in frames if fr.pts is not None))
+        self._latest = max([self._latest, *(int(fr.pts) for fr in frames if fr.pts is not None)])
         for seq in [q for q in self._waiting if q < self._latest - _MAX_DELAY]:
             m = self._waiting.pop(seq)()
             if m is not None and m.frame is None and m.video_error is None:
