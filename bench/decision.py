@@ -3,7 +3,7 @@
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
-        [--image-format jpeg|h264] [--source mcap|folder]
+        [--image-format jpeg|h264] [--source mcap|folder] [--shutter-ms 30 --shutter-model on|off|both]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -30,6 +30,12 @@ both ways (the same simulated log), and the table has a row per setting.
 ``--lidar`` picks the LiDAR that is perturbed and calibrated (default: the rig's first), and ``--lidar-offset-ms``
 sweeps every LiDAR but the first that much after it (``SimConfig.lidar_offset_ns``: LiDARs that are not
 phase-locked), so a second LiDAR's motion is measured from its own sweep.
+
+``--shutter-ms R`` (needs ``--motion``) gives every camera a rolling shutter reading its lines out top to bottom over
+``R`` ms around its stamp (``RollingShutter(readout_s=R / 1000)``, stamp at the middle line): the simulator renders
+each band of lines from the rig's pose at its instant. ``--shutter-model`` says whether the rig the engine is given
+(the truth and every prior) declares it (``on``), or takes every camera as a global shutter (``off``, what the engine
+did before rolling shutters were modelled); ``both`` calibrates every log and prior both ways.
 
 ``--hood unmasked`` renders the ego vehicle's hood and boot into every camera that sees them (``SimConfig.hood``);
 ``--hood masked`` also gives the rig (the truth and every prior) each camera's ``image_mask`` of them, as a fleet
@@ -91,7 +97,13 @@ def main() -> None:
                     help="how the MCAP log stores the images (with --motion)")
     ap.add_argument("--source", choices=("mcap", "folder"), default="mcap",
                     help="with --motion: an MCAP log, or a frame folder without poses (--motion registration only)")
+    ap.add_argument("--shutter-ms", type=float, default=0.0,
+                    help="every camera has a rolling shutter with this readout (ms, top to bottom; with --motion)")
+    ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
+                    help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
     args = ap.parse_args()
+    if args.shutter_ms and args.motion == "none":
+        ap.error("--shutter-ms needs --motion (a rolling shutter only shows while the rig moves)")
     if args.source == "folder" and (args.motion not in ("registration", "uncompensated") or args.rolling):
         ap.error("--source folder has no odometry and no per-point times: use --motion registration or "
                  "uncompensated, without --rolling")
@@ -112,6 +124,11 @@ def main() -> None:
     hood = HoodConfig() if args.hood != "none" else None
     if args.hood == "masked":
         truth = with_hood_masks(truth, SimConfig(hood=hood))
+    global_truth = truth  # the rig as the engine is given it with --shutter-model off
+    if args.shutter_ms:
+        truth = with_rolling_shutter(truth, args.shutter_ms * 1e-3)
+    shutter_models = {"on": [True], "off": [False], "both": [True, False]}[args.shutter_model] \
+        if args.shutter_ms else [True]
     lid = args.lidar or truth.lidars[0].id
     if lid not in {s.id for s in truth.lidars}:
         ap.error(f"--lidar {lid!r}: the rig's LiDARs are {', '.join(s.id for s in truth.lidars)}")
@@ -121,6 +138,8 @@ def main() -> None:
                               ego_motion="off" if args.motion == "uncompensated" else "auto", lidar_ids=[lid])
     levels = [float(x) for x in args.perturb.split(",")]
     deskews = {"on": [True], "off": [False], "both": [True, False]}[args.deskew]
+    if len(deskews) > 1 and len(shutter_models) > 1:
+        ap.error("--deskew both and --shutter-model both: one at a time")
     runs = []
     tmp = tempfile.TemporaryDirectory(prefix="calibbev-decision-")
     for i in range(args.logs):
@@ -140,8 +159,8 @@ def main() -> None:
                                                image_format=args.image_format,
                                                odometry_frame="odom" if args.motion == "odometry" else None))
         t_sim = time.perf_counter() - t0
-        for deg, deskew in ((d, k) for d in levels for k in deskews):
-            prior = perturb(truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
+        for deg, deskew, modelled in ((d, k, m) for d in levels for k in deskews for m in shutter_models):
+            prior = perturb(truth if modelled else global_truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
             t0 = time.perf_counter()
             res = calibrate(prior, source, opts.replace(deskew=deskew), model=model).lidars[0]
             gt = truth.base_T(lid)
@@ -151,6 +170,7 @@ def main() -> None:
             u = res.uncertainty
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
+                   "shutter_ms": args.shutter_ms, "shutter_modelled": modelled if args.shutter_ms else None,
                    "image_format": args.image_format if args.motion != "none" else None,
                    "source": args.source if args.motion != "none" else "memory",
                    "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
@@ -166,7 +186,8 @@ def main() -> None:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
                               if k != "reason"}), file=sys.stderr, flush=True)
     tmp.cleanup()
-    print(table(runs, levels, by_deskew=len(deskews) > 1))
+    print(table(runs, levels, by="deskew" if len(deskews) > 1 else "shutter_modelled" if len(shutter_models) > 1
+                else None))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
 
@@ -191,14 +212,27 @@ def covered(r: dict) -> bool | None:
                                                          or r["error_trans_m"] <= r["bound_trans_m"])
 
 
-def table(runs: list[dict], levels: list[float], by_deskew: bool = False) -> str:
-    rows = ["| " + ("deskew | " if by_deskew else "") + "prior | logs | calibrated | confirmed | inconclusive | wrong "
+def with_rolling_shutter(rig, readout_s: float):
+    """``rig`` with every camera a rolling shutter of ``readout_s`` (top to bottom, stamped at the middle line)."""
+    from calibbev.rig import Rig
+
+    d = rig.model_dump()
+    for s in d["sensors"]:
+        if s["type"] == "camera":
+            s["rolling_shutter"] = {"readout_s": readout_s}
+    return Rig.model_validate(d)
+
+
+def table(runs: list[dict], levels: list[float], by: str | None = None) -> str:
+    """The markdown table; ``by``: a boolean run key (``deskew``, ``shutter_modelled``) that splits each row."""
+    head = {"deskew": "deskew | ", "shutter_modelled": "shutter modelled | "}.get(by or "", "")
+    rows = ["| " + head + "prior | logs | calibrated | confirmed | inconclusive | wrong "
             "moves | drift flagged | prior error (median) | network error (median) | result error (median) | "
             "calibrated error (max) | bound covers | s per log |",
-            "|---|" + ("---|" if by_deskew else "") + "---|---|---|---|---|---|---|---|---|---|---|---|"]
-    groups = [(d, k) for k in ((True, False) if by_deskew else (None,)) for d in levels]
-    for deg, deskew in groups:
-        rs = [r for r in runs if r["perturb_deg"] == deg and (deskew is None or r.get("deskew", True) == deskew)]
+            "|---|" + ("---|" if by else "") + "---|---|---|---|---|---|---|---|---|---|---|---|"]
+    groups = [(d, k) for k in ((True, False) if by else (None,)) for d in levels]
+    for deg, split in groups:
+        rs = [r for r in runs if r["perturb_deg"] == deg and (split is None or bool(r.get(by, True)) == split)]
         n = {v: sum(r["verdict"] == v for r in rs) for v in ("calibrated", "confirmed", "inconclusive")}
         cal = [r for r in rs if r["verdict"] == "calibrated"]
         cov = [c for c in (covered(r) for r in rs) if c is not None]
@@ -209,7 +243,7 @@ def table(runs: list[dict], levels: list[float], by_deskew: bool = False) -> str
         worst = (f"{max(r['error_rot_deg'] for r in cal):.3f}° / {max(r['error_trans_m'] for r in cal):.4f} m"
                  if cal else "-")
         rows.append(
-            "| " + ("" if deskew is None else f"{'on' if deskew else 'off'} | ") +
+            "| " + ("" if split is None else f"{'on' if split else 'off'} | ") +
             f"{'true rig' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | {n['calibrated']} | "
             f"{n['confirmed']} | {n['inconclusive']} | {sum(wrong(r) for r in rs)} | {sum(r['drift'] for r in rs)} | "
             f"{med('prior_rot_deg', rs):.2f}° / {med('prior_trans_m', rs):.3f} m | "

@@ -157,6 +157,37 @@ class Intrinsics(_Model):
         return cls(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], **kw)
 
 
+ShutterDirection = Literal["top_to_bottom", "bottom_to_top", "left_to_right", "right_to_left"]
+
+
+class RollingShutter(_Model):
+    """A rolling-shutter camera reads its image out line by line: the first line at ``stamp - stamp_at · readout_s``,
+    the last at ``stamp + (1 - stamp_at) · readout_s``. On a moving vehicle each line sees the scene from where the rig
+    was at its own instant (10 m/s over a 30 ms readout: 0.3 m between the first line and the last), and the engine
+    moves each LiDAR sample to the instant of the line it falls on (docs/ARCHITECTURE.md, "Rolling-shutter cameras").
+    A camera without this entry is a global shutter: every pixel at the image's stamp."""
+
+    readout_s: float = Field(gt=0, le=0.2)  # first line to last line, seconds (the sensor's frame readout time)
+    # the order lines are read in the image as recorded: a sensor mounted upside down and flipped in software reads
+    # bottom to top, one rotated a quarter turn reads along the columns
+    direction: ShutterDirection = "top_to_bottom"
+    # where in the readout the image's stamp falls: 0 the first line, 0.5 the middle (the default: an unknown
+    # convention is then off by at most half the readout), 1 the last line
+    stamp_at: float = Field(0.5, ge=0.0, le=1.0)
+
+    def line_offset_s(self, u: np.ndarray, v: np.ndarray, width: int, height: int) -> np.ndarray:
+        """Per pixel ``(u, v)`` (pixel centres at integers, image ``width`` x ``height``): the instant its line was
+        read, in seconds from the image's stamp (shape of ``u``); pixels outside the image take the nearest line's."""
+        if self.direction in ("top_to_bottom", "bottom_to_top"):
+            f = (np.asarray(v, np.float64) + 0.5) / height
+        else:
+            f = (np.asarray(u, np.float64) + 0.5) / width
+        f = np.clip(f, 0.0, 1.0)
+        if self.direction in ("bottom_to_top", "right_to_left"):
+            f = 1.0 - f
+        return (f - self.stamp_at) * self.readout_s
+
+
 class StaticFrame(_Model):
     """An intermediate frame that is not a sensor (e.g. a sensor-kit mount), so imported tf trees keep their shape."""
 
@@ -177,11 +208,15 @@ class Sensor(_Model):
     # samples that project into them take no part in the calibration (calibbev.engine.visibility.image_mask)
     image_mask: list[Annotated[list[tuple[Finite, Finite]], Field(min_length=3, max_length=MAX_MASK_VERTICES)]] | None \
         = Field(None, max_length=MAX_MASK_POLYGONS)
+    # a camera whose lines are read out one after another (None: a global shutter)
+    rolling_shutter: RollingShutter | None = None
 
     @model_validator(mode="after")
     def _check_kind(self) -> Sensor:
         if self.type == "camera" and self.intrinsics is None:
             raise ValueError(f"camera {self.id!r} needs intrinsics")
+        if self.type == "lidar" and self.rolling_shutter is not None:
+            raise ValueError(f"lidar {self.id!r}: only a camera has a rolling_shutter")
         if self.type == "lidar" and (self.intrinsics is not None or self.camera_info_topic is not None):
             raise ValueError(f"lidar {self.id!r} must not have intrinsics or camera_info_topic")
         if self.image_mask is not None:
@@ -302,6 +337,11 @@ class Rig(_Model):
     @property
     def lidars(self) -> list[Sensor]:
         return [s for s in self.sensors if s.type == "lidar"]
+
+    @property
+    def rolling_shutters(self) -> dict[str, RollingShutter]:
+        """Camera id -> its readout, for the rolling-shutter cameras (empty for a rig of global shutters)."""
+        return {s.id: s.rolling_shutter for s in self.sensors if s.rolling_shutter is not None}
 
     @property
     def frame_ids(self) -> list[str]:

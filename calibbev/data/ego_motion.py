@@ -22,6 +22,12 @@ frame at its own instant (``LidarSweep.time_ns``). The rig's motion over the swe
 "source": "odometry" | "registration"}}``, with ``d`` the offset of the sweep's far end (its per-point time
 farthest from the stamp; for registration, the previous sweep's stamp). At constant velocity a point measured at
 ``t_s + dt`` is moved to the stamp by the step's screw scaled by ``dt / d`` (:func:`calibbev.engine.motion.deskew`).
+
+A rolling-shutter camera (:class:`calibbev.rig.RollingShutter`) reads its lines out over a readout time, each from
+where the rig was at that line's instant. The rig's motion over each such camera's readout is kept as
+``frame.meta["readout_motion"] = {camera id: {"step": base(t_c + d)_T_base(t_c), "dt_ns": d, "source": ...}}``, ``d``
+the readout's end farther from the stamp ``t_c``; a line read ``δ`` after the stamp sees the rig moved by the step's
+screw scaled by ``δ / d`` (:func:`calibbev.engine.edges`).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import numpy as np
 
 from calibbev.errors import CalibBEVError
 from calibbev.geometry import matrix_to_quat, quat_to_matrix, se3_inverse
+from calibbev.rig import RollingShutter
 
 META_KEY = "base_motion"
 #: ``frame.meta`` key of the rig's motion over each LiDAR's sweep (see the module docstring)
@@ -49,6 +56,8 @@ LIDAR_MOTION_KEY = "lidar_motion"
 #: ``frame.meta`` key naming where ``base_motion`` came from when it was not the reader's odometry
 #: (``"registration"``, :func:`calibbev.engine.motion.fill_motion`)
 MOTION_SOURCE_KEY = "motion_source"
+#: ``frame.meta`` key of the rig's motion over each rolling-shutter camera's readout (see the module docstring)
+READOUT_MOTION_KEY = "readout_motion"
 
 
 class LazySweep:
@@ -280,8 +289,35 @@ def sweep_step(track: PoseTrack | TfBuffer, stamp_ns: int, time_ns: np.ndarray) 
     return se3_inverse(at_end) @ at_stamp, d
 
 
+def readout_span_ns(shutter: RollingShutter) -> int:
+    """The readout's end farther from the image's stamp, ns from it (the ``d`` of a readout motion): the last line's
+    offset when the stamp falls in the first half of the readout, else the first line's (negative)."""
+    ahead = (1.0 - shutter.stamp_at) * shutter.readout_s
+    d = ahead if shutter.stamp_at <= 0.5 else -shutter.stamp_at * shutter.readout_s
+    return round(d * 1e9)
+
+
+def readout_step(track: PoseTrack | TfBuffer, stamp_ns: int, shutter: RollingShutter) -> tuple[np.ndarray, int] | None:
+    """``(base(t_c + d)_T_base(t_c), d)`` over the readout of a rolling-shutter image stamped ``t_c = stamp_ns``
+    (:func:`readout_span_ns`); None when the track does not cover it."""
+    d = readout_span_ns(shutter)
+    at_stamp, at_end = track.pose_at(stamp_ns), track.pose_at(stamp_ns + d)
+    if d == 0 or at_stamp is None or at_end is None:
+        return None
+    return se3_inverse(at_end) @ at_stamp, d
+
+
+def readout_motion_of(meta: Mapping, camera_id: str) -> tuple[np.ndarray, int, str] | None:
+    """A frame's ``(base(t_c + d)_T_base(t_c) (4, 4), d (ns), source)`` over camera ``camera_id``'s readout, or
+    None."""
+    m = (meta or {}).get(READOUT_MOTION_KEY, {}).get(camera_id)
+    if m is None:
+        return None
+    return np.asarray(m["step"], np.float64), int(m["dt_ns"]), str(m.get("source", "odometry"))
+
+
 def sweep_motion_entry(step: np.ndarray, dt_ns: int, source: str) -> dict:
-    """The ``meta["sweep_motion"][lidar]`` record (JSON-able)."""
+    """The ``meta["sweep_motion"][lidar]`` (and ``meta["readout_motion"][camera]``) record (JSON-able)."""
     return {"step": np.asarray(step, np.float64).tolist(), "dt_ns": int(dt_ns), "source": source}
 
 
@@ -331,6 +367,6 @@ def motion_of(meta: Mapping, camera_id: str, lidar_id: str | None = None) -> np.
 
 
 __all__ = ["CAMERA_POSE_KEY", "FIXED_FRAMES", "LIDAR_MOTION_KEY", "LIDAR_POSE_KEY", "META_KEY", "MOTION_SOURCE_KEY",
-           "NEXT_SWEEP_KEY", "POSE_KEY", "PREVIOUS_SWEEP_KEY",
-           "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "TfBuffer", "base_motion", "motion_of", "sweep_motion_entry",
-           "sweep_motion_of", "sweep_step"]
+           "NEXT_SWEEP_KEY", "POSE_KEY", "PREVIOUS_SWEEP_KEY", "READOUT_MOTION_KEY",
+           "SWEEP_MOTION_KEY", "LazySweep", "PoseTrack", "TfBuffer", "base_motion", "motion_of", "readout_motion_of",
+           "readout_span_ns", "readout_step", "sweep_motion_entry", "sweep_motion_of", "sweep_step"]

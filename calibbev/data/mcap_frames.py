@@ -25,10 +25,12 @@ from calibbev.data.ego_motion import (
     LIDAR_MOTION_KEY,
     META_KEY,
     PREVIOUS_SWEEP_KEY,
+    READOUT_MOTION_KEY,
     SWEEP_MOTION_KEY,
     LazySweep,
     TfBuffer,
     base_motion,
+    readout_step,
     sweep_motion_entry,
     sweep_step,
 )
@@ -419,6 +421,11 @@ class _FramePass:
                 over_sweep[lid] = sweep_motion_entry(got[0], got[1], "odometry")
         if over_sweep:
             rep.frames_with_sweep_motion += 1
+        over_readout = {}  # the rig's motion over each rolling-shutter camera's readout, from the odometry
+        for cam, im in images.items():
+            shutter = self.rig.sensor(cam).rolling_shutter
+            if shutter is not None and (got := readout_step(self.track, im.stamp_ns, shutter)) is not None:
+                over_readout[cam] = sweep_motion_entry(got[0], got[1], "odometry")
         self.track.prune_before(synced.sweep.stamp_ns - 2_000_000_000)
         for m in missing:
             rep.missing[m] += 1
@@ -433,6 +440,7 @@ class _FramePass:
                   **({META_KEY: {c: m.tolist() for c, m in motion.items()}} if motion else {}),
                   **({LIDAR_MOTION_KEY: {lid: m.tolist() for lid, m in off_sweep.items()}} if off_sweep else {}),
                   **({SWEEP_MOTION_KEY: over_sweep} if over_sweep else {}),
+                  **({READOUT_MOTION_KEY: over_readout} if over_readout else {}),
                   **({PREVIOUS_SWEEP_KEY: previous} if previous is not None else {})},
         )
         rep.frames_synced += 1

@@ -303,7 +303,8 @@ def _network_motion(run: _Run, frames: list[Frame], lid: str) -> MovePoints | No
     opts = run.opts
     if opts.network_points == "measured" or opts.ego_motion == "off":
         return None
-    fill_motion(frames, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
+    fill_motion(frames, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T,
+                shutters=run.rig.rolling_shutters)
     rig, deskew = run.rig, opts.deskew
 
     def move(frame: Frame, index: np.ndarray) -> np.ndarray | None:
@@ -331,7 +332,8 @@ def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid
             want = min(max(math.ceil(opts.edge_samples / per_frame), opts.edge_frames), opts.edge_frames_max)
             idx = spread_indices(len(selected), max(want, len(idx)))
         chosen = [selected[i] for i in idx]
-        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew, base_T=run.rig.base_T)
+        used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew,
+                           base_T=run.rig.base_T, shutters=run.rig.rolling_shutters)
         if (line := describe_motion(used)) is not None:
             warnings.append(line)
         frames = edge_frames(run.rig, chosen, lid, use_motion=opts.ego_motion != "off",

@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 
 from calibbev.aggregate import residuals
-from calibbev.data.ego_motion import MOTION_SOURCE_KEY, motion_of, sweep_motion_of
+from calibbev.data.ego_motion import MOTION_SOURCE_KEY, motion_of, readout_motion_of, sweep_motion_of
 from calibbev.data.frame import Frame
 from calibbev.data.preprocess import undistort
 from calibbev.edge_align import (
@@ -65,6 +65,7 @@ from calibbev.engine.motion import (
     timed_samples,
 )
 from calibbev.engine.options import CalibrationOptions
+from calibbev.engine.shutter import line_motion, line_offsets_s
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
 from calibbev.results import (
@@ -128,6 +129,9 @@ class EdgeFrame:
     visible: dict[str, np.ndarray] = field(default_factory=dict)
     # cameras of the frame left out: captured away from the sweep's instant with no motion known (edge_frames)
     unmoved: list[str] = field(default_factory=list)
+    # rolling-shutter camera id -> (X(t_c + d)_T_X(t_c), d ns): the motion over its readout, in the frame the motion
+    # is in (motion_frame); each sample is then seen at its image line's instant (calibbev.engine.shutter)
+    readout: dict[str, tuple[np.ndarray, int]] = field(default_factory=dict)
 
 
 @dataclass
@@ -243,13 +247,16 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
             if registration_refused(f) else []
         for c in out[-1].unmoved:
             del maps[c]
+        rolling = [c for c in maps if rig.sensor(c).rolling_shutter is not None]
         if own is not None and (f.meta or {}).get(MOTION_SOURCE_KEY) == "registration" and \
                 out[-1].samples.motion is None:  # (no sample left to move in the rig's frame)
             # the cameras' motion in the LiDAR's frame, from the same registration
             out[-1].motion = {c: scaled_motion(own[0], (f.images[c].stamp_ns - t_l) / own[1]) for c in moved}
             out[-1].motion_frame = "lidar"
+            out[-1].readout = {c: own for c in rolling}  # (constant velocity: the same step over any span)
         else:
             out[-1].motion = moved
+            out[-1].readout = {c: (got[0], got[1]) for c in rolling if (got := readout_motion_of(f.meta, c))}
     return out
 
 
@@ -286,6 +293,22 @@ def _visible(rig: Rig, ef: EdgeFrame, cid: str, lid_pose: np.ndarray) -> np.ndar
     return ef.visible[cid]
 
 
+def _line_motions(rig: Rig, ef: EdgeFrame, cid: str, samples: LidarEdges, lid_pose: np.ndarray,
+                  M: np.ndarray | None) -> np.ndarray | None:
+    """Per sample of a rolling-shutter camera ``cid``: ``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion from the
+    image's stamp to the instant of the line the sample falls on (at the LiDAR's rig pose ``lid_pose``, after the
+    camera's motion ``M`` in the rig's frame), in the frame of ``ef.motion_frame``; None for a global shutter or
+    without the readout's motion (:mod:`calibbev.engine.shutter`)."""
+    cam = rig.sensor(cid)
+    readout = ef.readout.get(cid)
+    if cam.rolling_shutter is None or readout is None or not len(samples):
+        return None
+    assert cam.intrinsics is not None
+    c_T_l = se3_inverse(rig.base_T(cid)) @ (M if M is not None else np.eye(4)) @ lid_pose
+    offsets = line_offsets_s(cam.rolling_shutter, cam.intrinsics, c_T_l, samples.xyz)
+    return line_motion(readout[0], readout[1], offsets)
+
+
 def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndarray, alone: bool = False,
            kinds: tuple[int, ...] | None = None) -> tuple[list[View], list[int]]:
     """Fused views (``c_T_a = cam_T_rig``; the rig pose of the LiDAR is solved for) or, with ``alone``, one camera's
@@ -309,6 +332,11 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                     xyz = samples.xyz if M is None else samples.xyz @ M[:3, :3].T + M[:3, 3]
                     samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
                     M = None
+                lines = _line_motions(rig, ef, cid, samples, lid_pose, M)
+                if lines is not None and ef.motion_frame == "lidar":  # each sample to its line's instant, as above
+                    xyz = np.einsum("nij,nj->ni", lines[:, :3, :3], samples.xyz) + lines[:, :3, 3]
+                    samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
+                    lines = None
                 if alone:  # c_T_base M base_T_lidar = (c_T_base M base_T_c) c_T_lidar
                     c_T_a = np.eye(4) if M is None else c_T_base @ M @ rig.base_T(cid)
                 else:
@@ -317,10 +345,17 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                 if samples.measured is not None and samples.motion is not None:
                     # each sample as measured, moved from its instant to the sweep's by the rig's motion after the
                     # solved pose (alone: that motion seen from the camera, c_T_base · S · base_T_c)
-                    sample_T = samples.motion if not alone else \
-                        c_T_base @ samples.motion @ rig.base_T(cid)
+                    sample_T = samples.motion
                     samples = LidarEdges(samples.measured, samples.kind, samples.method, samples.rings,
                                          samples.origin)
+                if lines is not None:  # c_T_base · L_i · M · S_i: the line's motion after the camera's
+                    sample_T = lines @ (np.eye(4) if M is None else M) @ \
+                        (np.eye(4) if sample_T is None else sample_T)
+                    c_T_a = np.eye(4) if alone else c_T_base
+                    if alone:
+                        sample_T = c_T_base @ sample_T @ rig.base_T(cid)
+                elif sample_T is not None and alone:
+                    sample_T = c_T_base @ sample_T @ rig.base_T(cid)
                 out.append(View(c_T_a, intr.K, ef.maps[cid], samples, cid, sample_T))
                 frame_of.append(k)
     return out, frame_of

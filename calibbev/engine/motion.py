@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -39,9 +39,12 @@ from calibbev.data.ego_motion import (
     MOTION_SOURCE_KEY,
     NEXT_SWEEP_KEY,
     PREVIOUS_SWEEP_KEY,
+    READOUT_MOTION_KEY,
     SWEEP_MOTION_KEY,
     LazySweep,
     motion_of,
+    readout_motion_of,
+    readout_span_ns,
     sweep_motion_entry,
     sweep_motion_of,
 )
@@ -49,7 +52,7 @@ from calibbev.data.frame import Frame, LidarSweep
 from calibbev.edge_align import LidarEdges
 from calibbev.errors import BadInputError, CalibBEVError, ShapeError
 from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_inverse
-from calibbev.rig import Rig
+from calibbev.rig import Rig, RollingShutter
 
 REGISTRATION_KEY = "registration"  # Frame.meta: the reference LiDAR's sweep registered to its previous one
 AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
@@ -59,6 +62,9 @@ _VOXEL_M = 0.3  # GICP downsampling
 _AMBIGUITY_START_M = 0.5  # register_sweeps: the two extra starts along the least constrained direction ...
 _AMBIGUITY_TOL_M = 0.05  # ... must end this close to the first solution
 _LINK_MAX_GAP_NS = 300_000_000  # link_sweeps: frames farther apart than this are not registered to each other
+# a camera's odometry motion gives the rig's velocity for a rolling shutter's readout when it spans at least this
+# long (a shorter one scales the odometry's noise up to the readout)
+_VELOCITY_MIN_NS = 10_000_000
 
 
 def register_sweeps(previous: np.ndarray, current: np.ndarray) -> tuple[np.ndarray | None, str]:
@@ -371,23 +377,73 @@ def _forget_registered_motion(frame: Frame) -> None:
     if meta.get(MOTION_SOURCE_KEY) == "registration":
         for key in (META_KEY, LIDAR_MOTION_KEY, MOTION_SOURCE_KEY):
             meta.pop(key, None)
-    sweeps = meta.get(SWEEP_MOTION_KEY)
-    if sweeps:
-        for lid in [k for k, v in sweeps.items() if v.get("source") == "registration"]:
-            del sweeps[lid]
+    for key in (SWEEP_MOTION_KEY, READOUT_MOTION_KEY):
+        entries = meta.get(key)
+        if entries:
+            for k in [k for k, v in entries.items() if v.get("source") == "registration"]:
+                del entries[k]
+
+
+def _velocity(frame: Frame, lid: str, reg: _Registration | None) -> tuple[np.ndarray, int, str] | None:
+    """The rig's motion over some span of the frame, ``(base(t + d)_T_base(t), d, source)``, taken as its velocity
+    (constant over a frame): the odometry's motion over the sweep, else the odometry's motion to the camera farthest
+    from the sweep (at least ``_VELOCITY_MIN_NS`` away), else the registered step; None when none is known."""
+    meta = frame.meta or {}
+    sweep = sweep_motion_of(meta, lid)
+    if sweep is not None and sweep[2] != "registration":
+        return sweep
+    if meta.get(MOTION_SOURCE_KEY) != "registration":
+        t_l = _lidar_stamp(frame, lid)
+        far = sorted(((abs(im.stamp_ns - t_l), c) for c, im in frame.images.items()), reverse=True)
+        for dt, c in far:
+            if dt < _VELOCITY_MIN_NS:
+                break
+            if (m := motion_of(meta, c, lid)) is not None:
+                return m, int(frame.images[c].stamp_ns) - t_l, str(meta.get(MOTION_SOURCE_KEY, "odometry"))
+    if reg is not None and not isinstance(got := reg.get(), str):
+        return got[0], got[1], "registration"
+    return None
+
+
+def _fill_readout(frame: Frame, lid: str, shutters: Mapping[str, RollingShutter], reg: _Registration | None,
+                  used: Counter) -> None:
+    """Put the rig's motion over each rolling-shutter camera's readout in ``meta["readout_motion"]`` where the
+    reader gave none (:func:`_velocity`), counting each camera's source as ``readout_<source>``."""
+    for cam, shutter in shutters.items():
+        if cam not in frame.images:
+            continue
+        given = readout_motion_of(frame.meta, cam)
+        if given is not None:
+            used[f"readout_{given[2]}"] += 1
+            continue
+        vel = _velocity(frame, lid, reg)
+        if vel is None:
+            used["readout_none"] += 1
+            continue
+        step, d, source = vel
+        span = readout_span_ns(shutter)
+        frame.meta.setdefault(READOUT_MOTION_KEY, {})[cam] = sweep_motion_entry(scaled_motion(step, span / d), span,
+                                                                                source)
+        used[f"readout_{source}"] += 1
 
 
 def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mode: str = "auto",
-                deskew: bool = True, base_T: Callable[[str], np.ndarray] | None = None) -> Counter:
+                deskew: bool = True, base_T: Callable[[str], np.ndarray] | None = None,
+                shutters: Mapping[str, RollingShutter] | None = None) -> Counter:
     """Put each frame's motion in its ``meta``: where the log had no odometry and ``mode`` is ``auto``, the
     registered step gives ``meta["base_motion"]`` per camera (and ``meta["lidar_motion"]`` for the LiDARs stamped
     away from the frame, ``meta["motion_source"] = "registration"``), so one registration serves every LiDAR of the
     rig; with ``deskew``, the rig's motion over the sweep of ``lid`` when it has per-point times goes to
     ``meta["sweep_motion"]`` (from the odometry the reader put there, else from the same registration). ``base_T``
-    gives the other LiDARs' prior extrinsics (the registration runs on the reference LiDAR's sweeps).
+    gives the other LiDARs' prior extrinsics (the registration runs on the reference LiDAR's sweeps). ``shutters``
+    names the rolling-shutter cameras (camera id -> its readout, :meth:`calibbev.rig.Rig.rolling_shutters`): each
+    gets the rig's motion over its readout in ``meta["readout_motion"]`` (registered even for frames whose cameras
+    all fire at the sweep).
 
-    Returns how many frames got the cameras' motion from which source (``off``: none counted), and ``deskewed`` /
-    ``not_deskewed``: the frames whose sweep has per-point times with / without the motion over it."""
+    Returns how many frames got the cameras' motion from which source (``off``: none counted), ``deskewed`` /
+    ``not_deskewed``: the frames whose sweep has per-point times with / without the motion over it, and
+    ``readout_<source>`` / ``readout_none``: the rolling-shutter camera images with / without the readout's
+    motion."""
     used: Counter = Counter()
     if mode == "off":
         return used
@@ -402,6 +458,8 @@ def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mod
             f.meta[MOTION_SOURCE_KEY] = "registration"
             if lm := _lidar_motion(f, step, d):
                 f.meta[LIDAR_MOTION_KEY] = lm
+        if shutters:
+            _fill_readout(f, lid, shutters, reg, used)
         if not deskew or _times_span(f, lid) is None:
             continue
         if sweep_motion_of(f.meta, lid) is None and reg is not None and not isinstance(got := reg.get(), str):
@@ -521,15 +579,20 @@ def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True, inde
 def describe(used: Counter) -> str | None:
     """A warning line for the result, or None when every frame was captured at its sweep (and no sweep has
     per-point times)."""
-    cams = {k: n for k, n in used.items() if k not in ("deskewed", "not_deskewed")}
+    readout = {k.removeprefix("readout_"): n for k, n in used.items() if k.startswith("readout_")}
+    cams = {k: n for k, n in used.items() if k not in ("deskewed", "not_deskewed") and not k.startswith("readout_")}
     sweeps = [f"{k.replace('_', ' ')} {used[k]}" for k in ("deskewed", "not_deskewed") if used.get(k)]
-    if not used or (set(cams) <= {"at_sweep"} and not sweeps):
+    if not used or (set(cams) <= {"at_sweep"} and not sweeps and not readout):
         return None
     parts = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sorted(cams.items()))
     line = f"ego-motion of the edge frames (cameras off the sweep's instant): {parts}"
     if sweeps:
         line += "; rolling sweeps (per-point times) " + ", ".join(sweeps) + \
             (" (no motion over the sweep: its points stay at their own instants)" if used.get("not_deskewed") else "")
+    if readout:
+        line += "; rolling-shutter images: readout motion from " + \
+            ", ".join(f"{k} {n}" for k, n in sorted(readout.items())) + \
+            (" (none: their lines are taken as read at the image's stamp)" if readout.get("none") else "")
     return line
 
 

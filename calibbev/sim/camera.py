@@ -21,6 +21,8 @@ in linear colour before the exposure: Gaussian blur, horizontal motion blur and 
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -29,7 +31,7 @@ import numpy as np
 
 from calibbev.errors import BadInputError, UnsupportedFormatError
 from calibbev.geometry import se3_inverse
-from calibbev.rig import Intrinsics
+from calibbev.rig import Intrinsics, RollingShutter
 from calibbev.sim.primitives import BOX_EDGES, Primitives, cast_rects, intersect_ground
 from calibbev.sim.scene import Scene
 from calibbev.sim.textures import SPECULAR, Material, surface
@@ -37,6 +39,9 @@ from calibbev.sim.textures import SPECULAR, Material, surface
 NEAR_M = 0.05  # near clipping plane for culling (m)
 GROUND_FAR_M = 3000.0  # ground hits farther than this count as sky
 SKY, GROUND, EGO = -2, -1, -3  # codes in the id buffer (EGO: the ego vehicle's body, with EgoBody only)
+# a rolling-shutter image is cast in this many bands of lines, each from its own pose: a 30 ms readout is then off by
+# at most 0.5 ms in any line (5 mm at 10 m/s)
+SHUTTER_BANDS = 32
 
 
 @dataclass
@@ -286,6 +291,7 @@ def render_camera(
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0), cam_id: str = "camera",
     vignetting: float = 0.0, blur_sigma_px: float = 0.0, motion_blur_px: float = 0.0,
     ego_body: EgoBody | None = None, rig_T_cam: np.ndarray | None = None,
+    shutter: RollingShutter | None = None, world_T_cam_at: Callable[[float], np.ndarray] | None = None,
 ) -> CameraRender:
     """Render one camera.
 
@@ -301,6 +307,10 @@ def render_camera(
         vignetting, blur_sigma_px, motion_blur_px: optics (:func:`apply_optics`), 0 = off.
         ego_body, rig_T_cam: the ego vehicle's body and the camera's pose in the rig frame (both or neither): the
             body is painted, with its z-depth and the id EGO, where it is nearer than the scene.
+        shutter, world_T_cam_at: a rolling shutter and the camera's pose ``δ`` seconds after the stamp (both or
+            neither): the image is cast in ``SHUTTER_BANDS`` bands of lines, each from the camera's pose at its
+            middle line's instant (:meth:`calibbev.rig.RollingShutter.line_offset_s`). The scene's moving objects
+            are drawn at ``time_s`` in every band (one set of primitives, so ``ids`` index one list).
 
     Returns:
         :class:`CameraRender` with ``image (H, W, 3) uint8``, ``depth (H, W) float32`` and ``ids (H, W) int32``.
@@ -317,19 +327,15 @@ def render_camera(
         raise BadInputError(f"{cam_id}: the camera is inside the ego body (hood top {ego_body.height_m} m + crown "
                             f"{ego_body.crown_m} m over the ego box's footprint); lower SimConfig.hood.height_m or "
                             f"leave this camera out of hood.cameras")
-    H, W = intr.height, intr.width
+    if (shutter is None) != (world_T_cam_at is None):
+        raise BadInputError("render_camera: pass both shutter and world_T_cam_at, or neither")
     R = world_T_cam[:3, :3]
-    origin = world_T_cam[:3, 3].copy()
-    dirs = (R.astype(np.float32) @ pixel_rays(intr).reshape(3, -1)).reshape(3, H, W)
-
-    t = intersect_ground(origin, dirs).astype(np.float32)
-    t[t > GROUND_FAR_M] = np.inf
-    ids = np.where(np.isfinite(t), GROUND, SKY).astype(np.int32)
-    prims = scene.primitives_near(origin[:2], far_m, time_s)
-    rects = camera_rects(prims, se3_inverse(world_T_cam), intr, far_m)
-    cast_rects(origin, dirs, prims, rects, t, ids)
-
-    rgb = shade(scene, prims, origin, dirs.reshape(3, -1), t.reshape(-1), ids.reshape(-1)).reshape(H, W, 3)
+    if shutter is None:
+        prims = scene.primitives_near(world_T_cam[:3, 3][:2], far_m, time_s)
+        rgb, t, ids = _cast(scene, prims, intr, world_T_cam, far_m)
+    else:
+        assert world_T_cam_at is not None
+        rgb, t, ids, prims = _cast_rolling(scene, intr, world_T_cam, world_T_cam_at, shutter, time_s, far_m)
     if ego_body is not None:
         assert rig_T_cam is not None
         # Painted over the shaded scene rather than shaded with it: the body is not a scene primitive (the LiDARs
@@ -338,8 +344,9 @@ def render_camera(
         near = np.flatnonzero(t_body < t.reshape(-1))
         if near.size:
             world_R_rig = R @ np.asarray(rig_T_cam, np.float64)[:3, :3].T
-            rgb.reshape(-1, 3)[near] = shade_ego_body(scene, ego_body, world_R_rig, dirs.reshape(3, -1)[:, near],
-                                                      n_body[near])
+            # (shaded as seen from the stamp's pose: the body moves with the camera, only its lighting would turn)
+            dirs = R.astype(np.float32) @ pixel_rays(intr).reshape(3, -1)[:, near]
+            rgb.reshape(-1, 3)[near] = shade_ego_body(scene, ego_body, world_R_rig, dirs, n_body[near])
             t.reshape(-1)[near] = t_body[near]
             ids.reshape(-1)[near] = EGO
     if vignetting > 0 or blur_sigma_px > 0 or motion_blur_px > 1.0:
@@ -352,6 +359,51 @@ def render_camera(
         out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise_std)
     image = np.clip(out + 0.5, 0, 255).astype(np.uint8)
     return CameraRender(image=image, depth=t, ids=ids, prims=prims)
+
+
+def _cast(scene: Scene, prims: Primitives, intr: Intrinsics, world_T_cam: np.ndarray, far_m: float
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linear RGB ``(H, W, 3)``, z-depth ``(H, W)`` and ids ``(H, W)`` of an image cast from one pose."""
+    H, W = intr.height, intr.width
+    origin = world_T_cam[:3, 3].copy()
+    dirs = (world_T_cam[:3, :3].astype(np.float32) @ pixel_rays(intr).reshape(3, -1)).reshape(3, H, W)
+    t = intersect_ground(origin, dirs).astype(np.float32)
+    t[t > GROUND_FAR_M] = np.inf
+    ids = np.where(np.isfinite(t), GROUND, SKY).astype(np.int32)
+    rects = camera_rects(prims, se3_inverse(world_T_cam), intr, far_m)
+    cast_rects(origin, dirs, prims, rects, t, ids)
+    rgb = shade(scene, prims, origin, dirs.reshape(3, -1), t.reshape(-1), ids.reshape(-1)).reshape(H, W, 3)
+    return rgb, t, ids
+
+
+def _cast_rolling(scene: Scene, intr: Intrinsics, world_T_cam: np.ndarray,
+                  world_T_cam_at: Callable[[float], np.ndarray], shutter: RollingShutter, time_s: float, far_m: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Primitives]:
+    """:func:`_cast` of a rolling-shutter image: ``SHUTTER_BANDS`` bands of lines (rows, or columns for a readout
+    along them), each cast as a crop of the image (the principal point moved) from the camera's pose at the
+    instant of its middle line; also the primitives (one set, near enough for every band's pose)."""
+    H, W = intr.height, intr.width
+    rows = shutter.direction in ("top_to_bottom", "bottom_to_top")
+    n = H if rows else W
+    edges = np.linspace(0, n, min(SHUTTER_BANDS, n) + 1).round().astype(np.int64)
+    poses = []
+    for lo, hi in itertools.pairwise(edges):
+        mid = np.array([(lo + hi - 1) / 2.0])
+        dt = float(shutter.line_offset_s(mid, mid, W, H)[0])
+        poses.append(np.asarray(world_T_cam_at(dt), np.float64))
+    reach = max(float(np.linalg.norm(p[:3, 3] - world_T_cam[:3, 3])) for p in poses)
+    prims = scene.primitives_near(world_T_cam[:3, 3][:2], far_m + reach, time_s)
+    rgb = np.empty((H, W, 3), np.float32)
+    t = np.empty((H, W), np.float32)
+    ids = np.empty((H, W), np.int32)
+    for (lo, hi), pose in zip(itertools.pairwise(edges), poses, strict=True):
+        if rows:
+            band = intr.model_copy(update={"height": int(hi - lo), "cy": intr.cy - lo})
+            rgb[lo:hi], t[lo:hi], ids[lo:hi] = _cast(scene, prims, band, pose, far_m)
+        else:
+            band = intr.model_copy(update={"width": int(hi - lo), "cx": intr.cx - lo})
+            rgb[:, lo:hi], t[:, lo:hi], ids[:, lo:hi] = _cast(scene, prims, band, pose, far_m)
+    return rgb, t, ids, prims
 
 
 def shade(scene: Scene, prims: Primitives, origin: np.ndarray, d: np.ndarray, t: np.ndarray,

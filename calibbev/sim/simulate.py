@@ -107,7 +107,9 @@ def render_frame(
     With ``config.rolling_sweep`` each LiDAR's sweep is measured over the frame period before the stamp
     (:func:`calibbev.sim.lidar.cast_lidar_rolling`) from the rig's pose at each instant, ``world_T_rig_at(t)`` (t in
     scene seconds, like ``time_s``; None: the rig stands still at ``world_T_rig``), and the sweeps carry per-point
-    times (``LidarSweep.time_ns``).
+    times (``LidarSweep.time_ns``). A camera with a ``rolling_shutter`` in the rig reads its lines out around its
+    stamp from the rig's pose at each line's instant (:func:`calibbev.sim.camera.render_camera`; ``world_T_rig_at``
+    is needed for it, else the rig stands still over the readout).
 
     Returns:
         A :class:`Frame` with ``gt_rig = rig`` and ``meta`` holding ``scene_seed``, ``world_T_rig`` (4x4 nested list),
@@ -137,10 +139,15 @@ def render_frame(
             if cfg.white_balance_jitter > 0 else (1.0, 1.0, 1.0)
         pose_c, time_c, stamp_c = (camera_at or {}).get(cam.id, (cam_pose, cam_time, cam_stamp))
         hood = {"ego_body": body, "rig_T_cam": rig.base_T(cam.id)} if cam.id in with_body else {}
+        lines = {}
+        if cam.rolling_shutter is not None and world_T_rig_at is not None:
+            lines = {"shutter": cam.rolling_shutter,
+                     "world_T_cam_at": _line_pose(world_T_rig_at, np.asarray(pose_c, np.float64), time_c,
+                                                  rig.base_T(cam.id))}
         out = render_camera(scene, cam.intrinsics, np.asarray(pose_c, np.float64) @ rig.base_T(cam.id), time_s=time_c,
                             far_m=cfg.camera_far_m, rng=rng, noise_std=cfg.image_noise_std, exposure=gain,
                             white_balance=wb, cam_id=cam.id, vignetting=cfg.vignetting,  # type: ignore[arg-type]
-                            blur_sigma_px=cfg.blur_sigma_px, motion_blur_px=cfg.motion_blur_px, **hood)
+                            blur_sigma_px=cfg.blur_sigma_px, motion_blur_px=cfg.motion_blur_px, **hood, **lines)
         images[cam.id] = CameraImage(out.image, int(stamp_c))
         exposure[cam.id] = gain
         if cfg.keep_depth:
@@ -183,6 +190,17 @@ def render_frame(
     if cfg.keep_depth:
         meta["depth"] = depth
     return Frame(timestamp_ns=int(stamp_ns), images=images, clouds=clouds, gt_rig=rig, index=index, meta=meta)
+
+
+def _line_pose(world_T_rig_at: Callable[[float], np.ndarray], world_T_rig: np.ndarray, time_s: float,
+               rig_T_cam: np.ndarray) -> Callable[[float], np.ndarray]:
+    """The camera's world pose ``δ`` seconds after its stamp (a rolling shutter's line): the rig's pose at the stamp
+    ``world_T_rig`` moved by the trajectory's motion from ``time_s`` to ``time_s + δ``."""
+    at_stamp_inv = se3_inverse(np.asarray(world_T_rig_at(time_s), np.float64))
+
+    def at(dt: float) -> np.ndarray:
+        return world_T_rig @ at_stamp_inv @ np.asarray(world_T_rig_at(time_s + dt), np.float64) @ rig_T_cam
+    return at
 
 
 def trigger_offsets_ns(rig: Rig, cfg: SimConfig) -> dict[str, int]:
@@ -242,7 +260,7 @@ def _drive(scene: StreetScene, rig: Rig, n_frames: int, cfg: SimConfig) -> Itera
             tc = t + cfg.camera_offset_ns * 1e-9
             kw = {"camera_world_T_rig": traj.pose(tc), "camera_time_s": tc,
                   "camera_stamp_ns": stamp + cfg.camera_offset_ns}
-        if cfg.rolling_sweep:
+        if cfg.rolling_sweep or rig.rolling_shutters:
             kw["world_T_rig_at"] = traj.pose
         offs_l = {lid.id: cfg.lidar_offset_ns[lid.id] for lid in rig.lidars if cfg.lidar_offset_ns.get(lid.id)}
         if offs_l:
