@@ -3,7 +3,7 @@
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
-        [--image-format jpeg|h264] [--source mcap|folder] [--shutter-ms 30 --shutter-model on|off|both]
+        [--image-format jpeg|h264] [--source mcap|folder] [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -32,7 +32,8 @@ sweeps every LiDAR but the first that much after it (``SimConfig.lidar_offset_ns
 phase-locked), so a second LiDAR's motion is measured from its own sweep.
 
 ``--shutter-ms R`` (needs ``--motion``) gives every camera a rolling shutter reading its lines out top to bottom over
-``R`` ms around its stamp (``RollingShutter(readout_s=R / 1000)``, stamp at the middle line): the simulator renders
+``R`` ms around its stamp (``RollingShutter(readout_s=R / 1000, stamp_at=--shutter-stamp-at)``; 0.5: the stamp at the
+middle line, 0: at the first line, as many drivers stamp a frame when its readout starts): the simulator renders
 each band of lines from the rig's pose at its instant. ``--shutter-model`` says whether the rig the engine is given
 (the truth and every prior) declares it (``on``), or takes every camera as a global shutter (``off``, what the engine
 did before rolling shutters were modelled); ``both`` calibrates every log and prior both ways.
@@ -99,6 +100,8 @@ def main() -> None:
                     help="with --motion: an MCAP log, or a frame folder without poses (--motion registration only)")
     ap.add_argument("--shutter-ms", type=float, default=0.0,
                     help="every camera has a rolling shutter with this readout (ms, top to bottom; with --motion)")
+    ap.add_argument("--shutter-stamp-at", type=float, default=0.5,
+                    help="with --shutter-ms: where in the readout the stamp falls (0 first line, 1 last line)")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
     args = ap.parse_args()
@@ -126,7 +129,7 @@ def main() -> None:
         truth = with_hood_masks(truth, SimConfig(hood=hood))
     global_truth = truth  # the rig as the engine is given it with --shutter-model off
     if args.shutter_ms:
-        truth = with_rolling_shutter(truth, args.shutter_ms * 1e-3)
+        truth = with_rolling_shutter(truth, args.shutter_ms * 1e-3, args.shutter_stamp_at)
     shutter_models = {"on": [True], "off": [False], "both": [True, False]}[args.shutter_model] \
         if args.shutter_ms else [True]
     lid = args.lidar or truth.lidars[0].id
@@ -170,7 +173,8 @@ def main() -> None:
             u = res.uncertainty
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
-                   "shutter_ms": args.shutter_ms, "shutter_modelled": modelled if args.shutter_ms else None,
+                   "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
+                   "shutter_modelled": modelled if args.shutter_ms else None,
                    "image_format": args.image_format if args.motion != "none" else None,
                    "source": args.source if args.motion != "none" else "memory",
                    "ego_motion": motion_line, "verdict": res.verdict, "drift": res.drift,
@@ -212,14 +216,14 @@ def covered(r: dict) -> bool | None:
                                                          or r["error_trans_m"] <= r["bound_trans_m"])
 
 
-def with_rolling_shutter(rig, readout_s: float):
-    """``rig`` with every camera a rolling shutter of ``readout_s`` (top to bottom, stamped at the middle line)."""
+def with_rolling_shutter(rig, readout_s: float, stamp_at: float = 0.5):
+    """``rig`` with every camera a rolling shutter of ``readout_s`` (top to bottom, stamped at ``stamp_at``)."""
     from calibbev.rig import Rig
 
     d = rig.model_dump()
     for s in d["sensors"]:
         if s["type"] == "camera":
-            s["rolling_shutter"] = {"readout_s": readout_s}
+            s["rolling_shutter"] = {"readout_s": readout_s, "stamp_at": stamp_at}
     return Rig.model_validate(d)
 
 

@@ -65,7 +65,7 @@ from calibbev.engine.motion import (
     timed_samples,
 )
 from calibbev.engine.options import CalibrationOptions
-from calibbev.engine.shutter import line_motion, line_offsets_s
+from calibbev.engine.shutter import line_motions
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
 from calibbev.results import (
@@ -297,16 +297,19 @@ def _line_motions(rig: Rig, ef: EdgeFrame, cid: str, samples: LidarEdges, lid_po
                   M: np.ndarray | None) -> np.ndarray | None:
     """Per sample of a rolling-shutter camera ``cid``: ``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion from the
     image's stamp to the instant of the line the sample falls on (at the LiDAR's rig pose ``lid_pose``, after the
-    camera's motion ``M`` in the rig's frame), in the frame of ``ef.motion_frame``; None for a global shutter or
-    without the readout's motion (:mod:`calibbev.engine.shutter`)."""
+    camera's motion ``M``), in the frame of ``ef.motion_frame``; None for a global shutter or without the readout's
+    motion (:func:`calibbev.engine.shutter.line_motions`)."""
     cam = rig.sensor(cid)
     readout = ef.readout.get(cid)
     if cam.rolling_shutter is None or readout is None or not len(samples):
         return None
     assert cam.intrinsics is not None
-    c_T_l = se3_inverse(rig.base_T(cid)) @ (M if M is not None else np.eye(4)) @ lid_pose
-    offsets = line_offsets_s(cam.rolling_shutter, cam.intrinsics, c_T_l, samples.xyz)
-    return line_motion(readout[0], readout[1], offsets)
+    c_T_base = se3_inverse(rig.base_T(cid))
+    if ef.motion_frame == "lidar":  # (the samples already moved by the camera's motion, in the LiDAR's frame)
+        c_T_x, x_T_l = c_T_base @ lid_pose, np.eye(4)
+    else:
+        c_T_x, x_T_l = c_T_base, (M if M is not None else np.eye(4)) @ lid_pose
+    return line_motions(cam.rolling_shutter, cam.intrinsics, c_T_x, x_T_l, samples.xyz, readout[0], readout[1])
 
 
 def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndarray, alone: bool = False,

@@ -8,9 +8,12 @@ misaligned by a shear no extrinsic can undo (the edge solve would bend the extri
 A sample projecting onto a line read ``δ`` after the image's stamp ``t_c`` is seen through
 ``c_T_base · base(t_c + δ)_T_base(t_c) · base(t_c)_T_base(t_s) · base_T_lidar · p``: the line's motion acts after the
 camera's own motion (:mod:`calibbev.engine.motion`), at constant velocity over the readout
-(``frame.meta["readout_motion"]``, :mod:`calibbev.data.ego_motion`). The line is found where the sample projects at
-the pose the decision starts from, in the raw image (the readout runs over the sensor's lines, before undistortion);
-within the refinement's basin (a few degrees) a sample moves a few dozen lines at most, a small part of a readout.
+(``frame.meta["readout_motion"]``, :mod:`calibbev.data.ego_motion`). The line is where the sample lands in the raw
+image (the readout runs over the sensor's lines, before undistortion) at the pose the decision starts from. The line
+and its instant depend on each other (the rig moves while the lines are read: a point 4 m away at 15 m/s moves a
+tenth of the image over a 40 ms readout), so the instant is found by a few fixed-point steps, line -> instant ->
+pose -> line (:data:`LINE_ITERATIONS`). It is then held fixed through the solve: within the refinement's basin (a
+few degrees) a sample moves a few dozen lines at most, a small part of a readout.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ import numpy as np
 from calibbev.data.preprocess import distort_points
 from calibbev.engine.motion import scaled_motion
 from calibbev.rig import Intrinsics, RollingShutter
+
+#: fixed-point steps line -> instant -> pose -> line (the first from the image's stamp): each shrinks the instant's
+#: error by the share of the image a point moves over the readout (a tenth for a point 4 m away at 15 m/s over 40 ms)
+LINE_ITERATIONS = 3
 
 
 def line_offsets_s(shutter: RollingShutter, intr: Intrinsics, c_T_l: np.ndarray, xyz: np.ndarray) -> np.ndarray:
@@ -36,6 +43,22 @@ def line_offsets_s(shutter: RollingShutter, intr: Intrinsics, c_T_l: np.ndarray,
     return shutter.line_offset_s(uv[:, 0], uv[:, 1], intr.width, intr.height)
 
 
+def line_motions(shutter: RollingShutter, intr: Intrinsics, c_T_x: np.ndarray, x_T_l: np.ndarray, xyz: np.ndarray,
+                 step: np.ndarray, d_ns: int, iterations: int | None = None) -> np.ndarray:
+    """Per point ``xyz (N, 3)`` (LiDAR frame): ``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion to the instant of the
+    line it lands on when seen through ``c_T_x · X(t_c + δ_i)_T_X(t_c) · x_T_l`` (the frame ``X`` the readout's
+    motion ``step`` over ``d_ns`` is in: the rig's, ``c_T_x = cam_T_base`` and ``x_T_l`` the camera's motion and
+    the LiDAR's pose; or the LiDAR's own, ``c_T_x = cam_T_lidar``, ``x_T_l = I``). The instant is found by
+    ``iterations`` fixed-point steps from the image's stamp (:data:`LINE_ITERATIONS` when None)."""
+    q = np.asarray(xyz, np.float64) @ np.asarray(x_T_l, np.float64)[:3, :3].T + np.asarray(x_T_l, np.float64)[:3, 3]
+    offsets = line_offsets_s(shutter, intr, c_T_x, q)
+    for _ in range((LINE_ITERATIONS if iterations is None else iterations) - 1):
+        L = line_motion(step, d_ns, offsets)
+        moved = np.einsum("nij,nj->ni", L[:, :3, :3], q) + L[:, :3, 3]
+        offsets = line_offsets_s(shutter, intr, c_T_x, moved)
+    return line_motion(step, d_ns, offsets)
+
+
 def line_motion(step: np.ndarray, d_ns: int, offsets_s: np.ndarray) -> np.ndarray:
     """``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion to each line's instant ``δ_i = offsets_s (N,)`` at constant
     velocity, from the motion ``step = X(t_c + d)_T_X(t_c)`` over ``d_ns`` (the readout motion, in the frame ``X``
@@ -43,4 +66,4 @@ def line_motion(step: np.ndarray, d_ns: int, offsets_s: np.ndarray) -> np.ndarra
     return scaled_motion(step, np.asarray(offsets_s, np.float64) * 1e9 / float(d_ns))
 
 
-__all__ = ["line_motion", "line_offsets_s"]
+__all__ = ["LINE_ITERATIONS", "line_motion", "line_motions", "line_offsets_s"]

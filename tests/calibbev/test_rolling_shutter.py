@@ -1,0 +1,217 @@
+"""Rolling-shutter cameras: the rig's readout spec, the motion over a readout from odometry and from the frame's
+other motion, the per-line motion the edge views give each sample (against a projection solved independently for
+the instant of the line a point lands on), the simulator's banded rendering, and the edge objective on a rendered
+rolling-shutter drive (modelling the readout makes the true rig fit better)."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from calibbev.data.ego_motion import (
+    META_KEY,
+    READOUT_MOTION_KEY,
+    PoseTrack,
+    readout_motion_of,
+    readout_span_ns,
+    readout_step,
+)
+from calibbev.data.frame import CameraImage, Frame, LidarSweep
+from calibbev.edge_align import LidarEdges
+from calibbev.engine.edges import EdgeFrame, _views
+from calibbev.engine.motion import describe, fill_motion
+from calibbev.engine.shutter import line_motion, line_offsets_s
+from calibbev.errors import RigValidationError
+from calibbev.geometry import axis_angle_to_matrix, se3_inverse
+from calibbev.image_edges import edge_map
+from calibbev.rig import Intrinsics, Rig, RollingShutter
+
+
+def _arc(t: float, v: float = 15.0, w: float = 0.4) -> np.ndarray:
+    """world_T_base of a vehicle on a circle: speed v (m/s), yaw rate w (rad/s), closed form."""
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, w * t]))
+    T[:3, 3] = [v / w * math.sin(w * t), v / w * (1 - math.cos(w * t)), 0.0]
+    return T
+
+
+def _rolling_rig(readout_s: float = 0.04, stamp_at: float = 0.0, direction: str = "top_to_bottom") -> Rig:
+    from tests.conftest import small_rig_dict
+
+    d = small_rig_dict()
+    for s in d["sensors"]:
+        if s["type"] == "camera":
+            s["rolling_shutter"] = {"readout_s": readout_s, "stamp_at": stamp_at, "direction": direction}
+    return Rig.parse(d)
+
+
+def test_line_offsets_follow_the_readout_in_every_direction():
+    W, H = 200, 100
+    u = np.array([0.0, 199.0, 0.0, 199.0, 99.5, -50.0])
+    v = np.array([0.0, 0.0, 99.0, 99.0, 49.5, 500.0])
+    f_row = np.clip((v + 0.5) / H, 0, 1)  # share of the readout done when each line is read
+    f_col = np.clip((u + 0.5) / W, 0, 1)
+    for direction, f in (("top_to_bottom", f_row), ("bottom_to_top", 1 - f_row), ("left_to_right", f_col),
+                         ("right_to_left", 1 - f_col)):
+        for stamp_at in (0.0, 0.5, 1.0):
+            rs = RollingShutter(readout_s=0.03, direction=direction, stamp_at=stamp_at)
+            np.testing.assert_allclose(rs.line_offset_s(u, v, W, H), (f - stamp_at) * 0.03, atol=1e-12)
+    rs = RollingShutter(readout_s=0.03)  # defaults: top to bottom, stamped at the middle line
+    assert rs.direction == "top_to_bottom" and rs.stamp_at == 0.5
+    np.testing.assert_allclose(rs.line_offset_s(np.zeros(2), np.array([-0.5, H - 0.5]), W, H), [-0.015, 0.015])
+
+
+def test_the_rig_takes_a_readout_for_cameras_only_and_keeps_it_through_json():
+    rig = _rolling_rig(0.025, 0.25, "bottom_to_top")
+    back = Rig.parse(rig.model_dump_json())
+    assert back.rolling_shutters == rig.rolling_shutters and len(back.rolling_shutters) == len(rig.cameras)
+    assert back.rolling_shutters["cam_front"] == RollingShutter(readout_s=0.025, stamp_at=0.25,
+                                                                direction="bottom_to_top")
+    d = rig.model_dump()
+    lidar = next(s for s in d["sensors"] if s["type"] == "lidar")
+    lidar["rolling_shutter"] = {"readout_s": 0.03}
+    with pytest.raises(RigValidationError, match="only a camera has a rolling_shutter"):
+        Rig.parse(d)
+    for bad in ({"readout_s": 0.0}, {"readout_s": -0.01}, {"readout_s": 0.5}, {"readout_s": 0.03, "stamp_at": 1.5},
+                {"readout_s": 0.03, "direction": "diagonal"}, {"readout_s": 0.03, "line_delay": 1e-5}):
+        d = rig.model_dump()
+        next(s for s in d["sensors"] if s["type"] == "camera")["rolling_shutter"] = bad
+        with pytest.raises(RigValidationError, match="rolling_shutter"):
+            Rig.parse(d)
+
+
+def test_the_motion_over_a_readout_from_odometry_is_the_tracks():
+    track = PoseTrack()
+    for k in range(0, 101):  # 100 Hz odometry over 1 s
+        track.add(k * 10_000_000, _arc(k * 0.01))
+    for stamp_at, span in ((0.0, 30_000_000), (0.5, 15_000_000), (0.8, -24_000_000), (1.0, -30_000_000)):
+        rs = RollingShutter(readout_s=0.03, stamp_at=stamp_at)
+        assert readout_span_ns(rs) == span
+        step, d = readout_step(track, 400_000_000, rs)
+        assert d == span
+        want = se3_inverse(_arc(0.4 + span * 1e-9)) @ _arc(0.4)
+        np.testing.assert_allclose(step, want, atol=2e-4)  # (the track interpolates 10 ms samples linearly)
+    assert readout_step(track, 5_000_000_000, RollingShutter(readout_s=0.03)) is None  # beyond the track
+
+
+def _frame_at(rig: Rig, t_s: float, offsets_s: dict[str, float], meta: dict) -> Frame:
+    images = {c.id: CameraImage(np.zeros((c.intrinsics.height, c.intrinsics.width, 3), np.uint8),
+                                round((t_s + offsets_s.get(c.id, 0.0)) * 1e9)) for c in rig.cameras}
+    sweep = LidarSweep(np.zeros((10, 4), np.float32), round(t_s * 1e9))
+    return Frame(timestamp_ns=round(t_s * 1e9), images=images, clouds={"lidar_top": sweep}, meta=meta)
+
+
+def test_fill_motion_derives_each_readout_from_the_frames_odometry():
+    rig = _rolling_rig(0.04, 0.0)
+    lid = "lidar_top"
+    t_s = 1.0
+    offs = {c.id: -0.01 * k for k, c in enumerate(rig.cameras)}  # the last camera fires 50 ms before the sweep
+    far = rig.cameras[-1].id
+    motion = {c: (se3_inverse(_arc(t_s + o)) @ _arc(t_s)).tolist() for c, o in offs.items()}
+    f = _frame_at(rig, t_s, offs, {META_KEY: motion})
+    used = fill_motion([f], lid, rig.base_T(lid), "auto", shutters=rig.rolling_shutters)
+    assert used["readout_odometry"] == len(rig.cameras) and used["odometry"] == 1
+    for c in rig.rolling_shutters:
+        step, d, source = readout_motion_of(f.meta, c)
+        assert d == 40_000_000 and source == "odometry"
+        # the velocity comes from the camera farthest from the sweep (50 ms), scaled to the 40 ms readout (the
+        # screw scaled to first order in the yaw over the step: the 6 mm sideways of the arc are not kept)
+        want = se3_inverse(_arc(t_s + 0.04)) @ _arc(t_s)
+        np.testing.assert_allclose(step[:3, :3], want[:3, :3], atol=1e-9)
+        assert step[0, 3] == pytest.approx(want[0, 3], abs=1e-3) and abs(step[1, 3] - want[1, 3]) < 0.012
+    assert "readout motion from odometry 6" in describe(used)
+    # a reader's own readout motion is kept as given
+    given = {far: {"step": np.eye(4).tolist(), "dt_ns": 40_000_000, "source": "odometry"}}
+    g = _frame_at(rig, t_s, offs, {META_KEY: motion, READOUT_MOTION_KEY: given})
+    fill_motion([g], lid, rig.base_T(lid), "auto", shutters=rig.rolling_shutters)
+    np.testing.assert_array_equal(readout_motion_of(g.meta, far)[0], np.eye(4))
+    # cameras all at the sweep, no odometry, nothing to register: no readout motion, and the warning says so
+    h = _frame_at(rig, t_s, {}, {})
+    used = fill_motion([h], lid, rig.base_T(lid), "auto", shutters=rig.rolling_shutters)
+    assert used["readout_none"] == len(rig.cameras) and READOUT_MOTION_KEY not in h.meta
+    assert "none" in describe(used) and "taken as read at the image's stamp" in describe(used)
+    assert describe(Counter({"at_sweep": 1})) is None
+
+
+def _project(T: np.ndarray, K: np.ndarray, p: np.ndarray) -> np.ndarray:
+    pc = p @ T[:3, :3].T + T[:3, 3]
+    return np.stack([K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2], K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]], axis=1)
+
+
+@pytest.mark.parametrize("alone", [False, True])
+@pytest.mark.parametrize("stamp_at", [0.0, 0.5])
+def test_each_sample_is_seen_at_its_lines_instant(alone, stamp_at):
+    """The views' projection of each sample equals the point seen from the rig at the instant of the line it lands
+    on, found independently by iterating ``line -> instant -> pose -> line`` to its fixed point on a vehicle
+    turning at 15 m/s; taking the image as captured at its stamp is pixels off."""
+    rig = _rolling_rig(0.04, stamp_at)
+    lid = "lidar_top"
+    t_s, dt_c = 2.0, -0.03  # the camera fires 30 ms before the sweep
+    cam = rig.sensor("cam_front_left")
+    intr = cam.intrinsics
+    c_T_base = se3_inverse(rig.base_T(cam.id))
+    base_T_lidar = rig.base_T(lid)
+    # static points around the camera's view, in the world; the LiDAR measured them at the sweep
+    rng = np.random.default_rng(0)
+    world_T_cam = _arc(t_s + dt_c) @ rig.base_T(cam.id)
+    uv0 = rng.uniform([10, 10], [intr.width - 10, intr.height - 10], (300, 2))
+    z = rng.uniform(4.0, 25.0, 300)
+    p_cam = np.stack([(uv0[:, 0] - intr.cx) / intr.fx * z, (uv0[:, 1] - intr.cy) / intr.fy * z, z], axis=1)
+    p_world = p_cam @ world_T_cam[:3, :3].T + world_T_cam[:3, 3]
+    lidar_T_world = se3_inverse(_arc(t_s) @ base_T_lidar)
+    xyz = p_world @ lidar_T_world[:3, :3].T + lidar_T_world[:3, 3]
+    # the truth: the instant of each point's line, by fixed-point iteration
+    shutter = cam.rolling_shutter
+    delta = np.zeros(len(xyz))
+    for _ in range(20):
+        uv = np.stack([_project(c_T_base @ se3_inverse(_arc(t_s + dt_c + d)), intr.K, p[None])[0]
+                       for d, p in zip(delta, p_world, strict=True)])
+        delta = shutter.line_offset_s(uv[:, 0], uv[:, 1], intr.width, intr.height)
+    # the engine's views: the camera's motion and the readout's from the same closed-form drive
+    M = se3_inverse(_arc(t_s + dt_c)) @ _arc(t_s)
+    d_ns = readout_span_ns(shutter)
+    t_c = t_s + dt_c
+    readout = (se3_inverse(_arc(t_c + d_ns * 1e-9)) @ _arc(t_c), d_ns)
+    emap = edge_map(np.zeros((intr.height, intr.width, 3), np.uint8))
+    samples = LidarEdges(xyz, np.zeros(len(xyz), np.int64))
+    ef = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M}, readout={cam.id: readout})
+    (view,), _ = _views(rig, [ef], [cam.id], base_T_lidar, alone=alone)
+    assert view.sample_T is not None and len(view.samples) == len(xyz)
+    a_T_lidar = (c_T_base @ base_T_lidar) if alone else base_T_lidar
+    got = np.stack([_project(view.c_T_a @ view.sample_T[i] @ a_T_lidar, intr.K, view.samples.xyz[i:i + 1])[0]
+                    for i in range(len(view.samples))])
+    err = np.linalg.norm(got - uv, axis=1)
+    assert err.max() < 0.2, err.max()
+    # the same camera as a global shutter: the image taken as captured at its stamp
+    glob = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M})
+    (gview,), _ = _views(rig, [glob], [cam.id], base_T_lidar, alone=alone)
+    assert gview.sample_T is None
+    still = _project(gview.c_T_a @ a_T_lidar, intr.K, xyz)
+    assert np.linalg.norm(still - uv, axis=1).max() > 3.0
+
+
+def test_line_offsets_are_read_in_the_raw_image_of_a_distorted_camera():
+    import cv2
+
+    intr = Intrinsics(width=400, height=300, fx=300.0, fy=300.0, cx=200.0, cy=150.0,
+                      distortion_model="plumb_bob", D=[-0.3, 0.1, 0.0, 0.0, 0.0])
+    rs = RollingShutter(readout_s=0.03, stamp_at=0.0)
+    rng = np.random.default_rng(1)
+    xyz = np.stack([rng.uniform(-0.5, 0.5, 50), rng.uniform(-0.4, 0.4, 50), np.ones(50)], axis=1) * 10.0
+    got = line_offsets_s(rs, intr, np.eye(4), xyz)
+    uv, _ = cv2.projectPoints(xyz, np.zeros(3), np.zeros(3), intr.K, np.asarray(intr.D))
+    want = (np.clip((uv[:, 0, 1] + 0.5) / 300, 0, 1)) * 0.03
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    pinhole = (np.clip((xyz[:, 1] / xyz[:, 2] * 300 + 150 + 0.5) / 300, 0, 1)) * 0.03
+    assert np.abs(pinhole - want).max() > 5e-4  # the distortion moves some lines by more than 5 rows
+    # behind the camera: the middle line's instant, not a number from a projection through the back
+    assert line_offsets_s(rs, intr, np.eye(4), np.array([[0.0, 5.0, -3.0]]))[0] == pytest.approx(0.015)
+    # line_motion: the readout's own step at its end, the identity at the stamp
+    step = se3_inverse(_arc(0.03)) @ _arc(0.0)
+    L = line_motion(step, 30_000_000, np.array([0.0, 0.03, 0.015]))
+    np.testing.assert_allclose(L[0], np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(L[1], step, atol=1e-9)
+    np.testing.assert_allclose(L[2][:3, 3], step[:3, 3] / 2, atol=1e-3)
