@@ -141,12 +141,14 @@ def _project(T: np.ndarray, K: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2], K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]], axis=1)
 
 
+@pytest.mark.parametrize("frame", ["base", "lidar"])
 @pytest.mark.parametrize("alone", [False, True])
 @pytest.mark.parametrize("stamp_at", [0.0, 0.5])
-def test_each_sample_is_seen_at_its_lines_instant(alone, stamp_at):
+def test_each_sample_is_seen_at_its_lines_instant(alone, stamp_at, frame):
     """The views' projection of each sample equals the point seen from the rig at the instant of the line it lands
     on, found independently by iterating ``line -> instant -> pose -> line`` to its fixed point on a vehicle
-    turning at 15 m/s; taking the image as captured at its stamp is pixels off."""
+    turning at 15 m/s; taking the image as captured at its stamp is pixels off. The motion may be known in the rig's
+    frame or in the LiDAR's own (registered from its sweeps)."""
     rig = _rolling_rig(0.04, stamp_at)
     lid = "lidar_top"
     t_s, dt_c = 2.0, -0.03  # the camera fires 30 ms before the sweep
@@ -177,19 +179,24 @@ def test_each_sample_is_seen_at_its_lines_instant(alone, stamp_at):
     readout = (se3_inverse(_arc(t_c + d_ns * 1e-9)) @ _arc(t_c), d_ns)
     emap = edge_map(np.zeros((intr.height, intr.width, 3), np.uint8))
     samples = LidarEdges(xyz, np.zeros(len(xyz), np.int64))
-    ef = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M}, readout={cam.id: readout})
+    if frame == "lidar":  # the same motions seen in the LiDAR's frame
+        M = se3_inverse(base_T_lidar) @ M @ base_T_lidar
+        readout = (se3_inverse(base_T_lidar) @ readout[0] @ base_T_lidar, readout[1])
+    ef = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M}, motion_frame=frame, readout={cam.id: readout})
     (view,), _ = _views(rig, [ef], [cam.id], base_T_lidar, alone=alone)
-    assert view.sample_T is not None and len(view.samples) == len(xyz)
+    assert len(view.samples) == len(xyz)
+    assert (view.sample_T is not None) == (frame == "base")  # (in the LiDAR's frame the samples themselves move)
     a_T_lidar = (c_T_base @ base_T_lidar) if alone else base_T_lidar
-    got = np.stack([_project(view.c_T_a @ view.sample_T[i] @ a_T_lidar, intr.K, view.samples.xyz[i:i + 1])[0]
+    sample_T = view.sample_T if view.sample_T is not None else np.broadcast_to(np.eye(4), (len(xyz), 4, 4))
+    got = np.stack([_project(view.c_T_a @ sample_T[i] @ a_T_lidar, intr.K, view.samples.xyz[i:i + 1])[0]
                     for i in range(len(view.samples))])
     err = np.linalg.norm(got - uv, axis=1)
     assert err.max() < 0.2, err.max()
     # the same camera as a global shutter: the image taken as captured at its stamp
-    glob = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M})
+    glob = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M}, motion_frame=frame)
     (gview,), _ = _views(rig, [glob], [cam.id], base_T_lidar, alone=alone)
     assert gview.sample_T is None
-    still = _project(gview.c_T_a @ a_T_lidar, intr.K, xyz)
+    still = _project(gview.c_T_a @ a_T_lidar, intr.K, gview.samples.xyz)
     assert np.linalg.norm(still - uv, axis=1).max() > 3.0
 
 
@@ -215,3 +222,85 @@ def test_line_offsets_are_read_in_the_raw_image_of_a_distorted_camera():
     np.testing.assert_allclose(L[0], np.eye(4), atol=1e-12)
     np.testing.assert_allclose(L[1], step, atol=1e-9)
     np.testing.assert_allclose(L[2][:3, 3], step[:3, 3] / 2, atol=1e-3)
+
+
+def test_a_frame_whose_cameras_fire_at_the_sweep_gets_its_readout_from_the_registration(monkeypatch):
+    """Cameras triggered at the sweep need no motion of their own, but a rolling shutter's lines still move: the
+    sweep is registered for the readout alone, through the prior, and derived again for another prior."""
+    import calibbev.engine.motion as motion
+    from calibbev.data.ego_motion import PREVIOUS_SWEEP_KEY
+
+    rig = _rolling_rig(0.03, 0.0)
+    lid = "lidar_top"
+    f = _frame_at(rig, 1.0, {}, {})
+    f.meta[PREVIOUS_SWEEP_KEY] = LidarSweep(np.zeros((10, 4), np.float32), f.timestamp_ns - 100_000_000)
+    lp_T_lc = np.eye(4)
+    lp_T_lc[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, -0.02]))
+    lp_T_lc[:3, 3] = [-1.2, 0.05, 0.0]  # the LiDAR's step to the sweep 100 ms before
+    calls = []
+    monkeypatch.setattr(motion, "register_sweeps", lambda a, b: (calls.append(1), (lp_T_lc, "ok"))[1])
+    for prior in (rig.base_T(lid), rig.base_T(lid) @ axis_angle_to_matrix_4(0.05)):
+        used = fill_motion([f], lid, prior, "auto", shutters=rig.rolling_shutters)
+        assert used["at_sweep"] == 1 and used["readout_registration"] == len(rig.cameras)
+        step, d, source = readout_motion_of(f.meta, "cam_front")
+        assert source == "registration" and d == 30_000_000
+        # the rig's step through the prior, base(t_p)_T_base(t_s) over -100 ms, scaled to the 30 ms readout
+        want = motion.scaled_motion(prior @ lp_T_lc @ se3_inverse(prior), 30e6 / -100e6)
+        np.testing.assert_allclose(step, want, atol=1e-12)
+    assert len(calls) == 1  # one registration, kept for the second prior
+
+
+def axis_angle_to_matrix_4(yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, yaw]))
+    return T
+
+
+def test_a_rendered_rolling_shutter_drive_fits_the_true_rig_better_with_its_readout(tmp_path):
+    """The simulator renders each band of lines from the rig's pose at its instant; read back from an MCAP log with
+    odometry, each camera's readout motion equals the simulated drive's, and the edge objective at the true rig is
+    lower with the per-line motion than with the images taken as captured at their stamps (stamped at the first
+    line, 40 ms readout, 12 m/s), and the edge solution started at the true rig stays nearer to it."""
+    from calibbev.data.mcap_frames import iter_frames
+    from calibbev.data.mcap_log import open_log
+    from calibbev.data.mcap_write import write_log
+    from calibbev.edge_align import EdgeProblem
+    from calibbev.engine.edges import edge_frames
+    from calibbev.sim.config import SimConfig
+    from calibbev.sim.scene import StreetScene
+    from calibbev.sim.simulate import simulate
+
+    rig = _rolling_rig(0.04, 0.0)
+    lid = "lidar_top"
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(12.0, 12.0))
+    seed = 23
+    path = write_log(tmp_path / "rs.mcap", rig, simulate(rig, 4, seed, cfg), odometry_frame="odom")
+    frames = list(iter_frames(open_log(path), rig))
+    traj = StreetScene(seed, cfg.scene, cfg.speed_mps).trajectory
+    checked = 0
+    for f in frames:
+        for c, im in f.images.items():
+            step, d, source = readout_motion_of(f.meta, c)
+            assert d == 40_000_000 and source == "odometry"
+            t_c = (im.stamp_ns - cfg.start_time_ns) * 1e-9
+            want = se3_inverse(traj.pose(t_c + 0.04)) @ traj.pose(t_c)
+            assert np.linalg.norm(step[:3, 3] - want[:3, 3]) < 0.01 and np.linalg.norm(step[:3, 3]) > 0.4
+            checked += 1
+    assert checked >= 3 * len(rig.cameras)
+    with_lines = edge_frames(rig, frames, lid)
+    assert all(set(ef.readout) == set(ef.maps) for ef in with_lines)
+    truth = rig.base_T(lid)
+    cams = [c.id for c in rig.cameras]
+    costs, errs = {}, {}
+    for name in ("lines", "stamp"):
+        efs = with_lines if name == "lines" else [
+            EdgeFrame(ef.samples, ef.maps, motion=ef.motion, motion_frame=ef.motion_frame, cloud=ef.cloud)
+            for ef in with_lines]
+        views, _ = _views(rig, efs, cams, truth)
+        prob = EdgeProblem(views)
+        c, n = prob.view_costs(truth, truth, 3.0)
+        costs[name] = float(np.sum(c * n) / np.sum(n))
+        d = se3_inverse(truth) @ prob.solve(truth).a_T_lidar
+        errs[name] = float(np.linalg.norm(d[:3, 3]))
+    assert costs["lines"] < 0.6 * costs["stamp"], costs  # (measured: 0.080 against 0.256; 9 mm against 0.26 m)
+    assert errs["lines"] < errs["stamp"] and errs["lines"] < 0.05, errs
