@@ -3,7 +3,8 @@
     python bench/decision.py [--logs 20] [--frames 12] [--seed 500] [--out decision.json] [--perturb 0,1,2,5]
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
-        [--image-format jpeg|h264] [--source mcap|folder] [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both]
+        [--image-format jpeg|h264] [--source mcap|folder]
+        [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by

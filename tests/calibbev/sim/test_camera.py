@@ -115,3 +115,45 @@ def test_camera_far_culls():
     scene = plate_scene(90.0, 110.0, 40.0, 50.0, 60.0)
     assert (render_camera(scene, INTR, cam_pose(), far_m=100).ids == 0).any()
     assert not (render_camera(scene, INTR, cam_pose(), far_m=50).ids == 0).any()
+
+
+def _moving(v: np.ndarray):
+    """world_T_cam ``dt`` seconds after the stamp for a camera moving at velocity ``v`` (world, m/s)."""
+    def at(dt: float) -> np.ndarray:
+        T = cam_pose()
+        T[:3, 3] += np.asarray(v) * dt
+        return T
+    return at
+
+
+@pytest.mark.parametrize("direction", ["top_to_bottom", "left_to_right"])
+def test_a_rolling_shutter_image_is_cast_band_by_band_from_each_bands_pose(direction):
+    from calibbev.rig import RollingShutter
+    from calibbev.sim.camera import SHUTTER_BANDS
+
+    scene = plate_scene(40.0, 150.0, 20.0, 100.0, 6.0)
+    rs = RollingShutter(readout_s=0.04, stamp_at=0.0, direction=direction)
+    plain = render_camera(scene, INTR, cam_pose())
+    still = render_camera(scene, INTR, cam_pose(), shutter=rs, world_T_cam_at=_moving(np.zeros(3)))
+    np.testing.assert_array_equal(still.image, plain.image)  # a rig standing still: the global image exactly
+    np.testing.assert_array_equal(still.depth, plain.depth)
+    # moving sideways (world +y, the image's -u) at 20 m/s: each band is the global image from its own pose
+    at = _moving(np.array([0.0, 20.0, 0.0]))
+    rolled = render_camera(scene, INTR, cam_pose(), shutter=rs, world_T_cam_at=at)
+    n = INTR.height if direction == "top_to_bottom" else INTR.width
+    edges = np.linspace(0, n, min(SHUTTER_BANDS, n) + 1).round().astype(int)
+    for k in (0, len(edges) // 2, len(edges) - 2):
+        lo, hi = edges[k], edges[k + 1]
+        mid = np.array([(lo + hi - 1) / 2.0])
+        pose = at(float(rs.line_offset_s(mid, mid, INTR.width, INTR.height)[0]))
+        ref = render_camera(scene, INTR, pose)
+        band = (slice(lo, hi), slice(None)) if direction == "top_to_bottom" else (slice(None), slice(lo, hi))
+        assert np.mean(rolled.ids[band] == ref.ids[band]) > 0.995
+        np.testing.assert_allclose(rolled.depth[band][np.isfinite(ref.depth[band])],
+                                   ref.depth[band][np.isfinite(ref.depth[band])], rtol=1e-4)
+    # the plate's left edge leans: line 85 is read 18 ms after line 30, the camera 0.37 m farther along, 9 px at 6 m
+    if direction == "top_to_bottom":
+        early, late = (np.flatnonzero(rolled.ids[r] >= 0)[0] for r in (30, 85))
+        assert late - early == pytest.approx(150.0 * 20.0 * 0.04 * 55 / INTR.height / 6.0, abs=1.5)  # (pixel steps)
+    with pytest.raises(BadInputError, match="both shutter and world_T_cam_at"):
+        render_camera(scene, INTR, cam_pose(), shutter=rs)
