@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from calibbev.data.ego_motion import motion_of
 from calibbev.data.frame import Frame
 from calibbev.data.preprocess import undistort
 from calibbev.errors import BadInputError, InsufficientDataError, NotFoundError, ShapeError
@@ -96,8 +97,11 @@ class OverlaySet:
     tiles: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
 
 
-def camera_views(rig: Rig, frame: Frame) -> list[CameraView]:
-    """The rig's cameras that have an image in ``frame``, in rig order (the others are skipped)."""
+def camera_views(rig: Rig, frame: Frame, lidar_id: str | None = None) -> list[CameraView]:
+    """The rig's cameras that have an image in ``frame``, in rig order (the others are skipped). With ``lidar_id``,
+    each view's ``cam_T_rig`` includes the rig's motion from that LiDAR's sweep to the camera's capture where the
+    frame carries it (``cam_T_base · base(t_c)_T_base(t_l)``, :func:`calibbev.data.ego_motion.motion_of`: the log's
+    odometry, or the motion the engine registered), so a moving rig's points are drawn where that camera saw them."""
     views = []
     for cam in rig.cameras:
         if cam.id not in frame.images:
@@ -107,7 +111,9 @@ def camera_views(rig: Rig, frame: Frame) -> list[CameraView]:
         img = frame.images[cam.id].image
         if intr.is_distorted:
             img = undistort(img, intr)
-        views.append(CameraView(cam.id, img, intr.K, se3_inverse(rig.base_T(cam.id))))
+        motion = motion_of(frame.meta, cam.id, lidar_id) if lidar_id is not None else None
+        cam_T_base = se3_inverse(rig.base_T(cam.id))
+        views.append(CameraView(cam.id, img, intr.K, cam_T_base if motion is None else cam_T_base @ motion))
     return views
 
 
@@ -239,7 +245,7 @@ def render_overlays(rig: Rig, frame: Frame, lidar_id: str, prior_rig_T_lidar: np
     prior = _pose("prior_rig_T_lidar", prior_rig_T_lidar)
     est = _pose("est_rig_T_lidar", est_rig_T_lidar)
     points = _cloud(frame, lidar_id)
-    views = camera_views(rig, frame)
+    views = camera_views(rig, frame, lidar_id)
     if cameras is not None:
         unknown = set(cameras) - {c.id for c in rig.cameras}
         if unknown:

@@ -299,3 +299,36 @@ def test_pose_change():
     T[:3, 3] = [1.0, 2.0, 0.5]
     deg, m = pose_change(_moved(T, 2.0, 0.1), T)
     assert deg == pytest.approx(2.0) and m == pytest.approx(0.1)
+
+
+def test_a_moving_rigs_points_are_drawn_where_each_camera_saw_them():
+    """Cameras that fire as the beam passes them, at 12 m/s: with the frame's motion in each view, the sweep's points
+    land where the renderer's depth agrees with theirs far more often than through the rig's static poses."""
+    from calibbev.geometry import se3_inverse
+    from calibbev.overlays import camera_views
+    from calibbev.sim.config import SimConfig
+    from calibbev.sim.simulate import simulate
+
+    rig = _rig(256, 128)
+    frame = next(iter(simulate(rig, 1, 11, SimConfig(camera_trigger="azimuth", speed_mps=(12.0, 12.0),
+                                                     keep_depth=True))))
+    pts = frame.clouds[LID].points[:, :3].astype(np.float64)
+    agree = {}
+    for name, views in (("moved", camera_views(rig, frame, LID)), ("static", camera_views(rig, frame))):
+        hit = total = 0
+        for v in views:
+            T = v.cam_T_rig @ rig.base_T(LID)
+            pc = pts @ T[:3, :3].T + T[:3, 3]
+            front = pc[:, 2] > 1.0
+            u = np.round(v.K[0, 0] * pc[front, 0] / pc[front, 2] + v.K[0, 2]).astype(int)
+            w = np.round(v.K[1, 1] * pc[front, 1] / pc[front, 2] + v.K[1, 2]).astype(int)
+            z = pc[front, 2]
+            inside = (u >= 0) & (w >= 0) & (u < 256) & (w < 128)
+            depth = frame.meta["depth"][v.camera_id][w[inside], u[inside]]
+            hit += int(np.sum(np.abs(depth - z[inside]) < 0.05 * z[inside]))
+            total += int(inside.sum())
+        agree[name] = hit / total
+    moved = {v.camera_id: v.cam_T_rig for v in camera_views(rig, frame, LID)}
+    back = [c for c, T in moved.items() if not np.allclose(T, se3_inverse(rig.base_T(c)))]
+    assert len(back) >= 4  # the cameras away from the sweep carry a motion
+    assert agree["moved"] > 0.85 and agree["moved"] > agree["static"] + 0.1, agree  # (measured 0.91 against 0.74)
