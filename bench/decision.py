@@ -4,7 +4,7 @@
         [--motion none|uncompensated|odometry|registration] [--rolling] [--deskew on|off|both]
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
         [--image-format jpeg|h264] [--source mcap|folder]
-        [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both]
+        [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both] [--trigger azimuth|stamp]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -37,7 +37,9 @@ phase-locked), so a second LiDAR's motion is measured from its own sweep.
 middle line, 0: at the first line, as many drivers stamp a frame when its readout starts): the simulator renders
 each band of lines from the rig's pose at its instant. ``--shutter-model`` says whether the rig the engine is given
 (the truth and every prior) declares it (``on``), or takes every camera as a global shutter (``off``, what the engine
-did before rolling shutters were modelled); ``both`` calibrates every log and prior both ways.
+did before rolling shutters were modelled); ``both`` calibrates every log and prior both ways. ``--trigger stamp``
+fires every camera at the sweep's stamp instead of as the beam passes it (``SimConfig(camera_trigger="stamp")``, a
+rig triggered with its LiDAR): the cameras then need no motion of their own, but a rolling shutter's lines still do.
 
 ``--hood unmasked`` renders the ego vehicle's hood and boot into every camera that sees them (``SimConfig.hood``);
 ``--hood masked`` also gives the rig (the truth and every prior) each camera's ``image_mask`` of them, as a fleet
@@ -103,6 +105,8 @@ def main() -> None:
                     help="every camera has a rolling shutter with this readout (ms, top to bottom; with --motion)")
     ap.add_argument("--shutter-stamp-at", type=float, default=0.5,
                     help="with --shutter-ms: where in the readout the stamp falls (0 first line, 1 last line)")
+    ap.add_argument("--trigger", choices=("azimuth", "stamp"), default="azimuth",
+                    help="with --motion: cameras fire as the beam passes them, or all at the sweep's stamp")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
     args = ap.parse_args()
@@ -149,7 +153,7 @@ def main() -> None:
     for i in range(args.logs):
         seed = args.seed + i
         t0 = time.perf_counter()
-        cfg = SimConfig(camera_trigger="azimuth", rolling_sweep=args.rolling, lidar_offset_ns=offsets, hood=hood) \
+        cfg = SimConfig(camera_trigger=args.trigger, rolling_sweep=args.rolling, lidar_offset_ns=offsets, hood=hood) \
             if args.motion != "none" else SimConfig(hood=hood)
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         source = frames
@@ -174,6 +178,7 @@ def main() -> None:
             u = res.uncertainty
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
+                   "trigger": args.trigger if args.motion != "none" else None,
                    "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
                    "shutter_modelled": modelled if args.shutter_ms else None,
                    "image_format": args.image_format if args.motion != "none" else None,

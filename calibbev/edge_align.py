@@ -37,7 +37,7 @@ closed-form expression; a dense solver over them costs more than the solve, and 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -136,6 +136,11 @@ class RingScan:
 #: methods whose rings come from clustering directions: two lasers can share a cluster where their beams' own origins
 #: differ (KITTI's HDL-64E at near range), so a range jump counts only where the near surface continues.
 _CLUSTERED = ("sector_clusters", "range_image")
+# View.relinearise: the pose-dependent samples are derived again once the evaluated pose moves farther than this from
+# where they were last derived (0.1° moves a sample about a pixel of a 640 px image: a 30 ms readout's line instant by
+# 0.1 ms, 1 mm at 10 m/s)
+RELINEARISE_DEG = 0.1
+RELINEARISE_M = 0.01
 _METHOD_NAMES = {"_elevation_rings": "elevation_histogram", "_sector_rings": "sector_clusters",
                  "_scan_rows": "scan_rows", "_firing_columns": "firing_columns"}
 
@@ -866,7 +871,13 @@ class View:
     ``sample_T (N, 4, 4)``, when given: per sample, ``a(t)_T_a(t_i)``, the motion of the frame ``a`` from the
     instant the sample was measured at to the instant ``c_T_a`` refers to (a rolling sweep), so that sample ``i``
     projects through ``c_T_a · sample_T[i] · a_T_lidar``: the motion acts after the pose being solved, and the pose
-    moves every sample the way it moves the LiDAR at that sample's instant."""
+    moves every sample the way it moves the LiDAR at that sample's instant.
+
+    ``relinearise``, when given: the samples as seen from a pose, ``relinearise(a_T_lidar) -> (xyz (N, 3),
+    sample_T (N, 4, 4) or None)``, for views whose samples' instants depend on where they land (a rolling shutter's
+    lines, :mod:`calibbev.engine.shutter`). The solver calls it whenever the pose it evaluates has moved more than
+    ``RELINEARISE_DEG`` / ``RELINEARISE_M`` from the one the samples were last derived at; ``xyz`` and ``sample_T``
+    are those of the pose the view was built at."""
 
     c_T_a: np.ndarray
     K: np.ndarray
@@ -874,6 +885,7 @@ class View:
     samples: LidarEdges
     camera_id: str = ""
     sample_T: np.ndarray | None = None
+    relinearise: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]] | None = None
 
     def __post_init__(self) -> None:
         if self.sample_T is not None and np.shape(self.sample_T) != (len(self.samples), 4, 4):
@@ -999,6 +1011,10 @@ class _Stack:
                                 if v.sample_T is None else np.asarray(v.c_T_a, np.float64) @ v.sample_T
                                 for v in views])[order]
             self._all_R, self._all_t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
+        # views whose samples are derived again as the pose moves (View.relinearise), with their samples' positions
+        self._relin = [(k, v, np.flatnonzero(self.all_view == k)) for k, v in enumerate(views)
+                       if v.relinearise is not None]
+        self._lin_pose: np.ndarray | None = None  # the pose those samples were last derived at (None: as built)
         self.view_group = view_group
         shapes = {m.shape for m in maps}
         self.size = np.array([[m.shape[1], m.shape[0]] for m in maps], np.float64)  # W, H per view
@@ -1023,8 +1039,30 @@ class _Stack:
         self._all_flat0 = self.all_view * (H * W)  # each sample's map offset in it
         self._set(np.ones(len(self.all_p), bool))
 
+    def _relinearise(self, a_T_lidar: np.ndarray) -> None:
+        """Derive the samples of the views that depend on the pose (:attr:`View.relinearise`) at ``a_T_lidar`` when
+        it has moved more than ``RELINEARISE_DEG`` / ``RELINEARISE_M`` from where they were last derived."""
+        if not self._relin:
+            return
+        if self._lin_pose is not None:
+            d = _inverse(self._lin_pose) @ a_T_lidar
+            angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(d[:3, :3])) - 1.0) / 2.0))))
+            if angle <= RELINEARISE_DEG and float(np.linalg.norm(d[:3, 3])) <= RELINEARISE_M:
+                return
+        for _, v, pos in self._relin:
+            assert v.relinearise is not None
+            xyz, sample_T = v.relinearise(a_T_lidar)
+            self.all_p[pos] = xyz
+            if sample_T is not None:
+                assert self._all_R is not None and self._all_t is not None
+                T = np.asarray(v.c_T_a, np.float64) @ sample_T
+                self._all_R[pos], self._all_t[pos] = T[:, :3, :3], T[:, :3, 3]
+        self._lin_pose = np.array(a_T_lidar, np.float64)
+        self._set(self._keep)
+
     def _set(self, keep: np.ndarray) -> None:
         """Solve over the samples where ``keep`` (a boolean mask over all samples)."""
+        self._keep = keep
         if keep.all():  # every sample: the arrays themselves (never written to)
             self.p, self.view, group, attr, self.flat0 = (self.all_p, self.all_view, self._all_group, self._all_attr,
                                                           self._all_flat0)
@@ -1060,6 +1098,7 @@ class _Stack:
         self.n_out = int(used.sum()) - len(self.p)  # samples of the used views left out (each costs 1)
 
     def _project(self, a_T_lidar: np.ndarray) -> tuple[np.ndarray, ...]:
+        self._relinearise(a_T_lidar)
         c_T_l = self.c_T_a @ a_T_lidar  # G, 4, 4
         pc = np.empty_like(self.p)
         for k in range(len(c_T_l)):
@@ -1183,6 +1222,14 @@ class _Eval:
     top: np.ndarray | None = None
     bot: np.ndarray | None = None
     scale: float = 1.0
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid 4x4 (numpy, as :func:`_exp`)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:

@@ -293,6 +293,24 @@ def _visible(rig: Rig, ef: EdgeFrame, cid: str, lid_pose: np.ndarray) -> np.ndar
     return ef.visible[cid]
 
 
+def _line_samples(rig: Rig, ef: EdgeFrame, cid: str, at_stamp: LidarEdges, measured: np.ndarray,
+                  M: np.ndarray | None, S: np.ndarray | None, lid_pose: np.ndarray, alone: bool
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    """A rolling-shutter view's ``(xyz (N, 3), sample_T (N, 4, 4) or None)`` with each sample at the instant of its
+    image line at the LiDAR's rig pose ``lid_pose`` (:class:`calibbev.edge_align.View`). In the LiDAR's frame
+    (``ef.motion_frame``), the samples at the stamp move themselves: ``L_i · p_i``; in the rig's, the line's motion
+    acts after the camera's ``M`` and the rolling sweep's ``S_i``: ``sample_T = L_i · M · S_i`` on the samples as
+    ``measured`` (alone: seen from the camera, ``c_T_base · L_i M S_i · base_T_c``)."""
+    lines = _line_motions(rig, ef, cid, at_stamp, lid_pose, M)
+    assert lines is not None
+    if ef.motion_frame == "lidar":
+        return np.einsum("nij,nj->ni", lines[:, :3, :3], at_stamp.xyz) + lines[:, :3, 3], None
+    T = lines @ (np.eye(4) if M is None else M) @ (np.eye(4) if S is None else S)
+    if alone:
+        T = se3_inverse(rig.base_T(cid)) @ T @ rig.base_T(cid)
+    return measured, T
+
+
 def _line_motions(rig: Rig, ef: EdgeFrame, cid: str, samples: LidarEdges, lid_pose: np.ndarray,
                   M: np.ndarray | None) -> np.ndarray | None:
     """Per sample of a rolling-shutter camera ``cid``: ``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion from the
@@ -335,31 +353,32 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                     xyz = samples.xyz if M is None else samples.xyz @ M[:3, :3].T + M[:3, 3]
                     samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
                     M = None
-                lines = _line_motions(rig, ef, cid, samples, lid_pose, M)
-                if lines is not None and ef.motion_frame == "lidar":  # each sample to its line's instant, as above
-                    xyz = np.einsum("nij,nj->ni", lines[:, :3, :3], samples.xyz) + lines[:, :3, 3]
-                    samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
-                    lines = None
+                at_stamp = samples  # (the samples at the sweep's stamp, where each one's image line is found)
                 if alone:  # c_T_base M base_T_lidar = (c_T_base M base_T_c) c_T_lidar
                     c_T_a = np.eye(4) if M is None else c_T_base @ M @ rig.base_T(cid)
                 else:
                     c_T_a = c_T_base if M is None else c_T_base @ M
-                sample_T = None
+                sample_T = S = None
                 if samples.measured is not None and samples.motion is not None:
                     # each sample as measured, moved from its instant to the sweep's by the rig's motion after the
                     # solved pose (alone: that motion seen from the camera, c_T_base · S · base_T_c)
-                    sample_T = samples.motion
+                    S = samples.motion
+                    sample_T = S if not alone else c_T_base @ S @ rig.base_T(cid)
                     samples = LidarEdges(samples.measured, samples.kind, samples.method, samples.rings,
                                          samples.origin)
-                if lines is not None:  # c_T_base · L_i · M · S_i: the line's motion after the camera's
-                    sample_T = lines @ (np.eye(4) if M is None else M) @ \
-                        (np.eye(4) if sample_T is None else sample_T)
-                    c_T_a = np.eye(4) if alone else c_T_base
-                    if alone:
-                        sample_T = c_T_base @ sample_T @ rig.base_T(cid)
-                elif sample_T is not None and alone:
-                    sample_T = c_T_base @ sample_T @ rig.base_T(cid)
-                out.append(View(c_T_a, intr.K, ef.maps[cid], samples, cid, sample_T))
+                relinearise = None
+                if rig.sensor(cid).rolling_shutter is not None and cid in ef.readout and len(samples):
+                    # each sample at its image line's instant, derived again as the solved pose moves
+                    def relinearise(a_T_lidar: np.ndarray, cid: str = cid, ef: EdgeFrame = ef,
+                                    at_stamp: LidarEdges = at_stamp, measured: np.ndarray = samples.xyz,
+                                    M: np.ndarray | None = M, S: np.ndarray | None = S
+                                    ) -> tuple[np.ndarray, np.ndarray | None]:
+                        pose = rig.base_T(cid) @ a_T_lidar if alone else a_T_lidar  # (alone: c_T_lidar solved)
+                        return _line_samples(rig, ef, cid, at_stamp, measured, M, S, pose, alone)
+                    xyz, sample_T = relinearise(c_T_base @ lid_pose if alone else lid_pose)
+                    c_T_a = np.eye(4) if alone else c_T_base  # (the camera's motion is in the samples' now)
+                    samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
+                out.append(View(c_T_a, intr.K, ef.maps[cid], samples, cid, sample_T, relinearise))
                 frame_of.append(k)
     return out, frame_of
 

@@ -5,6 +5,7 @@ rolling-shutter drive (modelling the readout makes the true rig fit better)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 
@@ -192,6 +193,32 @@ def test_each_sample_is_seen_at_its_lines_instant(alone, stamp_at, frame):
                     for i in range(len(view.samples))])
     err = np.linalg.norm(got - uv, axis=1)
     assert err.max() < 0.2, err.max()
+    # from another pose of the LiDAR (4° of tilt and 5 cm off), the view derives each sample's line again: its points
+    # in the world are then others, and so are their lines' instants (in the rig's frame; a motion known in the
+    # LiDAR's own frame would be another rig motion for another extrinsic, so it is checked at the build pose only)
+    assert view.relinearise is not None
+    xyz0, S0 = view.relinearise(a_T_lidar)
+    np.testing.assert_allclose(xyz0, view.samples.xyz)
+    assert (S0 is None) == (view.sample_T is None) and (S0 is None or np.allclose(S0, view.sample_T))
+    if frame == "base":
+        pose2 = base_T_lidar.copy()
+        pose2[:3, :3] = axis_angle_to_matrix(np.radians([3.0, 3.0, 0.0])) @ pose2[:3, :3]
+        pose2[:3, 3] += [0.05, 0.0, 0.0]
+        world2 = (_arc(t_s) @ pose2)
+        p2 = xyz @ world2[:3, :3].T + world2[:3, 3]
+        d2 = np.zeros(len(xyz))
+        for _ in range(20):
+            uv2 = np.stack([_project(c_T_base @ se3_inverse(_arc(t_s + dt_c + d)), intr.K, p[None])[0]
+                            for d, p in zip(d2, p2, strict=True)])
+            d2 = shutter.line_offset_s(uv2[:, 0], uv2[:, 1], intr.width, intr.height)
+        a2 = (c_T_base @ pose2) if alone else pose2
+        xyz2, S2 = view.relinearise(a2)
+        S2 = S2 if S2 is not None else np.broadcast_to(np.eye(4), (len(xyz), 4, 4))
+        got2 = np.stack([_project(view.c_T_a @ S2[i] @ a2, intr.K, xyz2[i:i + 1])[0] for i in range(len(xyz))])
+        assert np.linalg.norm(got2 - uv2, axis=1).max() < 0.2
+        stale = np.stack([_project(view.c_T_a @ sample_T[i] @ a2, intr.K, view.samples.xyz[i:i + 1])[0]
+                          for i in range(len(xyz))])  # the samples derived at the first pose, seen from the second
+        assert np.linalg.norm(stale - uv2, axis=1).max() > 1.0
     # the same camera as a global shutter: the image taken as captured at its stamp
     glob = EdgeFrame(samples, {cam.id: emap}, motion={cam.id: M}, motion_frame=frame)
     (gview,), _ = _views(rig, [glob], [cam.id], base_T_lidar, alone=alone)
@@ -304,3 +331,15 @@ def test_a_rendered_rolling_shutter_drive_fits_the_true_rig_better_with_its_read
         errs[name] = float(np.linalg.norm(d[:3, 3]))
     assert costs["lines"] < 0.6 * costs["stamp"], costs  # (measured: 0.080 against 0.256; 9 mm against 0.26 m)
     assert errs["lines"] < errs["stamp"] and errs["lines"] < 0.05, errs
+    # views built at a prior 3° off derive their lines again where the solver evaluates: the costs at the true rig
+    # are those of views built there, and the solve from the prior ends where the one from the truth does
+    prior = truth.copy()
+    prior[:3, :3] = axis_angle_to_matrix(np.radians([2.0, -2.0, 1.0])) @ prior[:3, :3]
+    at_prior = EdgeProblem(_views(rig, with_lines, cams, prior)[0])
+    at_truth = EdgeProblem(_views(rig, with_lines, cams, truth)[0])
+    np.testing.assert_allclose(at_prior.view_costs(truth, truth, 3.0)[0], at_truth.view_costs(truth, truth, 3.0)[0],
+                               atol=1e-9)
+    frozen = EdgeProblem([dataclasses.replace(v, relinearise=None) for v in _views(rig, with_lines, cams, prior)[0]])
+    assert abs(frozen.view_costs(truth, truth, 3.0)[0] - at_truth.view_costs(truth, truth, 3.0)[0]).max() > 1e-3
+    sol = at_prior.solve(prior).a_T_lidar
+    assert np.linalg.norm((se3_inverse(truth) @ sol)[:3, 3]) < 0.05
