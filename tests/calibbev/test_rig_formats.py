@@ -923,3 +923,17 @@ def test_arbitrary_text_raises_only_calibbev_errors(fmt: str, text: str) -> None
         import_rig(text, fmt, **_IMPORT_OPTS[fmt])
     except CalibBEVError as exc:
         assert str(exc)
+
+
+@pytest.mark.parametrize("fmt", ["kalibr", "autoware", "koide"])
+def test_an_import_onto_a_rig_keeps_its_rolling_shutters(fmt: str) -> None:
+    """The formats that update a rig carry no readout; the rig they update keeps each camera's, changed or not."""
+    d = json.loads((RIGS_DIR / "synthetic_surround6.json").read_text())
+    for s in d["sensors"]:
+        if s["type"] == "camera":
+            s["rolling_shutter"] = {"readout_s": 0.028, "stamp_at": 0.0, "direction": "bottom_to_top"}
+    rig = Rig.parse(d)
+    text = export_rig(rig, fmt)
+    assert "rolling_shutter" not in text and "readout" not in text
+    back = import_rig(text, fmt, base_rig=rig)
+    assert back.rolling_shutters == rig.rolling_shutters and len(back.rolling_shutters) == 6
