@@ -343,3 +343,20 @@ def test_a_rendered_rolling_shutter_drive_fits_the_true_rig_better_with_its_read
     assert abs(frozen.view_costs(truth, truth, 3.0)[0] - at_truth.view_costs(truth, truth, 3.0)[0]).max() > 1e-3
     sol = at_prior.solve(prior).a_T_lidar
     assert np.linalg.norm((se3_inverse(truth) @ sol)[:3, 3]) < 0.05
+
+
+def test_an_hd_rig_processed_at_half_resolution_keeps_its_readout_and_lines():
+    """The working resolution scales the intrinsics; a line's share of the image, and so its instant, is the same."""
+    from calibbev.data.image_scale import reductions_for, working_rig
+
+    d = _rolling_rig(0.03, 0.0).model_dump()
+    for s in d["sensors"]:
+        if s["type"] == "camera":
+            s["intrinsics"].update(width=1920, height=1080, fx=1200.0, fy=1200.0, cx=959.5, cy=539.5)
+    rig = Rig.model_validate(d)
+    work = working_rig(rig, reductions_for(rig, 1280))
+    assert work.rolling_shutters == rig.rolling_shutters and work.cameras[0].intrinsics.width == 960
+    xyz = np.array([[0.3, -0.4, 5.0], [-1.0, 0.8, 9.0]])
+    full = line_offsets_s(rig.rolling_shutters["cam_front"], rig.cameras[0].intrinsics, np.eye(4), xyz)
+    half = line_offsets_s(work.rolling_shutters["cam_front"], work.cameras[0].intrinsics, np.eye(4), xyz)
+    np.testing.assert_allclose(half, full, atol=1e-12)
