@@ -5,6 +5,7 @@
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
         [--image-format jpeg|h264] [--source mcap|folder]
         [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both] [--trigger azimuth|stamp]
+        [--camera-latency-ms 20]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -40,6 +41,10 @@ each band of lines from the rig's pose at its instant. ``--shutter-model`` says 
 did before rolling shutters were modelled); ``both`` calibrates every log and prior both ways. ``--trigger stamp``
 fires every camera at the sweep's stamp instead of as the beam passes it (``SimConfig(camera_trigger="stamp")``, a
 rig triggered with its LiDAR): the cameras then need no motion of their own, but a rolling shutter's lines still do.
+
+``--camera-latency-ms L`` (needs ``--motion``) stamps every image ``L`` ms after it was captured, as a driver that
+stamps a frame when it arrives does; the odometry stays true (its poses at the stamped instants are where the rig
+was then). The engine is not told: this measures what an unknown camera delay does.
 
 ``--hood unmasked`` renders the ego vehicle's hood and boot into every camera that sees them (``SimConfig.hood``);
 ``--hood masked`` also gives the rig (the truth and every prior) each camera's ``image_mask`` of them, as a fleet
@@ -107,6 +112,8 @@ def main() -> None:
                     help="with --shutter-ms: where in the readout the stamp falls (0 first line, 1 last line)")
     ap.add_argument("--trigger", choices=("azimuth", "stamp"), default="azimuth",
                     help="with --motion: cameras fire as the beam passes them, or all at the sweep's stamp")
+    ap.add_argument("--camera-latency-ms", type=float, default=0.0,
+                    help="with --motion: every image is stamped this long after its capture (an unknown delay)")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
     args = ap.parse_args()
@@ -156,6 +163,8 @@ def main() -> None:
         cfg = SimConfig(camera_trigger=args.trigger, rolling_sweep=args.rolling, lidar_offset_ns=offsets, hood=hood) \
             if args.motion != "none" else SimConfig(hood=hood)
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
+        if args.camera_latency_ms:
+            delay_images(frames, round(args.camera_latency_ms * 1e6), seed, cfg)
         source = frames
         if args.motion != "none" and args.source == "folder":
             for f in frames:  # a folder carries no poses
@@ -179,6 +188,7 @@ def main() -> None:
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "trigger": args.trigger if args.motion != "none" else None,
+                   "camera_latency_ms": args.camera_latency_ms,
                    "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
                    "shutter_modelled": modelled if args.shutter_ms else None,
                    "image_format": args.image_format if args.motion != "none" else None,
@@ -220,6 +230,23 @@ def covered(r: dict) -> bool | None:
         return None
     return r["error_rot_deg"] <= r["bound_rot_deg"] and (r["bound_trans_m"] is None
                                                          or r["error_trans_m"] <= r["bound_trans_m"])
+
+
+def delay_images(frames, delay_ns: int, seed: int, cfg) -> None:
+    """Stamp every image ``delay_ns`` after its capture, with the rig's true pose at the stamped instant (what the
+    odometry says then), in place."""
+    from calibbev.data.ego_motion import CAMERA_POSE_KEY
+    from calibbev.data.frame import CameraImage
+    from calibbev.sim.scene import StreetScene
+
+    traj = StreetScene(seed, cfg.scene, cfg.speed_mps).trajectory
+    for f in frames:
+        poses = {}
+        for c, im in list(f.images.items()):
+            stamp = im.stamp_ns + delay_ns
+            f.images[c] = CameraImage(im.image, stamp)
+            poses[c] = np.asarray(traj.pose((stamp - cfg.start_time_ns) * 1e-9), np.float64).tolist()
+        f.meta[CAMERA_POSE_KEY] = poses
 
 
 def with_rolling_shutter(rig, readout_s: float, stamp_at: float = 0.5):

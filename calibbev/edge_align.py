@@ -137,10 +137,10 @@ class RingScan:
 #: differ (KITTI's HDL-64E at near range), so a range jump counts only where the near surface continues.
 _CLUSTERED = ("sector_clusters", "range_image")
 # View.relinearise: the pose-dependent samples are derived again once the evaluated pose moves farther than this from
-# where they were last derived (0.1° moves a sample about a pixel of a 640 px image: a 30 ms readout's line instant by
-# 0.1 ms, 1 mm at 10 m/s)
-RELINEARISE_DEG = 0.1
-RELINEARISE_M = 0.01
+# where they were last derived, times the map's reduction (0.25° moves a sample 1.5 rows of a 320-row image at fy 350:
+# a 30 ms readout's line instant by 0.14 ms, 1.4 mm at 10 m/s)
+RELINEARISE_DEG = 0.25
+RELINEARISE_M = 0.03
 _METHOD_NAMES = {"_elevation_rings": "elevation_histogram", "_sector_rings": "sector_clusters",
                  "_scan_rows": "scan_rows", "_firing_columns": "firing_columns"}
 
@@ -1015,6 +1015,7 @@ class _Stack:
         self._relin = [(k, v, np.flatnonzero(self.all_view == k)) for k, v in enumerate(views)
                        if v.relinearise is not None]
         self._lin_pose: np.ndarray | None = None  # the pose those samples were last derived at (None: as built)
+        self.frozen = False  # no derivation while set (a grid search: every pose far from the last, none kept)
         self.view_group = view_group
         shapes = {m.shape for m in maps}
         self.size = np.array([[m.shape[1], m.shape[0]] for m in maps], np.float64)  # W, H per view
@@ -1042,12 +1043,13 @@ class _Stack:
     def _relinearise(self, a_T_lidar: np.ndarray) -> None:
         """Derive the samples of the views that depend on the pose (:attr:`View.relinearise`) at ``a_T_lidar`` when
         it has moved more than ``RELINEARISE_DEG`` / ``RELINEARISE_M`` from where they were last derived."""
-        if not self._relin:
+        if not self._relin or self.frozen:
             return
-        if self._lin_pose is not None:
+        if self._lin_pose is not None:  # (the tolerance grows with the map's reduction: its pixels are coarser)
             d = _inverse(self._lin_pose) @ a_T_lidar
             angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(d[:3, :3])) - 1.0) / 2.0))))
-            if angle <= RELINEARISE_DEG and float(np.linalg.norm(d[:3, 3])) <= RELINEARISE_M:
+            near = angle <= RELINEARISE_DEG * self.reduce
+            if near and float(np.linalg.norm(d[:3, 3])) <= RELINEARISE_M * self.reduce:
                 return
         for _, v, pos in self._relin:
             assert v.relinearise is not None
@@ -1356,11 +1358,15 @@ def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> list[np.
     n = len(steps)
     start_cost = float(st.evaluate(T, tau, cfg.min_depth_m, False)[0].sum())
     cost = np.empty((n, n, n))
-    for i, a in enumerate(steps):
-        for j, b in enumerate(steps):
-            for k, c in enumerate(steps):
-                cost[i, j, k] = float(st.evaluate(T @ _exp(np.array([a, b, c, 0.0, 0.0, 0.0])), tau,
-                                                  cfg.min_depth_m, False)[0].sum())
+    st.frozen = True  # (pose-dependent samples stay as derived at T: a coarse grid, its minima refined after)
+    try:
+        for i, a in enumerate(steps):
+            for j, b in enumerate(steps):
+                for k, c in enumerate(steps):
+                    cost[i, j, k] = float(st.evaluate(T @ _exp(np.array([a, b, c, 0.0, 0.0, 0.0])), tau,
+                                                      cfg.min_depth_m, False)[0].sum())
+    finally:
+        st.frozen = False
     # local minima: no lower grid neighbour (the grid's border padded with +inf)
     padded = np.pad(cost, 1, constant_values=np.inf)
     lowest = np.full_like(cost, np.inf)

@@ -65,7 +65,7 @@ from calibbev.engine.motion import (
     timed_samples,
 )
 from calibbev.engine.options import CalibrationOptions
-from calibbev.engine.shutter import line_motions
+from calibbev.engine.shutter import line_instants, line_motion
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
 from calibbev.results import (
@@ -77,7 +77,7 @@ from calibbev.results import (
     Uncertainty,
     Verdict,
 )
-from calibbev.rig import Rig
+from calibbev.rig import Intrinsics, Rig, RollingShutter
 
 # The fused solve: coarse to fine, rotation first at the coarse scales (its basin reaches ~6° / 0.3 m on the simulator,
 # docs/RESULTS.md). A camera alone: rotation only (one camera pins the translation down weakly) and a common scale of
@@ -293,41 +293,49 @@ def _visible(rig: Rig, ef: EdgeFrame, cid: str, lid_pose: np.ndarray) -> np.ndar
     return ef.visible[cid]
 
 
-def _line_samples(rig: Rig, ef: EdgeFrame, cid: str, at_stamp: LidarEdges, measured: np.ndarray,
-                  M: np.ndarray | None, S: np.ndarray | None, lid_pose: np.ndarray, alone: bool
-                  ) -> tuple[np.ndarray, np.ndarray | None]:
-    """A rolling-shutter view's ``(xyz (N, 3), sample_T (N, 4, 4) or None)`` with each sample at the instant of its
-    image line at the LiDAR's rig pose ``lid_pose`` (:class:`calibbev.edge_align.View`). In the LiDAR's frame
-    (``ef.motion_frame``), the samples at the stamp move themselves: ``L_i · p_i``; in the rig's, the line's motion
-    acts after the camera's ``M`` and the rolling sweep's ``S_i``: ``sample_T = L_i · M · S_i`` on the samples as
-    ``measured`` (alone: seen from the camera, ``c_T_base · L_i M S_i · base_T_c``)."""
-    lines = _line_motions(rig, ef, cid, at_stamp, lid_pose, M)
-    assert lines is not None
-    if ef.motion_frame == "lidar":
-        return np.einsum("nij,nj->ni", lines[:, :3, :3], at_stamp.xyz) + lines[:, :3, 3], None
-    T = lines @ (np.eye(4) if M is None else M) @ (np.eye(4) if S is None else S)
-    if alone:
-        T = se3_inverse(rig.base_T(cid)) @ T @ rig.base_T(cid)
-    return measured, T
+@dataclass
+class _LineSamples:
+    """A rolling-shutter camera's view samples at a pose (:attr:`calibbev.edge_align.View.relinearise`): each sample at
+    the instant of its image line, found where it lands at that pose (:func:`calibbev.engine.shutter.line_motions`).
 
+    In the LiDAR's frame (``frame == "lidar"``: the camera's motion known there and already in ``at_stamp``), the
+    samples themselves move, ``L_i · p_i``; in the rig's, the line's motion acts after the camera's ``M`` and the
+    rolling sweep's ``S_i``: ``sample_T = L_i · M · S_i`` on the samples as ``measured`` (``alone``: one camera's
+    view, whose solved pose is its ``cam_T_lidar``: seen from the camera, ``c_T_base · L_i M S_i · base_T_c``)."""
 
-def _line_motions(rig: Rig, ef: EdgeFrame, cid: str, samples: LidarEdges, lid_pose: np.ndarray,
-                  M: np.ndarray | None) -> np.ndarray | None:
-    """Per sample of a rolling-shutter camera ``cid``: ``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion from the
-    image's stamp to the instant of the line the sample falls on (at the LiDAR's rig pose ``lid_pose``, after the
-    camera's motion ``M``), in the frame of ``ef.motion_frame``; None for a global shutter or without the readout's
-    motion (:func:`calibbev.engine.shutter.line_motions`)."""
-    cam = rig.sensor(cid)
-    readout = ef.readout.get(cid)
-    if cam.rolling_shutter is None or readout is None or not len(samples):
-        return None
-    assert cam.intrinsics is not None
-    c_T_base = se3_inverse(rig.base_T(cid))
-    if ef.motion_frame == "lidar":  # (the samples already moved by the camera's motion, in the LiDAR's frame)
-        c_T_x, x_T_l = c_T_base @ lid_pose, np.eye(4)
-    else:
-        c_T_x, x_T_l = c_T_base, (M if M is not None else np.eye(4)) @ lid_pose
-    return line_motions(cam.rolling_shutter, cam.intrinsics, c_T_x, x_T_l, samples.xyz, readout[0], readout[1])
+    shutter: RollingShutter
+    intr: Intrinsics
+    step: np.ndarray  # X(t_c + d)_T_X(t_c), the motion over the readout, in the motion's frame X
+    d_ns: int
+    base_T_c: np.ndarray
+    frame: Literal["base", "lidar"]
+    at_stamp: np.ndarray  # (N, 3): the samples at the sweep's stamp (lidar frame: moved by the camera's motion)
+    measured: np.ndarray  # (N, 3): the samples the solve moves (as measured, for a rolling sweep)
+    M: np.ndarray | None
+    S: np.ndarray | None  # (N, 4, 4) a rolling sweep's per-sample motion, or None
+    alone: bool
+
+    def __post_init__(self) -> None:
+        self.c_T_base = se3_inverse(self.base_T_c)
+        self.rotvec = np.asarray(matrix_to_axis_angle(self.step[:3, :3]), np.float64)
+        M = np.eye(4) if self.M is None else self.M
+        after = M if self.S is None else M @ self.S  # what acts before the line's motion: M · S_i
+        self._after = after @ self.base_T_c if self.alone else after
+        self._offsets: np.ndarray | None = None  # the line instants last found (the next pose starts from them)
+
+    def __call__(self, a_T_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        lid_pose = self.base_T_c @ a_T_lidar if self.alone else a_T_lidar  # the LiDAR's rig pose
+        if self.frame == "lidar":
+            c_T_x, x_T_l = self.c_T_base @ lid_pose, np.eye(4)
+        else:
+            c_T_x, x_T_l = self.c_T_base, (self.M if self.M is not None else np.eye(4)) @ lid_pose
+        self._offsets = line_instants(self.shutter, self.intr, c_T_x, x_T_l, self.at_stamp, self.step, self.d_ns,
+                                      self.rotvec, start=self._offsets)
+        lines = line_motion(self.step, self.d_ns, self._offsets, self.rotvec)
+        if self.frame == "lidar":
+            return np.einsum("nij,nj->ni", lines[:, :3, :3], self.at_stamp) + lines[:, :3, 3], None
+        T = lines @ self._after
+        return self.measured, (self.c_T_base @ T if self.alone else T)
 
 
 def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndarray, alone: bool = False,
@@ -367,14 +375,12 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                     samples = LidarEdges(samples.measured, samples.kind, samples.method, samples.rings,
                                          samples.origin)
                 relinearise = None
-                if rig.sensor(cid).rolling_shutter is not None and cid in ef.readout and len(samples):
+                shutter = rig.sensor(cid).rolling_shutter
+                if shutter is not None and cid in ef.readout and len(samples):
                     # each sample at its image line's instant, derived again as the solved pose moves
-                    def relinearise(a_T_lidar: np.ndarray, cid: str = cid, ef: EdgeFrame = ef,
-                                    at_stamp: LidarEdges = at_stamp, measured: np.ndarray = samples.xyz,
-                                    M: np.ndarray | None = M, S: np.ndarray | None = S
-                                    ) -> tuple[np.ndarray, np.ndarray | None]:
-                        pose = rig.base_T(cid) @ a_T_lidar if alone else a_T_lidar  # (alone: c_T_lidar solved)
-                        return _line_samples(rig, ef, cid, at_stamp, measured, M, S, pose, alone)
+                    relinearise = _LineSamples(shutter, intr, ef.readout[cid][0], ef.readout[cid][1],
+                                               se3_inverse(c_T_base), ef.motion_frame, at_stamp.xyz, samples.xyz,
+                                               M, S, alone)
                     xyz, sample_T = relinearise(c_T_base @ lid_pose if alone else lid_pose)
                     c_T_a = np.eye(4) if alone else c_T_base  # (the camera's motion is in the samples' now)
                     samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)

@@ -107,15 +107,26 @@ def register_sweeps(previous: np.ndarray, current: np.ndarray) -> tuple[np.ndarr
     return T, "ok"
 
 
-def scaled_motion(step: np.ndarray, fraction: float | np.ndarray) -> np.ndarray:
+def scaled_motion(step: np.ndarray, fraction: float | np.ndarray, rotvec: np.ndarray | None = None) -> np.ndarray:
     """The screw ``step`` (4x4) scaled by ``fraction`` (rotation angle and translation scaled together: constant
     velocity; exact for straight driving, first order in the yaw over the step otherwise): ``(4, 4)`` for a number,
-    ``(..., 4, 4)`` for an array of fractions."""
-    w = np.asarray(matrix_to_axis_angle(np.asarray(step, np.float64)[:3, :3]), np.float64)
+    ``(..., 4, 4)`` for an array of fractions. ``rotvec``: the step's rotation vector, when already known."""
+    w = np.asarray(matrix_to_axis_angle(np.asarray(step, np.float64)[:3, :3]) if rotvec is None else rotvec,
+                   np.float64)
     f = np.asarray(fraction, np.float64)
     out = np.zeros((*f.shape, 4, 4))
     out[..., 3, 3] = 1.0
-    out[..., :3, :3] = axis_angle_to_matrix(f[..., None] * w) if f.ndim else axis_angle_to_matrix(float(f) * w)
+    if f.ndim:  # every rotation about one axis: Rodrigues in numpy (thousands per call: a rolling shutter's samples)
+        theta = float(np.linalg.norm(w))
+        if theta < 1e-12:
+            out[..., :3, :3] = np.eye(3)
+        else:
+            k = w / theta
+            K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+            a = f * theta
+            out[..., :3, :3] = np.eye(3) + np.sin(a)[..., None, None] * K + (1.0 - np.cos(a))[..., None, None] * (K @ K)
+    else:
+        out[..., :3, :3] = axis_angle_to_matrix(float(f) * w)
     out[..., :3, 3] = f[..., None] * step[:3, 3]
     return out
 

@@ -197,9 +197,11 @@ def test_each_sample_is_seen_at_its_lines_instant(alone, stamp_at, frame):
     # in the world are then others, and so are their lines' instants (in the rig's frame; a motion known in the
     # LiDAR's own frame would be another rig motion for another extrinsic, so it is checked at the build pose only)
     assert view.relinearise is not None
-    xyz0, S0 = view.relinearise(a_T_lidar)
-    np.testing.assert_allclose(xyz0, view.samples.xyz)
-    assert (S0 is None) == (view.sample_T is None) and (S0 is None or np.allclose(S0, view.sample_T))
+    xyz0, S0 = view.relinearise(a_T_lidar)  # (one more fixed-point step from the instants found there)
+    assert (S0 is None) == (view.sample_T is None)
+    S0 = S0 if S0 is not None else np.broadcast_to(np.eye(4), (len(xyz), 4, 4))
+    again = np.stack([_project(view.c_T_a @ S0[i] @ a_T_lidar, intr.K, xyz0[i:i + 1])[0] for i in range(len(xyz))])
+    assert np.linalg.norm(again - got, axis=1).max() < 0.05
     if frame == "base":
         pose2 = base_T_lidar.copy()
         pose2[:3, :3] = axis_angle_to_matrix(np.radians([3.0, 3.0, 0.0])) @ pose2[:3, :3]
@@ -337,10 +339,11 @@ def test_a_rendered_rolling_shutter_drive_fits_the_true_rig_better_with_its_read
     prior[:3, :3] = axis_angle_to_matrix(np.radians([2.0, -2.0, 1.0])) @ prior[:3, :3]
     at_prior = EdgeProblem(_views(rig, with_lines, cams, prior)[0])
     at_truth = EdgeProblem(_views(rig, with_lines, cams, truth)[0])
-    np.testing.assert_allclose(at_prior.view_costs(truth, truth, 3.0)[0], at_truth.view_costs(truth, truth, 3.0)[0],
-                               atol=1e-9)
+    c_truth = at_truth.view_costs(truth, truth, 3.0)[0]
+    relin = abs(at_prior.view_costs(truth, truth, 3.0)[0] - c_truth).max()
     frozen = EdgeProblem([dataclasses.replace(v, relinearise=None) for v in _views(rig, with_lines, cams, prior)[0]])
-    assert abs(frozen.view_costs(truth, truth, 3.0)[0] - at_truth.view_costs(truth, truth, 3.0)[0]).max() > 1e-3
+    stale = abs(frozen.view_costs(truth, truth, 3.0)[0] - c_truth).max()
+    assert relin < 1e-3 and stale > 10 * relin, (relin, stale)  # (measured: 0.0003 against 0.2)
     sol = at_prior.solve(prior).a_T_lidar
     assert np.linalg.norm((se3_inverse(truth) @ sol)[:3, 3]) < 0.05
 
