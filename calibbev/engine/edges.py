@@ -109,6 +109,10 @@ _CAMERA_SEARCH = _CAMERA.replace(starts_deg=5.0)
 # shrink it: a pose 180° off sees other samples altogether)
 _SCORING_REACH = (10.0, 1.0)
 _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this gets the multi-start search
+# the timing check (_timing_check): camera delays tried with the prior kept, and the share of a move's edge-cost
+# improvement one of them must recover for the move to be put down to timing
+_TIMING_DELAYS_S = (-0.08, -0.05, -0.03, -0.02, -0.01, 0.01, 0.02, 0.03, 0.05, 0.08)
+_TIMING_SHARE = 0.5
 _MIN_CAMERA_SAMPLES = 50  # fewer edge samples of a camera alone: its own estimate is not computed
 
 
@@ -132,6 +136,10 @@ class EdgeFrame:
     # rolling-shutter camera id -> (X(t_c + d)_T_X(t_c), d ns): the motion over its readout, in the frame the motion
     # is in (motion_frame); each sample is then seen at its image line's instant (calibbev.engine.shutter)
     readout: dict[str, tuple[np.ndarray, int]] = field(default_factory=dict)
+    # (X(t + d)_T_X(t), d ns): the rig's motion over some span of the frame, its velocity (constant over a frame), in
+    # the motion's frame; None when not known (no motion, or the rig stood still). The timing check shifts every
+    # camera's instant by it (_timing_check)
+    velocity: tuple[np.ndarray, int] | None = None
 
 
 @dataclass
@@ -254,10 +262,25 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
             out[-1].motion = {c: scaled_motion(own[0], (f.images[c].stamp_ns - t_l) / own[1]) for c in moved}
             out[-1].motion_frame = "lidar"
             out[-1].readout = {c: own for c in rolling}  # (constant velocity: the same step over any span)
+            out[-1].velocity = own
         else:
             out[-1].motion = moved
             out[-1].readout = {c: (got[0], got[1]) for c in rolling if (got := readout_motion_of(f.meta, c))}
+            out[-1].velocity = _frame_velocity(f, lid, moved, out[-1].readout)
     return out
+
+
+def _frame_velocity(f: Frame, lid: str, moved: dict[str, np.ndarray], readout: dict[str, tuple[np.ndarray, int]]
+                    ) -> tuple[np.ndarray, int] | None:
+    """The rig's motion over some span of frame ``f`` in the rig's frame, ``(base(t + d)_T_base(t), d)``: the motion
+    to the camera farthest from the sweep (at least 10 ms away), else over the sweep, else over a readout."""
+    t_l = int(f.clouds[lid].stamp_ns)
+    far = max(moved, key=lambda c: abs(f.images[c].stamp_ns - t_l), default=None)
+    if far is not None and abs(f.images[far].stamp_ns - t_l) >= 10_000_000:
+        return moved[far], int(f.images[far].stamp_ns) - t_l
+    if (sm := sweep_motion_of(f.meta, lid)) is not None:
+        return sm[0], sm[1]
+    return next(iter(readout.values()), None)
 
 
 def _ignored(rig: Rig, cid: str, images: Sequence[np.ndarray]) -> np.ndarray | None:
@@ -339,11 +362,13 @@ class _LineSamples:
 
 
 def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndarray, alone: bool = False,
-           kinds: tuple[int, ...] | None = None) -> tuple[list[View], list[int]]:
+           kinds: tuple[int, ...] | None = None, delay_s: float = 0.0) -> tuple[list[View], list[int]]:
     """Fused views (``c_T_a = cam_T_rig``; the rig pose of the LiDAR is solved for) or, with ``alone``, one camera's
     views with ``c_T_a = I`` (its cam_T_lidar is solved for); with each view's frame index. Each view holds the
     samples its camera sees at ``lid_pose`` (the LiDAR's rig pose the decision starts from; :func:`_visible`).
-    ``kinds``: only the samples of these kinds (0 depth edges, 1 texture edges; all when None)."""
+    ``kinds``: only the samples of these kinds (0 depth edges, 1 texture edges; all when None). ``delay_s``: every
+    camera taken as captured that long after its stamp (the frame's velocity, ``EdgeFrame.velocity``; frames
+    without one unchanged): the timing check's hypothesis of wrong camera stamps."""
     out, frame_of = [], []
     for k, ef in enumerate(frames):
         kind_ok = np.ones(len(ef.samples), bool) if kinds is None else np.isin(ef.samples.kind, kinds)
@@ -357,6 +382,9 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                 samples = ef.samples.subset(keep)
                 c_T_base = se3_inverse(rig.base_T(cid))
                 M = ef.motion.get(cid)  # points from the sweep's instant to the camera's (ego-motion)
+                if delay_s and ef.velocity is not None:  # base(t_c + δ)_T_base(t_c) · M (or the LiDAR frame's)
+                    D = scaled_motion(ef.velocity[0], delay_s * 1e9 / ef.velocity[1])
+                    M = D if M is None else D @ M
                 if ef.motion_frame == "lidar":  # in the LiDAR's frame, before its pose: the samples themselves move
                     xyz = samples.xyz if M is None else samples.xyz @ M[:3, :3].T + M[:3, 3]
                     samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
@@ -432,7 +460,54 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
         second = _decide(rig, frames, good, pose_net, prior, opts)
         if not isinstance(second, EdgeOutcome):
             decision, excluded = second, suspects
+    if decision.verdict == "calibrated":
+        decision = _timing_check(rig, frames, good if excluded else cams, decision, prior, opts)
     return decision.outcome(frames, pose_net, calls, excluded)
+
+
+def _timing_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decision, prior: np.ndarray,
+                  opts: CalibrationOptions) -> _Decision:
+    """A move that wrong camera stamps explain as well is not evidence of a new extrinsic: on a moving rig, every
+    camera taken as captured ``δ`` later (``_TIMING_DELAYS_S``) sees the scene from ``v·δ`` farther along, which an
+    extrinsic moved along the drive mimics (exactly, at constant velocity). The mean edge cost of the moved pose at
+    the stamps is compared with that of (1) the prior and (2) the move's rotation with the prior's translation, each
+    with every camera delayed by each of ``_TIMING_DELAYS_S``: when some delay recovers at least ``_TIMING_SHARE`` of
+    the improvement the move (or its translation) brings, the move is demoted (inconclusive, the prior kept) and the
+    reason names the delay. A rig standing still, or frames without a known velocity, pass unchanged."""
+    if not any(ef.velocity is not None for ef in frames):
+        return decision
+    pose = decision.pose
+    ref = np.stack([prior, pose])
+    tau = opts.evidence_tau_px
+
+    def mean_cost(delay: float, at: np.ndarray) -> float:
+        views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
+        if not views:
+            return math.inf
+        c, n = EdgeProblem(views).view_costs(at, ref, tau)
+        return float(np.sum(c * n) / max(float(np.sum(n)), 1.0))
+
+    moved = mean_cost(0.0, pose)
+    turned = pose.copy()
+    turned[:3, 3] = prior[:3, 3]  # the move's rotation alone: is its translation what a delay would explain?
+    for what, start in (("the move", prior), ("the move's translation", turned)):
+        at_start = mean_cost(0.0, start)
+        gain = at_start - moved
+        if not gain > 0 or _dist(start, pose)[1] < opts.same_pose_m:
+            continue
+        costs = {d: mean_cost(d, start) for d in _TIMING_DELAYS_S}
+        best = min(costs, key=lambda d: costs[d])
+        share = (at_start - costs[best]) / gain
+        if share >= _TIMING_SHARE:
+            r, t = _dist(pose, prior)
+            kept = "the prior" if start is prior else "the moved rotation with the prior's translation"
+            return decision.demoted(
+                f"inconclusive: {what} ({r:.2f}° / {t:.3f} m from the prior) is explained as well by the cameras' "
+                f"images being captured {1e3 * best:+.0f} ms from their stamps, with {kept} (that delay recovers "
+                f"{100 * share:.0f} % of the edge-cost improvement): a camera timing error and a move along the drive "
+                "cannot be told apart here; check the camera stamps (driver latency, the rig's "
+                "rolling_shutter.stamp_at) or calibrate on a drive that changes speed; the prior is kept", prior)
+    return decision
 
 
 @dataclass
