@@ -22,7 +22,7 @@ from calibbev.sim.config import SimConfig
 from calibbev.sim.simulate import simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from decision import delay_images  # noqa: E402  (the benchmark's own way of stamping images late)
+from decision import delay_images  # (the benchmark's own way of stamping images late)
 
 LID = "lidar_top"
 
