@@ -59,6 +59,7 @@ from calibbev.engine.evidence import (
 from calibbev.engine.motion import (
     AT_SWEEP_NS,
     deskewed_sweep,
+    frame_velocity,
     own_registration,
     registration_refused,
     scaled_motion,
@@ -266,21 +267,9 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
         else:
             out[-1].motion = moved
             out[-1].readout = {c: (got[0], got[1]) for c in rolling if (got := readout_motion_of(f.meta, c))}
-            out[-1].velocity = _frame_velocity(f, lid, moved, out[-1].readout)
+            got = frame_velocity(f, lid)
+            out[-1].velocity = None if got is None else (got[0], got[1])
     return out
-
-
-def _frame_velocity(f: Frame, lid: str, moved: dict[str, np.ndarray], readout: dict[str, tuple[np.ndarray, int]]
-                    ) -> tuple[np.ndarray, int] | None:
-    """The rig's motion over some span of frame ``f`` in the rig's frame, ``(base(t + d)_T_base(t), d)``: the motion
-    to the camera farthest from the sweep (at least 10 ms away), else over the sweep, else over a readout."""
-    t_l = int(f.clouds[lid].stamp_ns)
-    far = max(moved, key=lambda c: abs(f.images[c].stamp_ns - t_l), default=None)
-    if far is not None and abs(f.images[far].stamp_ns - t_l) >= 10_000_000:
-        return moved[far], int(f.images[far].stamp_ns) - t_l
-    if (sm := sweep_motion_of(f.meta, lid)) is not None:
-        return sm[0], sm[1]
-    return next(iter(readout.values()), None)
 
 
 def _ignored(rig: Rig, cid: str, images: Sequence[np.ndarray]) -> np.ndarray | None:
@@ -319,7 +308,7 @@ def _visible(rig: Rig, ef: EdgeFrame, cid: str, lid_pose: np.ndarray) -> np.ndar
 @dataclass
 class _LineSamples:
     """A rolling-shutter camera's view samples at a pose (:attr:`calibbev.edge_align.View.relinearise`): each sample at
-    the instant of its image line, found where it lands at that pose (:func:`calibbev.engine.shutter.line_motions`).
+    the instant of its image line, found where it lands at that pose (:func:`calibbev.engine.shutter.line_instants`).
 
     In the LiDAR's frame (``frame == "lidar"``: the camera's motion known there and already in ``at_stamp``), the
     samples themselves move, ``L_i · p_i``; in the rig's, the line's motion acts after the camera's ``M`` and the

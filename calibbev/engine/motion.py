@@ -395,31 +395,31 @@ def _forget_registered_motion(frame: Frame) -> None:
                 del entries[k]
 
 
-def _velocity(frame: Frame, lid: str, reg: _Registration | None) -> tuple[np.ndarray, int, str] | None:
+def frame_velocity(frame: Frame, lid: str, reg: _Registration | None = None) -> tuple[np.ndarray, int, str] | None:
     """The rig's motion over some span of the frame, ``(base(t + d)_T_base(t), d, source)``, taken as its velocity
-    (constant over a frame): the odometry's motion over the sweep, else the odometry's motion to the camera farthest
-    from the sweep (at least ``_VELOCITY_MIN_NS`` away), else the registered step; None when none is known."""
+    (constant over a frame): the odometry's motion over the sweep, else the motion to the camera farthest from the
+    sweep (at least ``_VELOCITY_MIN_NS`` away; odometry, or a registration's constant-velocity share), else the
+    registered step (``reg``, run if needed), else a rolling shutter's readout motion; None when none is known."""
     meta = frame.meta or {}
     sweep = sweep_motion_of(meta, lid)
     if sweep is not None and sweep[2] != "registration":
         return sweep
-    if meta.get(MOTION_SOURCE_KEY) != "registration":
-        t_l = _lidar_stamp(frame, lid)
-        far = sorted(((abs(im.stamp_ns - t_l), c) for c, im in frame.images.items()), reverse=True)
-        for dt, c in far:
-            if dt < _VELOCITY_MIN_NS:
-                break
-            if (m := motion_of(meta, c, lid)) is not None:
-                return m, int(frame.images[c].stamp_ns) - t_l, str(meta.get(MOTION_SOURCE_KEY, "odometry"))
+    t_l = _lidar_stamp(frame, lid)
+    far = sorted(((abs(im.stamp_ns - t_l), c) for c, im in frame.images.items()), reverse=True)
+    for dt, c in far:
+        if dt < _VELOCITY_MIN_NS:
+            break
+        if (m := motion_of(meta, c, lid)) is not None:
+            return m, int(frame.images[c].stamp_ns) - t_l, str(meta.get(MOTION_SOURCE_KEY, "odometry"))
     if reg is not None and not isinstance(got := reg.get(), str):
         return got[0], got[1], "registration"
-    return None
+    return next((r for c in frame.images if (r := readout_motion_of(meta, c)) is not None), None)
 
 
 def _fill_readout(frame: Frame, lid: str, shutters: Mapping[str, RollingShutter], reg: _Registration | None,
                   used: Counter) -> None:
     """Put the rig's motion over each rolling-shutter camera's readout in ``meta["readout_motion"]`` where the
-    reader gave none (:func:`_velocity`), counting each camera's source as ``readout_<source>``."""
+    reader gave none (:func:`frame_velocity`), counting each camera's source as ``readout_<source>``."""
     for cam, shutter in shutters.items():
         if cam not in frame.images:
             continue
@@ -427,7 +427,7 @@ def _fill_readout(frame: Frame, lid: str, shutters: Mapping[str, RollingShutter]
         if given is not None:
             used[f"readout_{given[2]}"] += 1
             continue
-        vel = _velocity(frame, lid, reg)
+        vel = frame_velocity(frame, lid, reg)
         if vel is None:
             used["readout_none"] += 1
             continue
@@ -608,5 +608,6 @@ def describe(used: Counter) -> str | None:
 
 
 __all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion",
+           "frame_velocity",
            "link_sweeps", "own_registration", "register_sweeps", "registration_refused", "scaled_motion",
            "sweep_at_cameras", "timed_samples"]

@@ -22,7 +22,6 @@ import numpy as np
 
 from calibbev.data.preprocess import distort_points
 from calibbev.engine.motion import scaled_motion
-from calibbev.geometry import matrix_to_axis_angle
 from calibbev.rig import Intrinsics, RollingShutter
 
 #: fixed-point steps line -> instant -> pose -> line (the first from the image's stamp): each shrinks the instant's
@@ -44,26 +43,16 @@ def line_offsets_s(shutter: RollingShutter, intr: Intrinsics, c_T_l: np.ndarray,
     return shutter.line_offset_s(uv[:, 0], uv[:, 1], intr.width, intr.height)
 
 
-def line_motions(shutter: RollingShutter, intr: Intrinsics, c_T_x: np.ndarray, x_T_l: np.ndarray, xyz: np.ndarray,
-                 step: np.ndarray, d_ns: int, iterations: int | None = None, rotvec: np.ndarray | None = None
-                 ) -> np.ndarray:
-    """Per point ``xyz (N, 3)`` (LiDAR frame): ``X(t_c + δ_i)_T_X(t_c) (N, 4, 4)``, the motion to the instant of the
-    line it lands on when seen through ``c_T_x · X(t_c + δ_i)_T_X(t_c) · x_T_l`` (the frame ``X`` the readout's
-    motion ``step`` over ``d_ns`` is in: the rig's, ``c_T_x = cam_T_base`` and ``x_T_l`` the camera's motion and
-    the LiDAR's pose; or the LiDAR's own, ``c_T_x = cam_T_lidar``, ``x_T_l = I``), by :func:`line_instants`.
-    ``rotvec``: the step's rotation vector, when already known."""
-    w = np.asarray(matrix_to_axis_angle(np.asarray(step, np.float64)[:3, :3]) if rotvec is None else rotvec, np.float64)
-    offsets = line_instants(shutter, intr, c_T_x, x_T_l, xyz, step, d_ns, w, iterations)
-    return line_motion(step, d_ns, offsets, w)
-
-
 def line_instants(shutter: RollingShutter, intr: Intrinsics, c_T_x: np.ndarray, x_T_l: np.ndarray, xyz: np.ndarray,
                   step: np.ndarray, d_ns: int, rotvec: np.ndarray, iterations: int | None = None,
                   start: np.ndarray | None = None) -> np.ndarray:
-    """The instants ``δ (N,)`` (s from the image's stamp) of the lines the points ``xyz (N, 3)`` land on (see
-    :func:`line_motions`), by ``iterations`` fixed-point steps line -> instant -> pose -> line: from the image's
-    stamp (:data:`LINE_ITERATIONS` steps when None), or ``iterations`` more (1 when None) from the instants
-    ``start (N,)`` found at a nearby pose."""
+    """The instants ``δ (N,)`` (s from the image's stamp) of the lines the points ``xyz (N, 3)`` (LiDAR frame) land
+    on when seen through ``c_T_x · X(t_c + δ)_T_X(t_c) · x_T_l``: ``X`` is the frame the readout's motion ``step``
+    over ``d_ns`` is in (the rig's: ``c_T_x = cam_T_base``, ``x_T_l`` the camera's motion and the LiDAR's pose; or
+    the LiDAR's own: ``c_T_x = cam_T_lidar``, ``x_T_l = I``), ``rotvec`` the step's rotation vector. Found by
+    fixed-point steps line -> instant -> pose -> line: from the image's stamp (:data:`LINE_ITERATIONS` steps when
+    ``iterations`` is None), or ``iterations`` more (1 when None) from the instants ``start (N,)`` found at a nearby
+    pose. :func:`line_motion` turns them into each point's motion."""
     q = np.asarray(xyz, np.float64) @ np.asarray(x_T_l, np.float64)[:3, :3].T + np.asarray(x_T_l, np.float64)[:3, 3]
     if start is None:
         offsets = line_offsets_s(shutter, intr, c_T_x, q)
@@ -84,4 +73,4 @@ def line_motion(step: np.ndarray, d_ns: int, offsets_s: np.ndarray, rotvec: np.n
     return scaled_motion(step, np.asarray(offsets_s, np.float64) * 1e9 / float(d_ns), rotvec)
 
 
-__all__ = ["LINE_ITERATIONS", "line_instants", "line_motion", "line_motions", "line_offsets_s"]
+__all__ = ["LINE_ITERATIONS", "line_instants", "line_motion", "line_offsets_s"]
