@@ -468,12 +468,16 @@ def _timing_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: 
     pose = decision.pose
     ref = np.stack([prior, pose])
     tau = opts.evidence_tau_px
+    problems: dict[float, EdgeProblem | None] = {}  # one set of views per delay, scored at every pose
 
     def mean_cost(delay: float, at: np.ndarray) -> float:
-        views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
-        if not views:
+        if delay not in problems:
+            views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
+            problems[delay] = EdgeProblem(views) if views else None
+        problem = problems[delay]
+        if problem is None:
             return math.inf
-        c, n = EdgeProblem(views).view_costs(at, ref, tau)
+        c, n = problem.view_costs(at, ref, tau)
         return float(np.sum(c * n) / max(float(np.sum(n)), 1.0))
 
     moved = mean_cost(0.0, pose)
