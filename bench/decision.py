@@ -5,7 +5,7 @@
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
         [--image-format jpeg|h264] [--source mcap|folder]
         [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both] [--trigger azimuth|stamp]
-        [--camera-latency-ms 20]
+        [--camera-latency-ms 20] [--frame-rate-hz 0.5] [--camera-stamps checked|trusted]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -44,7 +44,11 @@ rig triggered with its LiDAR): the cameras then need no motion of their own, but
 
 ``--camera-latency-ms L`` (needs ``--motion``) stamps every image ``L`` ms after it was captured, as a driver that
 stamps a frame when it arrives does; the odometry stays true (its poses at the stamped instants are where the rig
-was then). The engine is not told: this measures what an unknown camera delay does.
+was then). The engine is not told: this measures what an unknown camera delay does. ``--frame-rate-hz F`` spaces
+the frames ``1 / F`` s apart (``SimConfig.frame_rate_hz``, default 10): at 0.5 Hz, 8 frames span 16 s of a drive
+whose speed swings by up to a quarter of its mean, so frames differ in speed (what tells a camera delay from a
+translation along the drive). ``--camera-stamps trusted`` calibrates with ``CalibrationOptions(camera_stamps=
+"trusted")``: no camera-delay profile and no timing check (what the engine did before them).
 
 ``--hood unmasked`` renders the ego vehicle's hood and boot into every camera that sees them (``SimConfig.hood``);
 ``--hood masked`` also gives the rig (the truth and every prior) each camera's ``image_mask`` of them, as a fleet
@@ -114,6 +118,10 @@ def main() -> None:
                     help="with --motion: cameras fire as the beam passes them, or all at the sweep's stamp")
     ap.add_argument("--camera-latency-ms", type=float, default=0.0,
                     help="with --motion: every image is stamped this long after its capture (an unknown delay)")
+    ap.add_argument("--frame-rate-hz", type=float, default=10.0,
+                    help="with --motion: frames per second of the drive (0.5: 8 frames over 16 s of changing speed)")
+    ap.add_argument("--camera-stamps", choices=("checked", "trusted"), default="checked",
+                    help="CalibrationOptions.camera_stamps: test the stamps against the log (default), or trust them")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
     args = ap.parse_args()
@@ -150,7 +158,8 @@ def main() -> None:
     offsets = {s.id: round(args.lidar_offset_ms * 1e6) for s in truth.lidars[1:]} if args.lidar_offset_ms else {}
     model = load_model()
     opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4,
-                              ego_motion="off" if args.motion == "uncompensated" else "auto", lidar_ids=[lid])
+                              ego_motion="off" if args.motion == "uncompensated" else "auto", lidar_ids=[lid],
+                              camera_stamps=args.camera_stamps)
     levels = [float(x) for x in args.perturb.split(",")]
     deskews = {"on": [True], "off": [False], "both": [True, False]}[args.deskew]
     if len(deskews) > 1 and len(shutter_models) > 1:
@@ -160,7 +169,8 @@ def main() -> None:
     for i in range(args.logs):
         seed = args.seed + i
         t0 = time.perf_counter()
-        cfg = SimConfig(camera_trigger=args.trigger, rolling_sweep=args.rolling, lidar_offset_ns=offsets, hood=hood) \
+        cfg = SimConfig(camera_trigger=args.trigger, rolling_sweep=args.rolling, lidar_offset_ns=offsets, hood=hood,
+                        frame_rate_hz=args.frame_rate_hz) \
             if args.motion != "none" else SimConfig(hood=hood)
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
         if args.camera_latency_ms:
@@ -189,6 +199,8 @@ def main() -> None:
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "trigger": args.trigger if args.motion != "none" else None,
                    "camera_latency_ms": args.camera_latency_ms,
+                   "frame_rate_hz": args.frame_rate_hz if args.motion != "none" else None,
+                   "camera_stamps": args.camera_stamps,
                    "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
                    "shutter_modelled": modelled if args.shutter_ms else None,
                    "image_format": args.image_format if args.motion != "none" else None,
@@ -201,7 +213,8 @@ def main() -> None:
                    "gain": (res.evidence.prior_cost - res.evidence.result_cost) / res.evidence.prior_cost
                    if res.evidence else None,
                    "reason": res.verdict_reason, "seconds": time.perf_counter() - t0, "sim_seconds": t_sim,
-                   "suspects": [c.camera_id for c in res.cameras if c.status == "suspect"]}
+                   "suspects": [c.camera_id for c in res.cameras if c.status == "suspect"],
+                   **timing_fields(res)}
             runs.append(run)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
                               if k != "reason"}), file=sys.stderr, flush=True)
@@ -210,6 +223,15 @@ def main() -> None:
                 else None))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
+
+
+def timing_fields(res) -> dict:
+    """The camera-delay profile of a result (``edge_alignment.timing``), flat: basis, delay and plausible range (ms)."""
+    t = res.edge_alignment.timing if res.edge_alignment is not None else None
+    if t is None:
+        return {"timing_basis": None, "timing_delay_ms": None, "timing_plausible_ms": None}
+    return {"timing_basis": t.basis, "timing_delay_ms": round(1e3 * t.delay_s, 1),
+            "timing_plausible_ms": [round(1e3 * x) for x in t.plausible_s]}
 
 
 def wrong(r: dict) -> bool:

@@ -127,6 +127,26 @@ class Evidence(_Model):
     cameras: list[CameraEvidence] = Field(default_factory=list)
 
 
+class CameraTiming(_Model):
+    """What the log says about the cameras' delay against their stamps (calibbev.engine.timing): the pose refitted
+    with every camera taken as captured ``δ`` after its stamp, over a grid of delays, on a moving rig."""
+
+    delay_s: float = Field(description="the camera delay the result was solved with: images taken as captured this "
+                                       "long after their stamps (negative: before)")
+    basis: Literal["stamps", "estimated", "least_move"] = Field(
+        description="stamps: solved at the stamps (the log rules them in, or the delay does not matter); estimated: "
+                    "the log rules out the stamps and delay_s is its estimate; least_move: the log cannot tell a "
+                    "delay from a translation along the drive, and delay_s is the plausible delay at which that "
+                    "translation stays at the prior's value")
+    plausible_s: list[float] = Field(description="[lowest, highest] delay of the grid the log does not rule out (s)")
+    best_s: float = Field(description="the delay of the lowest edge cost on the profile's grid (s)")
+    speeds_mps: list[float] | None = Field(None, description="[lowest, highest] speed of the frames")
+    reach: RotTrans = Field(description="how far the fitted pose moves over the plausible delays from its fit at zero "
+                                        "delay: what the timing leaves undetermined")
+    drive_axis: str | None = Field(None, description="the LiDAR axis along the drive (translation along it is what a "
+                                                     "delay mimics); None when the drive is oblique to every axis")
+
+
 class EdgeAlignment(_Model):
     """The edge-alignment stage (docs/RESULTS.md): LiDAR edges against image edges, started from the network."""
 
@@ -145,6 +165,8 @@ class EdgeAlignment(_Model):
                                                          "where they carry alignment information (texture_gain)")
     texture_gain: float | None = Field(None, description="how much turning the depth-edge solution by 0.5° raises "
                                                          "the texture samples' mean cost (chance: 1; used from 1.05)")
+    timing: CameraTiming | None = Field(None, description="the camera-delay profile of a move on a moving rig (None: "
+                                                          "not profiled: no move, or no frame velocity)")
 
 
 class CameraDiagnostics(_Model):

@@ -34,6 +34,10 @@ def _configure(p: argparse.ArgumentParser) -> None:
                         "rig's base frame, else the tf tree's root)")
     p.add_argument("--point-fields", type=int, choices=(4, 5), default=4,
                    help="float32 values per point in .bin clouds (--frames; 4 KITTI, 5 nuScenes)")
+    p.add_argument("--camera-stamps", choices=("checked", "trusted"), default="checked",
+                   help="checked: on a moving rig, test the camera stamps against the log (a translation along the "
+                        "drive that a camera delay explains as well keeps the prior's value); trusted: the cameras "
+                        "are hardware-triggered or stamped at exposure by a synchronised clock")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -72,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     source = open_source(spec, rig)  # errors in the source (a missing file, bad names) before the model loads
     extra = {"refine_iterations": args.refine_iterations} if args.refine_iterations is not None else {}
     opts = CalibrationOptions(max_frames=args.max_frames, refine=not args.no_refine,
-                              lidar_ids=[args.lidar] if args.lidar else None, **extra)
+                              lidar_ids=[args.lidar] if args.lidar else None, camera_stamps=args.camera_stamps,
+                              **extra)
     model = load_model(args.checkpoint, InferenceSettings(device=args.device, precision=args.precision,
                                                           batch_size=args.batch_size))
     console = Console(stderr=True)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -67,10 +67,19 @@ from calibbev.engine.motion import (
 )
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.shutter import line_instants, line_motion
+from calibbev.engine.timing import (
+    DELAY_RESOLUTION_S,
+    DelayProfile,
+    delay_profile,
+    drive_direction,
+    least_move_delay,
+    refine_delay,
+)
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
 from calibbev.results import (
     CameraEvidence,
+    CameraTiming,
     CandidateScore,
     EdgeAlignment,
     Evidence,
@@ -370,10 +379,7 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
                     continue
                 samples = ef.samples.subset(keep)
                 c_T_base = se3_inverse(rig.base_T(cid))
-                M = ef.motion.get(cid)  # points from the sweep's instant to the camera's (ego-motion)
-                if delay_s and ef.velocity is not None:  # base(t_c + δ)_T_base(t_c) · M (or the LiDAR frame's)
-                    D = scaled_motion(ef.velocity[0], delay_s * 1e9 / ef.velocity[1])
-                    M = D if M is None else D @ M
+                M = _delayed_motion(ef, ef.motion.get(cid), delay_s)  # the sweep's instant to the camera's
                 if ef.motion_frame == "lidar":  # in the LiDAR's frame, before its pose: the samples themselves move
                     xyz = samples.xyz if M is None else samples.xyz @ M[:3, :3].T + M[:3, 3]
                     samples = LidarEdges(xyz, samples.kind, samples.method, samples.rings, samples.origin)
@@ -406,6 +412,24 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
     return out, frame_of
 
 
+def _delayed_motion(ef: EdgeFrame, M: np.ndarray | None, delay_s: float) -> np.ndarray | None:
+    """A camera's motion ``M`` (points from the sweep's instant to the camera's; None: none) with the camera taken as
+    captured ``delay_s`` after its stamp: ``base(t_c + δ)_T_base(t_c) · M`` (or the LiDAR frame's), from the frame's
+    velocity (unchanged without one)."""
+    if not delay_s or ef.velocity is None:
+        return M
+    D = scaled_motion(ef.velocity[0], delay_s * 1e9 / ef.velocity[1])
+    return D if M is None else D @ M
+
+
+def _delayed(frames: list[EdgeFrame], delay_s: float) -> list[EdgeFrame]:
+    """The frames with every camera taken as captured ``delay_s`` after its stamp (those with a velocity; the
+    visibility cache is shared: it does not depend on the motion)."""
+    return [dataclasses.replace(ef, motion={cid: M for cid in ef.maps
+                                            if (M := _delayed_motion(ef, ef.motion.get(cid), delay_s)) is not None})
+            if ef.velocity is not None else ef for ef in frames]
+
+
 def _n(k: int, noun: str) -> str:
     return f"{k} {noun}" + ("" if k == 1 else "s")
 
@@ -421,14 +445,16 @@ def _far(a: np.ndarray, b: np.ndarray, deg: float, m: float) -> bool:
 
 
 def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: np.ndarray,
-               opts: CalibrationOptions) -> EdgeOutcome:
+               opts: CalibrationOptions, timing: CameraTiming | None = None) -> EdgeOutcome:
     """Candidates, their held-out evidence and the verdict (see the module docstring). When cameras turn out
     suspect against the first decision's pose, the decision is made again without them (at least two cameras
-    must remain)."""
+    must remain). A move on a moving rig is then profiled over camera delays (:func:`_timing`); when the log rules
+    the stamps out, everything is done again with the cameras delayed by the log's estimate (``timing``: the frames
+    are already delayed, and not profiled again)."""
     cams = [c.id for c in rig.cameras]
     first = _decide(rig, frames, cams, pose_net, prior, opts)
     if isinstance(first, EdgeOutcome):
-        return first
+        return _with_timing(first, timing)
     calls = _camera_calls(rig, frames, first.pose, opts)
     suspects = [cid for cid, k in calls.items() if k.status == "suspect"]
     if len(suspects) > len(calls) / 2:  # most cameras disagree: the fused estimate is in doubt, not the cameras
@@ -442,20 +468,122 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
                 "estimate is in doubt")
         first = first.demoted(first.reason + f"; moreover {note}" if first.verdict == "inconclusive" else
                               f"inconclusive: {note}; the prior is kept", prior)
-        return first.outcome(frames, pose_net, calls, [])
+        return _with_timing(first.outcome(frames, pose_net, calls, []), timing)
     good = [c for c in cams if c not in suspects]
     decision, excluded = first, []
     if suspects and len(good) >= 2:
         second = _decide(rig, frames, good, pose_net, prior, opts)
         if not isinstance(second, EdgeOutcome):
             decision, excluded = second, suspects
-    if decision.verdict == "calibrated":
-        decision = _timing_check(rig, frames, good if excluded else cams, decision, prior, opts)
-    return decision.outcome(frames, pose_net, calls, excluded)
+    if decision.verdict != "confirmed" and timing is None and opts.camera_stamps == "checked":
+        decision, found = _timing(rig, frames, good if excluded else cams, decision, prior, opts)
+        if found is not None:  # everything again with the cameras delayed (the log's estimate, or the least move)
+            return edge_stage(rig, _delayed(frames, found.delay_s), pose_net, prior, opts, timing=found)
+    return _with_timing(decision.outcome(frames, pose_net, calls, excluded), timing)
+
+
+def _with_timing(outcome: EdgeOutcome, timing: CameraTiming | None) -> EdgeOutcome:
+    """``outcome`` of frames delayed by ``timing.delay_s``, saying why; with the "least_move" delay the translation
+    along the drive is what the prior says (``kept_from_prior``, ``weak_directions``)."""
+    if timing is None:
+        return outcome
+    lo, hi = (f"{1e3 * x:+.0f}" for x in timing.plausible_s)
+    with_delay = f"with every camera taken as captured {1e3 * timing.delay_s:+.0f} ms from its stamp"
+    if timing.basis == "estimated":
+        note = f"{with_delay}: the log rules out images captured at their stamps (plausible delays {lo} to {hi} ms)"
+    else:
+        along = f"translation along {timing.drive_axis}" if timing.drive_axis else "translation along the drive"
+        zero = "" if timing.plausible_s[0] <= 0.0 <= timing.plausible_s[1] else ", none of them 0 ms"
+        note = (f"{with_delay}: this log cannot tell a camera delay from a {along} (the LiDAR's axes; plausible "
+                f"delays {lo} to {hi} ms{zero}, over which the fit moves {timing.reach.trans_m:.3f} m), so the delay "
+                f"at which the {along} stays at the prior's value is used; check the camera stamps or calibrate on a "
+                "drive that changes speed")
+        if outcome.uncertainty is not None:
+            u = outcome.uncertainty
+            outcome.uncertainty = u.model_copy(update={
+                "kept_from_prior": [a for a in AXIS_NAMES if a in u.kept_from_prior or a == along],
+                "weak_directions": [*u.weak_directions, f"{along} (camera timing)"]})
+    outcome.reason = f"{outcome.reason} ({note})"
+    if outcome.report is not None:
+        outcome.report = outcome.report.model_copy(update={"timing": timing, "reason": outcome.reason})
+    return outcome
+
+
+def _camera_timing(profile: DelayProfile, basis: Literal["stamps", "estimated", "least_move"], delay_s: float,
+                   axis: str | None = None) -> CameraTiming:
+    r, t = profile.reach()
+    speeds = profile.speeds_mps
+    return CameraTiming(delay_s=delay_s, basis=basis, plausible_s=[min(profile.plausible), max(profile.plausible)],
+                        best_s=profile.best, speeds_mps=[min(speeds), max(speeds)] if speeds else None,
+                        reach=RotTrans(rot_deg=r, trans_m=t), drive_axis=axis)
+
+
+def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decision, prior: np.ndarray,
+            opts: CalibrationOptions) -> tuple[_Decision, CameraTiming | None]:
+    """What camera stamps that are off would do to a ``calibrated`` or ``inconclusive`` decision on a moving rig
+    (its frames carry a velocity), by the camera-delay profile (calibbev.engine.timing). Returns the decision and,
+    when the caller must decide again with every camera delayed, the delay to use (an inconclusive decision: only
+    the first case):
+
+    - the log rules out images captured at their stamps and pins the delay down (the fitted pose moves over the
+      plausible delays by no more than the result's limits): its estimate (``basis`` "estimated");
+    - the stamps are plausible and the fitted pose moves over the plausible delays by no more than the result's
+      limits: the timing does not matter, the decision stands (``basis`` "stamps");
+    - otherwise the log cannot tell a camera delay from a translation along the drive. When the prior at some delay
+      explains the move as well, the move is put down to timing (:func:`_timing_check`, inconclusive); else the
+      plausible delay at which the fitted translation along the drive stays at the prior's value (``basis``
+      "least_move"): the move keeps what the timing cannot explain (its rotation, the translation across the drive)
+      and nothing of what it can.
+    Frames without a velocity leave the decision as it is; a profile that cannot be built leaves it to
+    :func:`_timing_check`."""
+    moving = [(ef, ef.velocity) for ef in frames if ef.velocity is not None]
+    if not moving:
+        return decision, None
+    problem_at = _problems_at(rig, frames, cams, prior)  # (shared with the check)
+    _, frame_of = _views(rig, frames, cams, prior, kinds=(0,))
+    speeds = [float(np.linalg.norm(v[0][:3, 3])) / abs(v[1] * 1e-9) for _, v in moving]
+    profile = delay_profile(problem_at, decision.pose, np.stack([prior, decision.pose]), np.asarray(frame_of),
+                            opts.evidence_tau_px, opts.evidence_alpha, speeds)
+    if profile is None:
+        return _timing_check(rig, frames, cams, decision, prior, opts, problem_at), None
+
+    def within(reach: tuple[float, float]) -> bool:
+        return reach[0] <= opts.max_bound_deg and reach[1] <= opts.max_bound_m
+
+    if profile.stamps_off and abs(profile.best) >= DELAY_RESOLUTION_S and within(profile.reach(profile.best)):
+        return decision, _camera_timing(profile, "estimated", refine_delay(profile))
+    if decision.verdict != "calibrated":  # nothing moved: only stamps the log rules out change anything
+        return decision.timed(_camera_timing(profile, "stamps", 0.0)), None
+    if not profile.stamps_off and within(profile.reach()):
+        return decision.timed(_camera_timing(profile, "stamps", 0.0)), None
+    checked = _timing_check(rig, frames, cams, decision, prior, opts, problem_at, rotation_too=False)
+    if checked is not decision:
+        head, _, tail = checked.reason.rpartition("; the prior is kept")
+        checked.reason = f"{head} ({profile.summary()}); the prior is kept{tail}" if head else checked.reason
+        return checked.timed(_camera_timing(profile, "stamps", 0.0)), None
+    u, axis = drive_direction([v[0][:3, 3] for _, v in moving], prior, moving[0][0].motion_frame)
+    delay = least_move_delay(profile, prior, u)
+    return decision, _camera_timing(profile, "least_move", delay, None if axis is None else "xyz"[axis])
+
+
+def _problems_at(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np.ndarray
+                 ) -> Callable[[float], EdgeProblem | None]:
+    """The depth-edge views of ``cams`` at ``prior`` with every camera delayed by δ, as an edge problem per δ (built
+    once each; None: no views)."""
+    problems: dict[float, EdgeProblem | None] = {}
+
+    def problem_at(delay: float) -> EdgeProblem | None:
+        if delay not in problems:
+            views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
+            problems[delay] = EdgeProblem(views) if views else None
+        return problems[delay]
+
+    return problem_at
 
 
 def _timing_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decision, prior: np.ndarray,
-                  opts: CalibrationOptions) -> _Decision:
+                  opts: CalibrationOptions, problem_at: Callable[[float], EdgeProblem | None] | None = None,
+                  rotation_too: bool = True) -> _Decision:
     """A move that wrong camera stamps explain as well is not evidence of a new extrinsic: on a moving rig, every
     camera taken as captured ``δ`` later (``_TIMING_DELAYS_S``) sees the scene from ``v·δ`` farther along, which an
     extrinsic moved along the drive mimics (exactly, at constant velocity). The mean edge cost of the moved pose at
@@ -468,13 +596,10 @@ def _timing_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: 
     pose = decision.pose
     ref = np.stack([prior, pose])
     tau = opts.evidence_tau_px
-    problems: dict[float, EdgeProblem | None] = {}  # one set of views per delay, scored at every pose
+    problem_at = problem_at or _problems_at(rig, frames, cams, prior)
 
     def mean_cost(delay: float, at: np.ndarray) -> float:
-        if delay not in problems:
-            views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
-            problems[delay] = EdgeProblem(views) if views else None
-        problem = problems[delay]
+        problem = problem_at(delay)
         if problem is None:
             return math.inf
         c, n = problem.view_costs(at, ref, tau)
@@ -483,7 +608,7 @@ def _timing_check(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: 
     moved = mean_cost(0.0, pose)
     turned = pose.copy()
     turned[:3, 3] = prior[:3, 3]  # the move's rotation alone: is its translation what a delay would explain?
-    for what, start in (("the move", prior), ("the move's translation", turned)):
+    for what, start in (("the move", prior), ("the move's translation", turned))[:2 if rotation_too else 1]:
         at_start = mean_cost(0.0, start)
         gain = at_start - moved
         if not gain > 0 or _dist(start, pose)[1] < opts.same_pose_m:
@@ -540,10 +665,14 @@ class _Decision:
     cost_start: float  # robust cost at the network's estimate
     prior: Candidate  # the prior as a candidate (its held-out costs)
     texture: tuple[bool, float | None] = (True, None)  # texture samples used, and the check's factor
+    timing: CameraTiming | None = None  # the camera-delay profile of the move (_timing)
 
     @property
     def pose(self) -> np.ndarray:
         return self.chosen.pose
+
+    def timed(self, timing: CameraTiming) -> _Decision:
+        return dataclasses.replace(self, timing=timing)
 
     def demoted(self, reason: str, prior: np.ndarray) -> _Decision:
         """The same evidence with the prior kept and the verdict inconclusive; the bound reaches the pose that was
@@ -554,7 +683,7 @@ class _Decision:
                                    "bound_trans_m": max(u.bound_trans_m or 0.0, t)})
         ev = self.evidence.model_copy(update={"result_cost": self.evidence.prior_cost, "p_value": None})
         return _Decision("inconclusive", reason, self.prior, unc, ev, self.best, self.cost_start, self.prior,
-                         self.texture)
+                         self.texture, self.timing)
 
     def outcome(self, frames: list[EdgeFrame], pose_net: np.ndarray, calls: dict[str, CameraCall],
                 excluded: list[str]) -> EdgeOutcome:
@@ -565,7 +694,7 @@ class _Decision:
             start="prior" if "prior" in start else "network", network_rig_T_lidar=pose_net.tolist(),
             change_from_network=RotTrans(rot_deg=d[0], trans_m=d[1]), frames=len(frames), samples=sol.samples,
             inliers=sol.inliers, cost_start=self.cost_start, cost=float(sol.cost), excluded_cameras=excluded,
-            texture_edges=self.texture[0], texture_gain=self.texture[1])
+            texture_edges=self.texture[0], texture_gain=self.texture[1], timing=self.timing)
         reason = self.reason + (f" (without the suspect camera(s) {', '.join(excluded)})" if excluded else "")
         return EdgeOutcome(self.verdict, reason, self.pose, self.uncertainty, self.evidence, report, calls)
 

@@ -85,6 +85,16 @@ class CalibrationOptions(ConfigModel):
     # when the best candidate is not pinned down in some directions, try moving only the others (those keep the
     # prior's values; the result's uncertainty lists them in kept_from_prior); off: such a log stays inconclusive
     partial_update: bool = True
+    # the cameras' stamps on a moving rig (calibbev.engine.timing, docs/RESULTS.md "Camera stamps that are late"):
+    # "checked": a move is profiled over camera delays, a delay the log rules the stamps out for is estimated, and a
+    # translation along the drive the log cannot tell from a delay keeps the prior's value; "trusted": the stamps are
+    # taken as the capture instants (cameras hardware-triggered or stamped by a synchronised clock at exposure), no
+    # profile, no timing check, the whole move made
+    camera_stamps: Literal["checked", "trusted"] = Field(
+        "checked", description="checked: on a moving rig, the camera stamps are tested against the log, and a "
+                               "translation along the drive that a camera delay explains as well keeps the prior's "
+                               "value; trusted: the cameras are hardware-triggered or stamped at exposure by a "
+                               "synchronised clock, and the whole move is made")
     same_pose_deg: float = Field(0.05, ge=0)  # a candidate this close to the prior is the prior
     same_pose_m: float = Field(0.005, ge=0)
     camera_alpha: float = Field(0.05, gt=0, lt=1)  # a camera is suspect at or below this p-value (and far)

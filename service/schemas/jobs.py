@@ -31,7 +31,7 @@ def _derived(model: type[BaseModel], *names: str) -> dict[str, Any]:
 
 
 #: The engine options a request may set; every other CalibrationOptions field keeps the engine's default.
-ENGINE_FIELDS = ("lidar_ids", "max_frames", "refine")
+ENGINE_FIELDS = ("lidar_ids", "max_frames", "refine", "camera_stamps")
 
 
 class _NullMeansDefault(StrictModel):

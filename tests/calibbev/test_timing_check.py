@@ -1,6 +1,8 @@
-"""The timing check: on a moving rig, camera stamps that are off by a delay shift every view along the drive, which a
-LiDAR moved along the drive mimics. A move that such a delay explains as well, with the prior kept, is demoted; a
-real extrinsic error that no delay explains is not."""
+"""The timing check and the camera-delay profile: on a moving rig, camera stamps that are off by a delay shift every
+view along the drive, which a LiDAR moved along the drive mimics. A move that such a delay explains as well, with the
+prior kept, is demoted; a real extrinsic error that no delay explains is not; on a drive of constant speed the
+translation along the drive keeps the prior's value rather than take up the delay; on a drive that changes speed the
+stamps are checked by the log itself."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import pytest
 from calibbev.data.mcap_frames import iter_frames
 from calibbev.data.mcap_log import open_log
 from calibbev.data.mcap_write import write_log
-from calibbev.engine.edges import _decide, _timing_check, _views, edge_frames
+from calibbev.engine.edges import _decide, _timing_check, _views, edge_frames, edge_stage
 from calibbev.engine.motion import fill_motion
 from calibbev.engine.options import CalibrationOptions
 from calibbev.geometry import axis_angle_to_matrix
@@ -27,10 +29,10 @@ from decision import delay_images  # (the benchmark's own way of stamping images
 LID = "lidar_top"
 
 
-def _drive(tmp_path: Path, delay_ms: float) -> tuple[Rig, list]:
+def _drive(tmp_path: Path, delay_ms: float, frames: int = 8, rate_hz: float = 10.0) -> tuple[Rig, list]:
     rig = Rig.load("rigs/synthetic_surround6.json")
-    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(12.0, 12.0))
-    frames = list(simulate(rig, 8, 3501, cfg))
+    cfg = SimConfig(camera_trigger="azimuth", speed_mps=(12.0, 12.0), frame_rate_hz=rate_hz)
+    frames = list(simulate(rig, frames, 3501, cfg))
     if delay_ms:
         delay_images(frames, round(delay_ms * 1e6), 3501, cfg)
     path = write_log(tmp_path / "drive.mcap", rig, frames, odometry_frame="odom")
@@ -73,3 +75,104 @@ def test_a_rotated_lidar_on_a_moving_rig_stays_calibrated(tmp_path):
     assert first.verdict == "calibrated"
     checked = _timing_check(rig, efs, cams, first, prior, opts)
     assert checked is first  # no delay explains a turned LiDAR
+
+
+def _errors(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    rel = np.linalg.inv(truth) @ T
+    cos = np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos))), float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
+
+
+def _drifted(truth: np.ndarray) -> np.ndarray:
+    prior = truth.copy()
+    prior[:3, :3] = axis_angle_to_matrix(np.radians([1.2, -1.0, 1.0])) @ prior[:3, :3]
+    prior[:3, 3] += [0.05, -0.06, 0.04]
+    return prior
+
+
+@pytest.mark.slow
+def test_late_stamps_on_a_drifted_rig_keep_the_translation_along_the_drive(tmp_path):
+    # constant speed, 20 ms late stamps, a prior off in rotation and translation: before the delay profile the
+    # engine fixed the rotation and put the delay (0.24 m at 12 m/s) into the translation along the drive
+    rig, efs = _drive(tmp_path, 20.0)
+    truth = rig.base_T(LID)
+    prior = _drifted(truth)
+    out = edge_stage(rig, efs, prior, prior, CalibrationOptions())
+    r0, t0 = _errors(prior, truth)
+    r, t = _errors(out.pose, truth)
+    assert out.verdict == "calibrated"
+    assert r < 0.1 < r0  # the rotation, which no delay explains, is fixed
+    assert t < t0  # the translation is no worse than the prior's (it was 0.2 m with the delay in it)
+    timing = out.report.timing
+    assert timing is not None and timing.basis == "least_move"
+    assert timing.plausible_s[0] <= -0.02 <= timing.plausible_s[1]  # the true delay is among the plausible ones
+    # the drive is the LiDAR's axis the rig moves along, kept at the prior's value
+    base_T_lidar = truth
+    drive = base_T_lidar[:3, :3].T @ np.array([1.0, 0.0, 0.0])
+    assert timing.drive_axis == "xyz"[int(np.argmax(np.abs(drive)))]
+    along = f"translation along {timing.drive_axis}"
+    assert along in out.uncertainty.kept_from_prior
+    rel = np.linalg.inv(prior) @ out.pose
+    assert abs(rel["xyz".index(timing.drive_axis), 3]) < 0.02  # kept (to the interpolation between grid delays)
+    assert "cannot tell a camera delay" in out.reason
+
+
+def _two_speeds(tmp_path: Path, delay_ms: float) -> tuple[Rig, list]:
+    """Edge frames of two drives of 8 frames each, at 5 and at 15 m/s: a log whose speed changes, where a camera
+    delay moves the views of the fast frames three times as far as the slow ones' (a translation moves all alike)."""
+    rig = Rig.load("rigs/synthetic_surround6.json")
+    efs = []
+    for k, v in enumerate((5.0, 15.0)):
+        cfg = SimConfig(camera_trigger="azimuth", speed_mps=(v, v))
+        frames = list(simulate(rig, 8, 3600 + k, cfg))
+        if delay_ms:
+            delay_images(frames, round(delay_ms * 1e6), 3600 + k, cfg)
+        got = list(iter_frames(open_log(write_log(tmp_path / f"drive{k}.mcap", rig, frames, odometry_frame="odom")),
+                               rig))
+        fill_motion(got, LID, rig.base_T(LID))
+        efs += edge_frames(rig, got, LID)
+    return rig, efs
+
+
+@pytest.fixture(scope="module")
+def late_two_speeds(tmp_path_factory):
+    return _two_speeds(tmp_path_factory.mktemp("late"), 20.0)
+
+
+@pytest.mark.slow
+def test_late_stamps_on_a_drive_that_changes_speed_are_estimated(late_two_speeds):
+    rig, efs = late_two_speeds
+    truth = rig.base_T(LID)
+    # the true rig: without the profile its first decision is inconclusive (no pose fits both speeds' frames)
+    out = edge_stage(rig, efs, truth, truth, CalibrationOptions())
+    timing = out.report.timing
+    assert timing is not None and timing.basis == "estimated"
+    assert timing.delay_s == pytest.approx(-0.02, abs=0.003)
+    assert out.verdict == "confirmed" and np.array_equal(out.pose, truth)
+    assert "-20 ms from its stamp" in out.reason and "rules out images captured at their stamps" in out.reason
+    # a drifted prior on the same log: calibrated with the delay, to the truth
+    prior = _drifted(truth)
+    out = edge_stage(rig, efs, prior, prior, CalibrationOptions())
+    r, t = _errors(out.pose, truth)
+    assert out.verdict == "calibrated" and r < 0.05 and t < 0.02
+    assert out.report.timing.basis == "estimated"
+    assert out.report.timing.delay_s == pytest.approx(-0.02, abs=0.003)
+    # the same with the stamps trusted: the delay goes into the translation
+    trusted = edge_stage(rig, efs, prior, prior, CalibrationOptions(camera_stamps="trusted"))
+    assert trusted.report.timing is None
+    assert trusted.verdict != "calibrated" or _errors(trusted.pose, truth)[1] > 2 * t
+
+
+@pytest.mark.slow
+def test_right_stamps_on_a_drive_that_changes_speed_are_ruled_in(tmp_path):
+    rig, efs = _two_speeds(tmp_path, 0.0)
+    truth = rig.base_T(LID)
+    prior = _drifted(truth)
+    out = edge_stage(rig, efs, prior, prior, CalibrationOptions())
+    r, t = _errors(out.pose, truth)
+    assert out.verdict == "calibrated" and r < 0.05 and t < 0.01  # the whole move, the translation along the drive too
+    timing = out.report.timing
+    assert timing is not None and timing.basis == "stamps" and timing.delay_s == 0.0
+    assert timing.plausible_s[0] <= 0.0 <= timing.plausible_s[1]
+    assert timing.plausible_s[1] - timing.plausible_s[0] <= 0.02  # the log rules the other delays out
+    assert timing.reach.trans_m <= CalibrationOptions().max_bound_m

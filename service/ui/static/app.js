@@ -655,6 +655,7 @@ function edgeDetails(ea) {
     ea.excluded_cameras && ea.excluded_cameras.length ? ["Left out", ea.excluded_cameras.join(", ")] : null,
     ea.texture_edges !== null && ea.texture_edges !== undefined ?
       ["Texture edges", `${ea.texture_edges ? "used" : "not used"} (gain ${fmt(ea.texture_gain, 3)})`] : null,
+    ea.timing ? ["Camera timing", cameraTiming(ea.timing)] : null,
   ]));
 }
 
@@ -1093,3 +1094,15 @@ function route() {
 }
 
 document.addEventListener("DOMContentLoaded", route);
+
+// The camera-delay profile of a move (EdgeAlignment.timing): which delay the result was solved with, and why.
+function cameraTiming(t) {
+  const ms = (x) => `${x >= 0 ? "+" : ""}${(1000 * x).toFixed(0)} ms`;
+  const basis = {
+    stamps: "solved at the stamps",
+    estimated: `stamps off: solved with the estimated delay ${ms(t.delay_s)}`,
+    least_move: `delay not told from a translation along ${t.drive_axis || "the drive"}: solved at ${ms(t.delay_s)}, ` +
+      "which keeps it at the prior's value",
+  }[t.basis] || t.basis;
+  return `${basis}; plausible ${ms(t.plausible_s[0])} to ${ms(t.plausible_s[1])}`;
+}
