@@ -138,6 +138,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", help="the network to measure (default: the shipped calibbev/weights one)")
     ap.add_argument("--network", action="store_true",
                     help="the network's aggregate alone (edge alignment off): how often it lands in the basin")
+    ap.add_argument("--camera-stamps", choices=("checked", "trusted"), default="checked",
+                    help="CalibrationOptions.camera_stamps (trusted: no camera-delay profile or timing check)")
     ap.add_argument("--image-format", choices=("jpeg", "h264", "h265", "vp9"), default="jpeg",
                     help="how the MCAP logs store the images (sets with times)")
     args = ap.parse_args()
@@ -148,7 +150,8 @@ def main() -> None:
     from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
 
     model = load_model(args.checkpoint)
-    opts = CalibrationOptions(overlays=False, **({"edge_align": False, "per_camera": False} if args.network else {}))
+    opts = CalibrationOptions(overlays=False, camera_stamps=args.camera_stamps,
+                              **({"edge_align": False, "per_camera": False} if args.network else {}))
     levels = [0.0] + [float(x) for x in args.perturb.split(",")]
     runs = []
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -172,7 +175,8 @@ def main() -> None:
                                "bound_trans_m": u.bound_trans_m, "frames": res.frames_total,
                                "seconds": time.perf_counter() - t0, "reason": lr.verdict_reason,
                                "cameras": {c.camera_id: c.status for c in lr.cameras},
-                               "motion": [w for w in lr.warnings if w.startswith("ego-motion")]}
+                               "motion": [w for w in lr.warnings if w.startswith("ego-motion")],
+                               "camera_stamps": args.camera_stamps, **timing_fields(lr)}
                         if lr.network_rig_T_lidar is not None:
                             en = err(np.array(lr.network_rig_T_lidar), gt)
                             run.update(network_rot_deg=en[0], network_trans_m=en[1],
@@ -184,6 +188,15 @@ def main() -> None:
     print(network_table(runs) if args.network else table(runs))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
+
+
+def timing_fields(lr) -> dict:
+    """The camera-delay profile of a LiDAR's result (``edge_alignment.timing``): basis, delay, plausible range (ms)."""
+    t = lr.edge_alignment.timing if lr.edge_alignment is not None else None
+    if t is None:
+        return {"timing_basis": None, "timing_delay_ms": None, "timing_plausible_ms": None}
+    return {"timing_basis": t.basis, "timing_delay_ms": round(1e3 * t.delay_s, 1),
+            "timing_plausible_ms": [round(1e3 * x) for x in t.plausible_s]}
 
 
 def _groups(runs: list[dict]):

@@ -141,7 +141,8 @@ class CameraTiming(_Model):
     plausible_s: list[float] = Field(description="[lowest, highest] delay of the grid the log does not rule out (s)")
     best_s: float = Field(description="the delay of the lowest edge cost on the profile's grid (s)")
     speeds_mps: list[float] | None = Field(None, description="[lowest, highest] speed of the frames")
-    reach: RotTrans = Field(description="how far the fitted pose moves over the plausible delays from its fit at zero "
+    reach: RotTrans = Field(description="how far the fitted pose moves over the plausible delays from its fit at the "
+                                        "estimate (basis estimated; it is part of the result's bound) or at zero "
                                         "delay: what the timing leaves undetermined")
     drive_axis: str | None = Field(None, description="the LiDAR axis along the drive (translation along it is what a "
                                                      "delay mimics); None when the drive is oblique to every axis")

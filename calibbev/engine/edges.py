@@ -491,6 +491,11 @@ def _with_timing(outcome: EdgeOutcome, timing: CameraTiming | None) -> EdgeOutco
     with_delay = f"with every camera taken as captured {1e3 * timing.delay_s:+.0f} ms from its stamp"
     if timing.basis == "estimated":
         note = f"{with_delay}: the log rules out images captured at their stamps (plausible delays {lo} to {hi} ms)"
+        if outcome.uncertainty is not None and outcome.verdict == "calibrated":  # the estimate's own spread
+            u, reach = outcome.uncertainty, timing.reach
+            outcome.uncertainty = u.model_copy(update={
+                "bound_rot_deg": float(np.hypot(u.bound_rot_deg or 0.0, reach.rot_deg)),
+                "bound_trans_m": None if u.bound_trans_m is None else float(np.hypot(u.bound_trans_m, reach.trans_m))})
     else:
         along = f"translation along {timing.drive_axis}" if timing.drive_axis else "translation along the drive"
         zero = "" if timing.plausible_s[0] <= 0.0 <= timing.plausible_s[1] else ", none of them 0 ms"
@@ -511,7 +516,8 @@ def _with_timing(outcome: EdgeOutcome, timing: CameraTiming | None) -> EdgeOutco
 
 def _camera_timing(profile: DelayProfile, basis: Literal["stamps", "estimated", "least_move"], delay_s: float,
                    axis: str | None = None) -> CameraTiming:
-    r, t = profile.reach()
+    # how far the fit moves over the plausible delays: from the estimate's (the grid's best) or from zero delay's
+    r, t = profile.reach(profile.best if basis == "estimated" else 0.0)
     speeds = profile.speeds_mps
     return CameraTiming(delay_s=delay_s, basis=basis, plausible_s=[min(profile.plausible), max(profile.plausible)],
                         best_s=profile.best, speeds_mps=[min(speeds), max(speeds)] if speeds else None,

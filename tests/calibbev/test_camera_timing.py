@@ -68,6 +68,8 @@ def test_a_drive_that_changes_speed_rules_out_the_stamps_and_estimates_the_delay
     r, t = prof.reach()
     assert r == pytest.approx(0.0, abs=1e-9)
     assert t == pytest.approx(np.mean(speeds) * max(abs(d) for d in prof.plausible))
+    # ... and from the estimate's fit
+    assert prof.reach(prof.best)[1] == pytest.approx(np.mean(speeds) * max(abs(d - prof.best) for d in prof.plausible))
 
 
 def test_at_constant_speed_no_delay_is_ruled_out():

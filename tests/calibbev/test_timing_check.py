@@ -157,6 +157,7 @@ def test_late_stamps_on_a_drive_that_changes_speed_are_estimated(late_two_speeds
     assert out.verdict == "calibrated" and r < 0.05 and t < 0.02
     assert out.report.timing.basis == "estimated"
     assert out.report.timing.delay_s == pytest.approx(-0.02, abs=0.003)
+    assert out.uncertainty.bound_trans_m >= out.report.timing.reach.trans_m  # the estimate's spread is in the bound
     # the same with the stamps trusted: the delay goes into the translation
     trusted = edge_stage(rig, efs, prior, prior, CalibrationOptions(camera_stamps="trusted"))
     assert trusted.report.timing is None

@@ -50,8 +50,11 @@ def test_sync_client_full_flow(client: Client, sim_log: Path, rig, tmp_path: Pat
     r = client.create_rig(prior.to_dict(), "client-rig")
     assert (r.rig_id, r.version) == ("client-rig", 1)
     assert "client-rig" in [x.id for x in client.iter_rigs(page_size=1)]
-    job = client.create_job(upload_id=up.id, rig_id="client-rig", max_frames=3, idempotency_key="c-1")
-    again = client.create_job(upload_id=up.id, rig_id="client-rig", max_frames=3, idempotency_key="c-1")
+    job = client.create_job(upload_id=up.id, rig_id="client-rig", max_frames=3, camera_stamps="trusted",
+                            idempotency_key="c-1")
+    assert job.options["camera_stamps"] == "trusted"
+    again = client.create_job(upload_id=up.id, rig_id="client-rig", max_frames=3, camera_stamps="trusted",
+                              idempotency_key="c-1")
     assert again.id == job.id
     with pytest.raises(CalibBEVClientError) as e:
         client.create_job(upload_id=up.id, rig_id="client-rig", max_frames=2, idempotency_key="c-1")

@@ -33,7 +33,7 @@ def test_null_means_the_default_and_limits_still_hold():
     assert (j.max_frames, j.tolerance_ns, j.refine, j.start_ns) == (50, None, True, None)  # None: sweep timing
     assert "max_frames" not in j.model_fields_set  # so the server's own cap applies
     for bad in ({"max_frames": 0}, {"max_frames": 100_001}, {"tolerance_ns": -1}, {"odometry_frame": ""},
-                {"start_ns": 5, "end_ns": 5}, {"lidar_ids": []}, {"surprise": 1}):
+                {"start_ns": 5, "end_ns": 5}, {"lidar_ids": []}, {"surprise": 1}, {"camera_stamps": "maybe"}):
         with pytest.raises(ValidationError):
             JobOptions.model_validate(bad)
     with pytest.raises(ValidationError):
@@ -42,11 +42,12 @@ def test_null_means_the_default_and_limits_still_hold():
 
 def test_a_stored_row_parses_back_into_the_same_model_and_the_engine_options(tmp_path):
     opts = JobOptions(lidar_ids=["lidar_top"], max_frames=12, start_ns=10, end_ns=20, refine=False,
-                      tolerance_ns=30_000_000, odometry_frame="odom")
+                      tolerance_ns=30_000_000, odometry_frame="odom", camera_stamps="trusted")
     row = opts.model_dump(mode="json")
     again = stored_options("upload", row)
     assert again == opts
-    assert again.calibration_options() == CalibrationOptions(lidar_ids=["lidar_top"], max_frames=12, refine=False)
+    assert again.calibration_options() == CalibrationOptions(lidar_ids=["lidar_top"], max_frames=12, refine=False,
+                                                             camera_stamps="trusted")
     spec = again.source_spec(tmp_path / "log.mcap", McapLimits(max_points=10))
     assert isinstance(spec, McapSource)
     assert (spec.window.start_ns, spec.window.end_ns, spec.sync.tolerance_ns) == (10, 20, 30_000_000)
@@ -56,6 +57,7 @@ def test_a_stored_row_parses_back_into_the_same_model_and_the_engine_options(tmp
     old = stored_options("upload", {"lidar_ids": None, "max_frames": 5, "start_ns": None, "end_ns": None,
                                     "refine": True, "tolerance_ns": None})
     assert old.tolerance_ns == SyncOptions().tolerance_ns and old.max_frames == 5
+    assert old.camera_stamps == "checked"  # rows from before the option: the engine's default
     frames = stored_options("frames", {"max_frames": 3, "point_fields": 5, "lidar_ids": None, "refine": True})
     assert isinstance(frames, FramesJobOptions)
     folder = frames.source_spec(tmp_path, DecodeLimits(max_points=9))

@@ -190,10 +190,11 @@ def cancel_job(job_id: str) -> Call:
 def job_body(*, upload_id: str, rig_id: str | None = None, rig_version: int | None = None,
              rig: dict[str, Any] | None = None, lidar_ids: list[str] | None = None, max_frames: int | None = None,
              start_ns: int | None = None, end_ns: int | None = None, refine: bool | None = None,
-             tolerance_ns: int | None = None, odometry_frame: str | None = None) -> dict[str, Any]:
+             tolerance_ns: int | None = None, odometry_frame: str | None = None,
+             camera_stamps: str | None = None) -> dict[str, Any]:
     return _params(upload_id=upload_id, rig_id=rig_id, rig_version=rig_version, rig=rig, lidar_ids=lidar_ids,
                    max_frames=max_frames, start_ns=start_ns, end_ns=end_ns, refine=refine, tolerance_ns=tolerance_ns,
-                   odometry_frame=odometry_frame)
+                   odometry_frame=odometry_frame, camera_stamps=camera_stamps)
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -97,7 +97,8 @@ def cmd_submit(client: Client, args: argparse.Namespace) -> int:
         if rig is None:
             raise SystemExit("calibbev-client submit --frames needs --rig FILE")
         opts = {k: v for k, v in {"lidar_ids": args.lidar, "max_frames": args.max_frames,
-                                  "refine": False if args.no_refine else None}.items() if v is not None}
+                                  "refine": False if args.no_refine else None,
+                                  "camera_stamps": args.camera_stamps}.items() if v is not None}
         job = client.create_job_from_frames(rig, args.frames, options=opts or None,
                                             idempotency_key=args.idempotency_key)
     else:
@@ -111,7 +112,7 @@ def cmd_submit(client: Client, args: argparse.Namespace) -> int:
         job = client.create_job(upload_id=upload_id, rig=rig, rig_id=args.rig_id, rig_version=args.rig_version,
                                 lidar_ids=args.lidar, max_frames=args.max_frames, start_ns=args.start_ns,
                                 end_ns=args.end_ns, refine=False if args.no_refine else None,
-                                idempotency_key=args.idempotency_key)
+                                camera_stamps=args.camera_stamps, idempotency_key=args.idempotency_key)
     print(f"job {job.id} {job.state}", file=sys.stderr)
     if not args.wait:
         print(job.id)
@@ -245,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--start-ns", type=int)
     s.add_argument("--end-ns", type=int)
     s.add_argument("--no-refine", action="store_true", help="skip the fine stage")
+    s.add_argument("--camera-stamps", choices=("checked", "trusted"),
+                   help="trusted: the rig's cameras are hardware-triggered or stamped at exposure (server default: "
+                        "checked against the log)")
     s.add_argument("--idempotency-key", help="makes retrying the submission safe")
     s.add_argument("--wait", action="store_true", help="wait for the job and print the result")
     s.add_argument("--timeout", type=float, default=1800.0, help="seconds to wait (default 1800)")

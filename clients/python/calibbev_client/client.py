@@ -150,11 +150,12 @@ class Client:
                    rig: dict[str, Any] | None = None, lidar_ids: list[str] | None = None,
                    max_frames: int | None = None, start_ns: int | None = None, end_ns: int | None = None,
                    refine: bool | None = None, tolerance_ns: int | None = None,
-                   odometry_frame: str | None = None,
+                   odometry_frame: str | None = None, camera_stamps: str | None = None,
                    idempotency_key: str | None = None) -> m.Job:
+        """``camera_stamps``: "checked" (the server's default: tested against a moving log) or "trusted"."""
         body = c.job_body(upload_id=upload_id, rig_id=rig_id, rig_version=rig_version, rig=rig, lidar_ids=lidar_ids,
                           max_frames=max_frames, start_ns=start_ns, end_ns=end_ns, refine=refine,
-                          tolerance_ns=tolerance_ns, odometry_frame=odometry_frame)
+                          tolerance_ns=tolerance_ns, odometry_frame=odometry_frame, camera_stamps=camera_stamps)
         return self._run(c.create_job(body, idempotency_key))
 
     def create_job_from_frames(self, rig: dict[str, Any], files: list[tuple[str, bytes]] | str | Path, *,
