@@ -149,6 +149,9 @@ def main() -> None:
 
     from calibbev.engine import CalibrationOptions, McapSource, calibrate, load_model
 
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from decision import timing_fields  # (the sibling benchmark's: the result's camera-delay profile, flat)
+
     model = load_model(args.checkpoint)
     opts = CalibrationOptions(overlays=False, camera_stamps=args.camera_stamps,
                               **({"edge_align": False, "per_camera": False} if args.network else {}))
@@ -188,15 +191,6 @@ def main() -> None:
     print(network_table(runs) if args.network else table(runs))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
-
-
-def timing_fields(lr) -> dict:
-    """The camera-delay profile of a LiDAR's result (``edge_alignment.timing``): basis, delay, plausible range (ms)."""
-    t = lr.edge_alignment.timing if lr.edge_alignment is not None else None
-    if t is None:
-        return {"timing_basis": None, "timing_delay_ms": None, "timing_plausible_ms": None}
-    return {"timing_basis": t.basis, "timing_delay_ms": round(1e3 * t.delay_s, 1),
-            "timing_plausible_ms": [round(1e3 * x) for x in t.plausible_s]}
 
 
 def _groups(runs: list[dict]):

@@ -542,12 +542,14 @@ def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decis
       and nothing of what it can.
     Frames without a velocity leave the decision as it is; a profile that cannot be built leaves it to
     :func:`_timing_check`."""
-    moving = [(ef, ef.velocity) for ef in frames if ef.velocity is not None]
+    moving = [(ef, ef.velocity) for ef in frames if ef.velocity is not None and ef.velocity[1] != 0]
     if not moving:
         return decision, None
     problem_at = _problems_at(rig, frames, cams, prior)  # (shared with the check)
     _, frame_of = _views(rig, frames, cams, prior, kinds=(0,))
     speeds = [float(np.linalg.norm(v[0][:3, 3])) / abs(v[1] * 1e-9) for _, v in moving]
+    # each frame's displacement in the LiDAR's own axes (the motion is in the rig's frame or the LiDAR's)
+    shifts = [v[0][:3, 3] if ef.motion_frame == "lidar" else prior[:3, :3].T @ v[0][:3, 3] for ef, v in moving]
     profile = delay_profile(problem_at, decision.pose, np.stack([prior, decision.pose]), np.asarray(frame_of),
                             opts.evidence_tau_px, opts.evidence_alpha, speeds)
     if profile is None:
@@ -567,7 +569,10 @@ def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decis
         head, _, tail = checked.reason.rpartition("; the prior is kept")
         checked.reason = f"{head} ({profile.summary()}); the prior is kept{tail}" if head else checked.reason
         return checked.timed(_camera_timing(profile, "stamps", 0.0)), None
-    u, axis = drive_direction([v[0][:3, 3] for _, v in moving], prior, moving[0][0].motion_frame)
+    try:
+        u, axis = drive_direction(shifts, prior, "lidar")
+    except ValueError:  # the frames turn without moving: no translation for a delay to mimic
+        return decision.timed(_camera_timing(profile, "stamps", 0.0)), None
     delay = least_move_delay(profile, prior, u)
     return decision, _camera_timing(profile, "least_move", delay, None if axis is None else "xyz"[axis])
 

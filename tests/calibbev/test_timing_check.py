@@ -83,6 +83,12 @@ def _errors(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(np.arccos(cos))), float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
 
 
+def _calibrate(rig: Rig, efs: list, prior: np.ndarray, **opts) -> tuple:
+    """The edge stage from ``prior`` (also the network's estimate), and its errors against the true rig."""
+    out = edge_stage(rig, efs, prior, prior, CalibrationOptions(**opts))
+    return out, _errors(out.pose, rig.base_T(LID))
+
+
 def _drifted(truth: np.ndarray) -> np.ndarray:
     prior = truth.copy()
     prior[:3, :3] = axis_angle_to_matrix(np.radians([1.2, -1.0, 1.0])) @ prior[:3, :3]
@@ -97,9 +103,8 @@ def test_late_stamps_on_a_drifted_rig_keep_the_translation_along_the_drive(tmp_p
     rig, efs = _drive(tmp_path, 20.0)
     truth = rig.base_T(LID)
     prior = _drifted(truth)
-    out = edge_stage(rig, efs, prior, prior, CalibrationOptions())
+    out, (r, t) = _calibrate(rig, efs, prior)
     r0, t0 = _errors(prior, truth)
-    r, t = _errors(out.pose, truth)
     assert out.verdict == "calibrated"
     assert r < 0.1 < r0  # the rotation, which no delay explains, is fixed
     assert t < t0  # the translation is no worse than the prior's (it was 0.2 m with the delay in it)
@@ -152,25 +157,22 @@ def test_late_stamps_on_a_drive_that_changes_speed_are_estimated(late_two_speeds
     assert "-20 ms from its stamp" in out.reason and "rules out images captured at their stamps" in out.reason
     # a drifted prior on the same log: calibrated with the delay, to the truth
     prior = _drifted(truth)
-    out = edge_stage(rig, efs, prior, prior, CalibrationOptions())
-    r, t = _errors(out.pose, truth)
+    out, (r, t) = _calibrate(rig, efs, prior)
     assert out.verdict == "calibrated" and r < 0.05 and t < 0.02
     assert out.report.timing.basis == "estimated"
     assert out.report.timing.delay_s == pytest.approx(-0.02, abs=0.003)
     assert out.uncertainty.bound_trans_m >= out.report.timing.reach.trans_m  # the estimate's spread is in the bound
     # the same with the stamps trusted: the delay goes into the translation
-    trusted = edge_stage(rig, efs, prior, prior, CalibrationOptions(camera_stamps="trusted"))
+    trusted, (_, t_trusted) = _calibrate(rig, efs, prior, camera_stamps="trusted")
     assert trusted.report.timing is None
-    assert trusted.verdict != "calibrated" or _errors(trusted.pose, truth)[1] > 2 * t
+    assert trusted.verdict != "calibrated" or t_trusted > 2 * t
 
 
 @pytest.mark.slow
 def test_right_stamps_on_a_drive_that_changes_speed_are_ruled_in(tmp_path):
     rig, efs = _two_speeds(tmp_path, 0.0)
     truth = rig.base_T(LID)
-    prior = _drifted(truth)
-    out = edge_stage(rig, efs, prior, prior, CalibrationOptions())
-    r, t = _errors(out.pose, truth)
+    out, (r, t) = _calibrate(rig, efs, _drifted(truth))
     assert out.verdict == "calibrated" and r < 0.05 and t < 0.01  # the whole move, the translation along the drive too
     timing = out.report.timing
     assert timing is not None and timing.basis == "stamps" and timing.delay_s == 0.0
