@@ -15,6 +15,9 @@ camera's own estimate (docs/RESULTS.md, "Decision by evidence").
    is far but the evidence is not significant or too thin. With suspects, steps 1-3 run again without them.
 5. The uncertainty: the delete-a-group jackknife over the held-out refits, plus how far the candidates the evidence
    cannot tell apart lie, as a bound.
+6. On a moving rig, a calibrated or inconclusive decision is profiled over camera delays (:mod:`calibbev.engine.timing`,
+   :func:`_timing`): stamps the log rules out are replaced by its estimate, and a translation along the drive that a
+   delay mimics keeps the prior's value; either way steps 1-5 run again with every camera delayed.
 """
 
 from __future__ import annotations
