@@ -120,7 +120,7 @@ def main() -> None:
                     help="with --motion: every image is stamped this long after its capture (an unknown delay)")
     ap.add_argument("--frame-rate-hz", type=float, default=10.0,
                     help="with --motion: frames per second of the drive (0.5: 8 frames over 16 s of changing speed)")
-    ap.add_argument("--camera-stamps", choices=("checked", "trusted"), default="checked",
+    ap.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"), default="auto",
                     help="CalibrationOptions.camera_stamps: test the stamps against the log (default), or trust them")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")

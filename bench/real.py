@@ -138,7 +138,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", help="the network to measure (default: the shipped calibbev/weights one)")
     ap.add_argument("--network", action="store_true",
                     help="the network's aggregate alone (edge alignment off): how often it lands in the basin")
-    ap.add_argument("--camera-stamps", choices=("checked", "trusted"), default="checked",
+    ap.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"), default="auto",
                     help="CalibrationOptions.camera_stamps (trusted: no camera-delay profile or timing check)")
     ap.add_argument("--image-format", choices=("jpeg", "h264", "h265", "vp9"), default="jpeg",
                     help="how the MCAP logs store the images (sets with times)")

@@ -210,6 +210,11 @@ class Sensor(_Model):
         = Field(None, max_length=MAX_MASK_POLYGONS)
     # a camera whose lines are read out one after another (None: a global shutter)
     rolling_shutter: RollingShutter | None = None
+    # what a camera's image stamps are: "exposure", the exposure instant on the rig's clock (hardware-triggered, or
+    # stamped by a synchronised clock at exposure); "unknown" (the default), possibly later (a driver that stamps on
+    # arrival), which the engine then checks against a moving log (CalibrationOptions.camera_stamps,
+    # docs/RESULTS.md "Camera stamps that are late")
+    stamp_source: Literal["unknown", "exposure"] = "unknown"
 
     @model_validator(mode="after")
     def _check_kind(self) -> Sensor:
@@ -217,6 +222,8 @@ class Sensor(_Model):
             raise ValueError(f"camera {self.id!r} needs intrinsics")
         if self.type == "lidar" and self.rolling_shutter is not None:
             raise ValueError(f"lidar {self.id!r}: only a camera has a rolling_shutter")
+        if self.type == "lidar" and self.stamp_source != "unknown":
+            raise ValueError(f"lidar {self.id!r}: stamp_source is a camera's (a LiDAR's timing is its sweep's)")
         if self.type == "lidar" and (self.intrinsics is not None or self.camera_info_topic is not None):
             raise ValueError(f"lidar {self.id!r} must not have intrinsics or camera_info_topic")
         if self.image_mask is not None:
@@ -337,6 +344,12 @@ class Rig(_Model):
     @property
     def lidars(self) -> list[Sensor]:
         return [s for s in self.sensors if s.type == "lidar"]
+
+    @property
+    def camera_stamps_at_exposure(self) -> bool:
+        """Every camera declares its stamps as exposure instants on the rig's clock (``stamp_source``)."""
+        cams = self.cameras
+        return bool(cams) and all(c.stamp_source == "exposure" for c in cams)
 
     @property
     def rolling_shutters(self) -> dict[str, RollingShutter]:

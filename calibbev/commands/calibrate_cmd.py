@@ -34,10 +34,11 @@ def _configure(p: argparse.ArgumentParser) -> None:
                         "rig's base frame, else the tf tree's root)")
     p.add_argument("--point-fields", type=int, choices=(4, 5), default=4,
                    help="float32 values per point in .bin clouds (--frames; 4 KITTI, 5 nuScenes)")
-    p.add_argument("--camera-stamps", choices=("checked", "trusted"), default="checked",
+    p.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"), default="auto",
                    help="checked: on a moving rig, test the camera stamps against the log (a translation along the "
                         "drive that a camera delay explains as well keeps the prior's value); trusted: the cameras "
-                        "are hardware-triggered or stamped at exposure by a synchronised clock")
+                        "are hardware-triggered or stamped at exposure by a synchronised clock; auto (default): "
+                        "trusted when every camera of the rig declares stamp_source \"exposure\"")
     p.add_argument("--no-progress", action="store_true")
 
 

@@ -77,6 +77,7 @@ from calibbev.engine.timing import (
     drive_direction,
     least_move_delay,
     refine_delay,
+    stamps_checked,
 )
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
@@ -478,7 +479,7 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
         second = _decide(rig, frames, good, pose_net, prior, opts)
         if not isinstance(second, EdgeOutcome):
             decision, excluded = second, suspects
-    if decision.verdict != "confirmed" and timing is None and opts.camera_stamps == "checked":
+    if decision.verdict != "confirmed" and timing is None and stamps_checked(opts.camera_stamps, rig):
         decision, found = _timing(rig, frames, good if excluded else cams, decision, prior, opts)
         if found is not None:  # everything again with the cameras delayed (the log's estimate, or the least move)
             return edge_stage(rig, _delayed(frames, found.delay_s), pose_net, prior, opts, timing=found)

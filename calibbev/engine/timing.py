@@ -29,6 +29,7 @@ import numpy as np
 from calibbev.aggregate import residuals
 from calibbev.edge_align import AlignConfig, CoarseStage, EdgeProblem
 from calibbev.engine.evidence import compare
+from calibbev.rig import Rig
 
 #: the delays profiled (s): images captured this long after their stamps (negative: before)
 DELAY_GRID_S = (-0.08, -0.05, -0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03, 0.05, 0.08)
@@ -38,6 +39,14 @@ DELAY_FIT = AlignConfig(pyramid=(CoarseStage(reduce=2, tau_px=4.0),), taus_px=(3
 DELAY_MIN_GAIN = 0.005
 #: ... and delays within this of each other are one estimate (the grid's finest step)
 DELAY_RESOLUTION_S = 0.01
+
+
+def stamps_checked(setting: str, rig: Rig) -> bool:
+    """Whether the camera stamps are checked against the log (``CalibrationOptions.camera_stamps``): "checked",
+    or "auto" on a rig whose cameras do not all declare their stamps as exposure instants (``stamp_source``)."""
+    if setting not in ("auto", "checked", "trusted"):
+        raise ValueError(f"camera_stamps must be auto, checked or trusted, got {setting!r}")
+    return setting == "checked" or (setting == "auto" and not rig.camera_stamps_at_exposure)
 
 
 @dataclass

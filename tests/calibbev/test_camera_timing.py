@@ -8,8 +8,16 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from calibbev.engine.timing import DELAY_GRID_S, delay_profile, drive_direction, least_move_delay, refine_delay
+from calibbev.engine.timing import (
+    DELAY_GRID_S,
+    delay_profile,
+    drive_direction,
+    least_move_delay,
+    refine_delay,
+    stamps_checked,
+)
 from calibbev.geometry import axis_angle_to_matrix, make_se3
+from calibbev.rig import Rig
 
 FRAMES, CAMS = 12, 3
 
@@ -149,3 +157,14 @@ def test_the_least_move_delay_keeps_the_translation_along_the_drive_at_the_prior
     # only the plausible delays count: a drive that changes speed rules out all but those near the truth
     prof, _ = _profile(np.linspace(4.0, 14.0, FRAMES), true_delay=-0.02)
     assert min(prof.plausible) <= least_move_delay(prof, prior, ex) <= max(prof.plausible)
+
+
+def test_auto_checks_the_stamps_unless_every_camera_declares_them_at_exposure():
+    rig = Rig.load("rigs/synthetic_surround6.json")
+    declared = Rig.model_validate({**rig.model_dump(), "sensors": [
+        {**s.model_dump(), "stamp_source": "exposure"} if s.type == "camera" else s.model_dump()
+        for s in rig.sensors]})
+    assert stamps_checked("auto", rig) and not stamps_checked("auto", declared)
+    assert stamps_checked("checked", declared) and not stamps_checked("trusted", rig)
+    with pytest.raises(ValueError, match="auto, checked or trusted"):
+        stamps_checked("sometimes", rig)

@@ -38,6 +38,16 @@ def test_valid_rig_parses():
     assert [s.id for s in rig.cameras] == ["cam"] and [s.id for s in rig.lidars] == ["lidar"]
 
 
+def test_camera_stamps_at_exposure_needs_every_camera():
+    assert not Rig.parse(rig_dict(cam(), lidar())).camera_stamps_at_exposure  # the default: unknown
+    one = Rig.parse(rig_dict({**cam(), "stamp_source": "exposure"}, cam("cam2"), lidar()))
+    assert not one.camera_stamps_at_exposure
+    both = Rig.parse(rig_dict({**cam(), "stamp_source": "exposure"}, {**cam("cam2"), "stamp_source": "exposure"},
+                              lidar()))
+    assert both.camera_stamps_at_exposure
+    assert Rig.parse(both.model_dump(mode="json")).camera_stamps_at_exposure  # (a round trip keeps it)
+
+
 @pytest.mark.parametrize(
     ("mutate", "field", "fragment"),
     [
@@ -66,6 +76,8 @@ def test_valid_rig_parses():
          "sensors[0].image_mask[0][1][1]", "finite"),
         (lambda d: d["sensors"][1].update(image_mask=[[[0, 0], [1, 0], [0, 1]]]), "sensors[1]",
          "only a camera has an image_mask"),
+        (lambda d: d["sensors"][1].update(stamp_source="exposure"), "sensors[1]", "stamp_source is a camera's"),
+        (lambda d: d["sensors"][0].update(stamp_source="arrival"), "sensors[0].stamp_source", "'unknown' or"),
     ],
 )
 def test_broken_rigs_name_the_field(mutate, field, fragment):

@@ -120,6 +120,13 @@ def test_late_stamps_on_a_drifted_rig_keep_the_translation_along_the_drive(tmp_p
     rel = np.linalg.inv(prior) @ out.pose
     assert abs(rel["xyz".index(timing.drive_axis), 3]) < 0.02  # kept (to the interpolation between grid delays)
     assert "cannot tell a camera delay" in out.reason
+    # a rig that declares its stamps exposure instants is taken at its word (camera_stamps "auto"): no profile, and
+    # these late stamps then go into the translation
+    declared = Rig.model_validate({**rig.model_dump(), "sensors": [
+        {**s.model_dump(), "stamp_source": "exposure"} if s.type == "camera" else s.model_dump()
+        for s in rig.sensors]})
+    trusted, (_, t_trusted) = _calibrate(declared, efs, prior)
+    assert trusted.report.timing is None and t_trusted > t0
 
 
 def _two_speeds(tmp_path: Path, delay_ms: float) -> tuple[Rig, list]:

@@ -57,7 +57,7 @@ def test_a_stored_row_parses_back_into_the_same_model_and_the_engine_options(tmp
     old = stored_options("upload", {"lidar_ids": None, "max_frames": 5, "start_ns": None, "end_ns": None,
                                     "refine": True, "tolerance_ns": None})
     assert old.tolerance_ns == SyncOptions().tolerance_ns and old.max_frames == 5
-    assert old.camera_stamps == "checked"  # rows from before the option: the engine's default
+    assert old.camera_stamps == "auto"  # rows from before the option: the engine's default
     frames = stored_options("frames", {"max_frames": 3, "point_fields": 5, "lidar_ids": None, "refine": True})
     assert isinstance(frames, FramesJobOptions)
     folder = frames.source_spec(tmp_path, DecodeLimits(max_points=9))

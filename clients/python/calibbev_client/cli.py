@@ -246,9 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--start-ns", type=int)
     s.add_argument("--end-ns", type=int)
     s.add_argument("--no-refine", action="store_true", help="skip the fine stage")
-    s.add_argument("--camera-stamps", choices=("checked", "trusted"),
-                   help="trusted: the rig's cameras are hardware-triggered or stamped at exposure (server default: "
-                        "checked against the log)")
+    s.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"),
+                   help="trusted: the rig's cameras are hardware-triggered or stamped at exposure; checked: test the "
+                        "stamps against the log (server default auto: what the rig's cameras declare)")
     s.add_argument("--idempotency-key", help="makes retrying the submission safe")
     s.add_argument("--wait", action="store_true", help="wait for the job and print the result")
     s.add_argument("--timeout", type=float, default=1800.0, help="seconds to wait (default 1800)")

@@ -152,7 +152,8 @@ class Client:
                    refine: bool | None = None, tolerance_ns: int | None = None,
                    odometry_frame: str | None = None, camera_stamps: str | None = None,
                    idempotency_key: str | None = None) -> m.Job:
-        """``camera_stamps``: "checked" (the server's default: tested against a moving log) or "trusted"."""
+        """``camera_stamps``: "checked" (tested against a moving log), "trusted", or "auto" (the server's default:
+        trusted when every camera of the rig declares ``stamp_source`` "exposure")."""
         body = c.job_body(upload_id=upload_id, rig_id=rig_id, rig_version=rig_version, rig=rig, lidar_ids=lidar_ids,
                           max_frames=max_frames, start_ns=start_ns, end_ns=end_ns, refine=refine,
                           tolerance_ns=tolerance_ns, odometry_frame=odometry_frame, camera_stamps=camera_stamps)
