@@ -71,7 +71,6 @@ from calibbev.engine.motion import (
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.shutter import line_instants, line_motion
 from calibbev.engine.timing import (
-    DELAY_RESOLUTION_S,
     DelayProfile,
     delay_profile,
     drive_direction,
@@ -549,8 +548,8 @@ def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decis
     moving = [(ef, ef.velocity) for ef in frames if ef.velocity is not None and ef.velocity[1] != 0]
     if not moving:
         return decision, None
-    problem_at = _problems_at(rig, frames, cams, prior)  # (shared with the check)
-    _, frame_of = _views(rig, frames, cams, prior, kinds=(0,))
+    views, frame_of = _views(rig, frames, cams, prior, kinds=(0,))
+    problem_at = _problems_at(rig, frames, cams, prior, {0.0: EdgeProblem(views) if views else None})
     speeds = [float(np.linalg.norm(v[0][:3, 3])) / abs(v[1] * 1e-9) for _, v in moving]
     # each frame's displacement in the LiDAR's own axes (the motion is in the rig's frame or the LiDAR's)
     shifts = [v[0][:3, 3] if ef.motion_frame == "lidar" else prior[:3, :3].T @ v[0][:3, 3] for ef, v in moving]
@@ -562,7 +561,7 @@ def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decis
     def within(reach: tuple[float, float]) -> bool:
         return reach[0] <= opts.max_bound_deg and reach[1] <= opts.max_bound_m
 
-    if profile.stamps_off and abs(profile.best) >= DELAY_RESOLUTION_S and within(profile.reach(profile.best)):
+    if profile.stamps_off and within(profile.reach(profile.best)):  # (zero ruled out: the best is another delay)
         return decision, _camera_timing(profile, "estimated", refine_delay(profile))
     if decision.verdict != "calibrated":  # nothing moved: only stamps the log rules out change anything
         return decision.timed(_camera_timing(profile, "stamps", 0.0)), None
@@ -581,11 +580,11 @@ def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decis
     return decision, _camera_timing(profile, "least_move", delay, None if axis is None else "xyz"[axis])
 
 
-def _problems_at(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np.ndarray
-                 ) -> Callable[[float], EdgeProblem | None]:
+def _problems_at(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np.ndarray,
+                 built: dict[float, EdgeProblem | None] | None = None) -> Callable[[float], EdgeProblem | None]:
     """The depth-edge views of ``cams`` at ``prior`` with every camera delayed by δ, as an edge problem per δ (built
-    once each; None: no views)."""
-    problems: dict[float, EdgeProblem | None] = {}
+    once each, ``built`` those already at hand; None: no views)."""
+    problems: dict[float, EdgeProblem | None] = dict(built or {})
 
     def problem_at(delay: float) -> EdgeProblem | None:
         if delay not in problems:

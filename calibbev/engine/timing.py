@@ -35,10 +35,8 @@ from calibbev.rig import Rig
 DELAY_GRID_S = (-0.08, -0.05, -0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03, 0.05, 0.08)
 #: the pose refitted at each delay: the last pyramid stage and the fine scales (the delays' poses differ by v·δ)
 DELAY_FIT = AlignConfig(pyramid=(CoarseStage(reduce=2, tau_px=4.0),), taus_px=(3.0, 1.5), iterations=15)
-#: a delay is ruled out when its fit's edge cost is at least this much higher (relative) than the best delay's ...
+#: a delay is ruled out when its fit's edge cost is at least this much higher (relative) than the best delay's
 DELAY_MIN_GAIN = 0.005
-#: ... and delays within this of each other are one estimate (the grid's finest step)
-DELAY_RESOLUTION_S = 0.01
 
 
 def stamps_checked(setting: str, rig: Rig) -> bool:
