@@ -72,8 +72,7 @@ class DelayProfile:
 
     @property
     def mean_costs(self) -> list[float]:
-        w = self.counts.astype(np.float64)
-        return [float(np.sum(c * w) / max(float(w.sum()), 1.0)) for c in self.costs]
+        return [_mean_cost(c, self.counts) for c in self.costs]
 
     @property
     def plausible(self) -> list[float]:
@@ -124,13 +123,17 @@ def delay_profile(problem_at: Callable[[float], EdgeProblem | None], pose: np.nd
             return None
         fits[d] = (fit, c, n)
     counts = fits[0.0][2]
-    w = counts.astype(np.float64)
-    means = [float(np.sum(fits[d][1] * w) / max(float(w.sum()), 1.0)) for d in delays]
-    best = delays[int(np.argmin(means))]
+    best = delays[int(np.argmin([_mean_cost(fits[d][1], counts) for d in delays]))]
     tests = [compare(fits[d][1], fits[best][1], counts, frame_of) if d != best else None for d in delays]
     return DelayProfile(delays, [fits[d][0] for d in delays], [fits[d][1] for d in delays], counts,
                         np.asarray(frame_of), [1.0 if c is None else c.p_value for c in tests],
                         [0.0 if c is None else c.gain for c in tests], alpha, [float(s) for s in speeds_mps])
+
+
+def _mean_cost(costs: np.ndarray, counts: np.ndarray) -> float:
+    """The sample-weighted mean of per-view costs ``(V,)`` with their sample counts ``(V,)``."""
+    w = np.asarray(counts, np.float64)
+    return float(np.sum(costs * w) / max(float(w.sum()), 1.0))
 
 
 def refine_delay(profile: DelayProfile) -> float:
