@@ -5,7 +5,8 @@
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
         [--image-format jpeg|h264] [--source mcap|folder]
         [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both] [--trigger azimuth|stamp]
-        [--camera-latency-ms 20] [--frame-rate-hz 0.5] [--camera-stamps checked|trusted]
+        [--camera-latency-ms 20] [--late-camera cam_front_left:30] [--frame-rate-hz 0.5]
+        [--camera-stamps checked|trusted]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
 ones used in development). Every log is calibrated from its true rig (perturbation 0) and from priors moved by
@@ -44,7 +45,9 @@ rig triggered with its LiDAR): the cameras then need no motion of their own, but
 
 ``--camera-latency-ms L`` (needs ``--motion``) stamps every image ``L`` ms after it was captured, as a driver that
 stamps a frame when it arrives does; the odometry stays true (its poses at the stamped instants are where the rig
-was then). The engine is not told: this measures what an unknown camera delay does. ``--frame-rate-hz F`` spaces
+was then). The engine is not told: this measures what an unknown camera delay does. ``--late-camera CAM:MS`` (may be
+repeated) stamps only camera ``CAM``'s images ``MS`` ms late, on top of ``--camera-latency-ms``: cameras whose
+delays differ, as a rig mixing camera models or drivers has. ``--frame-rate-hz F`` spaces
 the frames ``1 / F`` s apart (``SimConfig.frame_rate_hz``, default 10): at 0.5 Hz, 8 frames span 16 s of a drive
 whose speed swings by up to a quarter of its mean, so frames differ in speed (what tells a camera delay from a
 translation along the drive). ``--camera-stamps trusted`` calibrates with ``CalibrationOptions(camera_stamps=
@@ -118,6 +121,8 @@ def main() -> None:
                     help="with --motion: cameras fire as the beam passes them, or all at the sweep's stamp")
     ap.add_argument("--camera-latency-ms", type=float, default=0.0,
                     help="with --motion: every image is stamped this long after its capture (an unknown delay)")
+    ap.add_argument("--late-camera", action="append", default=[], metavar="CAM:MS",
+                    help="with --motion: this camera's images are stamped MS ms later still (repeatable)")
     ap.add_argument("--frame-rate-hz", type=float, default=10.0,
                     help="with --motion: frames per second of the drive (0.5: 8 frames over 16 s of changing speed)")
     ap.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"), default="auto",
@@ -153,6 +158,9 @@ def main() -> None:
     shutter_models = {"on": [True], "off": [False], "both": [True, False]}[args.shutter_model] \
         if args.shutter_ms else [True]
     lid = args.lidar or truth.lidars[0].id
+    late = late_cameras(ap, args.late_camera, truth)
+    if (late or args.camera_latency_ms) and args.motion == "none":
+        ap.error("--camera-latency-ms and --late-camera need --motion (a delay only shows while the rig moves)")
     if lid not in {s.id for s in truth.lidars}:
         ap.error(f"--lidar {lid!r}: the rig's LiDARs are {', '.join(s.id for s in truth.lidars)}")
     offsets = {s.id: round(args.lidar_offset_ms * 1e6) for s in truth.lidars[1:]} if args.lidar_offset_ms else {}
@@ -173,8 +181,9 @@ def main() -> None:
                         frame_rate_hz=args.frame_rate_hz) \
             if args.motion != "none" else SimConfig(hood=hood)
         frames = list(simulate(truth, args.frames, seed=seed, config=cfg))
-        if args.camera_latency_ms:
-            delay_images(frames, round(args.camera_latency_ms * 1e6), seed, cfg)
+        if args.camera_latency_ms or late:
+            delay_images(frames, {c.id: round((args.camera_latency_ms + late.get(c.id, 0.0)) * 1e6)
+                                  for c in truth.cameras}, seed, cfg)
         source = frames
         if args.motion != "none" and args.source == "folder":
             for f in frames:  # a folder carries no poses
@@ -198,7 +207,7 @@ def main() -> None:
             motion_line = next((w for w in res.warnings if w.startswith("ego-motion")), None)
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "trigger": args.trigger if args.motion != "none" else None,
-                   "camera_latency_ms": args.camera_latency_ms,
+                   "camera_latency_ms": args.camera_latency_ms, "late_cameras_ms": late or None,
                    "frame_rate_hz": args.frame_rate_hz if args.motion != "none" else None,
                    "camera_stamps": args.camera_stamps,
                    "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
@@ -214,6 +223,7 @@ def main() -> None:
                    if res.evidence else None,
                    "reason": res.verdict_reason, "seconds": time.perf_counter() - t0, "sim_seconds": t_sim,
                    "suspects": [c.camera_id for c in res.cameras if c.status == "suspect"],
+                   "camera_status": {c.camera_id: c.status for c in res.cameras if c.status != "ok"},
                    **timing_fields(res)}
             runs.append(run)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
@@ -254,9 +264,24 @@ def covered(r: dict) -> bool | None:
                                                          or r["error_trans_m"] <= r["bound_trans_m"])
 
 
-def delay_images(frames, delay_ns: int, seed: int, cfg) -> None:
-    """Stamp every image ``delay_ns`` after its capture, with the rig's true pose at the stamped instant (what the
-    odometry says then), in place."""
+def late_cameras(ap, specs: list[str], rig) -> dict[str, float]:
+    """``--late-camera CAM:MS`` values as ``{camera: ms}`` (an unknown camera or a bad number is a usage error)."""
+    out: dict[str, float] = {}
+    names = [c.id for c in rig.cameras]
+    for spec in specs:
+        cam, sep, ms = spec.rpartition(":")
+        if not sep or cam not in names:
+            ap.error(f"--late-camera {spec!r}: expected CAM:MS with CAM one of {', '.join(names)}")
+        try:
+            out[cam] = out.get(cam, 0.0) + float(ms)
+        except ValueError:
+            ap.error(f"--late-camera {spec!r}: {ms!r} is not a number of ms")
+    return out
+
+
+def delay_images(frames, delay_ns: int | dict[str, int], seed: int, cfg) -> None:
+    """Stamp every image ``delay_ns`` after its capture (a dict: each camera's own delay, 0 for those it does not
+    name), with the rig's true pose at the stamped instant (what the odometry says then), in place."""
     from calibbev.data.ego_motion import CAMERA_POSE_KEY
     from calibbev.data.frame import CameraImage
     from calibbev.sim.scene import StreetScene
@@ -265,7 +290,7 @@ def delay_images(frames, delay_ns: int, seed: int, cfg) -> None:
     for f in frames:
         poses = {}
         for c, im in list(f.images.items()):
-            stamp = im.stamp_ns + delay_ns
+            stamp = im.stamp_ns + (delay_ns.get(c, 0) if isinstance(delay_ns, dict) else delay_ns)
             f.images[c] = CameraImage(im.image, stamp)
             poses[c] = np.asarray(traj.pose((stamp - cfg.start_time_ns) * 1e-9), np.float64).tolist()
         f.meta[CAMERA_POSE_KEY] = poses

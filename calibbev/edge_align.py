@@ -976,7 +976,9 @@ class _Stack:
     """All views' samples concatenated for vectorised evaluation, sorted by rig pose ``c_T_a`` (views of one camera
     in different frames share it, so a frame set costs one transform per camera, not one per view)."""
 
-    def __init__(self, views: Sequence[View], reduce: int = 1) -> None:
+    def __init__(self, views: Sequence[View], reduce: int = 1, like: _Stack | None = None) -> None:
+        """``like``: a stack whose views have the same edge maps, one for one (the same views moved: another camera
+        delay), whose stacked maps are shared rather than copied again (read-only)."""
         if not views:
             raise BadInputError("edge alignment needs at least one view")
         self.views = list(views)
@@ -1019,7 +1021,10 @@ class _Stack:
         self.view_group = view_group
         shapes = {m.shape for m in maps}
         self.size = np.array([[m.shape[1], m.shape[0]] for m in maps], np.float64)  # W, H per view
-        if len(shapes) == 1:
+        if like is not None and like.reduce == reduce and len(like.views) == len(views) and \
+                all(a.edges is b.edges for a, b in zip(like.views, views, strict=True)):
+            self.dist = like.dist
+        elif len(shapes) == 1:
             self.dist = np.stack(maps)
         else:  # maps of different sizes in one padded stack (a lookup never leaves a map's own size)
             H, W = max(s[0] for s in shapes), max(s[1] for s in shapes)
@@ -1254,8 +1259,11 @@ class EdgeProblem:
     """Views gathered once (their maps stacked), to be solved many times: from several starts, or over subsets of
     the views (:meth:`solve` with ``use``)."""
 
-    def __init__(self, views: Sequence[View]) -> None:
-        self._stack = _Stack(views)
+    def __init__(self, views: Sequence[View], like: EdgeProblem | None = None) -> None:
+        """``like``: a problem of the same views moved (each with the same edge map: another camera delay), whose
+        stacked maps are shared instead of stacked again."""
+        self._like = like
+        self._stack = _Stack(views, like=like._stack if like is not None else None)
         self.views = self._stack.views
         self._inside_cache: dict[tuple, np.ndarray] = {}  # view_costs: the samples in view at a reference
         self._levels: dict[int, _Stack] = {1: self._stack}
@@ -1263,7 +1271,8 @@ class EdgeProblem:
     def _at(self, reduce: int) -> _Stack:
         """The stack of the views' maps at reduction ``reduce`` (built on first use)."""
         if reduce not in self._levels:
-            self._levels[reduce] = _Stack(self.views, reduce)
+            like = self._like._levels.get(reduce) if self._like is not None else None
+            self._levels[reduce] = _Stack(self.views, reduce, like=like)
         return self._levels[reduce]
 
     def solve(self, a_T_lidar: np.ndarray, cfg: AlignConfig = AlignConfig(),

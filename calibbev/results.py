@@ -170,6 +170,23 @@ class EdgeAlignment(_Model):
                                                           "not profiled: no move, or no frame velocity)")
 
 
+class CameraDelay(_Model):
+    """One camera's delay against its stamps, as the log tells it on a moving rig (docs/RESULTS.md, "A camera whose
+    stamps are off"): the result's pose, fixed by the cameras together, scored with this camera's images taken as
+    captured ``δ`` after their stamps, over a grid of delays."""
+
+    delay_s: float = Field(description="the delay at which this camera's images line up best with the result "
+                                       "(s; negative: captured before the stamp), the result's own camera delay "
+                                       "included")
+    plausible_s: list[float] = Field(description="[lowest, highest] delay of the grid the log does not rule out for "
+                                                 "this camera (s)")
+    others_s: float | None = Field(None, description="the median of the cameras' delays (s), which a camera's own is "
+                                                     "judged against; None with fewer than 3 cameras profiled")
+    off: bool = Field(False, description="this camera's delay differs from the others' on held-out frames, and it "
+                                         "explains the camera's disagreement better than moving or rescaling the "
+                                         "camera does: its stamps, not its extrinsic, are wrong (status suspect)")
+
+
 class CameraDiagnostics(_Model):
     camera_id: str
     cam_T_lidar: Matrix4
@@ -185,6 +202,10 @@ class CameraDiagnostics(_Model):
     focal_scale: float | None = Field(None, description="the focal-length scale this camera's own edge alignment "
                                                         "needs (1 = its intrinsics fit; None without edge alignment)")
     overlay: str | None = Field(None, description="artifact name of the before/after overlay PNG")
+    timing: CameraDelay | None = Field(None, description="this camera's delay against its stamps; None when not "
+                                                         "profiled (no moving frames, or stamps trusted) or when its "
+                                                         "own solution disagrees with the result (a delay against "
+                                                         "a pose it disagrees with means nothing)")
 
 
 class LidarResult(_Model):

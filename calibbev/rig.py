@@ -11,6 +11,7 @@ with one line per problem, each naming the field (``sensors[2].intrinsics.fx: ..
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -88,6 +89,16 @@ class Rotation(_Model):
         return cls(qw=w, qx=x, qy=y, qz=z)
 
 
+@functools.lru_cache(maxsize=4096)
+def _se3_of(wxyz: tuple[float, float, float, float], xyz: tuple[float, float, float]) -> np.ndarray:
+    """The 4x4 of a quaternion and a translation, memoised by value: the engine asks a rig for its sensors' poses
+    thousands of times per log (each view of each delay of the timing profiles), and the conversion goes through
+    torch (about 0.3 ms). Read-only; :attr:`Extrinsic.parent_T_sensor` hands out copies."""
+    T = make_se3(quat_to_matrix(np.asarray(wxyz, np.float64)), np.asarray(xyz, np.float64))
+    T.setflags(write=False)
+    return T
+
+
 class Extrinsic(_Model):
     """``parent_T_sensor``: maps points in the sensor frame into ``parent``."""
 
@@ -98,8 +109,9 @@ class Extrinsic(_Model):
 
     @property
     def parent_T_sensor(self) -> np.ndarray:
-        """4x4 float64."""
-        return make_se3(quat_to_matrix(self.rotation.as_wxyz()), self.translation.as_array())
+        """4x4 float64 (a fresh array the caller may change)."""
+        r, t = self.rotation, self.translation
+        return _se3_of((r.qw, r.qx, r.qy, r.qz), (t.x, t.y, t.z)).copy()
 
     @classmethod
     def from_matrix(cls, parent: str, parent_T_sensor: np.ndarray, source: ExtrinsicSource = "cad") -> Extrinsic:

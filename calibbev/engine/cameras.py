@@ -88,6 +88,7 @@ def camera_diagnostics(lm: LoadedModel, rig: Rig, inputs: list[FrameInput], diag
         camera_id=cid, cam_T_lidar=cam_T_lidar.tolist(), status=status, message=msg, points_in_view=points,
         coverage=coverage, feature_score=f_score, edge_score=e_score, disagreement=disagreement,
         estimate_rig_T_lidar=own.tolist() if own is not None else None, focal_scale=focal,
+        timing=call.timing if call is not None else None,
     )
 
 

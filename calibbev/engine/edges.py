@@ -50,6 +50,7 @@ from calibbev.engine.evidence import (
     AXIS_NAMES,
     HOLDOUT_FIT_CAMERA,
     Candidate,
+    Comparison,
     ProfileBound,
     compare,
     folds_of,
@@ -74,6 +75,7 @@ from calibbev.engine.timing import (
     DelayProfile,
     delay_profile,
     drive_direction,
+    held_out_delay_costs,
     least_move_delay,
     refine_delay,
     stamps_checked,
@@ -81,6 +83,7 @@ from calibbev.engine.timing import (
 from calibbev.engine.visibility import camera_points, hidden, image_mask, near, persistent_edges
 from calibbev.geometry import euler_zyx_to_matrix, make_se3, matrix_to_axis_angle, se3_inverse
 from calibbev.results import (
+    CameraDelay,
     CameraEvidence,
     CameraTiming,
     CandidateScore,
@@ -153,6 +156,9 @@ class EdgeFrame:
     # the motion's frame; None when not known (no motion, or the rig stood still). The timing check shifts every
     # camera's instant by it (_timing_check)
     velocity: tuple[np.ndarray, int] | None = None
+    # delay (s) -> the rig's motion over it at that velocity (_delayed_motion; every camera and profile of the frame
+    # shares it, and frames copied by _delayed keep it: their velocity is the same)
+    delay_motion: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
 
 
 @dataclass
@@ -163,6 +169,7 @@ class CameraCall:
     focal_scale: float
     status: str  # "ok" | "suspect" | "inconclusive"
     message: str
+    timing: CameraDelay | None = None  # its delay against its stamps (_camera_delays; None: not profiled)
 
 
 @dataclass
@@ -421,7 +428,9 @@ def _delayed_motion(ef: EdgeFrame, M: np.ndarray | None, delay_s: float) -> np.n
     velocity (unchanged without one)."""
     if not delay_s or ef.velocity is None:
         return M
-    D = scaled_motion(ef.velocity[0], delay_s * 1e9 / ef.velocity[1])
+    D = ef.delay_motion.get(delay_s)
+    if D is None:
+        D = ef.delay_motion[delay_s] = scaled_motion(ef.velocity[0], delay_s * 1e9 / ef.velocity[1])
     return D if M is None else D @ M
 
 
@@ -431,6 +440,11 @@ def _delayed(frames: list[EdgeFrame], delay_s: float) -> list[EdgeFrame]:
     return [dataclasses.replace(ef, motion={cid: M for cid in ef.maps
                                             if (M := _delayed_motion(ef, ef.motion.get(cid), delay_s)) is not None})
             if ef.velocity is not None else ef for ef in frames]
+
+
+def _ms(seconds: float) -> str:
+    """A delay in whole ms with its sign ("+0", never "-0")."""
+    return f"{round(1e3 * seconds):+d}"
 
 
 def _n(k: int, noun: str) -> str:
@@ -458,14 +472,15 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
     first = _decide(rig, frames, cams, pose_net, prior, opts)
     if isinstance(first, EdgeOutcome):
         return _with_timing(first, timing)
-    calls = _camera_calls(rig, frames, first.pose, opts)
+    calls = _camera_calls(rig, frames, first.pose, opts, timing)
     suspects = [cid for cid, k in calls.items() if k.status == "suspect"]
     if len(suspects) > len(calls) / 2:  # most cameras disagree: the fused estimate is in doubt, not the cameras
         for cid in suspects:
-            calls[cid] = CameraCall(calls[cid].rig_T_lidar, calls[cid].focal_scale, "inconclusive",
-                                    calls[cid].message.replace(": check its extrinsic and intrinsics", "") +
-                                    f", as do {len(suspects) - 1} of the other {len(calls) - 1} cameras: the "
-                                    "fused estimate, not this camera, is in doubt")
+            calls[cid] = dataclasses.replace(
+                calls[cid], status="inconclusive",
+                message=calls[cid].message.replace(": check its extrinsic and intrinsics", "") +
+                f", as do {len(suspects) - 1} of the other {len(calls) - 1} cameras: the fused estimate, not this "
+                "camera, is in doubt")
         what = "the prior" if first.chosen is first.prior else first.chosen.name
         note = (f"{len(suspects)} of {len(calls)} cameras alone disagree with {what} on held-out frames: the fused "
                 "estimate is in doubt")
@@ -589,7 +604,7 @@ def _problems_at(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np.n
     def problem_at(delay: float) -> EdgeProblem | None:
         if delay not in problems:
             views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
-            problems[delay] = EdgeProblem(views) if views else None
+            problems[delay] = EdgeProblem(views, like=problems.get(0.0)) if views else None
         return problems[delay]
 
     return problem_at
@@ -1030,9 +1045,14 @@ def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts:
                     cameras=per_cam)
 
 
-def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions
-                  ) -> dict[str, CameraCall]:
-    """Each camera alone (rotation and focal scale, from ``pose``), judged on its own held-out frames."""
+def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions,
+                  timing: CameraTiming | None = None) -> dict[str, CameraCall]:
+    """Each camera alone (rotation and focal scale, from ``pose``), judged on its own held-out frames; on a moving
+    rig whose stamps are checked, also its delay against the other cameras' (:func:`_camera_delays`; ``timing``: the
+    common delay the frames were already shifted by, which the delays reported include)."""
+    delays = _camera_delays(rig, frames, pose, opts) \
+        if stamps_checked(opts.camera_stamps, rig) and any(ef.velocity is not None for ef in frames) else None
+    base = timing.delay_s if timing is not None else 0.0
     out: dict[str, CameraCall] = {}
     for cid in (c.id for c in rig.cameras):
         mine, frame_list = _views(rig, frames, [cid], pose, alone=True)
@@ -1051,12 +1071,38 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
         d_rot, d_trans = _dist(own, pose)
         far = d_rot > opts.suspect_rot_deg or d_trans > opts.suspect_trans_m or \
             abs(r.focal_scale - 1.0) > opts.suspect_focal_frac
-        if not far:
-            out[cid] = CameraCall(own, r.focal_scale, "ok", "")
-            continue
         frame_of = np.asarray(frame_list)
         _, counts = problem.view_costs(start, start, opts.evidence_tau_px)
         n_frames = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0})
+        fold = folds_of(frame_of, max(1, min(opts.evidence_folds, n_frames)))
+        timed, late = None, None
+        if delays is not None and cid in delays.profiles:
+            profile = delays.profiles[cid]
+            if cid in delays.at_others and n_frames >= opts.evidence_min_frames:
+                late = _late_camera(problem, profile, delays.at_others[cid], r, start, fold, opts)
+            lo, hi = min(profile.plausible), max(profile.plausible)
+            timed = CameraDelay(delay_s=base + refine_delay(profile), plausible_s=[base + lo, base + hi],
+                                others_s=None if delays.others is None else base + delays.others,
+                                off=late is not None)
+        if late is not None:
+            assert timed is not None and timed.others_s is not None
+            lo, hi = timed.plausible_s
+            shift = abs(timed.delay_s - timed.others_s) * float(np.median(profile.speeds_mps))
+            span = f"{_ms(lo)} to {_ms(hi)} ms" if hi > lo else f"{_ms(lo)} ms"
+            out[cid] = CameraCall(own, r.focal_scale, "suspect",
+                                  f"this camera's images line up with the result as captured {_ms(timed.delay_s)} ms "
+                                  f"from their stamps (plausible: {span}), the other cameras' at "
+                                  f"{_ms(timed.others_s)} ms: at its own delay its held-out edge cost is "
+                                  f"{100 * late.gain:.1f} % lower than at theirs (p = {late.p_value:.3f} over "
+                                  f"{late.frames} frames), and the delay explains its edges better than turning or "
+                                  "rescaling it does: check this camera's stamps (its driver's latency, its trigger, "
+                                  "its rolling_shutter.stamp_at) before its extrinsic (at a steady speed a shift of "
+                                  f"this camera by {shift:.2f} m along the drive would look the same)", timed)
+            continue
+        if not far:
+            out[cid] = CameraCall(own, r.focal_scale, "ok", "", timed)
+            continue
+        timed = None  # (its delay against a result it disagrees with means nothing)
         what = (f"its focal length scaled by {r.focal_scale:.3f}" if abs(r.focal_scale - 1.0) > opts.suspect_focal_frac
                 else f"the LiDAR {d_rot:.2f}° / {d_trans:.3f} m away from the result")
         if n_frames < opts.evidence_min_frames:
@@ -1064,7 +1110,6 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
                                   f"alone, this camera's edges prefer {what}, but {n_frames} frames are too few to "
                                   "tell whether it is wrong")
             continue
-        fold = folds_of(frame_of, min(opts.evidence_folds, n_frames))
         ref = score_fixed(problem, "result", start, start, opts.evidence_tau_px)
         mine_c = _score_camera(problem, r.a_T_lidar, start, fold, opts)
         c = compare(ref.costs, mine_c.costs, counts, frame_of)
@@ -1079,6 +1124,92 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
                                   f"significantly better (gain {100 * c.gain:.1f} %, p = {c.p_value:.3f}); not "
                                   "flagged")
     return out
+
+
+@dataclass
+class _CameraDelays:
+    """Each camera's delay profile against the fused pose (:func:`_camera_delays`)."""
+
+    profiles: dict[str, DelayProfile]  # camera id -> its profile (delays relative to the frames as they are)
+    others: float | None  # the median of the cameras' refined delays (s); None with fewer than 3 cameras
+    at_others: dict[str, np.ndarray]  # camera id -> (V,) its views' costs at that median delay
+
+
+def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions) -> _CameraDelays:
+    """Each camera's delay profile with the fused ``pose`` held fixed (the cameras together set it), on its own views
+    (every sample, as its own solve sees them), and its costs at the median of the cameras' delays. Cameras with
+    fewer than two moving frames, or whose profile cannot be built, are left out.
+
+    A camera taken as captured ``δ`` after its stamp sees the scene from ``v·δ`` farther along the drive. With the
+    other cameras fixing the pose, only its own delay moves its views, so a delay that differs from the others' is
+    told apart from a translation of the LiDAR even at a steady speed (not from a shift of this camera alone along
+    the drive then; :func:`_late_camera` weighs it against turning the camera)."""
+    profiles: dict[str, DelayProfile] = {}
+    problems: dict[str, Callable[[float], EdgeProblem | None]] = {}
+    for cid in (c.id for c in rig.cameras):
+        moving = [ef.velocity for ef in frames if cid in ef.maps and ef.velocity is not None and ef.velocity[1] != 0]
+        if len(moving) < 2:
+            continue
+        speeds = [float(np.linalg.norm(v[0][:3, 3])) / abs(v[1] * 1e-9) for v in moving]
+        start = se3_inverse(rig.base_T(cid)) @ pose
+        problem_at = _alone_at(rig, frames, cid, pose)
+        views, frame_of = _views(rig, frames, [cid], pose, alone=True)
+        if not views:
+            continue
+        profile = delay_profile(problem_at, start, start[None], np.asarray(frame_of), opts.evidence_tau_px,
+                                opts.camera_alpha, speeds, fit=None)
+        if profile is not None:  # again with the midpoints beside the best delay (scoring a delay is cheap)
+            k = profile.delays.index(profile.best)
+            finer = {round((profile.best + profile.delays[j]) / 2, 4) for j in (k - 1, k + 1)
+                     if 0 <= j < len(profile.delays)}
+            profile = delay_profile(problem_at, start, start[None], np.asarray(frame_of), opts.evidence_tau_px,
+                                    opts.camera_alpha, speeds, grid=sorted({*profile.delays, *finer}),
+                                    fit=None) or profile
+        if profile is not None:
+            profiles[cid], problems[cid] = profile, problem_at
+    if len(profiles) < 3:  # two cameras that differ: which one is off?
+        return _CameraDelays(profiles, None, {})
+    others = float(np.median([refine_delay(p) for p in profiles.values()]))
+    at_others = {}
+    for cid in profiles:
+        problem = problems[cid](others)
+        if problem is not None:
+            start = se3_inverse(rig.base_T(cid)) @ pose
+            at_others[cid] = problem.view_costs(start, start[None], opts.evidence_tau_px)[0]
+    return _CameraDelays(profiles, others, at_others)
+
+
+def _alone_at(rig: Rig, frames: list[EdgeFrame], cid: str, pose: np.ndarray
+              ) -> Callable[[float], EdgeProblem | None]:
+    """Camera ``cid``'s own views (``alone``: its cam_T_lidar is solved for) at ``pose``, with its images taken as
+    captured δ after their stamps, as an edge problem per δ (built once each; None: no views)."""
+    problems: dict[float, EdgeProblem | None] = {}
+
+    def problem_at(delay: float) -> EdgeProblem | None:
+        if delay not in problems:
+            views, _ = _views(rig, frames, [cid], pose, alone=True, delay_s=delay)
+            problems[delay] = EdgeProblem(views, like=problems.get(0.0)) if views else None
+        return problems[delay]
+
+    return problem_at
+
+
+def _late_camera(problem: EdgeProblem, profile: DelayProfile, at_others: np.ndarray, own: AlignResult,
+                 start: np.ndarray, fold: np.ndarray, opts: CalibrationOptions) -> Comparison | None:
+    """Whether a camera's stamps are off against the other cameras': on held-out frames, its views at the delay
+    fitted without them (:func:`calibbev.engine.timing.held_out_delay_costs`) must be significantly better than at
+    the others' delay (``at_others`` (V,), its costs there), and better than its own solution (rotation and focal
+    scale, ``own``, refitted without them) at its stamps: one delay explains it better than turning or rescaling
+    the camera does. The comparison with the others' delay, or None."""
+    counts, frame_of = profile.counts, profile.frame_of
+    if len(at_others) != len(counts):
+        return None
+    timed = held_out_delay_costs(profile, fold)
+    c = compare(at_others, timed, counts, frame_of)
+    if not c.better(opts.camera_alpha, opts.evidence_min_gain):
+        return None
+    turned = _score_camera(problem, own.a_T_lidar, start, fold, opts).costs
+    return c if float(np.sum(timed * counts)) < float(np.sum(turned * counts)) else None
 
 
 def _score_camera(problem: EdgeProblem, own: np.ndarray, reference: np.ndarray, fold: np.ndarray,

@@ -102,11 +102,12 @@ class DelayProfile:
 
 def delay_profile(problem_at: Callable[[float], EdgeProblem | None], pose: np.ndarray, reference: np.ndarray,
                   frame_of: np.ndarray, tau: float, alpha: float, speeds_mps: Sequence[float] = (),
-                  grid: Sequence[float] = DELAY_GRID_S) -> DelayProfile | None:
+                  grid: Sequence[float] = DELAY_GRID_S, fit: AlignConfig | None = DELAY_FIT) -> DelayProfile | None:
     """The profile over ``grid`` (must hold 0): ``problem_at(δ)`` gives the views with every camera delayed by ``δ``
     (None: no views), ``pose`` (4, 4) the fit to start from (the decision's result), ``reference`` (K, 4, 4) the poses
-    whose in-view samples are scored, ``frame_of`` (V,) the frame of each view. None when some delay has no views or
-    their number changes (the comparison needs the same views)."""
+    whose in-view samples are scored, ``frame_of`` (V,) the frame of each view. ``fit`` None: ``pose`` is scored at
+    every delay as it is (one camera's delay against a pose the other cameras fix). None when some delay has no
+    views or their number changes (the comparison needs the same views)."""
     delays = sorted(float(d) for d in grid)
     if 0.0 not in delays:
         raise ValueError(f"the delay grid must hold 0, got {delays}")
@@ -117,17 +118,31 @@ def delay_profile(problem_at: Callable[[float], EdgeProblem | None], pose: np.nd
             return None
         inner = [k for k in fits if abs(k) < abs(d) and (k == 0.0 or math.copysign(1.0, k) == math.copysign(1.0, d))]
         start = fits[max(inner, key=abs)][0] if inner else pose
-        fit = problem.solve(start, DELAY_FIT).a_T_lidar
-        c, n = problem.view_costs(fit, reference, tau)
+        at = pose if fit is None else problem.solve(start, fit).a_T_lidar
+        c, n = problem.view_costs(at, reference, tau)
         if fits and len(c) != len(next(iter(fits.values()))[1]):
             return None
-        fits[d] = (fit, c, n)
+        fits[d] = (at, c, n)
     counts = fits[0.0][2]
     best = delays[int(np.argmin([_mean_cost(fits[d][1], counts) for d in delays]))]
     tests = [compare(fits[d][1], fits[best][1], counts, frame_of) if d != best else None for d in delays]
     return DelayProfile(delays, [fits[d][0] for d in delays], [fits[d][1] for d in delays], counts,
                         np.asarray(frame_of), [1.0 if c is None else c.p_value for c in tests],
                         [0.0 if c is None else c.gain for c in tests], alpha, [float(s) for s in speeds_mps])
+
+
+def held_out_delay_costs(profile: DelayProfile, fold: np.ndarray) -> np.ndarray:
+    """Per view ``(V,)``: its cost at the delay of the profile's grid that fits the other folds' views best (the
+    delay, one number, fitted without the views it is scored on, as the decision scores its candidates); ``fold``
+    ``(V,)`` the fold of each view."""
+    out = np.array(profile.costs[profile.delays.index(0.0)], np.float64)
+    for k in np.unique(fold):
+        train = fold != k
+        if not train.any():
+            continue
+        j = int(np.argmin([_mean_cost(c[train], profile.counts[train]) for c in profile.costs]))
+        out[~train] = profile.costs[j][~train]
+    return out
 
 
 def _mean_cost(costs: np.ndarray, counts: np.ndarray) -> float:

@@ -10,8 +10,10 @@ import pytest
 
 from calibbev.engine.timing import (
     DELAY_GRID_S,
+    DelayProfile,
     delay_profile,
     drive_direction,
+    held_out_delay_costs,
     least_move_delay,
     refine_delay,
     stamps_checked,
@@ -119,6 +121,47 @@ def test_a_profile_needs_views_at_every_delay_and_a_zero_delay():
     assert delay_profile(none_at, np.eye(4), np.eye(4)[None], frame_of, 3.0, 0.01) is None
     with pytest.raises(ValueError, match="must hold 0"):
         delay_profile(none_at, np.eye(4), np.eye(4)[None], frame_of, 3.0, 0.01, grid=(-0.01, 0.01))
+
+
+class _Fixed:
+    """One camera's views of delay δ against a pose the other cameras fix: each frame's cost is
+    ``k·v_f²·(δ − δ0)²`` at that pose, worse elsewhere (scoring must not move it)."""
+
+    def __init__(self, delay: float, speeds: np.ndarray, true_delay: float):
+        self.delay, self.speeds, self.true_delay = delay, speeds, true_delay
+
+    def solve(self, start, cfg):
+        raise AssertionError("an evaluate-only profile must not fit")
+
+    def view_costs(self, T, reference, tau=3.0):
+        off = float(np.linalg.norm(T[:3, 3]))  # any other pose costs more
+        return 0.2 + off + 80.0 * self.speeds**2 * (self.delay - self.true_delay) ** 2, np.full(len(self.speeds), 50)
+
+
+def test_a_profile_without_a_fit_scores_the_pose_as_it_is():
+    speeds = np.full(FRAMES, 10.0)  # a steady speed: against a fixed pose a camera's own delay still shows
+    prof = delay_profile(lambda d: _Fixed(d, speeds, -0.03), np.eye(4), np.eye(4)[None], np.arange(FRAMES), 3.0,
+                         0.01, speeds, fit=None)
+    assert prof is not None
+    assert all(np.array_equal(T, np.eye(4)) for T in prof.poses)
+    assert prof.best == pytest.approx(-0.03) and prof.stamps_off
+    assert prof.plausible == [-0.03]  # every frame sees each other delay: all ruled out (12 frames, p = 1/4096)
+    # the closed form: each delay's mean cost is 0.2 + 80·v²·(δ + 0.03)²
+    for d, c in zip(prof.delays, prof.mean_costs, strict=True):
+        assert c == pytest.approx(0.2 + 80.0 * 100.0 * (d + 0.03) ** 2)
+
+
+def test_held_out_delay_costs_choose_each_folds_delay_without_it():
+    # two delays; frames 0-3 fit delay a, frames 4-7 delay b; fold 0 = frames 0-3, fold 1 = frames 4-7
+    a = np.array([0.1, 0.1, 0.1, 0.1, 0.9, 0.9, 0.9, 0.9])
+    b = np.array([0.5, 0.5, 0.5, 0.5, 0.2, 0.2, 0.2, 0.2])
+    prof = DelayProfile([0.0, 0.01], [np.eye(4)] * 2, [a, b], np.full(8, 10), np.arange(8), [1.0, 1.0],
+                        [0.0, 0.0], 0.05, [])
+    fold = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    # fold 0 is scored at the delay the other fold prefers (b), and the other way round: the fit never sees its test
+    assert held_out_delay_costs(prof, fold).tolist() == [0.5, 0.5, 0.5, 0.5, 0.9, 0.9, 0.9, 0.9]
+    # with one fold nothing is held out: the stamps' costs
+    assert held_out_delay_costs(prof, np.zeros(8, int)).tolist() == a.tolist()
 
 
 def test_the_drive_direction_is_in_the_lidars_axes():

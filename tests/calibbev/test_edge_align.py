@@ -410,3 +410,32 @@ def test_view_costs_on_several_references_use_the_samples_in_view_at_all_of_them
         cost, n = prob.view_costs(X, ref, 3.0)
         assert n[0] == mask.sum()
         assert cost[0] == pytest.approx(rho_x[mask].mean(), rel=1e-9)
+
+
+def test_a_problem_of_the_same_views_moved_shares_their_maps_and_scores_alike(sim):
+    """``EdgeProblem(views, like=...)`` (the camera-delay profiles: the same views, moved) reuses the stacked maps
+    of ``like``, at every pyramid level, and gives what a problem built from scratch gives; views with other maps
+    are stacked afresh."""
+    truth, data = sim
+    gt = truth.base_T("lidar_top")
+    views = [View(g.se3_inverse(truth.base_T(c.id)), c.intrinsics.K, maps[c.id], s, c.id)
+             for s, maps in data for c in truth.cameras]
+    nudge = g.make_se3(g.euler_zyx_to_matrix(np.radians([0.3, 0.0, 0.0])), np.array([0.1, 0.0, 0.0]))
+    moved = [View(v.c_T_a @ nudge, v.K, v.edges, v.samples, v.camera_id) for v in views]
+    first = EdgeProblem(views)
+    cfg = AlignConfig(taus_px=(8.0, 3.0), iterations=6)
+    first.solve(gt, cfg.replace(pyramid=()))
+    shared, fresh = EdgeProblem(moved, like=first), EdgeProblem(moved)
+    assert shared._stack.dist is first._stack.dist and fresh._stack.dist is not first._stack.dist
+    np.testing.assert_array_equal(shared.view_costs(gt, gt)[0], fresh.view_costs(gt, gt)[0])
+    assert not np.array_equal(shared.view_costs(gt, gt)[0], first.view_costs(gt, gt)[0])  # (they did move)
+    np.testing.assert_array_equal(shared.solve(gt, cfg).a_T_lidar, fresh.solve(gt, cfg).a_T_lidar)
+    first._at(4)
+    assert EdgeProblem(moved, like=first)._at(4).dist is first._at(4).dist
+    fronts = views[::len(truth.cameras)]  # one camera's views, frame by frame
+    other = [View(v.c_T_a, v.K, data[(k + 1) % len(data)][1][v.camera_id], v.samples, v.camera_id)
+             for k, v in enumerate(fronts)]  # each with the next frame's map
+    base = EdgeProblem(fronts)
+    unlike = EdgeProblem(other, like=base)
+    assert unlike._stack.dist is not base._stack.dist
+    np.testing.assert_array_equal(unlike.view_costs(gt, gt)[0], EdgeProblem(other).view_costs(gt, gt)[0])

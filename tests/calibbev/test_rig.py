@@ -131,6 +131,21 @@ def test_with_sensor_pose_keeps_parent_and_other_sensors():
         rig.with_sensor_pose("lidar", np.diag([2.0, 1, 1, 1]), source="calibrated")
 
 
+def test_poses_handed_out_are_the_callers_own():
+    """The sensors' poses are memoised by value (calibbev.rig._se3_of): each call hands out a fresh array, so a
+    caller that changes one changes neither the rig nor the next answer, and an edited rig answers with its edit."""
+    rig = Rig.parse(rig_dict(cam(), lidar(t=(0.5, 0, 1))))
+    first = rig.base_T("lidar")
+    want = first.copy()
+    first[:3, 3] = 99.0
+    rig.sensor("lidar").extrinsic.parent_T_sensor[0, 0] = -5.0
+    np.testing.assert_array_equal(rig.base_T("lidar"), want)
+    assert rig.base_T("lidar").flags.writeable
+    moved = rig.with_sensor_pose("lidar", g.make_se3(np.eye(3), np.array([0.0, 2.0, 0.0])), source="calibrated")
+    np.testing.assert_array_equal(moved.base_T("lidar")[:3, 3], [0.0, 2.0, 0.0])
+    np.testing.assert_array_equal(rig.base_T("lidar"), want)  # (the memo is keyed by value: the old rig unchanged)
+
+
 def test_json_round_trip(tmp_path, rigs_dir):
     for path in rigs_dir.glob("*.json"):
         if path.name == "rig.schema.json":

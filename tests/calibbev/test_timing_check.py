@@ -15,7 +15,7 @@ import pytest
 from calibbev.data.mcap_frames import iter_frames
 from calibbev.data.mcap_log import open_log
 from calibbev.data.mcap_write import write_log
-from calibbev.engine.edges import _decide, _timing_check, _views, edge_frames, edge_stage
+from calibbev.engine.edges import _camera_calls, _decide, _timing_check, _views, edge_frames, edge_stage
 from calibbev.engine.motion import fill_motion
 from calibbev.engine.options import CalibrationOptions
 from calibbev.geometry import axis_angle_to_matrix
@@ -29,12 +29,16 @@ from decision import delay_images  # (the benchmark's own way of stamping images
 LID = "lidar_top"
 
 
-def _drive(tmp_path: Path, delay_ms: float, frames: int = 8, rate_hz: float = 10.0) -> tuple[Rig, list]:
+def _drive(tmp_path: Path, delay_ms: float | dict[str, float], frames: int = 8, rate_hz: float = 10.0
+           ) -> tuple[Rig, list]:
+    """Edge frames of a drive at a steady 12 m/s whose images are stamped ``delay_ms`` after their capture (a dict:
+    per camera)."""
     rig = Rig.load("rigs/synthetic_surround6.json")
     cfg = SimConfig(camera_trigger="azimuth", speed_mps=(12.0, 12.0), frame_rate_hz=rate_hz)
     frames = list(simulate(rig, frames, 3501, cfg))
     if delay_ms:
-        delay_images(frames, round(delay_ms * 1e6), 3501, cfg)
+        delay_images(frames, {c: round(ms * 1e6) for c, ms in delay_ms.items()} if isinstance(delay_ms, dict)
+                     else round(delay_ms * 1e6), 3501, cfg)
     path = write_log(tmp_path / "drive.mcap", rig, frames, odometry_frame="odom")
     got = list(iter_frames(open_log(path), rig))
     fill_motion(got, LID, rig.base_T(LID))
@@ -186,3 +190,57 @@ def test_right_stamps_on_a_drive_that_changes_speed_are_ruled_in(tmp_path):
     assert timing.plausible_s[0] <= 0.0 <= timing.plausible_s[1]
     assert timing.plausible_s[1] - timing.plausible_s[0] <= 0.02  # the log rules the other delays out
     assert timing.reach.trans_m <= CalibrationOptions().max_bound_m
+
+
+@pytest.fixture(scope="module")
+def one_late_camera(tmp_path_factory):
+    """A steady drive whose cam_front_left images are stamped 30 ms after their capture; the others are right."""
+    return _drive(tmp_path_factory.mktemp("one_late"), {"cam_front_left": 30.0})
+
+
+@pytest.mark.slow
+def test_a_camera_stamped_late_against_the_others_is_named(one_late_camera):
+    rig, efs = one_late_camera
+    truth = rig.base_T(LID)
+    calls = _camera_calls(rig, efs, truth, CalibrationOptions())
+    late = calls["cam_front_left"]
+    assert late.status == "suspect" and late.timing is not None and late.timing.off
+    assert late.timing.delay_s == pytest.approx(-0.03, abs=0.004)  # captured 30 ms before its stamp
+    assert late.timing.plausible_s[0] <= -0.03 <= late.timing.plausible_s[1] < 0.0
+    assert "check this camera's stamps" in late.message and "-30 ms" in late.message
+    for cid, call in calls.items():  # the others: on time, and not blamed
+        if cid != "cam_front_left":
+            assert call.timing is not None and not call.timing.off, cid
+            assert abs(call.timing.delay_s) <= 0.004, cid
+            assert call.timing.others_s == pytest.approx(0.0, abs=0.004)
+    # a camera turned 2° in the rig (its extrinsic wrong, its stamps right) is an extrinsic suspect: its views against
+    # the result prefer some delay too, but turning it explains them better
+    turned = rig.base_T("cam_back_left").copy()
+    turned[:3, :3] = turned[:3, :3] @ axis_angle_to_matrix(np.radians([0.0, 2.0, 0.0]))
+    bad = rig.with_sensor_pose("cam_back_left", turned, "prior")
+    calls = _camera_calls(bad, efs, truth, CalibrationOptions())
+    assert calls["cam_back_left"].status == "suspect" and calls["cam_back_left"].timing is None
+    assert "check its extrinsic" in calls["cam_back_left"].message
+    assert calls["cam_front_left"].timing.off
+    # stamps trusted: no camera's delay is looked at
+    trusted = _camera_calls(rig, efs, truth, CalibrationOptions(camera_stamps="trusted"))
+    assert all(c.timing is None for c in trusted.values())
+    assert "check this camera's stamps" not in trusted["cam_front_left"].message
+
+
+@pytest.mark.slow
+def test_the_fused_decision_leaves_the_late_camera_out(one_late_camera):
+    rig, efs = one_late_camera
+    truth = rig.base_T(LID)
+    out = edge_stage(rig, efs, truth, truth, CalibrationOptions())
+    assert out.verdict == "confirmed" and np.array_equal(out.pose, truth)
+    assert out.report.excluded_cameras == ["cam_front_left"]
+    assert out.cameras["cam_front_left"].timing.off
+
+
+@pytest.mark.slow
+def test_right_stamps_blame_no_camera(tmp_path):
+    rig, efs = _drive(tmp_path, 0.0)
+    calls = _camera_calls(rig, efs, rig.base_T(LID), CalibrationOptions())
+    assert calls and all(c.timing is not None and not c.timing.off and abs(c.timing.delay_s) <= 0.004
+                         for c in calls.values())
