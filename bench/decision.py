@@ -224,6 +224,9 @@ def main() -> None:
                    "reason": res.verdict_reason, "seconds": time.perf_counter() - t0, "sim_seconds": t_sim,
                    "suspects": [c.camera_id for c in res.cameras if c.status == "suspect"],
                    "camera_status": {c.camera_id: c.status for c in res.cameras if c.status != "ok"},
+                   "camera_delays_ms": {c.camera_id: round(1e3 * c.timing.delay_s, 1) for c in res.cameras
+                                        if c.timing is not None},
+                   "cameras_off": [c.camera_id for c in res.cameras if c.timing is not None and c.timing.off],
                    **timing_fields(res)}
             runs.append(run)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()

@@ -1050,27 +1050,34 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
     """Each camera alone (rotation and focal scale, from ``pose``), judged on its own held-out frames; on a moving
     rig whose stamps are checked, also its delay against the other cameras' (:func:`_camera_delays`; ``timing``: the
     common delay the frames were already shifted by, which the delays reported include)."""
-    delays = _camera_delays(rig, frames, pose, opts) \
-        if stamps_checked(opts.camera_stamps, rig) and any(ef.velocity is not None for ef in frames) else None
-    base = timing.delay_s if timing is not None else 0.0
-    out: dict[str, CameraCall] = {}
-    for cid in (c.id for c in rig.cameras):
+    solved: dict[str, tuple[EdgeProblem, list[int], AlignResult, bool]] = {}
+    for cid in (c.id for c in rig.cameras):  # each camera's own solution first
         mine, frame_list = _views(rig, frames, [cid], pose, alone=True)
         if not mine:
             continue
-        rig_T_cam = rig.base_T(cid)
-        start = se3_inverse(rig_T_cam) @ pose
+        start = se3_inverse(rig.base_T(cid)) @ pose
         problem = EdgeProblem(mine)
         r = problem.solve(start, _CAMERA)
         if r.samples < _MIN_CAMERA_SAMPLES:
             continue
-        if _dist(rig_T_cam @ r.a_T_lidar, pose)[0] > _SEARCH_GATE_DEG:
+        if _dist(rig.base_T(cid) @ r.a_T_lidar, pose)[0] > _SEARCH_GATE_DEG:
             r2 = problem.solve(start, _CAMERA_SEARCH)
             r = r2 if r2.cost < r.cost else r
-        own = rig_T_cam @ r.a_T_lidar
-        d_rot, d_trans = _dist(own, pose)
+        d_rot, d_trans = _dist(rig.base_T(cid) @ r.a_T_lidar, pose)
         far = d_rot > opts.suspect_rot_deg or d_trans > opts.suspect_trans_m or \
             abs(r.focal_scale - 1.0) > opts.suspect_focal_frac
+        solved[cid] = (problem, frame_list, r, far)
+    # the cameras that agree with the result set the delay the others are judged against (a turned camera's views
+    # prefer some delay too)
+    delays = _camera_delays(rig, frames, pose, opts, [c for c, (*_, far) in solved.items() if not far]) \
+        if stamps_checked(opts.camera_stamps, rig) and any(ef.velocity is not None for ef in frames) else None
+    base = timing.delay_s if timing is not None else 0.0
+    out: dict[str, CameraCall] = {}
+    for cid, (problem, frame_list, r, far) in solved.items():
+        rig_T_cam = rig.base_T(cid)
+        start = se3_inverse(rig_T_cam) @ pose
+        own = rig_T_cam @ r.a_T_lidar
+        d_rot, d_trans = _dist(own, pose)
         frame_of = np.asarray(frame_list)
         _, counts = problem.view_costs(start, start, opts.evidence_tau_px)
         n_frames = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0})
@@ -1135,10 +1142,13 @@ class _CameraDelays:
     at_others: dict[str, np.ndarray]  # camera id -> (V,) its views' costs at that median delay
 
 
-def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions) -> _CameraDelays:
+def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions,
+                   agree: Sequence[str] = ()) -> _CameraDelays:
     """Each camera's delay profile with the fused ``pose`` held fixed (the cameras together set it), on its own views
-    (every sample, as its own solve sees them), and its costs at the median of the cameras' delays. Cameras with
-    fewer than two moving frames, or whose profile cannot be built, are left out.
+    (every sample, as its own solve sees them), and its costs at the median of the cameras' delays: of those in
+    ``agree`` (whose own solutions agree with the pose) when at least two of them are profiled, else of all. No
+    median with fewer than 3 cameras profiled. Cameras with fewer than two moving frames, or whose profile cannot be
+    built, are left out.
 
     A camera taken as captured ``δ`` after its stamp sees the scene from ``v·δ`` farther along the drive. With the
     other cameras fixing the pose, only its own delay moves its views, so a delay that differs from the others' is
@@ -1169,7 +1179,8 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
             profiles[cid], problems[cid] = profile, problem_at
     if len(profiles) < 3:  # two cameras that differ: which one is off?
         return _CameraDelays(profiles, None, {})
-    others = float(np.median([refine_delay(p) for p in profiles.values()]))
+    judges = [c for c in agree if c in profiles]
+    others = float(np.median([refine_delay(profiles[c]) for c in (judges if len(judges) >= 2 else profiles)]))
     at_others = {}
     for cid in profiles:
         problem = problems[cid](others)

@@ -276,6 +276,10 @@ def test_upload_follow_review_and_apply_in_a_browser(server, driver, ui_log: Pat
     assert [(r.get_attribute("data-camera-id"), r.get_attribute("data-status")) for r in rows] == \
         [(c["camera_id"], c["status"]) for c in lid["cameras"]]
     assert [r.find_element("css selector", ".message").text for r in rows] == [c["message"] for c in lid["cameras"]]
+    assert [r.find_element("css selector", ".camera-delay").text for r in rows] == [
+        "—" if c["timing"] is None else f"{round(1e3 * c['timing']['delay_s']):+d} ms" + (" !" if c["timing"]["off"]
+                                                                                          else "")
+        for c in lid["cameras"]]
     warnings = _one(driver, "#warnings").text
     assert all(w in warnings for w in result["warnings"]) and f"Warnings ({len(result['warnings'])})" in warnings
     _shot(driver, tmp_path, "job")

@@ -575,6 +575,8 @@ function lidarSection(job, l, artifacts) {
     el("td", {class: "num disagreement", text: c.disagreement ?
       `${deg(c.disagreement.rot_deg, 2)} / ${metres(c.disagreement.trans_m, 3)}` : "—"}),
     el("td", {class: "num", text: fmt(c.focal_scale, 3)}),
+    el("td", {class: "num camera-delay", dataset: {off: c.timing && c.timing.off ? "true" : "false"},
+              title: c.timing ? cameraDelayTitle(c.timing) : "not profiled", text: cameraDelay(c.timing)}),
     el("td", null, c.overlay ? el("button", {type: "button", class: "show-overlay", dataset: {overlay: c.overlay},
                                              text: "View overlay",
                                              onclick: () => viewer.show(c.overlay, `${l.lidar_id} → ${c.camera_id}`,
@@ -614,7 +616,8 @@ function lidarSection(job, l, artifacts) {
     table(["Camera", "Status", "Message", el("th", {class: "num", text: "Points in view"}),
            el("th", {class: "num", text: "Coverage"}), el("th", {class: "num", text: "Feature score"}),
            el("th", {class: "num", text: "Edge score"}), el("th", {class: "num", text: "Disagreement"}),
-           el("th", {class: "num", text: "Focal scale"}), "Overlay"], camRows, {class: "cameras"}),
+           el("th", {class: "num", text: "Focal scale"}), el("th", {class: "num", text: "Delay"}), "Overlay"], camRows,
+          {class: "cameras"}),
     sheet ? el("p", null, el("button", {type: "button", class: "show-sheet", text: "View the contact sheet",
                                         onclick: () => viewer.show(sheet, `${l.lidar_id}: every camera`, false)})) :
       null,
@@ -1095,9 +1098,21 @@ function route() {
 
 document.addEventListener("DOMContentLoaded", route);
 
+const ms = (x) => `${Math.round(1000 * x) >= 0 ? "+" : ""}${Math.round(1000 * x)} ms`;
+
+// One camera's delay against its stamps (CameraDiagnostics.timing): "—" when not profiled, "!" when it is off.
+function cameraDelay(t) {
+  return t ? `${ms(t.delay_s)}${t.off ? " !" : ""}` : "—";
+}
+
+function cameraDelayTitle(t) {
+  const others = t.others_s === null || t.others_s === undefined ? "" : `; the cameras' median ${ms(t.others_s)}`;
+  return `plausible ${ms(t.plausible_s[0])} to ${ms(t.plausible_s[1])}${others}` +
+    (t.off ? "; its stamps are off against the other cameras'" : "");
+}
+
 // The camera-delay profile of a move (EdgeAlignment.timing): which delay the result was solved with, and why.
 function cameraTiming(t) {
-  const ms = (x) => `${x >= 0 ? "+" : ""}${(1000 * x).toFixed(0)} ms`;
   const basis = {
     stamps: "solved at the stamps",
     estimated: `stamps off: solved with the estimated delay ${ms(t.delay_s)}`,
