@@ -5,7 +5,7 @@
         [--rig rigs/synthetic_dual_lidar.json --lidar lidar_front --lidar-offset-ms 30] [--hood unmasked|masked]
         [--image-format jpeg|h264] [--source mcap|folder]
         [--shutter-ms 30 --shutter-stamp-at 0.5 --shutter-model on|off|both] [--trigger azimuth|stamp]
-        [--camera-latency-ms 20] [--late-camera cam_front_left:30] [--frame-rate-hz 0.5]
+        [--camera-latency-ms 20] [--late-camera cam_front_left:30] [--turn-camera cam_back_left:2] [--frame-rate-hz 0.5]
         [--camera-stamps checked|trusted]
 
 Each log is a fresh simulated drive of ``rigs/synthetic_surround6.json`` (scene seeds from ``--seed`` on, not the
@@ -47,7 +47,9 @@ rig triggered with its LiDAR): the cameras then need no motion of their own, but
 stamps a frame when it arrives does; the odometry stays true (its poses at the stamped instants are where the rig
 was then). The engine is not told: this measures what an unknown camera delay does. ``--late-camera CAM:MS`` (may be
 repeated) stamps only camera ``CAM``'s images ``MS`` ms late, on top of ``--camera-latency-ms``: cameras whose
-delays differ, as a rig mixing camera models or drivers has. ``--frame-rate-hz F`` spaces
+delays differ, as a rig mixing camera models or drivers has. ``--turn-camera CAM:DEG`` gives the engine a rig (the
+truth and every prior) whose camera ``CAM`` is turned ``DEG``° about its image's vertical axis: a camera whose
+extrinsic is wrong, for telling that apart from one whose stamps are. ``--frame-rate-hz F`` spaces
 the frames ``1 / F`` s apart (``SimConfig.frame_rate_hz``, default 10): at 0.5 Hz, 8 frames span 16 s of a drive
 whose speed swings by up to a quarter of its mean, so frames differ in speed (what tells a camera delay from a
 translation along the drive). ``--camera-stamps trusted`` calibrates with ``CalibrationOptions(camera_stamps=
@@ -64,6 +66,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -123,13 +126,22 @@ def main() -> None:
                     help="with --motion: every image is stamped this long after its capture (an unknown delay)")
     ap.add_argument("--late-camera", action="append", default=[], metavar="CAM:MS",
                     help="with --motion: this camera's images are stamped MS ms later still (repeatable)")
+    ap.add_argument("--turn-camera", metavar="CAM:DEG",
+                    help="the engine's rig has this camera turned DEG degrees about its image's vertical axis")
     ap.add_argument("--frame-rate-hz", type=float, default=10.0,
                     help="with --motion: frames per second of the drive (0.5: 8 frames over 16 s of changing speed)")
     ap.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"), default="auto",
                     help="CalibrationOptions.camera_stamps: test the stamps against the log (default), or trust them")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
+    ap.add_argument("--table", metavar="JSON", help="print the tables of a saved --out file and exit (runs nothing)")
     args = ap.parse_args()
+    if args.table:
+        saved = json.loads(Path(args.table).read_text())
+        print(table(saved, sorted({r["perturb_deg"] for r in saved})))
+        print()
+        print(camera_table(saved, sorted({r["perturb_deg"] for r in saved})))
+        return
     if args.shutter_ms and args.motion == "none":
         ap.error("--shutter-ms needs --motion (a rolling shutter only shows while the rig moves)")
     if args.source == "folder" and (args.motion not in ("registration", "uncompensated") or args.rolling):
@@ -159,6 +171,10 @@ def main() -> None:
         if args.shutter_ms else [True]
     lid = args.lidar or truth.lidars[0].id
     late = late_cameras(ap, args.late_camera, truth)
+    given = truth  # the rig the engine is given (priors are perturbed from it)
+    if args.turn_camera:
+        (cam, deg), = late_cameras(ap, [args.turn_camera], truth).items()
+        given = turned_camera(truth, cam, deg)
     if (late or args.camera_latency_ms) and args.motion == "none":
         ap.error("--camera-latency-ms and --late-camera need --motion (a delay only shows while the rig moves)")
     if lid not in {s.id for s in truth.lidars}:
@@ -196,7 +212,7 @@ def main() -> None:
                                                odometry_frame="odom" if args.motion == "odometry" else None))
         t_sim = time.perf_counter() - t0
         for deg, deskew, modelled in ((d, k, m) for d in levels for k in deskews for m in shutter_models):
-            prior = perturb(truth if modelled else global_truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
+            prior = perturb(given if modelled else global_truth, lid, deg, np.random.default_rng([seed, int(deg * 10)]))
             t0 = time.perf_counter()
             res = calibrate(prior, source, opts.replace(deskew=deskew), model=model).lidars[0]
             gt = truth.base_T(lid)
@@ -208,6 +224,7 @@ def main() -> None:
             run = {"seed": seed, "lidar": lid, "perturb_deg": deg, "rolling": args.rolling, "deskew": deskew,
                    "trigger": args.trigger if args.motion != "none" else None,
                    "camera_latency_ms": args.camera_latency_ms, "late_cameras_ms": late or None,
+                   "turned_camera": args.turn_camera,
                    "frame_rate_hz": args.frame_rate_hz if args.motion != "none" else None,
                    "camera_stamps": args.camera_stamps,
                    "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
@@ -224,9 +241,6 @@ def main() -> None:
                    "reason": res.verdict_reason, "seconds": time.perf_counter() - t0, "sim_seconds": t_sim,
                    "suspects": [c.camera_id for c in res.cameras if c.status == "suspect"],
                    "camera_status": {c.camera_id: c.status for c in res.cameras if c.status != "ok"},
-                   "camera_delays_ms": {c.camera_id: round(1e3 * c.timing.delay_s, 1) for c in res.cameras
-                                        if c.timing is not None},
-                   "cameras_off": [c.camera_id for c in res.cameras if c.timing is not None and c.timing.off],
                    **timing_fields(res)}
             runs.append(run)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in run.items()
@@ -234,17 +248,24 @@ def main() -> None:
     tmp.cleanup()
     print(table(runs, levels, by="deskew" if len(deskews) > 1 else "shutter_modelled" if len(shutter_models) > 1
                 else None))
+    if late or args.turn_camera:
+        print()
+        print(camera_table(runs, levels))
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1) + "\n")
 
 
 def timing_fields(res) -> dict:
-    """The camera-delay profile of a result (``edge_alignment.timing``), flat: basis, delay and plausible range (ms)."""
+    """The camera-delay profile of a result (``edge_alignment.timing``), flat: basis, delay and plausible range (ms);
+    and each camera's own delay (ms, ``cameras[].timing``) with the cameras whose stamps are off against the others'."""
+    cams = {"camera_delays_ms": {c.camera_id: round(1e3 * c.timing.delay_s, 1) for c in res.cameras
+                                 if c.timing is not None},
+            "cameras_off": [c.camera_id for c in res.cameras if c.timing is not None and c.timing.off]}
     t = res.edge_alignment.timing if res.edge_alignment is not None else None
     if t is None:
-        return {"timing_basis": None, "timing_delay_ms": None, "timing_plausible_ms": None}
+        return {"timing_basis": None, "timing_delay_ms": None, "timing_plausible_ms": None, **cams}
     return {"timing_basis": t.basis, "timing_delay_ms": round(1e3 * t.delay_s, 1),
-            "timing_plausible_ms": [round(1e3 * x) for x in t.plausible_s]}
+            "timing_plausible_ms": [round(1e3 * x) for x in t.plausible_s], **cams}
 
 
 def wrong(r: dict) -> bool:
@@ -267,18 +288,28 @@ def covered(r: dict) -> bool | None:
                                                          or r["error_trans_m"] <= r["bound_trans_m"])
 
 
+def turned_camera(rig, cam: str, deg: float):
+    """``rig`` with camera ``cam`` turned ``deg``° about its optical frame's y axis (the image's vertical)."""
+    from calibbev.geometry import axis_angle_to_matrix
+
+    T = rig.base_T(cam).copy()
+    T[:3, :3] = T[:3, :3] @ axis_angle_to_matrix(np.radians([0.0, deg, 0.0]))
+    return rig.with_sensor_pose(cam, T, "prior")
+
+
 def late_cameras(ap, specs: list[str], rig) -> dict[str, float]:
-    """``--late-camera CAM:MS`` values as ``{camera: ms}`` (an unknown camera or a bad number is a usage error)."""
+    """``CAM:X`` values (``--late-camera CAM:MS``, ``--turn-camera CAM:DEG``) as ``{camera: X}`` (an unknown camera
+    or a bad number is a usage error)."""
     out: dict[str, float] = {}
     names = [c.id for c in rig.cameras]
     for spec in specs:
         cam, sep, ms = spec.rpartition(":")
         if not sep or cam not in names:
-            ap.error(f"--late-camera {spec!r}: expected CAM:MS with CAM one of {', '.join(names)}")
+            ap.error(f"{spec!r}: expected CAM:NUMBER with CAM one of {', '.join(names)}")
         try:
             out[cam] = out.get(cam, 0.0) + float(ms)
         except ValueError:
-            ap.error(f"--late-camera {spec!r}: {ms!r} is not a number of ms")
+            ap.error(f"{spec!r}: {ms!r} is not a number")
     return out
 
 
@@ -337,6 +368,33 @@ def table(runs: list[dict], levels: list[float], by: str | None = None) -> str:
             f"{med('network_rot_deg', rs):.2f}° / {med('network_trans_m', rs):.3f} m | "
             f"{med('error_rot_deg', rs):.3f}° / {med('error_trans_m', rs):.4f} m | {worst} | "
             f"{sum(cov)}/{len(cov)} | {med('seconds', rs):.1f} |")
+    return "\n".join(rows)
+
+
+def camera_table(runs: list[dict], levels: list[float]) -> str:
+    """Per prior: which cameras came out suspect, and which for their stamps (``cameras[].timing.off``), in how many
+    runs; the delays of the cameras off against the median of the run's other cameras (ms; min to max), and the
+    largest such offset of a camera not off."""
+    rows = ["| prior | logs | suspect cameras (runs) | stamps off (runs) | their offset from the others (ms) | "
+            "largest offset of the rest (ms) |", "|---|---|---|---|---|---|"]
+    for deg in levels:
+        rs = [r for r in runs if r["perturb_deg"] == deg]
+        suspects = Counter(c for r in rs for c in r.get("suspects", []))
+        off = Counter(c for r in rs for c in r.get("cameras_off", []))
+        offsets, rest = [], []
+        for r in rs:
+            d = r.get("camera_delays_ms") or {}
+            for c, v in d.items():
+                ref = float(np.median([x for k, x in d.items() if k != c])) if len(d) > 1 else 0.0
+                (offsets if c in r.get("cameras_off", []) else rest).append(v - ref)
+
+        def counts(c: Counter, n: int = len(rs)) -> str:
+            return ", ".join(f"{k} {v}/{n}" for k, v in sorted(c.items())) or "none"
+
+        span = f"{min(offsets):+.1f} to {max(offsets):+.1f}" if offsets else "-"
+        most = f"{max(rest, key=abs):+.1f}" if rest else "-"
+        rows.append(f"| {'true rig' if deg == 0 else f'{deg:g}° / {deg * 0.05:.2f} m'} | {len(rs)} | "
+                    f"{counts(suspects)} | {counts(off)} | {span} | {most} |")
     return "\n".join(rows)
 
 
