@@ -1083,9 +1083,10 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
         n_frames = len({f for f, n in zip(frame_of, counts, strict=True) if n > 0})
         fold = folds_of(frame_of, max(1, min(opts.evidence_folds, n_frames)))
         timed, late = None, None
-        if delays is not None and cid in delays.profiles:
+        # (a camera with fewer frames than the decision needs has no delay to report: its profile is noise)
+        if delays is not None and cid in delays.profiles and n_frames >= opts.evidence_min_frames:
             profile = delays.profiles[cid]
-            if cid in delays.at_others and n_frames >= opts.evidence_min_frames:
+            if cid in delays.at_others:
                 late = _late_camera(problem, profile, delays.at_others[cid], r, start, fold, opts)
             lo, hi = min(profile.plausible), max(profile.plausible)
             timed = CameraDelay(delay_s=base + refine_delay(profile), plausible_s=[base + lo, base + hi],

@@ -244,3 +244,6 @@ def test_right_stamps_blame_no_camera(tmp_path):
     calls = _camera_calls(rig, efs, rig.base_T(LID), CalibrationOptions())
     assert calls and all(c.timing is not None and not c.timing.off and abs(c.timing.delay_s) <= 0.004
                          for c in calls.values())
+    # fewer frames than a decision needs (7): no camera's delay is reported (its profile would be noise)
+    few = _camera_calls(rig, efs[:5], rig.base_T(LID), CalibrationOptions())
+    assert few and all(c.timing is None for c in few.values())
