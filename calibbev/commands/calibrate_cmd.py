@@ -105,14 +105,17 @@ def run(args: argparse.Namespace) -> int:
         t = Table(title=f"{lr.lidar_id}: {(lr.verdict or '').upper()}  Δ prior {d_prior.rot_deg:.3f}° / "
                         f"{d_prior.trans_m:.3f} m{'  DRIFT' if lr.drift else ''}{bound}; frames {lr.frames_used} "
                         f"used, {lr.frames_rejected} rejected", caption=lr.verdict_reason)
-        for col in ("camera", "status", "pts in view", "coverage", "edge", "feature", "focal", "disagreement"):
+        for col in ("camera", "status", "pts in view", "coverage", "edge", "feature", "focal", "disagreement",
+                    "delay"):
             t.add_column(col)
         for c in lr.cameras:
             d = f"{c.disagreement.rot_deg:.2f}° / {c.disagreement.trans_m:.3f} m" if c.disagreement else ""
+            delay = "" if c.timing is None else f"{round(1e3 * c.timing.delay_s):+d} ms" + (" !" if c.timing.off
+                                                                                          else "")
             t.add_row(c.camera_id, c.status, str(c.points_in_view), f"{c.coverage:.2f}",
                       "" if c.edge_score is None else f"{c.edge_score:.2f}",
                       "" if c.feature_score is None else f"{c.feature_score:.2f}",
-                      "" if c.focal_scale is None else f"{c.focal_scale:.3f}", d)
+                      "" if c.focal_scale is None else f"{c.focal_scale:.3f}", d, delay)
         con.print(t)
         for c in lr.cameras:
             if c.status in ("suspect", "inconclusive"):

@@ -173,6 +173,7 @@ class CameraDiagnostics(_Model):
     edge_score: float | None = None
     disagreement: RotTrans | None = None
     overlay: str | None = None
+    timing: dict[str, Any] | None = None  # its delay against its stamps (CameraDelay in the result schema)
 
 
 class LidarResult(_Model):
