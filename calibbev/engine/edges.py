@@ -1069,7 +1069,8 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
         solved[cid] = (problem, frame_list, r, far)
     # the cameras that agree with the result set the delay the others are judged against (a turned camera's views
     # prefer some delay too)
-    delays = _camera_delays(rig, frames, pose, opts, [c for c, (*_, far) in solved.items() if not far]) \
+    delays = _camera_delays(rig, frames, pose, opts, [c for c, (*_, far) in solved.items() if not far],
+                            {c: (problem, frame_list) for c, (problem, frame_list, *_) in solved.items()}) \
         if stamps_checked(opts.camera_stamps, rig) and any(ef.velocity is not None for ef in frames) else None
     base = timing.delay_s if timing is not None else 0.0
     out: dict[str, CameraCall] = {}
@@ -1144,12 +1145,13 @@ class _CameraDelays:
 
 
 def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions,
-                   agree: Sequence[str] = ()) -> _CameraDelays:
+                   agree: Sequence[str] = (), built: dict[str, tuple[EdgeProblem, list[int]]] | None = None
+                   ) -> _CameraDelays:
     """Each camera's delay profile with the fused ``pose`` held fixed (the cameras together set it), on its own views
     (every sample, as its own solve sees them), and its costs at the median of the cameras' delays: of those in
     ``agree`` (whose own solutions agree with the pose) when at least two of them are profiled, else of all. No
     median with fewer than 3 cameras profiled. Cameras with fewer than two moving frames, or whose profile cannot be
-    built, are left out.
+    built, are left out. ``built``: cameras' own problems at zero delay already at hand, with their views' frames.
 
     A camera taken as captured ``δ`` after its stamp sees the scene from ``v·δ`` farther along the drive. With the
     other cameras fixing the pose, only its own delay moves its views, so a delay that differs from the others' is
@@ -1163,10 +1165,14 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
             continue
         speeds = [float(np.linalg.norm(v[0][:3, 3])) / abs(v[1] * 1e-9) for v in moving]
         start = se3_inverse(rig.base_T(cid)) @ pose
-        problem_at = _alone_at(rig, frames, cid, pose)
-        views, frame_of = _views(rig, frames, [cid], pose, alone=True)
-        if not views:
-            continue
+        if built is not None and cid in built:
+            zero, frame_of = built[cid]
+        else:
+            views, frame_of = _views(rig, frames, [cid], pose, alone=True)
+            if not views:
+                continue
+            zero = EdgeProblem(views)
+        problem_at = _alone_at(rig, frames, cid, pose, zero)
         profile = delay_profile(problem_at, start, start[None], np.asarray(frame_of), opts.evidence_tau_px,
                                 opts.camera_alpha, speeds, fit=None)
         if profile is not None:  # again with the midpoints beside the best delay (scoring a delay is cheap)
@@ -1191,11 +1197,12 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
     return _CameraDelays(profiles, others, at_others)
 
 
-def _alone_at(rig: Rig, frames: list[EdgeFrame], cid: str, pose: np.ndarray
+def _alone_at(rig: Rig, frames: list[EdgeFrame], cid: str, pose: np.ndarray, zero: EdgeProblem
               ) -> Callable[[float], EdgeProblem | None]:
     """Camera ``cid``'s own views (``alone``: its cam_T_lidar is solved for) at ``pose``, with its images taken as
-    captured δ after their stamps, as an edge problem per δ (built once each; None: no views)."""
-    problems: dict[float, EdgeProblem | None] = {}
+    captured δ after their stamps, as an edge problem per δ (built once each, ``zero`` the one at δ = 0; None: no
+    views)."""
+    problems: dict[float, EdgeProblem | None] = {0.0: zero}
 
     def problem_at(delay: float) -> EdgeProblem | None:
         if delay not in problems:
