@@ -596,14 +596,16 @@ def _timing(rig: Rig, frames: list[EdgeFrame], cams: list[str], decision: _Decis
 
 
 def _problems_at(rig: Rig, frames: list[EdgeFrame], cams: list[str], prior: np.ndarray,
-                 built: dict[float, EdgeProblem | None] | None = None) -> Callable[[float], EdgeProblem | None]:
-    """The depth-edge views of ``cams`` at ``prior`` with every camera delayed by δ, as an edge problem per δ (built
-    once each, ``built`` those already at hand; None: no views)."""
+                 built: dict[float, EdgeProblem | None] | None = None, alone: bool = False,
+                 kinds: tuple[int, ...] | None = (0,)) -> Callable[[float], EdgeProblem | None]:
+    """The views of ``cams`` at ``prior`` (``alone`` and ``kinds`` as :func:`_views` takes them; by default the fused
+    depth-edge views) with every camera delayed by δ, as an edge problem per δ (built once each, ``built`` those
+    already at hand; None: no views). The problems of other delays share the stacked maps of the one at zero."""
     problems: dict[float, EdgeProblem | None] = dict(built or {})
 
     def problem_at(delay: float) -> EdgeProblem | None:
         if delay not in problems:
-            views, _ = _views(rig, frames, cams, prior, kinds=(0,), delay_s=delay)
+            views, _ = _views(rig, frames, cams, prior, alone=alone, kinds=kinds, delay_s=delay)
             problems[delay] = EdgeProblem(views, like=problems.get(0.0)) if views else None
         return problems[delay]
 
@@ -1069,8 +1071,9 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
         solved[cid] = (problem, frame_list, r, far)
     # the cameras that agree with the result set the delay the others are judged against (a turned camera's views
     # prefer some delay too)
-    delays = _camera_delays(rig, frames, pose, opts, [c for c, (*_, far) in solved.items() if not far],
-                            {c: (problem, frame_list) for c, (problem, frame_list, *_) in solved.items()}) \
+    delays = _camera_delays(rig, frames, pose, opts,
+                            {c: (problem, frame_list) for c, (problem, frame_list, *_) in solved.items()},
+                            [c for c, (*_, far) in solved.items() if not far]) \
         if stamps_checked(opts.camera_stamps, rig) and any(ef.velocity is not None for ef in frames) else None
     base = timing.delay_s if timing is not None else 0.0
     out: dict[str, CameraCall] = {}
@@ -1145,13 +1148,13 @@ class _CameraDelays:
 
 
 def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions,
-                   agree: Sequence[str] = (), built: dict[str, tuple[EdgeProblem, list[int]]] | None = None
-                   ) -> _CameraDelays:
+                   solved: dict[str, tuple[EdgeProblem, list[int]]], agree: Sequence[str] = ()) -> _CameraDelays:
     """Each camera's delay profile with the fused ``pose`` held fixed (the cameras together set it), on its own views
     (every sample, as its own solve sees them), and its costs at the median of the cameras' delays: of those in
     ``agree`` (whose own solutions agree with the pose) when at least two of them are profiled, else of all. No
-    median with fewer than 3 cameras profiled. Cameras with fewer than two moving frames, or whose profile cannot be
-    built, are left out. ``built``: cameras' own problems at zero delay already at hand, with their views' frames.
+    median with fewer than 3 cameras profiled. ``solved``: the cameras with an own solution, each with its problem
+    at zero delay and its views' frames; those with fewer than two moving frames, or whose profile cannot be built,
+    are left out.
 
     A camera taken as captured ``δ`` after its stamp sees the scene from ``v·δ`` farther along the drive. With the
     other cameras fixing the pose, only its own delay moves its views, so a delay that differs from the others' is
@@ -1159,20 +1162,13 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
     the drive then; :func:`_late_camera` weighs it against turning the camera)."""
     profiles: dict[str, DelayProfile] = {}
     problems: dict[str, Callable[[float], EdgeProblem | None]] = {}
-    for cid in (c.id for c in rig.cameras):
+    for cid, (zero, frame_of) in solved.items():
         moving = [ef.velocity for ef in frames if cid in ef.maps and ef.velocity is not None and ef.velocity[1] != 0]
         if len(moving) < 2:
             continue
         speeds = [float(np.linalg.norm(v[0][:3, 3])) / abs(v[1] * 1e-9) for v in moving]
         start = se3_inverse(rig.base_T(cid)) @ pose
-        if built is not None and cid in built:
-            zero, frame_of = built[cid]
-        else:
-            views, frame_of = _views(rig, frames, [cid], pose, alone=True)
-            if not views:
-                continue
-            zero = EdgeProblem(views)
-        problem_at = _alone_at(rig, frames, cid, pose, zero)
+        problem_at = _problems_at(rig, frames, [cid], pose, {0.0: zero}, alone=True, kinds=None)
         profile = delay_profile(problem_at, start, start[None], np.asarray(frame_of), opts.evidence_tau_px,
                                 opts.camera_alpha, speeds, fit=None)
         if profile is not None:  # again with the midpoints beside the best delay (scoring a delay is cheap)
@@ -1195,22 +1191,6 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
             start = se3_inverse(rig.base_T(cid)) @ pose
             at_others[cid] = problem.view_costs(start, start[None], opts.evidence_tau_px)[0]
     return _CameraDelays(profiles, others, at_others)
-
-
-def _alone_at(rig: Rig, frames: list[EdgeFrame], cid: str, pose: np.ndarray, zero: EdgeProblem
-              ) -> Callable[[float], EdgeProblem | None]:
-    """Camera ``cid``'s own views (``alone``: its cam_T_lidar is solved for) at ``pose``, with its images taken as
-    captured δ after their stamps, as an edge problem per δ (built once each, ``zero`` the one at δ = 0; None: no
-    views)."""
-    problems: dict[float, EdgeProblem | None] = {0.0: zero}
-
-    def problem_at(delay: float) -> EdgeProblem | None:
-        if delay not in problems:
-            views, _ = _views(rig, frames, [cid], pose, alone=True, delay_s=delay)
-            problems[delay] = EdgeProblem(views, like=problems.get(0.0)) if views else None
-        return problems[delay]
-
-    return problem_at
 
 
 def _late_camera(problem: EdgeProblem, profile: DelayProfile, at_others: np.ndarray, own: AlignResult,
