@@ -203,8 +203,9 @@ class CameraDiagnostics(_Model):
                                                         "needs (1 = its intrinsics fit; None without edge alignment)")
     overlay: str | None = Field(None, description="artifact name of the before/after overlay PNG")
     timing: CameraDelay | None = Field(None, description="this camera's delay against its stamps; None when not "
-                                                         "profiled (no moving frames, fewer frames than the "
-                                                         "decision needs, or stamps trusted) or when its "
+                                                         "profiled (no moving frames, or fewer frames than "
+                                                         "the decision needs; trusted stamps are checked "
+                                                         "too, one camera against the others) or when its "
                                                          "own solution disagrees with the result (a delay against "
                                                          "a pose it disagrees with means nothing)")
 

@@ -38,7 +38,8 @@ def _configure(p: argparse.ArgumentParser) -> None:
                    help="checked: on a moving rig, test the camera stamps against the log (a translation along the "
                         "drive that a camera delay explains as well keeps the prior's value); trusted: the cameras "
                         "are hardware-triggered or stamped at exposure by a synchronised clock; auto (default): "
-                        "trusted when every camera of the rig declares stamp_source \"exposure\"")
+                        "trusted when every camera of the rig declares stamp_source \"exposure\". Either way "
+                        "each camera's delay is checked against the others'")
     p.add_argument("--no-progress", action="store_true")
 
 

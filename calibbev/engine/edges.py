@@ -130,6 +130,8 @@ _SEARCH_GATE_DEG = 0.3  # a camera whose local solution moved more than this get
 _TIMING_DELAYS_S = (-0.08, -0.05, -0.03, -0.02, -0.01, 0.01, 0.02, 0.03, 0.05, 0.08)
 _TIMING_SHARE = 0.5
 _MIN_CAMERA_SAMPLES = 50  # fewer edge samples of a camera alone: its own estimate is not computed
+# cameras profiled that the per-camera delay check needs (_camera_delays): with two that differ, which one is off?
+MIN_TIMED_CAMERAS = 3
 
 
 @dataclass
@@ -1050,7 +1052,8 @@ def _evidence(cands: list[Candidate], chosen: Candidate, vs_prior: dict, counts:
 def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: CalibrationOptions,
                   timing: CameraTiming | None = None) -> dict[str, CameraCall]:
     """Each camera alone (rotation and focal scale, from ``pose``), judged on its own held-out frames; on a moving
-    rig whose stamps are checked, also its delay against the other cameras' (:func:`_camera_delays`; ``timing``: the
+    rig, also its delay against the other cameras' (:func:`_camera_delays`, whether the stamps are checked or
+    trusted: the delay is relative; ``timing``: the
     common delay the frames were already shifted by, which the delays reported include)."""
     solved: dict[str, tuple[EdgeProblem, list[int], AlignResult, bool]] = {}
     for cid in (c.id for c in rig.cameras):  # each camera's own solution first
@@ -1070,11 +1073,14 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
             abs(r.focal_scale - 1.0) > opts.suspect_focal_frac
         solved[cid] = (problem, frame_list, r, far)
     # the cameras that agree with the result set the delay the others are judged against (a turned camera's views
-    # prefer some delay too)
+    # prefer some delay too). Trusted stamps are checked too: the check is relative (one camera against the others),
+    # so it contradicts no common delay, and a synchronised rig whose one camera lost its clock or trigger is the
+    # case it is for
     delays = _camera_delays(rig, frames, pose, opts,
                             {c: (problem, frame_list) for c, (problem, frame_list, *_) in solved.items()},
                             [c for c, (*_, far) in solved.items() if not far]) \
-        if stamps_checked(opts.camera_stamps, rig) and any(ef.velocity is not None for ef in frames) else None
+        if any(ef.velocity is not None for ef in frames) else None
+    trusted = not stamps_checked(opts.camera_stamps, rig)
     base = timing.delay_s if timing is not None else 0.0
     out: dict[str, CameraCall] = {}
     for cid, (problem, frame_list, r, far) in solved.items():
@@ -1109,7 +1115,10 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
                                   f"{late.frames} frames), and the delay explains its edges better than turning or "
                                   "rescaling it does: check this camera's stamps (its driver's latency, its trigger, "
                                   "its rolling_shutter.stamp_at) before its extrinsic (at a steady speed a shift of "
-                                  f"this camera by {shift:.2f} m along the drive would look the same)", timed)
+                                  f"this camera by {shift:.2f} m along the drive would look the same)"
+                                  + ("; the stamps were declared exact (camera_stamps trusted, or stamp_source "
+                                     "\"exposure\"), and this camera's do not agree with the others'"
+                                     if trusted else ""), timed)
             continue
         if not far:
             out[cid] = CameraCall(own, r.focal_scale, "ok", "", timed)
@@ -1180,7 +1189,7 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
                                     fit=None) or profile
         if profile is not None:
             profiles[cid], problems[cid] = profile, problem_at
-    if len(profiles) < 3:  # two cameras that differ: which one is off?
+    if len(profiles) < MIN_TIMED_CAMERAS:
         return _CameraDelays(profiles, None, {})
     judges = [c for c in agree if c in profiles]
     others = float(np.median([refine_delay(profiles[c]) for c in (judges if len(judges) >= 2 else profiles)]))

@@ -90,13 +90,16 @@ class CalibrationOptions(ConfigModel):
     # translation along the drive the log cannot tell from a delay keeps the prior's value; "trusted": the stamps are
     # taken as the capture instants (cameras hardware-triggered or stamped by a synchronised clock at exposure), no
     # profile, no timing check, the whole move made; "auto": what the rig says (every camera's stamp_source
-    # "exposure": trusted)
+    # "exposure": trusted). Either way each camera's delay is checked against the other cameras' (relative: a camera
+    # whose stamps disagree is a suspect, left out; docs/RESULTS.md "A camera whose stamps are off")
     camera_stamps: Literal["auto", "checked", "trusted"] = Field(
         "auto", description="checked: on a moving rig, the camera stamps are tested against the log, and a "
                             "translation along the drive that a camera delay explains as well keeps the prior's "
                             "value; trusted: the cameras are hardware-triggered or stamped at exposure by a "
                             "synchronised clock, and the whole move is made; auto: trusted when every camera of the "
-                            "rig declares stamp_source \"exposure\", else checked")
+                            "rig declares stamp_source \"exposure\", else checked. Either way, on a moving rig each "
+                            "camera's delay is checked against the other cameras', and one whose stamps disagree is "
+                            "a suspect, left out")
     same_pose_deg: float = Field(0.05, ge=0)  # a candidate this close to the prior is the prior
     same_pose_m: float = Field(0.005, ge=0)
     camera_alpha: float = Field(0.05, gt=0, lt=1)  # a camera is suspect at or below this p-value (and far)

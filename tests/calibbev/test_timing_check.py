@@ -222,10 +222,15 @@ def test_a_camera_stamped_late_against_the_others_is_named(one_late_camera):
     assert calls["cam_back_left"].status == "suspect" and calls["cam_back_left"].timing is None
     assert "check its extrinsic" in calls["cam_back_left"].message
     assert calls["cam_front_left"].timing.off
-    # stamps trusted: no camera's delay is looked at
+    # stamps trusted (a synchronised rig): each camera is still checked against the others, and the one whose stamps
+    # disagree is named the same way, with what the trust was based on
     trusted = _camera_calls(rig, efs, truth, CalibrationOptions(camera_stamps="trusted"))
-    assert all(c.timing is None for c in trusted.values())
-    assert "check this camera's stamps" not in trusted["cam_front_left"].message
+    named = trusted["cam_front_left"]
+    assert named.status == "suspect" and named.timing.off
+    assert named.timing.delay_s == pytest.approx(late.timing.delay_s, abs=1e-9)  # the same check, relative
+    assert "check this camera's stamps" in named.message and "declared exact" in named.message
+    assert not any(c.timing.off for cid, c in trusted.items() if cid != "cam_front_left")
+    assert "declared exact" not in late.message
 
 
 @pytest.mark.slow
