@@ -29,6 +29,7 @@ from calibbev.engine.aggregation import aggregate_frames, in_trained_range, own_
 from calibbev.engine.cameras import camera_diagnostics, flag_relative
 from calibbev.engine.contract import ModelHandle
 from calibbev.engine.edges import (
+    MIN_TIMED_CAMERAS,
     EdgeFrame,
     EdgeOutcome,
     edge_frames,
@@ -332,8 +333,12 @@ def _edge_inputs(run: _Run, selected: list[Frame], inputs: list[FrameInput], lid
             want = min(max(math.ceil(opts.edge_samples / per_frame), opts.edge_frames), opts.edge_frames_max)
             idx = spread_indices(len(selected), max(want, len(idx)))
         chosen = [selected[i] for i in idx]
+        # frames captured at the sweep are registered for their velocity where a camera-delay check will use it:
+        # the per-camera one (3 cameras or more; calibbev.engine.edges._camera_calls), and the common profile when
+        # the stamps are explicitly "checked"
         used = fill_motion(chosen, lid, run.rig.base_T(lid), opts.ego_motion, deskew=opts.deskew,
-                           base_T=run.rig.base_T, shutters=run.rig.rolling_shutters)
+                           base_T=run.rig.base_T, shutters=run.rig.rolling_shutters,
+                           velocity=len(run.rig.cameras) >= MIN_TIMED_CAMERAS or opts.camera_stamps == "checked")
         if (line := describe_motion(used)) is not None:
             warnings.append(line)
         frames = edge_frames(run.rig, chosen, lid, use_motion=opts.ego_motion != "off",

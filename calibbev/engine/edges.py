@@ -68,6 +68,7 @@ from calibbev.engine.motion import (
     registration_refused,
     scaled_motion,
     timed_samples,
+    velocity_registration,
 )
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.shutter import line_instants, line_motion
@@ -161,6 +162,9 @@ class EdgeFrame:
     # delay (s) -> the rig's motion over it at that velocity (_delayed_motion; every camera and profile of the frame
     # shares it, and frames copied by _delayed keep it: their velocity is the same)
     delay_motion: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
+    # (lidar(t + d)_T_lidar(t), d ns): a frame whose cameras all fire at the sweep, registered for its velocity alone
+    # (calibbev.engine.motion.velocity_registration); only the per-camera delay check uses it (_camera_calls)
+    registered_velocity: tuple[np.ndarray, int] | None = None
 
 
 @dataclass
@@ -290,6 +294,7 @@ def edge_frames(rig: Rig, frames: Sequence[Frame], lid: str, use_motion: bool = 
             out[-1].readout = {c: (got[0], got[1]) for c in rolling if (got := readout_motion_of(f.meta, c))}
             got = frame_velocity(f, lid)
             out[-1].velocity = None if got is None else (got[0], got[1])
+            out[-1].registered_velocity = velocity_registration(f, lid) if got is None else None
     return out
 
 
@@ -424,6 +429,13 @@ def _views(rig: Rig, frames: list[EdgeFrame], cams: list[str], lid_pose: np.ndar
     return out, frame_of
 
 
+def _registered_velocity(frames: list[EdgeFrame]) -> list[EdgeFrame]:
+    """The frames, those whose cameras all fire at the sweep with the velocity they were registered for
+    (``registered_velocity``, in the LiDAR's frame: they have no camera motion to put it in another)."""
+    return [dataclasses.replace(ef, velocity=ef.registered_velocity, motion_frame="lidar")
+            if ef.velocity is None and ef.registered_velocity is not None else ef for ef in frames]
+
+
 def _delayed_motion(ef: EdgeFrame, M: np.ndarray | None, delay_s: float) -> np.ndarray | None:
     """A camera's motion ``M`` (points from the sweep's instant to the camera's; None: none) with the camera taken as
     captured ``delay_s`` after its stamp: ``base(t_c + δ)_T_base(t_c) · M`` (or the LiDAR frame's), from the frame's
@@ -486,6 +498,11 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
         what = "the prior" if first.chosen is first.prior else first.chosen.name
         note = (f"{len(suspects)} of {len(calls)} cameras alone disagree with {what} on held-out frames: the fused "
                 "estimate is in doubt")
+        late = {cid: t.delay_s for cid in suspects if (t := calls[cid].timing) is not None and t.off}
+        if late:  # cameras whose delays differ: the stamps, not the extrinsics, are the first thing to check
+            spread = [t.delay_s for c in calls.values() if (t := c.timing) is not None]
+            note += (f"; {len(late)} of them for their stamps (the cameras' delays span {_ms(min(spread))} to "
+                     f"{_ms(max(spread))} ms: are the images stamped at their capture, or with the sweep's time?)")
         first = first.demoted(first.reason + f"; moreover {note}" if first.verdict == "inconclusive" else
                               f"inconclusive: {note}; the prior is kept", prior)
         return _with_timing(first.outcome(frames, pose_net, calls, []), timing)
@@ -495,6 +512,11 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
         second = _decide(rig, frames, good, pose_net, prior, opts)
         if not isinstance(second, EdgeOutcome):
             decision, excluded = second, suspects
+    if opts.camera_stamps == "checked" or any(k.timing is not None and k.timing.off for k in calls.values()):
+        # images stamped at the sweep are registered for the per-camera check alone; once it finds a camera's
+        # stamps off, the others' are in doubt too, and the decision is profiled over a common delay as well (as it
+        # always is when the stamps are explicitly "checked")
+        frames = _registered_velocity(frames)
     if decision.verdict != "confirmed" and timing is None and stamps_checked(opts.camera_stamps, rig):
         decision, found = _timing(rig, frames, good if excluded else cams, decision, prior, opts)
         if found is not None:  # everything again with the cameras delayed (the log's estimate, or the least move)
@@ -1076,10 +1098,11 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
     # prefer some delay too). Trusted stamps are checked too: the check is relative (one camera against the others),
     # so it contradicts no common delay, and a synchronised rig whose one camera lost its clock or trigger is the
     # case it is for
-    delays = _camera_delays(rig, frames, pose, opts,
+    timed = _registered_velocity(frames)
+    delays = _camera_delays(rig, timed, pose, opts,
                             {c: (problem, frame_list) for c, (problem, frame_list, *_) in solved.items()},
                             [c for c, (*_, far) in solved.items() if not far]) \
-        if any(ef.velocity is not None for ef in frames) else None
+        if any(ef.velocity is not None for ef in timed) else None
     trusted = not stamps_checked(opts.camera_stamps, rig)
     base = timing.delay_s if timing is not None else 0.0
     out: dict[str, CameraCall] = {}

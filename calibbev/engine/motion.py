@@ -55,6 +55,9 @@ from calibbev.geometry import axis_angle_to_matrix, matrix_to_axis_angle, se3_in
 from calibbev.rig import Rig, RollingShutter
 
 REGISTRATION_KEY = "registration"  # Frame.meta: the reference LiDAR's sweep registered to its previous one
+# Frame.meta: the frame's cameras all fire at the sweep and it was registered for its velocity alone (fill_motion's
+# ``velocity``); the velocity serves the per-camera delay check only (velocity_registration)
+VELOCITY_ONLY_KEY = "velocity_registered"
 AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
 _MAX_SPEED_MPS = 60.0
 _MAX_YAW_RATE = 2.0  # rad/s
@@ -246,11 +249,23 @@ def own_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
     motion the registration gives in ``meta`` goes through the prior (``base_T_lidar · step · lidar_T_base``), which
     5° off turns a 1 m step by 9 cm."""
     meta = frame.meta or {}
-    kept = meta.get(REGISTRATION_KEY)
     sweep = sweep_motion_of(meta, lid)
     derived = meta.get(MOTION_SOURCE_KEY) == "registration" or (sweep is not None and sweep[2] == "registration")
-    if not derived or kept is None or kept.get("lidar") != lid or kept.get("lidar_T") is None \
-            or lid not in frame.clouds:
+    return _kept_step(frame, lid) if derived else None
+
+
+def velocity_registration(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
+    """``(lidar(t_p)_T_lidar(t_l), t_p - t_l)``, as :func:`own_registration` gives it, for a frame whose cameras all
+    fire at the sweep and that :func:`fill_motion` registered for its velocity alone (``velocity``); None otherwise.
+    It serves the camera-delay checks only: the engine computes no camera motion for such a frame, and profiles a
+    delay common to its cameras only when a camera's stamps were found off or the stamps are explicitly "checked"."""
+    return _kept_step(frame, lid) if (frame.meta or {}).get(VELOCITY_ONLY_KEY) else None
+
+
+def _kept_step(frame: Frame, lid: str) -> tuple[np.ndarray, int] | None:
+    """The step of ``lid``'s sweep to the one it was registered to, kept in ``meta["registration"]``, or None."""
+    kept = (frame.meta or {}).get(REGISTRATION_KEY)
+    if kept is None or kept.get("lidar") != lid or kept.get("lidar_T") is None or lid not in frame.clouds:
         return None
     span = int(frame.clouds[lid].stamp_ns) - int(kept["previous_ns"])  # (< 0: registered to the next sweep)
     if span == 0:
@@ -385,6 +400,7 @@ def _forget_registered_motion(frame: Frame) -> None:
     prior (and mode). It is derived again from the kept registration (``meta["registration"]``: no second GICP);
     the reader's odometry stays."""
     meta = frame.meta
+    meta.pop(VELOCITY_ONLY_KEY, None)
     if meta.get(MOTION_SOURCE_KEY) == "registration":
         for key in (META_KEY, LIDAR_MOTION_KEY, MOTION_SOURCE_KEY):
             meta.pop(key, None)
@@ -440,7 +456,7 @@ def _fill_readout(frame: Frame, lid: str, shutters: Mapping[str, RollingShutter]
 
 def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mode: str = "auto",
                 deskew: bool = True, base_T: Callable[[str], np.ndarray] | None = None,
-                shutters: Mapping[str, RollingShutter] | None = None) -> Counter:
+                shutters: Mapping[str, RollingShutter] | None = None, velocity: bool = False) -> Counter:
     """Put each frame's motion in its ``meta``: where the log had no odometry and ``mode`` is ``auto``, the
     registered step gives ``meta["base_motion"]`` per camera (and ``meta["lidar_motion"]`` for the LiDARs stamped
     away from the frame, ``meta["motion_source"] = "registration"``), so one registration serves every LiDAR of the
@@ -449,12 +465,18 @@ def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mod
     gives the other LiDARs' prior extrinsics (the registration runs on the reference LiDAR's sweeps). ``shutters``
     names the rolling-shutter cameras (camera id -> its readout, :meth:`calibbev.rig.Rig.rolling_shutters`): each
     gets the rig's motion over its readout in ``meta["readout_motion"]`` (registered even for frames whose cameras
-    all fire at the sweep).
+    all fire at the sweep). With ``velocity``, a frame whose cameras all fire at the sweep and whose velocity nothing
+    else gives (:func:`frame_velocity`) is registered too, for the velocity alone (``meta["velocity_registered"]``,
+    no camera motion; :func:`velocity_registration`): the per-camera delay check tests each camera's stamps against
+    the others' with the rig's motion (and the common delay profile does, with the stamps explicitly "checked"), and
+    images stamped with the sweep's time are worth testing (a camera whose trigger broke, a driver or a
+    synchroniser that restamps images with the LiDAR's time).
 
     Returns how many frames got the cameras' motion from which source (``off``: none counted), ``deskewed`` /
     ``not_deskewed``: the frames whose sweep has per-point times with / without the motion over it, and
     ``readout_<source>`` / ``readout_none``: the rolling-shutter camera images with / without the readout's
-    motion."""
+    motion, and ``velocity_<source>``: the frames registered for their velocity alone (``velocity_registration``)
+    or why that failed."""
     used: Counter = Counter()
     if mode == "off":
         return used
@@ -469,6 +491,11 @@ def fill_motion(frames: Sequence[Frame], lid: str, base_T_lidar: np.ndarray, mod
             f.meta[MOTION_SOURCE_KEY] = "registration"
             if lm := _lidar_motion(f, step, d):
                 f.meta[LIDAR_MOTION_KEY] = lm
+        elif velocity and source == "at_sweep" and reg is not None and frame_velocity(f, lid) is None:
+            got = reg.get()
+            if not isinstance(got, str):  # the velocity from the registration (velocity_registration), no motion
+                f.meta[VELOCITY_ONLY_KEY] = True
+            used[f"velocity_{'registration' if not isinstance(got, str) else got}"] += 1
         if shutters:
             _fill_readout(f, lid, shutters, reg, used)
         if not deskew or _times_span(f, lid) is None:
@@ -591,9 +618,11 @@ def describe(used: Counter) -> str | None:
     """A warning line for the result, or None when every frame was captured at its sweep (and no sweep has
     per-point times)."""
     readout = {k.removeprefix("readout_"): n for k, n in used.items() if k.startswith("readout_")}
-    cams = {k: n for k, n in used.items() if k not in ("deskewed", "not_deskewed") and not k.startswith("readout_")}
+    speed = {k.removeprefix("velocity_"): n for k, n in used.items() if k.startswith("velocity_")}
+    cams = {k: n for k, n in used.items() if k not in ("deskewed", "not_deskewed")
+            and not k.startswith(("readout_", "velocity_"))}
     sweeps = [f"{k.replace('_', ' ')} {used[k]}" for k in ("deskewed", "not_deskewed") if used.get(k)]
-    if not used or (set(cams) <= {"at_sweep"} and not sweeps and not readout):
+    if not used or (set(cams) <= {"at_sweep"} and not sweeps and not readout and not speed):
         return None
     parts = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sorted(cams.items()))
     line = f"ego-motion of the edge frames (cameras off the sweep's instant): {parts}"
@@ -604,10 +633,13 @@ def describe(used: Counter) -> str | None:
         line += "; rolling-shutter images: readout motion from " + \
             ", ".join(f"{k} {n}" for k, n in sorted(readout.items())) + \
             (" (none: their lines are taken as read at the image's stamp)" if readout.get("none") else "")
+    if speed:
+        line += "; velocity of the frames captured at the sweep (for the per-camera delay check): " + \
+            ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sorted(speed.items()))
     return line
 
 
-__all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "describe", "deskew", "deskewed_sweep", "fill_motion", "frame_motion",
-           "frame_velocity",
+__all__ = ["AT_SWEEP_NS", "REGISTRATION_KEY", "VELOCITY_ONLY_KEY", "describe", "deskew", "deskewed_sweep",
+           "fill_motion", "frame_motion", "frame_velocity",
            "link_sweeps", "own_registration", "register_sweeps", "registration_refused", "scaled_motion",
-           "sweep_at_cameras", "timed_samples"]
+           "sweep_at_cameras", "timed_samples", "velocity_registration"]

@@ -91,7 +91,9 @@ class CalibrationOptions(ConfigModel):
     # taken as the capture instants (cameras hardware-triggered or stamped by a synchronised clock at exposure), no
     # profile, no timing check, the whole move made; "auto": what the rig says (every camera's stamp_source
     # "exposure": trusted). Either way each camera's delay is checked against the other cameras' (relative: a camera
-    # whose stamps disagree is a suspect, left out; docs/RESULTS.md "A camera whose stamps are off")
+    # whose stamps disagree is a suspect, left out; docs/RESULTS.md "A camera whose stamps are off"). Frames whose
+    # cameras all fire at the sweep get the common profile only with "checked" said explicitly, or once a camera's
+    # stamps are found off ("Images stamped at the sweep")
     camera_stamps: Literal["auto", "checked", "trusted"] = Field(
         "auto", description="checked: on a moving rig, the camera stamps are tested against the log, and a "
                             "translation along the drive that a camera delay explains as well keeps the prior's "

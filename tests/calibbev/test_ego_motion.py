@@ -5,6 +5,7 @@ objective: with the motion, the true rig fits a moving, azimuth-triggered log be
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -179,6 +180,39 @@ def test_registration_measures_the_motion_when_the_log_has_no_odometry(tmp_path,
     assert fill_motion(got, "lidar_top", L, "off") == {}
     bare = list(iter_frames(open_log(tmp_path / "noodom.mcap"), rig))
     assert fill_motion(bare, "lidar_top", L, "odometry") == {"no_odometry": 4}
+
+
+def test_frames_captured_at_the_sweep_are_registered_for_their_velocity_alone(tmp_path, rig):
+    """Cameras stamped at the sweep need no motion, but the camera-timing checks test those stamps against the rig's
+    motion: with ``velocity``, such a frame without odometry is registered for its velocity, which matches the
+    simulator's own motion over the step, and its cameras still get no motion."""
+    from calibbev.engine.edges import edge_frames
+    from calibbev.engine.motion import describe, fill_motion
+
+    cfg = SimConfig(speed_mps=(10.0, 10.0))  # cameras fire at the sweep's stamp
+    frames = list(simulate(rig, 3, 5, cfg))
+    L = rig.base_T("lidar_top")
+    got = list(iter_frames(open_log(write_log(tmp_path / "at_sweep.mcap", rig, frames)), rig))
+    assert fill_motion(got, "lidar_top", L) == {"at_sweep": 3}  # as before: nothing registered
+    assert all(ef.velocity is None for ef in edge_frames(rig, got, "lidar_top"))
+    assert describe(Counter({"at_sweep": 3})) is None
+    used = fill_motion(got, "lidar_top", L, velocity=True)
+    assert used == {"at_sweep": 3, "velocity_registration": 2, "velocity_no_previous_sweep": 1}
+    assert "velocity of the frames captured at the sweep" in describe(used)
+    assert all(META_KEY not in g.meta for g in got)  # no camera motion: they fire at the sweep
+    efs = edge_frames(rig, got, "lidar_top")
+    pose_at = {f.timestamp_ns: np.array(f.meta["world_T_rig"]) for f in frames}
+    assert efs[0].registered_velocity is None  # no sweep before it
+    for g, ef in zip(got[1:], efs[1:], strict=True):
+        # no camera motion and no velocity for the common delay profile: the per-camera check's velocity alone
+        assert ef.motion == {} and ef.velocity is None and ef.registered_velocity is not None
+        step, d = ef.registered_velocity  # lidar(t + d)_T_lidar(t), in the LiDAR's own frame
+        assert d == -100_000_000
+        want = se3_inverse(L) @ se3_inverse(pose_at[g.timestamp_ns + d]) @ pose_at[g.timestamp_ns] @ L
+        assert np.linalg.norm(step[:3, 3] - want[:3, 3]) < 0.03, (step[:3, 3], want[:3, 3])
+        assert np.linalg.norm(want[:3, 3]) > 0.9  # 10 m/s over 100 ms
+    fill_motion(got, "lidar_top", L)  # a later call without velocity forgets it
+    assert all(ef.registered_velocity is None for ef in edge_frames(rig, got, "lidar_top"))
 
 
 def test_a_logs_first_frame_is_registered_forward_to_the_next_sweep(tmp_path, rig):

@@ -21,7 +21,7 @@ from calibbev.engine.options import CalibrationOptions
 from calibbev.geometry import axis_angle_to_matrix
 from calibbev.rig import Rig
 from calibbev.sim.config import SimConfig
-from calibbev.sim.simulate import simulate
+from calibbev.sim.simulate import simulate, trigger_offsets_ns
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from decision import delay_images  # (the benchmark's own way of stamping images late)
@@ -252,3 +252,79 @@ def test_right_stamps_blame_no_camera(tmp_path):
     # fewer frames than a decision needs (7): no camera's delay is reported (its profile would be noise)
     few = _camera_calls(rig, efs[:5], rig.base_T(LID), CalibrationOptions())
     assert few and all(c.timing is None for c in few.values())
+
+
+@pytest.mark.slow
+def test_images_restamped_at_the_sweep_show_each_cameras_capture_offset(tmp_path):
+    """A surround rig whose cameras fire as the beam passes them (-50 to +50 ms from the sweep), written by a driver
+    that stamps every image with the sweep's time, and no odometry: every camera looks captured at the sweep, so the
+    engine computes no camera motion. Registered for their velocity, the frames still let each camera's delay be
+    measured against the others', and it is the capture offset the stamps hid (the simulator's trigger schedule)."""
+    rig = Rig.load("rigs/synthetic_surround6.json")
+    cfg = SimConfig(camera_trigger="azimuth", camera_offset_ns=50_000_000, speed_mps=(12.0, 12.0))
+    offsets = trigger_offsets_ns(rig, cfg)
+    assert max(offsets.values()) - min(offsets.values()) > 60e6  # the cameras really fire apart
+    frames = list(simulate(rig, 8, 3501, cfg))
+    delay_images(frames, {c: -o for c, o in offsets.items()}, 3501, cfg)  # each stamped at the sweep
+    assert all(im.stamp_ns == f.timestamp_ns for f in frames for im in f.images.values())
+    got = list(iter_frames(open_log(write_log(tmp_path / "restamped.mcap", rig, frames)), rig))
+    truth = rig.base_T(LID)
+    fill_motion(got, LID, truth)
+    assert all(c.timing is None for c in _camera_calls(rig, edge_frames(rig, got, LID), truth,
+                                                       CalibrationOptions()).values())  # before: nothing to test
+    fill_motion(got, LID, truth, velocity=True)
+    efs = edge_frames(rig, got, LID)
+    assert sum(ef.registered_velocity is not None for ef in efs) == 7  # (the first has no sweep before it)
+    calls = _camera_calls(rig, efs, truth, CalibrationOptions())
+    timed = {cid: call for cid, call in calls.items() if call.timing is not None}
+    # (a camera whose own solution takes the offset up as a turn or a focal scale disagrees with the result: no delay)
+    assert len(timed) >= 4
+    for cid, call in timed.items():
+        assert call.timing.delay_s == pytest.approx(offsets[cid] * 1e-9, abs=0.005), cid  # captured o after its stamp
+        if abs(call.timing.delay_s - call.timing.others_s) >= 0.02:  # 0.24 m at 12 m/s from the others' median
+            assert call.status == "suspect" and call.timing.off and "check this camera's stamps" in call.message, cid
+    assert sum(c.timing.off for c in timed.values()) >= 2
+    # cameras whose stamps are off put every camera's in doubt: the decision is profiled over a common delay too,
+    # and the move the hidden offsets bias the fused solution into (0.2 m, without that profile) is not made; most
+    # cameras disagree, and the reason points at the stamps
+    out = edge_stage(rig, efs, truth, truth, CalibrationOptions())
+    assert out.verdict == "inconclusive" and np.array_equal(out.pose, truth)
+    assert "for their stamps" in out.reason and "the sweep's time" in out.reason
+
+
+@pytest.mark.slow
+def test_calibrate_tests_the_stamps_of_images_taken_at_the_sweep(tmp_path, tiny_checkpoint):
+    """calibrate() on a log whose cameras all fire at the sweep and that has no odometry: its frames are registered
+    for their velocity (the ego-motion line says so), and every camera's delay is measured and found right."""
+    from calibbev.engine import McapSource, calibrate, load_model
+
+    rig = Rig.load("rigs/synthetic_surround6.json")
+    source = McapSource(path=write_log(tmp_path / "at_sweep.mcap", rig,
+                                       simulate(rig, 8, 3502, SimConfig(speed_mps=(12.0, 12.0)))))
+    opts = CalibrationOptions(max_frames=8, per_camera_frames=2, bootstrap=10, overlays=False)
+    (lr,) = calibrate(rig, source, opts, model=load_model(tiny_checkpoint)).lidars
+    line = next(w for w in lr.warnings if w.startswith("ego-motion"))
+    assert "velocity of the frames captured at the sweep (for the per-camera delay check): registration 8" in line
+    timed = [c for c in lr.cameras if c.timing is not None]
+    assert len(timed) >= 4  # (a camera whose own solution disagrees with the result reports none)
+    assert all(abs(c.timing.delay_s) <= 0.004 and not c.timing.off for c in timed)
+    assert lr.edge_alignment.timing is None  # no common profile: no camera's stamps were found off
+
+
+@pytest.mark.slow
+def test_checked_stamps_profile_a_log_stamped_at_the_sweep(tmp_path):
+    """Images stamped at the sweep, no odometry, a drifted prior: by default (auto) the common delay is not profiled
+    while no camera is off; with the stamps explicitly "checked" it is, with the velocity registered for it."""
+    rig = Rig.load("rigs/synthetic_surround6.json")
+    path = write_log(tmp_path / "at_sweep.mcap", rig, simulate(rig, 8, 3501, SimConfig(speed_mps=(12.0, 12.0))))
+    got = list(iter_frames(open_log(path), rig))
+    truth = rig.base_T(LID)
+    fill_motion(got, LID, truth, velocity=True)
+    efs = edge_frames(rig, got, LID)
+    assert all(ef.velocity is None for ef in efs) and sum(ef.registered_velocity is not None for ef in efs) == 7
+    prior = _drifted(truth)
+    auto = edge_stage(rig, efs, prior, prior, CalibrationOptions())
+    assert auto.verdict == "calibrated" and auto.report.timing is None
+    checked = edge_stage(rig, efs, prior, prior, CalibrationOptions(camera_stamps="checked"))
+    timing = checked.report.timing
+    assert timing is not None and 11.0 < timing.speeds_mps[0] <= timing.speeds_mps[1] < 14.0  # the registered velocity
