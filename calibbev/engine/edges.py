@@ -163,7 +163,8 @@ class EdgeFrame:
     # shares it, and frames copied by _delayed keep it: their velocity is the same)
     delay_motion: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
     # (lidar(t + d)_T_lidar(t), d ns): a frame whose cameras all fire at the sweep, registered for its velocity alone
-    # (calibbev.engine.motion.velocity_registration); only the per-camera delay check uses it (_camera_calls)
+    # (calibbev.engine.motion.velocity_registration); the per-camera delay check uses it (_camera_calls), and the
+    # common delay profile once a camera's stamps are found off or the stamps are explicitly "checked" (edge_stage)
     registered_velocity: tuple[np.ndarray, int] | None = None
 
 
@@ -1098,11 +1099,11 @@ def _camera_calls(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Cal
     # prefer some delay too). Trusted stamps are checked too: the check is relative (one camera against the others),
     # so it contradicts no common delay, and a synchronised rig whose one camera lost its clock or trigger is the
     # case it is for
-    timed = _registered_velocity(frames)
-    delays = _camera_delays(rig, timed, pose, opts,
+    moving = _registered_velocity(frames)
+    delays = _camera_delays(rig, moving, pose, opts,
                             {c: (problem, frame_list) for c, (problem, frame_list, *_) in solved.items()},
                             [c for c, (*_, far) in solved.items() if not far]) \
-        if any(ef.velocity is not None for ef in timed) else None
+        if any(ef.velocity is not None for ef in moving) else None
     trusted = not stamps_checked(opts.camera_stamps, rig)
     base = timing.delay_s if timing is not None else 0.0
     out: dict[str, CameraCall] = {}
