@@ -56,7 +56,7 @@ from calibbev.rig import Rig, RollingShutter
 
 REGISTRATION_KEY = "registration"  # Frame.meta: the reference LiDAR's sweep registered to its previous one
 # Frame.meta: the frame's cameras all fire at the sweep and it was registered for its velocity alone (fill_motion's
-# ``velocity``); the velocity serves the per-camera delay check only (velocity_registration)
+# ``velocity``); the velocity serves the camera-delay checks only (velocity_registration)
 VELOCITY_ONLY_KEY = "velocity_registered"
 AT_SWEEP_NS = 2_000_000  # cameras this close to the sweep need no motion
 _MAX_SPEED_MPS = 60.0
@@ -617,8 +617,10 @@ def sweep_at_cameras(frame: Frame, lid: str, rig: Rig, deskew: bool = True, inde
 def describe(used: Counter) -> str | None:
     """A warning line for the result, or None when every frame was captured at its sweep (and no sweep has
     per-point times)."""
-    readout = {k.removeprefix("readout_"): n for k, n in used.items() if k.startswith("readout_")}
-    speed = {k.removeprefix("velocity_"): n for k, n in used.items() if k.startswith("velocity_")}
+    def prefixed(prefix: str) -> dict[str, int]:  # the counts of one kind, by source
+        return {k.removeprefix(prefix): n for k, n in used.items() if k.startswith(prefix)}
+
+    readout, speed = prefixed("readout_"), prefixed("velocity_")
     cams = {k: n for k, n in used.items() if k not in ("deskewed", "not_deskewed")
             and not k.startswith(("readout_", "velocity_"))}
     sweeps = [f"{k.replace('_', ' ')} {used[k]}" for k in ("deskewed", "not_deskewed") if used.get(k)]
