@@ -45,6 +45,7 @@ import numpy as np
 from pydantic import ConfigDict, Field, field_validator
 
 from calibbev.config_model import ConfigModel
+from calibbev.edge_kernels import kernel as edge_kernel
 from calibbev.errors import BadInputError, ShapeError
 from calibbev.image_edges import EdgeMap as EdgeMap  # re-exported: the objective's users build maps from here
 from calibbev.image_edges import canny_edges as canny_edges
@@ -989,14 +990,13 @@ class _Stack:
         # views with a motion per sample (View.sample_T): every sample has its own c_T_a · sample_T[i], applied after
         # one common group (the identity) in _project
         per_sample = any(v.sample_T is not None for v in views)
+        seen: dict[bytes, int] = {}  # a pose's bytes -> its group (one lookup per view, not a scan of the groups)
         for v in views if not per_sample else ():
-            for k, P in enumerate(poses):
-                if np.array_equal(P, v.c_T_a):
-                    group.append(k)
-                    break
-            else:
-                poses.append(np.asarray(v.c_T_a, np.float64))
-                group.append(len(poses) - 1)
+            P = np.ascontiguousarray(v.c_T_a, np.float64)
+            k = seen.setdefault(P.tobytes(), len(poses))
+            if k == len(poses):
+                poses.append(P)
+            group.append(k)
         if per_sample:
             poses, group = [np.eye(4)], [0] * len(views)
         self.c_T_a = np.stack(poses)  # G, 4, 4
@@ -1134,101 +1134,47 @@ class _Stack:
 
     def value(self, a_T_lidar: np.ndarray, tau: float, min_depth: float) -> _Eval:
         """:meth:`evaluate`'s cost, keeping what :meth:`jacobian` needs (a trial step that is refused then costs no
-        Jacobian)."""
-        u, v, z, pc, c_T_l = self._project(a_T_lidar)
-        front = z > min_depth
-        inside = front & (u >= 0) & (v >= 0) & (u <= self.wmax) & (v <= self.hmax)
-        n = len(z)
-        # (the usual case, every sample in front: whole arrays, no gathers; otherwise the samples in front)
-        if bool(front.all()):
-            idx: np.ndarray | slice = slice(None)
-            lohi = [(int(self.bounds[k]), int(self.bounds[k + 1])) for k in range(len(c_T_l))]
-        else:
-            idx = np.flatnonzero(front)
-            lohi = [tuple(int(x) for x in np.searchsorted(idx, self.bounds[k:k + 2])) for k in range(len(c_T_l))]
-            if not len(idx):
-                return _Eval(np.ones(n), np.full(n, np.inf), inside, idx, lohi, c_T_l)
-        uu, vv = u[idx], v[idx]
-        uc = np.clip(uu, 0.0, self.wmax[idx])
-        vc = np.clip(vv, 0.0, self.hmax[idx])
-        eu, ev = uu - uc, vv - vc  # beyond the border (0 inside)
-        out = np.hypot(eu, ev)
-        u0 = uc.astype(np.int64)  # floor: uc >= 0
-        v0 = vc.astype(np.int64)
-        fu, fv = uc - u0, vc - v0
-        # bilinear interpolation of the distance; its gradient is the exact one of the interpolant
-        W = self.dist.shape[2]
-        at = self.flat0[idx] + v0 * W + u0
-        Df = self._dist_flat
-        a00 = Df.take(at).astype(np.float64)
-        a01 = Df.take(at + 1).astype(np.float64)
-        a10 = Df.take(at + W).astype(np.float64)
-        a11 = Df.take(at + (W + 1)).astype(np.float64)
-        top = a00 + (a01 - a00) * fu
-        bot = a10 + (a11 - a10) * fu
-        di = top + (bot - top) * fv + out
-        rho_i = di * di / (di * di + tau * tau)
-        if isinstance(idx, slice):
-            d, rho = di, rho_i
-        else:
-            d = np.full(n, np.inf)
-            rho = np.ones(n)
-            d[idx] = di
-            rho[idx] = rho_i
-        return _Eval(rho, d, inside, idx, lohi, c_T_l, uu, vv, pc, z, eu, ev, out, fv, a00, a01, a10, a11, top, bot,
-                     self.scale)
+        Jacobian). One compiled pass over the samples (:mod:`calibbev.edge_kernels`)."""
+        self._relinearise(a_T_lidar)
+        c_T_l = np.ascontiguousarray(self.c_T_a @ a_T_lidar)  # G, 4, 4
+        n = len(self.p)
+        rho, d, inside = np.empty(n), np.empty(n), np.empty(n, bool)
+        edge_kernel()(*self._kernel_args(c_T_l), float(self.scale), float(tau), float(min_depth), rho, d, inside,
+                      _NO_JACOBIAN, False)
+        return _Eval(rho, d, inside, c_T_l, self.scale, float(tau), float(min_depth))
 
     def jacobian(self, e: _Eval) -> np.ndarray:
-        """The (N, 7) Jacobian of :meth:`value`'s distances (see :meth:`evaluate`)."""
-        n, idx = len(e.rho), e.idx
-        J = np.zeros((n, 7))
-        if e.uu is None:
-            return J
-        safe = np.maximum(e.out, 1e-12)
-        gu = np.where(e.eu != 0, e.eu / safe, (e.a01 - e.a00) * (1 - e.fv) + (e.a11 - e.a10) * e.fv)
-        gv = np.where(e.ev != 0, e.ev / safe, e.bot - e.top)
-        X, Y, Z = e.pc[idx, 0], e.pc[idx, 1], e.z[idx]
-        fx, fy = e.scale * self.fx[idx], e.scale * self.fy[idx]
-        # d(u, v)/d(pc) = [[fx/Z, 0, -fx X/Z²], [0, fy/Z, -fy Y/Z²]]
-        gp = np.stack([gu * fx / Z, gv * fy / Z, -(gu * fx * X + gv * fy * Y) / (Z * Z)], -1)  # n, 3
-        if self.R is not None:  # through each sample's own rotation first (pc = R_i · pc_group + t_i)
-            gp = np.einsum("ni,nij->nj", gp, self.R[idx])
-        # d(pc)/dξ = R [-[p]x | I]: translation rows gp R, rotation rows p x (gp R)
-        gl = np.empty_like(gp)
-        for k, (lo, hi) in enumerate(e.lohi):
-            gl[lo:hi] = gp[lo:hi] @ e.c_T_l[k, :3, :3]
-        J[idx, :3] = np.cross(self.p[idx], gl)
-        J[idx, 3:6] = gl
-        J[idx, 6] = gu * (e.uu - self.cx[idx]) + gv * (e.vv - self.cy[idx])  # d(u, v)/d log s = (u - cx, v - cy)
+        """The (N, 7) Jacobian of :meth:`value`'s distances (see :meth:`evaluate`), at the pose and focal scale of
+        ``e``."""
+        n = len(e.rho)
+        J = np.empty((n, 7))
+        edge_kernel()(*self._kernel_args(e.c_T_l), e.scale, e.tau, e.min_depth, np.empty(n), np.empty(n),
+                      np.empty(n, bool), J, True)
         return J
+
+    def _kernel_args(self, c_T_l: np.ndarray) -> tuple:
+        """The arguments of :func:`calibbev.edge_kernels.kernel` before the focal scale, for the samples kept."""
+        R, t = (self.R, self.t) if self.R is not None else (_NO_MOTION_R, _NO_MOTION_T)
+        return (self.bounds, c_T_l, self.p, R, t, self.fx, self.fy, self.cx, self.cy, self.wmax, self.hmax,
+                self.flat0, int(self.dist.shape[2]), self._dist_flat)
+
+
+_NO_MOTION_R = np.empty((0, 3, 3))
+_NO_MOTION_T = np.empty((0, 3))
+_NO_JACOBIAN = np.empty((0, 7))
 
 
 @dataclass(slots=True)
 class _Eval:
-    """One :meth:`_Stack.value`: the cost per sample, and the intermediates of its Jacobian (None without samples
-    in front)."""
+    """One :meth:`_Stack.value`: the cost per sample, and the pose and focal scale its Jacobian is taken at."""
 
-    rho: np.ndarray
-    d: np.ndarray
-    inside: np.ndarray
-    idx: np.ndarray | slice
-    lohi: list
-    c_T_l: np.ndarray
-    uu: np.ndarray | None = None
-    vv: np.ndarray | None = None
-    pc: np.ndarray | None = None
-    z: np.ndarray | None = None
-    eu: np.ndarray | None = None
-    ev: np.ndarray | None = None
-    out: np.ndarray | None = None
-    fv: np.ndarray | None = None
-    a00: np.ndarray | None = None
-    a01: np.ndarray | None = None
-    a10: np.ndarray | None = None
-    a11: np.ndarray | None = None
-    top: np.ndarray | None = None
-    bot: np.ndarray | None = None
-    scale: float = 1.0
+    rho: np.ndarray  # N, robust cost (1 behind the minimum depth)
+    d: np.ndarray  # N, distance to an edge (inf behind the minimum depth)
+    inside: np.ndarray  # N, in the image
+    c_T_l: np.ndarray  # G, 4, 4
+    scale: float
+    tau: float
+    min_depth: float
 
 
 def _inverse(T: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ test that decides whether one is better than the prior.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,14 +39,25 @@ def sign_flip_p(d: np.ndarray, seed: int = 0) -> float:
     n = len(d)
     if n == 0:
         return 1.0
-    observed = d.mean()
+    # (row 0: every sign +, the observed mean; patterns of over 16 MB are drawn afresh rather than kept)
+    small = n <= EXACT_MAX_FRAMES or MONTE_CARLO_DRAWS * n * 8 <= 16 << 20
+    signs = _sign_patterns(n, seed) if small else _sign_patterns.__wrapped__(n, seed)
+    means = signs @ d / n
+    return float(np.mean(means >= means[0] - 1e-12))
+
+
+@functools.lru_cache(maxsize=8)
+def _sign_patterns(n: int, seed: int) -> np.ndarray:
+    """The sign patterns of :func:`sign_flip_p` for ``n`` values ``(2^n or MONTE_CARLO_DRAWS, n)``, all + first;
+    kept per ``n`` (a decision tests hundreds of candidates on the same frames; making the patterns cost more than
+    the test) and read-only."""
     if n <= EXACT_MAX_FRAMES:
         signs = 1.0 - 2.0 * ((np.arange(2 ** n)[:, None] >> np.arange(n)) & 1)  # 2^n, n
     else:
         signs = np.random.default_rng(seed).choice((-1.0, 1.0), size=(MONTE_CARLO_DRAWS, n))
         signs[0] = 1.0
-    means = (signs * d).mean(1)
-    return float(np.mean(means >= observed - 1e-12))
+    signs.setflags(write=False)
+    return signs
 
 
 @dataclass

@@ -220,6 +220,61 @@ def test_jacobian_matches_finite_differences():
     assert _finite_difference_agreement(_Stack([moving]), T) > 0.97
 
 
+def _reference_costs(views: list[View], T: np.ndarray, tau: float, min_depth: float, scale: float = 1.0):
+    """The objective per sample, computed independently of the compiled loop: each view's samples projected with
+    plain matrix products, the distance map sampled bilinearly by scipy's map_coordinates (order 1), a sample beyond
+    the border at the nearest image point plus its distance from it."""
+    from scipy.ndimage import map_coordinates
+
+    out = []
+    for v in views:
+        xyz = v.samples.xyz
+        M = [v.c_T_a @ T] * len(xyz) if v.sample_T is None else [v.c_T_a @ S @ T for S in v.sample_T]
+        pc = np.array([m[:3, :3] @ q + m[:3, 3] for m, q in zip(M, xyz, strict=True)])
+        K = v.K
+        z = pc[:, 2]
+        u = scale * K[0, 0] * pc[:, 0] / np.maximum(z, 1e-3) + K[0, 2]
+        w = scale * K[1, 1] * pc[:, 1] / np.maximum(z, 1e-3) + K[1, 2]
+        D = v.edges.dist.astype(np.float64)
+        h, wd = D.shape
+        uc, wc = np.clip(u, 0, wd - 1.001), np.clip(w, 0, h - 1.001)
+        d = map_coordinates(D, [wc, uc], order=1) + np.hypot(u - uc, w - wc)
+        front = z > min_depth
+        rho = np.where(front, d * d / (d * d + tau * tau), 1.0)
+        d = np.where(front, d, np.inf)
+        inside = front & (u >= 0) & (w >= 0) & (u <= wd - 1.001) & (w <= h - 1.001)
+        out.append((rho, d, inside))
+    return [np.concatenate([o[k] for o in out]) for k in range(3)]
+
+
+def test_the_compiled_objective_matches_an_independent_computation():
+    """The compiled evaluation (calibbev.edge_kernels) against _reference_costs, sample for sample: two views of
+    different sizes and camera poses, one with a motion per sample, samples behind the camera and beyond the border,
+    and a focal scale; the Jacobian is checked against finite differences above."""
+    rng = np.random.default_rng(11)
+    base, other = _blocks_view(5), _blocks_view(6)
+    c_T_a = g.make_se3(g.euler_zyx_to_matrix(np.radians([4.0, -3.0, 2.0])), np.array([0.2, -0.1, 0.3]))
+    pts = np.r_[base.samples.xyz, [[0.0, 0.0, 0.2], [0.5, 0.1, -3.0], [40.0, 0.0, 5.0], [0.0, -30.0, 6.0]]]
+    edges = LidarEdges(pts, np.zeros(len(pts), np.uint8))
+    moving = View(c_T_a, base.K, base.edges, edges, sample_T=_motions(rng, len(pts)))
+    big = View(np.eye(4), np.array([[300.0, 0, 150], [0, 300.0, 100], [0, 0, 1]]),
+               edge_map(rng.integers(0, 255, (200, 300, 3)).astype(np.uint8)), other.samples)
+    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([1.5, 0.7, -0.9])), np.array([0.05, -0.03, 0.08]))
+    for views in ([big, View(c_T_a, base.K, base.edges, edges)], [moving, big]):
+        st = _Stack(views)
+        order = np.argsort(st.all_view, kind="stable")  # (the stack sorts by camera pose; views in order here)
+        assert np.array_equal(order, np.arange(len(order)))
+        for scale in (1.0, 1.03):
+            st.scale = scale
+            got = st.evaluate(T, 3.0, 0.5, False)[:3]
+            want = _reference_costs(views, T, 3.0, 0.5, scale)
+            np.testing.assert_array_equal(got[2], want[2])
+            np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)
+            assert np.isinf(got[1]).sum() >= 1 and (~got[2] & np.isfinite(got[1])).sum() >= 2
+        st.scale = 1.0
+
+
 def test_a_motion_per_sample_projects_as_that_motion_in_the_views_pose():
     """A view whose samples each carry a motion (``sample_T``, applied after the solved pose) costs, sample for
     sample, what views of the same samples with that motion folded into ``c_T_a`` cost, next to a view without one;
