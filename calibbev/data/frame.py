@@ -7,38 +7,81 @@ reader fails where the bug is, not three stages later.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from calibbev.errors import BadInputError, ShapeError
+from calibbev.errors import BadInputError, CorruptFileError, ShapeError
 from calibbev.rig import Rig
 
 
-@dataclass
 class CameraImage:
-    """An RGB image ``(H, W, 3) uint8`` with its capture stamp (ns)."""
+    """An RGB image ``(H, W, 3) uint8`` with its capture stamp (ns).
 
-    image: np.ndarray  # H, W, 3 uint8 RGB
-    stamp_ns: int
+    Made from its pixels, or :meth:`deferred`: from a loader and the size the pixels must have, decoded on the first
+    use of :attr:`image`. A reader can then hand over frames whose pixels may never be needed: the engine keeps at
+    most ``max_frames`` frames of a log of any length, and decodes only theirs (docs/DATA_MCAP.md, "Deferred
+    decoding"). The loader's own error (a corrupt picture) is raised at that first use, as is a
+    :class:`CorruptFileError` when the picture's size is not the one promised.
+    """
 
-    def __post_init__(self) -> None:
-        im = self.image
-        if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
-            got = f"{im.shape} {im.dtype}" if isinstance(im, np.ndarray) else type(im).__name__
-            raise ShapeError(f"image must be an (H, W, 3) uint8 RGB array, got {got}")
-        if im.shape[0] == 0 or im.shape[1] == 0:
-            raise ShapeError(f"image is empty: {im.shape}")
+    __slots__ = ("_image", "_load", "_size", "stamp_ns")
+
+    def __init__(self, image: np.ndarray, stamp_ns: int) -> None:
+        _check_image(image)
+        self._image: np.ndarray | None = image
+        self._load: Callable[[], np.ndarray] | None = None
+        self._size = (int(image.shape[1]), int(image.shape[0]))  # width, height
+        self.stamp_ns = stamp_ns
+
+    @classmethod
+    def deferred(cls, load: Callable[[], np.ndarray], stamp_ns: int, width: int, height: int) -> CameraImage:
+        """An image decoded by ``load() -> (height, width, 3) uint8`` when first used."""
+        if width <= 0 or height <= 0:
+            raise ShapeError(f"a deferred image needs its size, got {width}x{height}")
+        out = cls.__new__(cls)
+        out._image, out._load, out._size, out.stamp_ns = None, load, (int(width), int(height)), stamp_ns
+        return out
+
+    @property
+    def image(self) -> np.ndarray:
+        """``(H, W, 3) uint8`` RGB (decoded now if it was deferred)."""
+        if self._image is None:
+            assert self._load is not None
+            im = self._load()
+            _check_image(im)
+            if (im.shape[1], im.shape[0]) != self._size:
+                raise CorruptFileError(f"a picture decoded to {im.shape[1]}x{im.shape[0]}, its message and the rig "
+                                       f"say {self._size[0]}x{self._size[1]}")
+            self._image, self._load = im, None
+        return self._image
+
+    @property
+    def decoded(self) -> bool:
+        """Whether the pixels are in memory (always, unless :meth:`deferred` and not used yet)."""
+        return self._image is not None
 
     @property
     def height(self) -> int:
-        return int(self.image.shape[0])
+        return self._size[1]
 
     @property
     def width(self) -> int:
-        return int(self.image.shape[1])
+        return self._size[0]
+
+    def __repr__(self) -> str:
+        state = "" if self.decoded else ", deferred"
+        return f"CameraImage({self._size[0]}x{self._size[1]}, stamp_ns={self.stamp_ns}{state})"
+
+
+def _check_image(im: object) -> None:
+    if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
+        got = f"{im.shape} {im.dtype}" if isinstance(im, np.ndarray) else type(im).__name__
+        raise ShapeError(f"image must be an (H, W, 3) uint8 RGB array, got {got}")
+    if im.shape[0] == 0 or im.shape[1] == 0:
+        raise ShapeError(f"image is empty: {im.shape}")
 
 
 #: The most a point's time may differ from its sweep's stamp (a 1 Hz LiDAR's sweep lasts 1 s; beyond this a "time"

@@ -16,10 +16,13 @@ Reading, limits and damage handling are :class:`~calibbev.data.mcap_log.McapLog`
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from calibbev.data.ego_motion import (
     LIDAR_MOTION_KEY,
@@ -81,7 +84,7 @@ class _Binding:
 
 class _FramePass:
     def __init__(self, log: McapLog, rig: Rig, opt: SyncOptions, materialize: bool,
-                 image_reduce: Mapping[str, int] | None = None) -> None:
+                 image_reduce: Mapping[str, int] | None = None, defer_images: bool = False) -> None:
         if not rig.lidars:
             raise BadInputError(f"rig {rig.name!r} has no LiDAR: frames are synchronised on a LiDAR sweep")
         ref = opt.reference_lidar or rig.lidars[0].id
@@ -91,6 +94,7 @@ class _FramePass:
         self.log, self.rig, self.opt, self.materialize = log, rig, opt, materialize
         self.ref = ref
         self.reduce = dict(image_reduce or {})  # camera id -> decode reduction (calibbev.data.image_scale)
+        self.defer_images = defer_images  # pictures decoded on first use (CameraImage.deferred), not at the frame
         self.report = SyncReport(reference_lidar=ref, tolerance_ns=opt.tolerance_ns)
         log.sync_report = self.report
         self.decoder = MessageDecoder(log.limits, decode_video=materialize)  # a dry run reads stamps only
@@ -389,6 +393,20 @@ class _FramePass:
         required = self.sync.required
         for cam, e in synced.images.items():
             r = self.reduce.get(cam, 1)
+            intr = self.rig.sensor(cam).intrinsics
+            assert intr is not None
+            size = reduced_size(intr.width, intr.height, r)
+            msg: ImageMessage = e.payload
+            # deferred: a picture whose size the rig gives, of a camera the frame can do without (a required one's
+            # decode error drops the frame, as it must be known now), and no video (whose picture is decoded already)
+            if self.defer_images and cam not in required and not msg.is_video:
+                if msg.width and msg.height and not msg.compressed and (msg.width, msg.height) != (intr.width,
+                                                                                                    intr.height):
+                    missing.append(cam)  # (a raw image's size is known now)
+                    continue
+                images[cam] = CameraImage.deferred(_DeferredPicture(msg, self.log.limits, r, self.report), e.stamp_ns,
+                                                   *size)
+                continue
             try:
                 rgb = e.payload.to_rgb(self.log.limits, reduce=r)
             except MessageDecodeError as exc:
@@ -397,9 +415,7 @@ class _FramePass:
                 rep.note_error(e.payload.topic, exc.message)
                 missing.append(cam)
                 continue
-            intr = self.rig.sensor(cam).intrinsics
-            assert intr is not None
-            if (rgb.shape[1], rgb.shape[0]) != reduced_size(intr.width, intr.height, r):
+            if (rgb.shape[1], rgb.shape[0]) != size:
                 if cam in required:
                     return self._skip(f"size_mismatch:{cam}", None)
                 missing.append(cam)
@@ -529,14 +545,18 @@ class _FramePass:
 
 
 def iter_frames(log: McapLog, rig: Rig, options: SyncOptions | None = None,
-                image_reduce: Mapping[str, int] | None = None) -> Iterator[Frame]:
+                image_reduce: Mapping[str, int] | None = None, defer_images: bool = False) -> Iterator[Frame]:
     """Frames of ``rig`` synchronised on its reference LiDAR, yielded as they complete (see
     :mod:`calibbev.data.mcap_sync`). ``log.sync_report`` holds the report (updated while iterating).
 
     ``image_reduce`` (camera id -> 1, 2, 4 or 8) decodes those cameras' images at that reduction
     (:mod:`calibbev.data.image_scale`): the frames then match the rig reduced by
-    :func:`calibbev.data.image_scale.working_rig`."""
-    for frame in _FramePass(log, rig, options or SyncOptions(), materialize=True, image_reduce=image_reduce).run():
+    :func:`calibbev.data.image_scale.working_rig`. ``defer_images``: the pictures of cameras that are not required
+    are decoded when first used (:meth:`CameraImage.deferred`; video pictures are decoded in stream order anyway): a
+    consumer that keeps few of the frames pays for few pictures, and meets a corrupt one as the
+    :class:`MessageDecodeError` its first use raises (also counted in the report) instead of a frame left out."""
+    for frame in _FramePass(log, rig, options or SyncOptions(), materialize=True, image_reduce=image_reduce,
+                            defer_images=defer_images).run():
         assert frame is not None
         yield frame
 
@@ -548,6 +568,26 @@ def sync(log: McapLog, rig: Rig, options: SyncOptions | None = None) -> SyncRepo
     for _ in frame_pass.run():
         pass
     return frame_pass.report
+
+
+class _DeferredPicture:
+    """The loader of a deferred picture (:meth:`CameraImage.deferred`): the message's pixels at the reduction; a
+    decode error is counted in the pass's report (``skipped_images["decode_error:<topic>"]``) and raised."""
+
+    __slots__ = ("limits", "msg", "reduce", "report")
+
+    def __init__(self, msg: ImageMessage, limits: McapLimits, reduce: int, report: SyncReport) -> None:
+        if not isinstance(msg.data, bytes):  # (a view into a buffer the reader may reuse: kept as its own copy)
+            msg = dataclasses.replace(msg, data=bytes(msg.data))
+        self.msg, self.limits, self.reduce, self.report = msg, limits, reduce, report
+
+    def __call__(self) -> np.ndarray:
+        try:
+            return self.msg.to_rgb(self.limits, reduce=self.reduce)
+        except MessageDecodeError as exc:
+            self.report.note_error(self.msg.topic, exc.message)
+            self.report.skipped_images[f"decode_error:{self.msg.topic}"] += 1
+            raise
 
 
 class McapFrameSource:
@@ -563,9 +603,10 @@ class McapFrameSource:
         self.rig: Rig = rig or self.log.embedded_rig() or draft_rig_from_log(self.log)
         self.options = options or SyncOptions()
         self.image_reduce: dict[str, int] = {}  # camera id -> decode reduction (set by the engine)
+        self.defer_images = False  # pictures decoded on first use (set by the engine, which keeps few frames)
 
     def __iter__(self) -> Iterator[Frame]:
-        return iter_frames(self.log, self.rig, self.options, self.image_reduce)
+        return iter_frames(self.log, self.rig, self.options, self.image_reduce, self.defer_images)
 
     @property
     def sync_report(self) -> SyncReport | None:

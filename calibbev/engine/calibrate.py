@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Iterable, Iterator
@@ -150,7 +151,9 @@ def calibrate(
     run = _Run(model or load_model(), rig, opts, progress, should_cancel,
                Path(artifacts_dir) if artifacts_dir is not None else None, timings)
 
-    with timings("read_s"):
+    # (a log's pictures decoded only for the frames the selection keeps: reading a long log costs its stamps and
+    # sweeps, not every picture)
+    with timings("read_s"), (opened.deferred_pictures() if opened is not None else contextlib.nullcontext()):
         sel = select_frames(frames, rig, lidar_ids, opts, progress, should_cancel)
     skipped = {**(opened.skipped if opened is not None else {}), **sel.skipped}
     if not sel.frames:

@@ -3,8 +3,10 @@
 A frame is skipped (and counted by reason) when it does not match the rig, has no image, has no sweep of a LiDAR to
 calibrate, or puts fewer than ``min_points_in_view`` points into the cameras through the prior. The rest are
 decimated to at most ``max_frames`` spread evenly over the log with a stride-doubling buffer, so a stream of any
-length is read once in bounded memory. The time window is not applied here: the frame source applies it, in log time
-(:mod:`calibbev.engine.sources`).
+length is read once in bounded memory. A source may defer decoding its pictures (an MCAP log, for the engine): none
+of the tests above looks at pixels, so only the kept frames' pictures are decoded, at the end; a picture that
+cannot be is left out of its frame, and a frame left without any is skipped (``image_unreadable``). The time
+window is not applied here: the frame source applies it, in log time (:mod:`calibbev.engine.sources`).
 """
 
 from __future__ import annotations
@@ -108,8 +110,31 @@ def select_frames(frames: Iterable[Frame], rig: Rig, lidar_ids: list[str], opts:
             progress("reading", min(0.99, 1 - 1 / (1 + sel.seen / max(opts.max_frames, 1))))
     if usable > len(kept):
         sel.skipped["decimated"] = usable - len(kept)
-    sel.frames = [f for _, f in kept]
+    sel.frames = _decoded([f for _, f in kept], sel)
     return sel
+
+
+def _decoded(frames: list[Frame], sel: Selection) -> list[Frame]:
+    """The kept frames with their deferred pictures decoded (:meth:`CameraImage.deferred`: a long log's frames
+    are read without pixels, and only the kept ones pay for theirs). A picture that cannot be decoded is left out
+    of its frame, with a warning, as the reader leaves out a camera it cannot read; a frame left without any is
+    skipped as ``image_unreadable``."""
+    out = []
+    for frame in frames:
+        for cid, im in list(frame.images.items()):
+            if im.decoded:
+                continue
+            try:
+                im.image  # noqa: B018 - decodes it
+            except CalibBEVError as exc:
+                del frame.images[cid]
+                if len(sel.warnings) < 5:
+                    sel.warnings.append(f"frame {frame.index}: the image of {cid} is left out: {exc}")
+        if frame.images:
+            out.append(frame)
+        else:
+            sel.skip("image_unreadable")
+    return out
 
 
 def spread_indices(n: int, k: int) -> list[int]:

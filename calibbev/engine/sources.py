@@ -17,6 +17,7 @@ images at its edges).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -120,6 +121,20 @@ class OpenedSource:
     def decode_reduced(self, reductions: dict[str, int]) -> None:
         """Decode each camera's images at its reduction from now on (:mod:`calibbev.data.image_scale`)."""
         self._frames.image_reduce = dict(reductions)
+
+    @contextlib.contextmanager
+    def deferred_pictures(self) -> Iterator[None]:
+        """Within the block, an MCAP log's pictures are decoded when first used, not as its frames are read
+        (:meth:`calibbev.data.frame.CameraImage.deferred`); a folder's are read as they are. For a reader that
+        keeps few of the frames and decodes what it keeps (:func:`calibbev.engine.selection.select_frames`)."""
+        if not hasattr(self._frames, "defer_images"):
+            yield
+            return
+        before, self._frames.defer_images = self._frames.defer_images, True
+        try:
+            yield
+        finally:
+            self._frames.defer_images = before
 
 
 def open_source(spec: McapSource | FolderSource, rig: Rig | None = None) -> OpenedSource:

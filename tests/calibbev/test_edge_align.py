@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -273,6 +274,28 @@ def test_the_compiled_objective_matches_an_independent_computation():
             np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)
             assert np.isinf(got[1]).sum() >= 1 and (~got[2] & np.isfinite(got[1])).sum() >= 2
         st.scale = 1.0
+
+
+def test_the_objective_compiles_without_a_writable_cache(monkeypatch):
+    """Where numba finds no cache directory it can write (a read-only install without a home), the loop is compiled
+    without a cache and gives the same costs."""
+    import numba.core.caching as caching
+
+    from calibbev import edge_kernels
+
+    st = _Stack([_blocks_view(3)])
+    T = g.make_se3(g.euler_zyx_to_matrix(np.radians([1.0, -0.5, 0.4])), np.array([0.02, 0.0, -0.03]))
+    want = st.evaluate(T, 3.0, 0.5, True)
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+    edge_kernels.kernel.cache_clear()
+    try:
+        with pytest.raises(RuntimeError, match="no locator"):  # what numba does with cache=True here
+            numba.njit(cache=True)(lambda x: x)
+        got = st.evaluate(T, 3.0, 0.5, True)
+    finally:
+        edge_kernels.kernel.cache_clear()
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_a_motion_per_sample_projects_as_that_motion_in_the_views_pose():

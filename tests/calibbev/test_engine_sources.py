@@ -178,3 +178,61 @@ def test_a_written_frame_folder_reads_back_the_same_frames(tmp_path, rig, frames
             assert a.images[cid].stamp_ns == b.images[cid].stamp_ns
     with pytest.raises(BadInputError, match="not empty"):
         write_frame_folder(folder, frames)
+
+
+def test_the_selection_decodes_only_the_pictures_of_the_frames_it_keeps(tmp_path, rig, monkeypatch):
+    """An MCAP log read by the engine's selection: every frame is read (and counted), but only the pictures of the
+    frames kept are decoded, and they are those of an eager read; a kept frame whose picture is broken keeps its
+    other cameras, with a warning naming the camera."""
+    from calibbev.data import mcap_decode
+    from calibbev.data.frame import CameraImage, Frame
+    from calibbev.engine import CalibrationOptions
+    from calibbev.engine.selection import select_frames
+
+    base = list(simulate(rig, 3, seed=9, config=SimConfig(lidar=BeamPattern.uniform(8, -20.0, 5.0, 2.0))))
+    period = base[-1].timestamp_ns - base[0].timestamp_ns + 100_000_000
+    frames = [Frame(f.timestamp_ns + k * period, {c: CameraImage(im.image, im.stamp_ns + k * period)
+                                                  for c, im in f.images.items()},
+                    {lid: type(s)(s.points, s.stamp_ns + k * period) for lid, s in f.clouds.items()})
+              for k in range(4) for f in base]  # 12 frames
+    path = write_log(tmp_path / "long.mcap", rig, frames, image_format="jpeg")
+    decoded = []
+    real = mcap_decode.ImageMessage.to_rgb
+    monkeypatch.setattr(mcap_decode.ImageMessage, "to_rgb",
+                        lambda self, *a, **k: decoded.append(self.stamp_ns) or real(self, *a, **k))
+    opts = CalibrationOptions(max_frames=3)
+    eager = select_frames(open_source(McapSource(path=path), rig), rig, [rig.lidars[0].id], opts)
+    assert eager.seen == 12 and len(decoded) == 12 * len(rig.cameras)  # read without deferring: every picture
+    decoded.clear()
+    opened = open_source(McapSource(path=path), rig)
+    with opened.deferred_pictures():
+        sel = select_frames(opened, rig, [rig.lidars[0].id], opts)
+    assert not opened._frames.defer_images  # (only within the block)
+    assert sel.seen == 12 and sel.skipped == eager.skipped
+    assert [f.timestamp_ns for f in sel.frames] == [f.timestamp_ns for f in eager.frames]
+    assert len(decoded) == len(sel.frames) * len(rig.cameras) < 12 * len(rig.cameras)  # the kept frames' only
+    for f, e in zip(sel.frames, eager.frames, strict=True):
+        for c, im in e.images.items():
+            np.testing.assert_array_equal(f.images[c].image, im.image)
+    # a broken picture in a kept frame: that camera is left out of the frame, with a warning
+    def broken(self, *a, **k):
+        if self.topic == rig.cameras[0].topic and self.stamp_ns == sel.frames[0].images[rig.cameras[0].id].stamp_ns:
+            raise mcap_decode.MessageDecodeError(f"image on {self.topic}: broken on purpose")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(mcap_decode.ImageMessage, "to_rgb", broken)
+    opened = open_source(McapSource(path=path), rig)
+    with opened.deferred_pictures():
+        again = select_frames(opened, rig, [rig.lidars[0].id], opts)
+    assert len(again.frames) == len(sel.frames)
+    assert rig.cameras[0].id not in again.frames[0].images
+    assert sorted(again.frames[0].images) == sorted(c.id for c in rig.cameras[1:])
+    assert any(rig.cameras[0].id in w and "broken on purpose" in w for w in again.warnings)
+    assert opened.sync_report.decode_errors == {rig.cameras[0].topic: 1}
+    # every picture of a kept frame broken: the frame is skipped as unreadable
+    monkeypatch.setattr(mcap_decode.ImageMessage, "to_rgb", lambda self, *a, **k: (_ for _ in ()).throw(
+        mcap_decode.MessageDecodeError(f"image on {self.topic}: broken on purpose")))
+    opened = open_source(McapSource(path=path), rig)
+    with opened.deferred_pictures():
+        none = select_frames(opened, rig, [rig.lidars[0].id], opts)
+    assert none.frames == [] and none.skipped["image_unreadable"] == len(sel.frames)

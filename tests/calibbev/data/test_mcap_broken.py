@@ -249,8 +249,8 @@ def rig_dir_of():
     return RIGS
 
 
-def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
-    """A camera message whose image data is shorter than its header says: counted as a decode error."""
+def _log_with_a_broken_image(tmp_path, rig):
+    """Two frames of ``rig`` whose second frame's first camera has image data shorter than its header says."""
     from mcap_ros2.writer import Writer
 
     from calibbev.data.mcap_write import ROS2_MSGDEFS
@@ -282,7 +282,12 @@ def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
                                                "encoding": "rgb8", "is_bigendian": 0, "step": 192, "data": data},
                                 log_time=t)
         w.finish()
-    log = open_log(q)
+    return q
+
+
+def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
+    """A camera message whose image data is shorter than its header says: counted as a decode error."""
+    log = open_log(_log_with_a_broken_image(tmp_path, rig))
     got = list(iter_frames(log, rig, SyncOptions(allow_partial=False)))  # every camera required
     assert len(got) == 1
     rep = log.sync_report
@@ -295,3 +300,26 @@ def test_corrupt_message_payload_is_counted_not_fatal(tmp_path, rig):
     got = list(iter_frames(log, rig))  # by default the frame keeps its readable cameras
     assert len(got) == 2 and sorted(got[1].images) == sorted(c.id for c in rig.cameras[1:])
     assert log.sync_report.decode_errors == {topic: 1}
+
+
+def test_a_deferred_broken_picture_fails_at_its_first_use_and_is_counted(tmp_path, rig):
+    """With ``defer_images`` the frames come without pixels; a broken picture raises the decode error when first
+    used, and the report counts it then; the good pictures are those an eager read gives."""
+    from calibbev.data.mcap_decode import MessageDecodeError
+
+    path = _log_with_a_broken_image(tmp_path, rig)
+    eager = list(iter_frames(open_log(path), rig))
+    log = open_log(path)
+    got = list(iter_frames(log, rig, defer_images=True))
+    assert len(got) == 2 and all(sorted(f.images) == sorted(c.id for c in rig.cameras) for f in got)
+    assert not any(im.decoded for f in got for im in f.images.values())
+    assert log.sync_report.decode_errors == {}  # nothing decoded yet
+    broken = got[1].images[rig.cameras[0].id]
+    assert (broken.width, broken.height) == (64, 48)  # the size the message and the rig give, without decoding
+    with pytest.raises(MessageDecodeError, match="needs"):
+        broken.image  # noqa: B018
+    assert log.sync_report.decode_errors == {rig.cameras[0].topic: 1}
+    assert log.sync_report.skipped_images == {f"decode_error:{rig.cameras[0].topic}": 1}
+    for f, e in zip(got, eager, strict=True):
+        for c, im in e.images.items():
+            np.testing.assert_array_equal(f.images[c].image, im.image)
