@@ -988,7 +988,7 @@ class _Stack:
         poses: list[np.ndarray] = []
         group = []
         # views with a motion per sample (View.sample_T): every sample has its own c_T_a · sample_T[i], applied after
-        # one common group (the identity) in _project
+        # one common group (the identity) in the evaluation (calibbev.edge_kernels) and in _project
         per_sample = any(v.sample_T is not None for v in views)
         seen: dict[bytes, int] = {}  # a pose's bytes -> its group (one lookup per view, not a scan of the groups)
         for v in views if not per_sample else ():
