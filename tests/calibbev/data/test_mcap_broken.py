@@ -323,3 +323,28 @@ def test_a_deferred_broken_picture_fails_at_its_first_use_and_is_counted(tmp_pat
     for f, e in zip(got, eager, strict=True):
         for c, im in e.images.items():
             np.testing.assert_array_equal(f.images[c].image, im.image)
+
+
+def test_a_deferred_picture_is_decoded_once_and_must_have_its_promised_size():
+    """CameraImage.deferred: the loader runs at the first use only; a picture of another size than promised is a
+    CorruptFileError naming both sizes; a deferred image without a size, or pixels that are no RGB image, are
+    refused."""
+    from calibbev.errors import ShapeError
+
+    calls = []
+
+    def load():
+        calls.append(1)
+        return np.zeros((4, 6, 3), np.uint8)
+
+    im = CameraImage.deferred(load, 7, 6, 4)
+    assert (im.width, im.height, im.decoded, calls) == (6, 4, False, [])
+    assert im.image.shape == (4, 6, 3) and im.image is im.image and calls == [1] and im.decoded
+    wrong = CameraImage.deferred(load, 7, 8, 4)
+    with pytest.raises(CorruptFileError, match=r"6x4.*8x4"):
+        wrong.image  # noqa: B018
+    assert not wrong.decoded
+    with pytest.raises(ShapeError, match="needs its size"):
+        CameraImage.deferred(load, 7, 0, 4)
+    with pytest.raises(ShapeError, match="uint8 RGB"):
+        CameraImage.deferred(lambda: np.zeros((4, 6), np.uint8), 7, 6, 4).image  # noqa: B018
