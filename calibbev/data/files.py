@@ -45,6 +45,7 @@ and any tool can write one to keep its own file names.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import re
@@ -846,6 +847,9 @@ class FolderFrameSource:
         self.on_nonfinite: NonFinite = on_nonfinite
         self.limits = limits
         self.image_reduce: dict[str, int] = {}  # camera id -> decode reduction (set by the engine)
+        # pictures decoded on first use (CameraImage.deferred), not as the frame is read: set by the engine, which
+        # keeps few of a folder's frames (docs/DATA_READERS.md, "Deferred decoding")
+        self.defer_images = False
         kinds = {s.id: s.type for s in rig.sensors}
         manifest = self.root / MANIFEST_NAME
         if manifest.is_file():
@@ -920,14 +924,14 @@ class FolderFrameSource:
         clouds: dict[str, LidarSweep] = {}
         dropped: dict[str, int] = {}
         for sid, ff in files.items():
-            data = _read_bytes(ff.path, self.limits)
-            if ff.sha256 is not None and hashlib.sha256(data).hexdigest() != ff.sha256:
-                raise CorruptFileError(f"{ff.path}: its SHA-256 is not the manifest's: the file changed after it was "
-                                       "stored")
             if ff.path.suffix.lower() in IMAGE_EXTENSIONS:
-                images[sid] = CameraImage(decode_image_bytes(data, str(ff.path), self.limits,
-                                                             self.image_reduce.get(sid, 1)), ff.stamp_ns)
+                reduce = self.image_reduce.get(sid, 1)
+                if self.defer_images:
+                    images[sid] = _deferred_picture(ff, self.limits, reduce)
+                else:
+                    images[sid] = CameraImage(_picture(ff, self.limits, reduce), ff.stamp_ns)
             else:
+                data = _checked_bytes(ff, self.limits)
                 dc = decode_cloud_bytes(data, str(ff.path), self.point_fields, self.on_nonfinite, self.limits)
                 clouds[sid] = LidarSweep(dc.points, ff.stamp_ns)
                 dropped[sid] = dc.n_nonfinite
@@ -955,6 +959,33 @@ class FolderFrameSource:
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self._frames)):
             yield self.load(i)
+
+
+def _checked_bytes(ff: FrameFile, limits: DecodeLimits) -> bytes:
+    """The file's bytes, checked against its manifest's SHA-256 when it has one."""
+    data = _read_bytes(ff.path, limits)
+    if ff.sha256 is not None and hashlib.sha256(data).hexdigest() != ff.sha256:
+        raise CorruptFileError(f"{ff.path}: its SHA-256 is not the manifest's: the file changed after it was stored")
+    return data
+
+
+def _picture(ff: FrameFile, limits: DecodeLimits, reduce: int) -> np.ndarray:
+    return decode_image_bytes(_checked_bytes(ff, limits), str(ff.path), limits, reduce)
+
+
+def _deferred_picture(ff: FrameFile, limits: DecodeLimits, reduce: int) -> CameraImage:
+    """The picture of ``ff`` decoded on first use; its size comes from its header now (so a file that is no image,
+    or one over the limits, is refused as the frame is read), its bytes are read, hashed and decoded then."""
+    from calibbev.data.image_scale import reduced_size
+
+    if not ff.path.is_file():
+        raise NotFoundError(f"file not found: {ff.path}")
+    if (size := ff.path.stat().st_size) > limits.max_bytes:
+        raise LimitExceededError(f"{ff.path}: {size} bytes, the limit is {limits.max_bytes}")
+    w, h = read_image_size(ff.path)
+    _check_image_limits(w, h, str(ff.path), limits)
+    return CameraImage.deferred(functools.partial(_picture, ff, limits, reduce), ff.stamp_ns,
+                                *reduced_size(w, h, reduce))
 
 
 def write_frame_folder(root: str | Path, frames: Iterator[Frame] | list[Frame]) -> Path:

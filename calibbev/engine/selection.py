@@ -3,10 +3,10 @@
 A frame is skipped (and counted by reason) when it does not match the rig, has no image, has no sweep of a LiDAR to
 calibrate, or puts fewer than ``min_points_in_view`` points into the cameras through the prior. The rest are
 decimated to at most ``max_frames`` spread evenly over the log with a stride-doubling buffer, so a stream of any
-length is read once in bounded memory. A source may defer decoding its pictures (an MCAP log, for the engine): none
-of the tests above looks at pixels, so only the kept frames' pictures are decoded, at the end; a picture that
-cannot be is left out of its frame, and a frame left without any is skipped (``image_unreadable``). The time
-window is not applied here: the frame source applies it, in log time (:mod:`calibbev.engine.sources`).
+length is read once in bounded memory. A source may defer decoding its pictures (an MCAP log or a frame folder, for
+the engine): none of the tests above looks at pixels, so only the kept frames' pictures are decoded, at the end; a
+picture that cannot be is left out of its frame, and a frame left without any is skipped (``image_unreadable``).
+The time window is not applied here: the frame source applies it, in log time (:mod:`calibbev.engine.sources`).
 """
 
 from __future__ import annotations

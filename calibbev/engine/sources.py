@@ -124,9 +124,9 @@ class OpenedSource:
 
     @contextlib.contextmanager
     def deferred_pictures(self) -> Iterator[None]:
-        """Within the block, an MCAP log's pictures are decoded when first used, not as its frames are read
-        (:meth:`calibbev.data.frame.CameraImage.deferred`); a folder's are read as they are. For a reader that
-        keeps few of the frames and decodes what it keeps (:func:`calibbev.engine.selection.select_frames`)."""
+        """Within the block, the pictures of an MCAP log or a frame folder are decoded when first used, not as the
+        frames are read (:meth:`calibbev.data.frame.CameraImage.deferred`). For a reader that keeps few of the
+        frames and decodes what it keeps (:func:`calibbev.engine.selection.select_frames`)."""
         if not hasattr(self._frames, "defer_images"):
             yield
             return

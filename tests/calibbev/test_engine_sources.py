@@ -180,22 +180,27 @@ def test_a_written_frame_folder_reads_back_the_same_frames(tmp_path, rig, frames
         write_frame_folder(folder, frames)
 
 
+def _long_drive(rig):
+    """12 frames: 3 simulated ones repeated 4 times with stamps moved on (the selection keeps few of them)."""
+    from calibbev.data.frame import CameraImage, Frame
+
+    base = list(simulate(rig, 3, seed=9, config=SimConfig(lidar=BeamPattern.uniform(8, -20.0, 5.0, 2.0))))
+    period = base[-1].timestamp_ns - base[0].timestamp_ns + 100_000_000
+    return [Frame(f.timestamp_ns + k * period, {c: CameraImage(im.image, im.stamp_ns + k * period)
+                                                for c, im in f.images.items()},
+                  {lid: type(s)(s.points, s.stamp_ns + k * period) for lid, s in f.clouds.items()}, index=3 * k + i)
+            for k in range(4) for i, f in enumerate(base)]
+
+
 def test_the_selection_decodes_only_the_pictures_of_the_frames_it_keeps(tmp_path, rig, monkeypatch):
     """An MCAP log read by the engine's selection: every frame is read (and counted), but only the pictures of the
     frames kept are decoded, and they are those of an eager read; a kept frame whose picture is broken keeps its
     other cameras, with a warning naming the camera."""
     from calibbev.data import mcap_decode
-    from calibbev.data.frame import CameraImage, Frame
     from calibbev.engine import CalibrationOptions
     from calibbev.engine.selection import select_frames
 
-    base = list(simulate(rig, 3, seed=9, config=SimConfig(lidar=BeamPattern.uniform(8, -20.0, 5.0, 2.0))))
-    period = base[-1].timestamp_ns - base[0].timestamp_ns + 100_000_000
-    frames = [Frame(f.timestamp_ns + k * period, {c: CameraImage(im.image, im.stamp_ns + k * period)
-                                                  for c, im in f.images.items()},
-                    {lid: type(s)(s.points, s.stamp_ns + k * period) for lid, s in f.clouds.items()})
-              for k in range(4) for f in base]  # 12 frames
-    path = write_log(tmp_path / "long.mcap", rig, frames, image_format="jpeg")
+    path = write_log(tmp_path / "long.mcap", rig, _long_drive(rig), image_format="jpeg")
     decoded = []
     real = mcap_decode.ImageMessage.to_rgb
     monkeypatch.setattr(mcap_decode.ImageMessage, "to_rgb",
@@ -236,3 +241,56 @@ def test_the_selection_decodes_only_the_pictures_of_the_frames_it_keeps(tmp_path
     with opened.deferred_pictures():
         none = select_frames(opened, rig, [rig.lidars[0].id], opts)
     assert none.frames == [] and none.skipped["image_unreadable"] == len(sel.frames)
+
+
+def test_a_folders_pictures_are_decoded_only_for_the_frames_kept(tmp_path, rig, monkeypatch):
+    """A frame folder read by the engine's selection: the pictures of the frames it keeps are decoded, the others'
+    never are, and the kept ones equal an eager read's; a kept picture whose file changed after it was listed is
+    left out of its frame with a warning (its hash is checked when it is decoded), and a file that is no image at
+    all is refused as the frame is read, deferred or not."""
+    from calibbev.data import files
+    from calibbev.engine import CalibrationOptions
+    from calibbev.engine.selection import select_frames
+
+    folder = files.write_frame_folder(tmp_path / "long", _long_drive(rig))
+    decoded = []
+    real = files.decode_image_bytes
+    monkeypatch.setattr(files, "decode_image_bytes", lambda data, name, *a, **k: decoded.append(name) or
+                        real(data, name, *a, **k))
+    opts = CalibrationOptions(max_frames=3)
+    lidar = [rig.lidars[0].id]
+    eager = select_frames(open_source(FolderSource(path=folder), rig), rig, lidar, opts)
+    assert eager.seen == 12 and len(decoded) == 12 * len(rig.cameras)
+    decoded.clear()
+    opened = open_source(FolderSource(path=folder), rig)
+    with opened.deferred_pictures():
+        sel = select_frames(opened, rig, lidar, opts)
+    assert not opened._frames.defer_images  # (only within the block)
+    assert sel.seen == 12 and sel.skipped == eager.skipped and sel.warnings == []
+    assert [f.index for f in sel.frames] == [f.index for f in eager.frames]
+    assert len(decoded) == len(sel.frames) * len(rig.cameras) < 12 * len(rig.cameras)
+    for f, e in zip(sel.frames, eager.frames, strict=True):
+        assert not set(f.images) ^ set(e.images)
+        for c, im in e.images.items():
+            np.testing.assert_array_equal(f.images[c].image, im.image)
+
+    manifest = FrameManifest.model_validate_json((folder / MANIFEST_NAME).read_text())
+    cam = rig.cameras[0].id
+    entry = next(e for e in manifest.files if e.sensor_id == cam and e.frame_index == sel.frames[0].index)
+    victim = folder / entry.file
+    good = victim.read_bytes()
+    victim.write_bytes(good[:-20] + bytes(20))  # the same header, other pixels: the hash no longer matches
+    opened = open_source(FolderSource(path=folder), rig)
+    with opened.deferred_pictures():
+        again = select_frames(opened, rig, lidar, opts)
+    assert [f.index for f in again.frames] == [f.index for f in sel.frames]
+    assert sorted(again.frames[0].images) == sorted(c.id for c in rig.cameras[1:])
+    assert any(cam in w and "SHA-256" in w for w in again.warnings)
+    with pytest.raises(CorruptFileError, match="SHA-256"):  # an eager read refuses the folder, as before
+        select_frames(open_source(FolderSource(path=folder), rig), rig, lidar, opts)
+
+    victim.write_bytes(b"not an image at all")
+    opened = open_source(FolderSource(path=folder), rig)
+    with opened.deferred_pictures(), pytest.raises(CorruptFileError, match="not a PNG or JPEG"):
+        select_frames(opened, rig, lidar, opts)
+    victim.write_bytes(good)
