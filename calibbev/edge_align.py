@@ -923,6 +923,8 @@ class AlignConfig(ConfigModel):
     starts_deg: float = Field(0.0, ge=0)  # > 0: also start from rotations ±this about each axis; lowest cost wins
     search_deg: float = Field(0.0, ge=0)  # > 0: first a grid of rotations within ±this of the start, on the coarsest
     search_step_deg: float = Field(1.0, gt=0)  # ... map, in steps of this; the lowest robust cost is the start
+    search_m: float = Field(0.0, ge=0)  # > 0: the grid is of translations within ±this (m) instead, ...
+    search_step_m: float = Field(0.1, gt=0)  # ... in steps of this
     search_samples: int = Field(6000, ge=100)  # ... scored on at most this many samples (an even subset)
     # ... on this map (1: the full-resolution map of every edge; None: the first stage's) at this scale (full-
     # resolution px; None: the first stage's), and the lowest ``search_keep`` local minima of the grid each start the
@@ -1305,11 +1307,15 @@ def _mean_cost(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> tuple
 
 def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> list[np.ndarray]:
     """The rotations of a grid within ±``cfg.search_deg`` of ``T`` (steps of ``search_step_deg`` about each axis of
-    the solved frame) that are local minima of the robust cost at scale ``tau`` (the map's pixels) on an even subset of
-    the samples in view at ``T`` (lower than their 26 grid neighbours or equal), the ``cfg.search_keep`` lowest first,
-    only those lower than ``T`` itself; ``[T]`` when none is."""
+    the solved frame), or with ``cfg.search_m`` its translations within ±that (steps of ``search_step_m`` along each
+    axis, the rotation kept), that are local minima of the robust cost at scale ``tau`` (the map's pixels) on an even
+    subset of the samples in view at ``T`` (lower than their 26 grid neighbours or equal), the ``cfg.search_keep``
+    lowest first, only those lower than ``T`` itself; ``[T]`` when none is."""
     st.restrict(T, margin_px=0.0, min_depth=cfg.min_depth_m, max_samples=cfg.search_samples)
-    steps = np.radians(np.arange(-cfg.search_deg, cfg.search_deg + 1e-9, cfg.search_step_deg))
+    if cfg.search_m > 0:
+        steps, at = np.arange(-cfg.search_m, cfg.search_m + 1e-9, cfg.search_step_m), 3
+    else:
+        steps, at = np.radians(np.arange(-cfg.search_deg, cfg.search_deg + 1e-9, cfg.search_step_deg)), 0
     n = len(steps)
     start_cost = float(st.evaluate(T, tau, cfg.min_depth_m, False)[0].sum())
     cost = np.empty((n, n, n))
@@ -1318,8 +1324,9 @@ def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> list[np.
         for i, a in enumerate(steps):
             for j, b in enumerate(steps):
                 for k, c in enumerate(steps):
-                    cost[i, j, k] = float(st.evaluate(T @ _exp(np.array([a, b, c, 0.0, 0.0, 0.0])), tau,
-                                                      cfg.min_depth_m, False)[0].sum())
+                    xi = np.zeros(6)
+                    xi[at:at + 3] = a, b, c
+                    cost[i, j, k] = float(st.evaluate(T @ _exp(xi), tau, cfg.min_depth_m, False)[0].sum())
     finally:
         st.frozen = False
     # local minima: no lower grid neighbour (the grid's border padded with +inf)
@@ -1334,7 +1341,12 @@ def _search(st: _Stack, T: np.ndarray, tau: float, cfg: AlignConfig) -> list[np.
     minima = sorted(minima.tolist(), key=lambda m: cost[tuple(m)])[: cfg.search_keep]
     if not minima:
         return [T]
-    return [T @ _exp(np.array([steps[i], steps[j], steps[k], 0.0, 0.0, 0.0])) for i, j, k in minima]
+    out = []
+    for i, j, k in minima:
+        xi = np.zeros(6)
+        xi[at:at + 3] = steps[i], steps[j], steps[k]
+        out.append(T @ _exp(xi))
+    return out
 
 
 def _bounded(step: np.ndarray, dof: list[int], cfg: AlignConfig) -> np.ndarray:
@@ -1408,7 +1420,8 @@ def _align_from(problem: EdgeProblem, a_T_lidar: np.ndarray, cfg: AlignConfig) -
     stages = cfg.stages()
     outputs = [(T, 1.0)]  # the start, the search's starts and each stage's result, with its focal scale
     seeds = [T]
-    if cfg.search_deg > 0 and not any(a < 3 for a in cfg.fixed):  # (the grid turns about every axis)
+    grid = (3, 4, 5) if cfg.search_m > 0 else (0, 1, 2) if cfg.search_deg > 0 else ()
+    if grid and not set(grid) & set(cfg.fixed):  # (the grid moves along each of its three axes)
         f0, tau0, _ = stages[0]
         f = cfg.search_reduce if cfg.search_reduce is not None else f0
         tau = cfg.search_tau_px if cfg.search_tau_px is not None else tau0

@@ -2,8 +2,10 @@
 camera's own estimate (docs/RESULTS.md, "Decision by evidence").
 
 1. Edge alignment (:mod:`calibbev.edge_align`) solves for the LiDAR pose from several starts: the network's aggregate,
-   the prior, and (when the two are close) the network's estimate moved by 3° / 0.15 m. Solutions that agree within
-   ``edge_agree_deg`` / ``_m`` are one candidate.
+   the prior, (when the two are close) the network's estimate moved by 3° / 0.15 m, a rotation search around the
+   prior and (when the network turns it by more than 2°) around the network's rotation at the prior's translation;
+   where those disagree, a fine rotation search around the prior and a translation search around the lowest
+   solution. Solutions that agree within ``edge_agree_deg`` / ``_m`` are one candidate.
 2. The candidates (the prior, the network's aggregate, each distinct edge solution) are scored on held-out frames
    (:mod:`calibbev.engine.evidence`) and compared with the prior by a paired sign-flip test over frames.
 3. The verdict: ``calibrated`` when the best candidate that moved is significantly better than the prior and no other
@@ -115,6 +117,14 @@ _SEARCH = _FUSED.replace(search_deg=6.0, search_step_deg=1.5)
 # has its minimum; docs/RESULTS.md, "Edge objective on real images")
 _FINE_SEARCH = AlignConfig(pyramid=(CoarseStage(reduce=2, tau_px=4.0),), taus_px=(3.0, 1.5), iterations=30,
                            search_deg=3.0, search_step_deg=0.5, search_reduce=1, search_tau_px=3.0, search_keep=4)
+# where the network turns the prior by more than this, its rotation with the prior's translation is searched around
+# too: on real logs its rotation is much better than its translation (KITTI raw from 10° / 0.5 m priors: 1.5-7.6° but
+# 0.46-1.06 m off; docs/RESULTS.md, "Wider starts")
+_NETWORK_ROTATION_DEG = 2.0
+# where the solutions disagree, also a grid of translations within ±0.6 m (0.15 m steps) around the lowest one, on
+# the coarsest map, its two lowest minima through the pyramid: a prior far off in translation stops the pyramid where
+# a turn makes up for the translation
+_TRANSLATION_SEARCH = _FUSED.replace(search_m=0.6, search_step_m=0.15, search_keep=2)
 # texture (intensity-edge) samples take part only when they carry alignment information: at the depth-edge solution,
 # rotating it by 0.5° about each axis raises their mean robust cost by at least this factor on average (the simulator's
 # lane paint: 1.9; the KITTI HDL-64's intensity steps: 1.02, no better than chance)
@@ -822,8 +832,15 @@ def _decide(rig: Rig, frames: list[EdgeFrame], cams: list[str], pose_net: np.nda
     sols = [(name, depth_solution if name == "the prior" and depth_solution is not None else
              problem.solve(start, _FUSED)) for name, start in starts]
     sols.append(("a search around the prior", problem.solve(prior, _SEARCH)))
+    if _dist(prior, pose_net)[0] > _NETWORK_ROTATION_DEG:
+        turned = pose_net.copy()
+        turned[:3, 3] = prior[:3, 3]
+        sols.append(("a search around the network's rotation", problem.solve(turned, _SEARCH)))
     if any(_far(a.a_T_lidar, b.a_T_lidar, opts.edge_agree_deg, opts.edge_agree_m) for _, a in sols for _, b in sols):
         sols.append(("a fine search around the prior", problem.solve(prior, _FINE_SEARCH)))
+        name, lowest = min(sols, key=lambda x: x[1].cost)
+        if _far(lowest.a_T_lidar, prior, opts.edge_agree_deg, opts.edge_agree_m):
+            sols.append((f"a translation search from {name}", problem.solve(lowest.a_T_lidar, _TRANSLATION_SEARCH)))
     from_prior = next(r for name, r in sols if name == "the prior")
     # the rotation alone from the prior: where the views pin the translation down poorly (one camera, a narrow
     # field of view), a rotation can still be well determined

@@ -420,27 +420,35 @@ def _blocks_view(seed: int = 2) -> View:
     return View(np.eye(4), K, edge_map(img), LidarEdges(pts, np.zeros(len(pts), np.uint8)))
 
 
-def test_the_search_keeps_the_lowest_local_minima_of_its_grid():
-    """_search against a brute-force scan of the same grid: the poses it returns are grid points no neighbour
-    undercuts, lower than the start, ascending, at most search_keep of them, and the first is the grid's minimum."""
+@pytest.mark.parametrize("kind", ["rotation", "translation"])
+def test_the_search_keeps_the_lowest_local_minima_of_its_grid(kind):
+    """_search against a brute-force scan of the same grid, of rotations (search_deg) or of translations
+    (search_m): the poses it returns are grid points no neighbour undercuts, lower than the start, ascending, at
+    most search_keep of them, and the first is the grid's minimum."""
     from calibbev.edge_align import _search
 
     st = _Stack([_blocks_view()])
-    T0 = g.make_se3(g.euler_zyx_to_matrix(np.radians([3.0, -2.0, 1.0])), np.zeros(3))
-    cfg = AlignConfig(search_deg=4.0, search_step_deg=2.0, search_keep=3, search_samples=100_000)
-    steps = np.radians(np.arange(-4.0, 4.0 + 1e-9, 2.0))
+    if kind == "rotation":
+        T0 = g.make_se3(g.euler_zyx_to_matrix(np.radians([3.0, -2.0, 1.0])), np.zeros(3))
+        cfg = AlignConfig(search_deg=4.0, search_step_deg=2.0, search_keep=3, search_samples=100_000)
+        steps, at = np.radians(np.arange(-4.0, 4.0 + 1e-9, 2.0)), 0
+    else:
+        T0 = g.make_se3(np.eye(3), np.array([0.3, -0.2, 0.4]))
+        cfg = AlignConfig(search_m=0.4, search_step_m=0.2, search_keep=3, search_samples=100_000)
+        steps, at = np.arange(-0.4, 0.4 + 1e-9, 0.2), 3
 
     def cost(T):
         return float(st.evaluate(T, 8.0, 0.5, False)[0].sum())
 
+    def moved(i, j, k):
+        xi = np.zeros(6)
+        xi[at:at + 3] = steps[i], steps[j], steps[k]
+        return T0 @ _exp(xi)
+
     found = _search(st, T0, 8.0, cfg)
     st.restrict(T0, margin_px=0.0, min_depth=0.5)  # the search's sample set (every sample: max_samples is large)
-    grid = {(i, j, k): cost(T0 @ _exp(np.array([a, b, c, 0, 0, 0])))
-            for i, a in enumerate(steps) for j, b in enumerate(steps) for k, c in enumerate(steps)}
-    index = {}
-    for key in grid:
-        i, j, k = key
-        index[key] = T0 @ _exp(np.array([steps[i], steps[j], steps[k], 0, 0, 0]))
+    index = {(i, j, k): moved(i, j, k) for i in range(len(steps)) for j in range(len(steps)) for k in range(len(steps))}
+    grid = {key: cost(T) for key, T in index.items()}
     assert 1 <= len(found) <= 3
     keys = [next(key for key, T in index.items() if np.allclose(T, F)) for F in found]
     costs = [grid[key] for key in keys]
@@ -450,6 +458,9 @@ def test_the_search_keeps_the_lowest_local_minima_of_its_grid():
         nbrs = [grid[(i + a, j + b, k + c)] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                 if (a or b or c) and (i + a, j + b, k + c) in grid]
         assert grid[(i, j, k)] <= min(nbrs)
+    if kind == "translation":  # the grid moves the translation alone
+        for F in found:
+            np.testing.assert_allclose(F[:3, :3], T0[:3, :3], atol=1e-12)
 
 
 def test_more_search_seeds_never_end_worse(sim):

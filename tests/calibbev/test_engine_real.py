@@ -46,7 +46,7 @@ def dgp(real_data, tmp_path_factory):
     return src.rig, McapSource(path=log)
 
 
-def _check(model, truth, source, deg: float, draw: int) -> None:
+def _check(model, truth, source, deg: float, draw: int):
     from calibbev.engine import CalibrationOptions, calibrate
 
     lid = truth.lidars[0].id
@@ -77,11 +77,22 @@ def _check(model, truth, source, deg: float, draw: int) -> None:
     elif lr.verdict != "calibrated":  # the prior is returned unchanged
         np.testing.assert_array_equal(np.array(lr.rig_T_lidar), prior.base_T(lid))
         assert not lr.drift
+    return lr, e
 
 
 @pytest.mark.parametrize(("deg", "draw"), [(0.0, 0), (2.0, 0), (2.0, 1)])
 def test_kitti_raw_sequence(model, kitti_raw, deg, draw):
     _check(model, *kitti_raw, deg, draw)
+
+
+def test_kitti_raw_from_ten_degrees_is_brought_into_the_basin(model, kitti_raw):
+    """A 10° / 0.5 m prior that the pyramid and the rotation search around the prior cannot bring in (before the
+    wider starts, this draw was inconclusive): the network's rotation with the prior's translation, searched, and
+    a translation search from the lowest solution reach the optimum the dataset's calibration sits at."""
+    lr, e = _check(model, *kitti_raw, 10.0, 3)
+    assert lr.verdict == "calibrated", lr.verdict_reason
+    assert e[0] <= 0.4 and e[1] <= 0.05, e
+    assert "translation search" in lr.verdict_reason
 
 
 @pytest.mark.parametrize(("deg", "draw"), [(0.0, 0), (2.0, 0)])
