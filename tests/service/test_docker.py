@@ -65,6 +65,40 @@ def test_dockerfile_structure(dockerfile: Path):
 
 
 @pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_the_runtime_keeps_numbas_cache_on_the_data_volume(dockerfile: Path):
+    """The runtime stage points NUMBA_CACHE_DIR into CALIBBEV_DATA_DIR (the volume the service user owns)."""
+    ins = instructions(dockerfile)
+    runtime = ins[max(k for k, (i, _) in enumerate(ins) if i == "FROM"):]
+    env = dict(kv.split("=", 1) for i, a in runtime if i == "ENV" for kv in shlex.split(a))
+    assert env["NUMBA_CACHE_DIR"].startswith(env["CALIBBEV_DATA_DIR"].rstrip("/") + "/")
+    volumes = [a for i, a in runtime if i == "VOLUME"]
+    assert any(env["CALIBBEV_DATA_DIR"] in v for v in volumes)
+
+
+def test_numba_cache_dir_moves_the_compiled_objectives_cache(tmp_path: Path):
+    """What the image relies on: with NUMBA_CACHE_DIR set, a fresh process compiles the edge objective's loop into
+    that directory, and a second process finds it there (no new index files)."""
+    cache = tmp_path / "numba"
+    code = ("import numpy as np; from calibbev.edge_kernels import kernel; k = kernel(); n = 3; "
+            "k(np.array([0, n]), np.eye(4)[None], np.ones((n, 3)) + 4, np.zeros((0, 3, 3)), np.zeros((0, 3)), "
+            "np.ones(1) * 100, np.ones(1) * 100, np.ones(1) * 8, np.ones(1) * 8, np.ones(1) * 15, np.ones(1) * 15, "
+            "np.zeros(n, np.int64), 16, np.ones(256, np.float32), 1.0, 2.0, 0.5, np.zeros(n), np.zeros(n), "
+            "np.zeros(n, bool), np.zeros((n, 7)), False); print('ok')")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    for run in range(2):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO,
+                           timeout=300)
+        assert r.returncode == 0 and "ok" in r.stdout, r.stderr
+        index = sorted(p.name for p in cache.rglob("*.nbi"))
+        if run == 0:
+            first = index
+            assert any("edge_kernels" in n for n in index), index
+            data = sorted(p.name for p in cache.rglob("*.nbc"))
+            assert data
+    assert index == first
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
 def test_hadolint(dockerfile: Path):
     exe = shutil.which("hadolint") or str(Path(sys.executable).with_name("hadolint"))
     if not Path(exe).exists():
