@@ -53,7 +53,9 @@ extrinsic is wrong, for telling that apart from one whose stamps are. ``--frame-
 the frames ``1 / F`` s apart (``SimConfig.frame_rate_hz``, default 10): at 0.5 Hz, 8 frames span 16 s of a drive
 whose speed swings by up to a quarter of its mean, so frames differ in speed (what tells a camera delay from a
 translation along the drive). ``--camera-stamps trusted`` calibrates with ``CalibrationOptions(camera_stamps=
-"trusted")``: no camera-delay profile and no timing check (what the engine did before them).
+"trusted")``: no camera-delay profile and no timing check (what the engine did before them). ``--late-cameras
+left_out`` leaves a camera whose stamps alone are off out of the decision (``CalibrationOptions.late_cameras``;
+the default brings it back at its own delay).
 
 ``--hood unmasked`` renders the ego vehicle's hood and boot into every camera that sees them (``SimConfig.hood``);
 ``--hood masked`` also gives the rig (the truth and every prior) each camera's ``image_mask`` of them, as a fleet
@@ -132,6 +134,9 @@ def main() -> None:
                     help="with --motion: frames per second of the drive (0.5: 8 frames over 16 s of changing speed)")
     ap.add_argument("--camera-stamps", choices=("auto", "checked", "trusted"), default="auto",
                     help="CalibrationOptions.camera_stamps: test the stamps against the log (default), or trust them")
+    ap.add_argument("--late-cameras", choices=("corrected", "left_out"), default="corrected",
+                    help="CalibrationOptions.late_cameras: a camera whose stamps alone are off is brought back at its "
+                         "own delay (default) or left out")
     ap.add_argument("--shutter-model", choices=("on", "off", "both"), default="on",
                     help="with --shutter-ms: the engine's rig declares the rolling shutter (on), not (off), or both")
     ap.add_argument("--table", metavar="JSON", help="print the tables of a saved --out file and exit (runs nothing)")
@@ -183,7 +188,7 @@ def main() -> None:
     model = load_model()
     opts = CalibrationOptions(max_frames=args.frames, overlays=False, per_camera_frames=4,
                               ego_motion="off" if args.motion == "uncompensated" else "auto", lidar_ids=[lid],
-                              camera_stamps=args.camera_stamps)
+                              camera_stamps=args.camera_stamps, late_cameras=args.late_cameras)
     levels = [float(x) for x in args.perturb.split(",")]
     deskews = {"on": [True], "off": [False], "both": [True, False]}[args.deskew]
     if len(deskews) > 1 and len(shutter_models) > 1:
@@ -226,7 +231,7 @@ def main() -> None:
                    "camera_latency_ms": args.camera_latency_ms, "late_cameras_ms": late or None,
                    "turned_camera": args.turn_camera,
                    "frame_rate_hz": args.frame_rate_hz if args.motion != "none" else None,
-                   "camera_stamps": args.camera_stamps,
+                   "camera_stamps": args.camera_stamps, "late_cameras": args.late_cameras,
                    "shutter_ms": args.shutter_ms, "shutter_stamp_at": args.shutter_stamp_at,
                    "shutter_modelled": modelled if args.shutter_ms else None,
                    "image_format": args.image_format if args.motion != "none" else None,

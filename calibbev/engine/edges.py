@@ -14,7 +14,9 @@ camera's own estimate (docs/RESULTS.md, "Decision by evidence").
    ``inconclusive``, and the prior is returned unchanged with the reason.
 4. Each camera alone is solved for its rotation and a focal-length scale from the result; a camera is ``suspect``
    only when its own solution is far from the result *and* better on its held-out frames, ``inconclusive`` when it
-   is far but the evidence is not significant or too thin. With suspects, steps 1-3 run again without them.
+   is far but the evidence is not significant or too thin. With suspects, steps 1-3 run again without them; a
+   camera suspect for its stamps alone (its delay differs from the others') is kept, at its own delay
+   (``CalibrationOptions.late_cameras``).
 5. The uncertainty: the delete-a-group jackknife over the held-out refits, plus how far the candidates the evidence
    cannot tell apart lie, as a bound.
 6. On a moving rig, a calibrated or inconclusive decision is profiled over camera delays (:mod:`calibbev.engine.timing`,
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -459,11 +461,15 @@ def _delayed_motion(ef: EdgeFrame, M: np.ndarray | None, delay_s: float) -> np.n
     return D if M is None else D @ M
 
 
-def _delayed(frames: list[EdgeFrame], delay_s: float) -> list[EdgeFrame]:
-    """The frames with every camera taken as captured ``delay_s`` after its stamp (those with a velocity; the
-    visibility cache is shared: it does not depend on the motion)."""
+def _delayed(frames: list[EdgeFrame], delay_s: float | Mapping[str, float]) -> list[EdgeFrame]:
+    """The frames with every camera taken as captured ``delay_s`` after its stamp, or each camera of a mapping
+    (camera id -> s) its own delay, the others as they are (frames with a velocity; the visibility cache is shared:
+    it does not depend on the motion)."""
+    def of(cid: str) -> float:
+        return delay_s.get(cid, 0.0) if isinstance(delay_s, Mapping) else delay_s
+
     return [dataclasses.replace(ef, motion={cid: M for cid in ef.maps
-                                            if (M := _delayed_motion(ef, ef.motion.get(cid), delay_s)) is not None})
+                                            if (M := _delayed_motion(ef, ef.motion.get(cid), of(cid))) is not None})
             if ef.velocity is not None else ef for ef in frames]
 
 
@@ -490,9 +496,10 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
                opts: CalibrationOptions, timing: CameraTiming | None = None) -> EdgeOutcome:
     """Candidates, their held-out evidence and the verdict (see the module docstring). When cameras turn out
     suspect against the first decision's pose, the decision is made again without them (at least two cameras
-    must remain). A move on a moving rig is then profiled over camera delays (:func:`_timing`); when the log rules
-    the stamps out, everything is done again with the cameras delayed by the log's estimate (``timing``: the frames
-    are already delayed, and not profiled again)."""
+    must remain), those suspect for their stamps alone kept at their own delays. A move on a moving rig is then
+    profiled over camera delays (:func:`_timing`); when the log rules the stamps out, everything is done again with
+    the cameras delayed by the log's estimate (``timing``: the frames are already delayed, and not profiled
+    again)."""
     cams = [c.id for c in rig.cameras]
     first = _decide(rig, frames, cams, pose_net, prior, opts)
     if isinstance(first, EdgeOutcome):
@@ -518,21 +525,34 @@ def edge_stage(rig: Rig, frames: list[EdgeFrame], pose_net: np.ndarray, prior: n
                               f"inconclusive: {note}; the prior is kept", prior)
         return _with_timing(first.outcome(frames, pose_net, calls, []), timing)
     good = [c for c in cams if c not in suspects]
-    decision, excluded = first, []
-    if suspects and len(good) >= 2:
-        second = _decide(rig, frames, good, pose_net, prior, opts)
-        if not isinstance(second, EdgeOutcome):
-            decision, excluded = second, suspects
     if opts.camera_stamps == "checked" or any(k.timing is not None and k.timing.off for k in calls.values()):
         # images stamped at the sweep are registered for the per-camera check alone; once it finds a camera's
         # stamps off, the others' are in doubt too, and the decision is profiled over a common delay as well (as it
         # always is when the stamps are explicitly "checked")
         frames = _registered_velocity(frames)
+    # a camera whose stamps alone are off is brought back with its own delay from the others' (the common delay is
+    # the common profile's to find): its views count again, as captured when they were
+    offsets = {cid: t.delay_s - t.others_s for cid in suspects if (t := calls[cid].timing) is not None and t.off
+               and t.others_s is not None} if opts.late_cameras == "corrected" else {}
+    used, seen = cams, frames
+    decision, excluded, corrected = first, [], {}
+    if suspects and len(good) >= 2:
+        used = [c for c in cams if c in good or c in offsets]
+        seen = _delayed(frames, offsets) if offsets else frames
+        second = _decide(rig, seen, used, pose_net, prior, opts)
+        if not isinstance(second, EdgeOutcome):
+            decision, excluded, corrected = second, [c for c in suspects if c not in offsets], offsets
+        else:
+            used, seen = cams, frames
     if decision.verdict != "confirmed" and timing is None and stamps_checked(opts.camera_stamps, rig):
-        decision, found = _timing(rig, frames, good if excluded else cams, decision, prior, opts)
-        if found is not None:  # everything again with the cameras delayed (the log's estimate, or the least move)
+        decision, found = _timing(rig, seen, used, decision, prior, opts)
+        if found is not None:  # everything again with the cameras delayed (the log's estimate, or the least move);
+            # each camera's own delay is found again there
             return edge_stage(rig, _delayed(frames, found.delay_s), pose_net, prior, opts, timing=found)
-    return _with_timing(decision.outcome(frames, pose_net, calls, excluded), timing)
+    for cid, dt in corrected.items():
+        calls[cid] = dataclasses.replace(calls[cid], message=calls[cid].message + (
+            f"; the decision uses its images as captured {_ms(dt)} ms from the other cameras' instants"))
+    return _with_timing(decision.outcome(seen, pose_net, calls, excluded, corrected), timing)
 
 
 def _with_timing(outcome: EdgeOutcome, timing: CameraTiming | None) -> EdgeOutcome:
@@ -752,7 +772,7 @@ class _Decision:
                          self.texture, self.timing)
 
     def outcome(self, frames: list[EdgeFrame], pose_net: np.ndarray, calls: dict[str, CameraCall],
-                excluded: list[str]) -> EdgeOutcome:
+                excluded: list[str], corrected: Mapping[str, float] | None = None) -> EdgeOutcome:
         start, sol = self.best
         d = _dist(self.pose, pose_net)
         report = EdgeAlignment(
@@ -762,6 +782,9 @@ class _Decision:
             inliers=sol.inliers, cost_start=self.cost_start, cost=float(sol.cost), excluded_cameras=excluded,
             texture_edges=self.texture[0], texture_gain=self.texture[1], timing=self.timing)
         reason = self.reason + (f" (without the suspect camera(s) {', '.join(excluded)})" if excluded else "")
+        if corrected:
+            reason += (" (with the images of " + ", ".join(f"{c} taken as captured {_ms(dt)} ms from the other "
+                                                          "cameras'" for c, dt in corrected.items()) + ")")
         return EdgeOutcome(self.verdict, reason, self.pose, self.uncertainty, self.evidence, report, calls)
 
 

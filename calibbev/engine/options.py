@@ -102,6 +102,12 @@ class CalibrationOptions(ConfigModel):
                             "rig declares stamp_source \"exposure\", else checked. Either way, on a moving rig each "
                             "camera's delay is checked against the other cameras', and one whose stamps disagree is "
                             "a suspect, left out")
+    late_cameras: Literal["corrected", "left_out"] = Field(
+        "corrected", description="a camera whose stamps alone disagree with the other cameras' (a suspect for its "
+                                 "stamps, docs/RESULTS.md): corrected: the decision keeps its views, with its images "
+                                 "taken as captured at its own delay from the others'; left_out: it is left out of "
+                                 "the decision like a suspect for its extrinsic. Either way it is reported suspect, "
+                                 "with its delay")
     same_pose_deg: float = Field(0.05, ge=0)  # a candidate this close to the prior is the prior
     same_pose_m: float = Field(0.005, ge=0)
     camera_alpha: float = Field(0.05, gt=0, lt=1)  # a camera is suspect at or below this p-value (and far)

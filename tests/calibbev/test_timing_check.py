@@ -234,13 +234,46 @@ def test_a_camera_stamped_late_against_the_others_is_named(one_late_camera):
 
 
 @pytest.mark.slow
-def test_the_fused_decision_leaves_the_late_camera_out(one_late_camera):
+def test_the_fused_decision_brings_the_late_camera_back_at_its_delay(one_late_camera):
+    """By default the late camera's views count again, taken as captured at its own delay from the others'; with
+    late_cameras="left_out" it is left out. Either way it is reported suspect for its stamps."""
     rig, efs = one_late_camera
     truth = rig.base_T(LID)
     out = edge_stage(rig, efs, truth, truth, CalibrationOptions())
     assert out.verdict == "confirmed" and np.array_equal(out.pose, truth)
-    assert out.report.excluded_cameras == ["cam_front_left"]
-    assert out.cameras["cam_front_left"].timing.off
+    assert out.report.excluded_cameras == []
+    late = out.cameras["cam_front_left"]
+    assert late.status == "suspect" and late.timing.off
+    assert "the decision uses its images as captured -3" in late.message  # -30 ms, to the grid's refinement
+    assert "cam_front_left taken as captured -3" in out.reason
+    out = edge_stage(rig, efs, truth, truth, CalibrationOptions(late_cameras="left_out"))
+    assert out.verdict == "confirmed" and out.report.excluded_cameras == ["cam_front_left"]
+    assert out.cameras["cam_front_left"].timing.off and "the decision uses" not in out.cameras["cam_front_left"].message
+
+
+@pytest.mark.slow
+def test_one_cameras_own_delay_moves_its_views_alone(one_late_camera):
+    """_delayed with a camera -> delay mapping: that camera's views are those of every camera delayed by its delay,
+    the others' are as they were; at its true delay (-30 ms) the late camera's edges line up with the true pose
+    better than at its stamps."""
+    from calibbev.edge_align import EdgeProblem
+    from calibbev.engine.edges import _delayed
+
+    rig, efs = one_late_camera
+    truth = rig.base_T(LID)
+    cams = [c.id for c in rig.cameras]
+    one = _delayed(efs, {"cam_front_left": -0.03})
+    for cid in cams:
+        want = _views(rig, _delayed(efs, -0.03) if cid == "cam_front_left" else efs, [cid], truth)[0]
+        got = _views(rig, one, [cid], truth)[0]
+        assert len(got) == len(want) > 0
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a.c_T_a, b.c_T_a)
+            np.testing.assert_array_equal(a.samples.xyz, b.samples.xyz)
+    at = {name: EdgeProblem(_views(rig, fr, ["cam_front_left"], truth)[0]).view_costs(truth, truth, 3.0)
+          for name, fr in (("stamps", efs), ("delay", one))}
+    counts = at["stamps"][1]
+    assert np.sum(at["delay"][0] * counts) < 0.97 * np.sum(at["stamps"][0] * counts)
 
 
 @pytest.mark.slow
