@@ -77,6 +77,7 @@ from calibbev.engine.motion import (
 from calibbev.engine.options import CalibrationOptions
 from calibbev.engine.shutter import line_instants, line_motion
 from calibbev.engine.timing import (
+    DELAY_GRID_S,
     DelayProfile,
     delay_profile,
     drive_direction,
@@ -145,6 +146,10 @@ _TIMING_SHARE = 0.5
 _MIN_CAMERA_SAMPLES = 50  # fewer edge samples of a camera alone: its own estimate is not computed
 # cameras profiled that the per-camera delay check needs (_camera_delays): with two that differ, which one is off?
 MIN_TIMED_CAMERAS = 3
+# each camera's own delay is scored on a wider grid than the common profile's (±80 ms, DELAY_GRID_S): a driver that
+# stamps an image one frame late at 10 Hz is 100 ms off. Scoring a delay against the pose the other cameras fix needs
+# no refit, so 8 more delays per camera cost little (docs/RESULTS.md, "Late cameras corrected")
+_CAMERA_DELAY_GRID_S = tuple(sorted({*DELAY_GRID_S, *(s * r for r in (0.12, 0.16, 0.2, 0.25) for s in (-1, 1))}))
 
 
 @dataclass
@@ -1243,7 +1248,7 @@ def _camera_delays(rig: Rig, frames: list[EdgeFrame], pose: np.ndarray, opts: Ca
         start = se3_inverse(rig.base_T(cid)) @ pose
         problem_at = _problems_at(rig, frames, [cid], pose, {0.0: zero}, alone=True, kinds=None)
         profile = delay_profile(problem_at, start, start[None], np.asarray(frame_of), opts.evidence_tau_px,
-                                opts.camera_alpha, speeds, fit=None)
+                                opts.camera_alpha, speeds, grid=_CAMERA_DELAY_GRID_S, fit=None)
         if profile is not None:  # again with the midpoints beside the best delay (scoring a delay is cheap)
             k = profile.delays.index(profile.best)
             finer = {round((profile.best + profile.delays[j]) / 2, 4) for j in (k - 1, k + 1)

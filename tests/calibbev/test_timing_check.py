@@ -252,6 +252,25 @@ def test_the_fused_decision_brings_the_late_camera_back_at_its_delay(one_late_ca
 
 
 @pytest.mark.slow
+def test_a_camera_a_frame_late_is_found_past_the_common_grid(one_late_camera):
+    """The late camera moved on by 80 ms more (its images now look captured 110 ms before their instants, as a
+    driver that stamps one frame late at 9 Hz makes them): past the common profile's ±80 ms grid, its own delay is
+    still found, with the others' unchanged."""
+    from calibbev.engine.edges import _delayed
+
+    rig, efs = one_late_camera
+    truth = rig.base_T(LID)
+    calls = _camera_calls(rig, _delayed(efs, {"cam_front_left": 0.08}), truth, CalibrationOptions())
+    late = calls["cam_front_left"].timing
+    assert calls["cam_front_left"].status == "suspect" and late.off
+    assert late.delay_s - late.others_s == pytest.approx(-0.11, abs=0.008)
+    assert f"captured {round(1e3 * late.delay_s):+d} ms from their stamps" in calls["cam_front_left"].message
+    for cid, call in calls.items():
+        if cid != "cam_front_left":
+            assert not call.timing.off and abs(call.timing.delay_s) <= 0.004, cid
+
+
+@pytest.mark.slow
 def test_one_cameras_own_delay_moves_its_views_alone(one_late_camera):
     """_delayed with a camera -> delay mapping: that camera's views are those of every camera delayed by its delay,
     the others' are as they were; at its true delay (-30 ms) the late camera's edges line up with the true pose
