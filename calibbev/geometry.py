@@ -82,8 +82,8 @@ def _to_numpy(out: Any) -> Any:
     return out
 
 
-def _check_trailing(name: str, x: torch.Tensor, shape: tuple[int, ...]) -> None:
-    if x.dim() < len(shape) or tuple(x.shape[-len(shape):]) != shape:
+def _check_trailing(name: str, x: torch.Tensor | np.ndarray, shape: tuple[int, ...]) -> None:
+    if x.ndim < len(shape) or tuple(x.shape[-len(shape):]) != shape:
         want = "(..., " + ", ".join(str(s) for s in shape) + ")"
         raise ShapeError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 
@@ -289,18 +289,33 @@ def compose(*transforms: torch.Tensor) -> torch.Tensor:
     return out
 
 
-@numpy_compatible
+# The two functions over point arrays take numpy arrays as numpy, not through torch: the engine calls them on numpy
+# clouds hundreds of times per log (frame selection, diagnostics, overlays), and torch's intra-op threads make such a
+# small product far slower on a busy host (8192 points: 9.7 ms with 2 threads while other work ran, 0.36 ms with one,
+# 0.29 ms in numpy). Same arithmetic, in the same order.
+
+
+def _all_numpy(*xs: Any) -> bool:
+    return all(isinstance(x, np.ndarray) for x in xs)
+
+
 def transform_points(a_T_b: torch.Tensor, xyz_b: torch.Tensor) -> torch.Tensor:
-    """Map points ``xyz_b (..., N, 3)`` by ``a_T_b (..., 4, 4)`` -> ``xyz_a (..., N, 3)``."""
+    """Map points ``xyz_b (..., N, 3)`` by ``a_T_b (..., 4, 4)`` -> ``xyz_a (..., N, 3)`` (numpy in, numpy out)."""
     _check_trailing("a_T_b", a_T_b, (4, 4))
-    if xyz_b.dim() < 2 or xyz_b.shape[-1] != 3:
+    if xyz_b.ndim < 2 or xyz_b.shape[-1] != 3:
         raise ShapeError(f"xyz_b must have shape (..., N, 3), got {tuple(xyz_b.shape)}")
+    if _all_numpy(a_T_b, xyz_b):
+        return xyz_b @ np.swapaxes(a_T_b[..., :3, :3], -1, -2) + a_T_b[..., None, :3, 3]  # type: ignore[return-value]
+    return _transform_points(a_T_b, xyz_b)
+
+
+@numpy_compatible
+def _transform_points(a_T_b: torch.Tensor, xyz_b: torch.Tensor) -> torch.Tensor:
     R = a_T_b[..., :3, :3]
     t = a_T_b[..., :3, 3]
     return xyz_b @ R.transpose(-1, -2) + t[..., None, :]
 
 
-@numpy_compatible
 def project_points(
     K: torch.Tensor, cam_T_x: torch.Tensor, xyz_x: torch.Tensor, min_depth: float = 1e-3
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -318,6 +333,19 @@ def project_points(
         points behind the camera is computed with the depth clamped and must be masked by ``in_front``.
     """
     _check_trailing("K", K, (3, 3))
+    if _all_numpy(K, cam_T_x, xyz_x):
+        xyz_cam = transform_points(cam_T_x, xyz_x)
+        depth = xyz_cam[..., 2]
+        in_front = depth > min_depth
+        z = np.where(in_front, depth, np.asarray(min_depth, depth.dtype))
+        uvw = xyz_cam @ np.swapaxes(K, -1, -2)
+        return uvw[..., :2] / z[..., None], depth, in_front  # type: ignore[return-value]
+    return _project_points(K, cam_T_x, xyz_x, min_depth)
+
+
+@numpy_compatible
+def _project_points(K: torch.Tensor, cam_T_x: torch.Tensor, xyz_x: torch.Tensor, min_depth: float
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     xyz_cam = transform_points(cam_T_x, xyz_x)
     depth = xyz_cam[..., 2]
     in_front = depth > min_depth

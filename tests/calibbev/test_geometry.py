@@ -122,11 +122,46 @@ def test_numpy_in_numpy_out_and_torch_in_torch_out():
     assert isinstance(out, torch.Tensor) and out.dtype == torch.float32
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_point_functions_give_numpy_what_torch_gives(dtype):
+    """transform_points and project_points compute numpy inputs in numpy (not through torch's threads): the same
+    values as the torch path, batch dimensions, points behind the camera and dtype included; mixed numpy and torch
+    inputs go through torch and come back as numpy."""
+    rng = np.random.default_rng(3)
+    T = g.make_se3(g.axis_angle_to_matrix(rng.normal(size=(4, 3))), rng.normal(size=(4, 3))).astype(dtype)
+    x = (rng.normal(size=(4, 50, 3)) * 8).astype(dtype)
+    K = np.array([[500.0, 0, 320], [0, 450, 160], [0, 0, 1]], dtype)
+    tol = 1e-9 if dtype == np.float64 else 1e-3
+
+    def torch_of(*a):
+        return [torch.from_numpy(np.ascontiguousarray(v)) for v in a]
+
+    got = g.transform_points(T, x)
+    assert isinstance(got, np.ndarray) and got.dtype == dtype and got.shape == (4, 50, 3)
+    np.testing.assert_allclose(got, g.transform_points(*torch_of(T, x)).numpy(), rtol=tol, atol=tol)
+    for cam_T, pts in ((T[1], x[1]), (T, x)):
+        uv, depth, front = g.project_points(K, cam_T, pts, min_depth=0.5)
+        want = [v.numpy() for v in g.project_points(*torch_of(K, cam_T, pts), min_depth=0.5)]
+        assert uv.dtype == dtype and front.dtype == bool
+        assert 0 < front.sum() < front.size  # some points behind the camera
+        np.testing.assert_array_equal(front, want[2])
+        np.testing.assert_allclose(depth, want[1], rtol=tol, atol=tol)
+        np.testing.assert_allclose(uv[front], want[0][front], rtol=tol, atol=tol)
+        np.testing.assert_allclose(uv[~front], want[0][~front], rtol=tol)  # (depth clamped: far out)
+    mixed = g.transform_points(torch.from_numpy(T[0]), x[0])
+    assert isinstance(mixed, np.ndarray)
+    np.testing.assert_allclose(mixed, got[0], rtol=tol, atol=tol)
+
+
 def test_shape_errors_name_the_shape():
     with pytest.raises(ShapeError, match=r"4, 4\), got \(3, 3\)"):
         g.se3_inverse(np.eye(3))
     with pytest.raises(ShapeError, match="N, 3"):
         g.transform_points(np.eye(4), np.zeros((5, 2)))
+    with pytest.raises(ShapeError, match=r"3, 3\), got \(4, 4\)"):
+        g.project_points(np.eye(4), np.eye(4), np.zeros((5, 3)))
+    with pytest.raises(ShapeError, match=r"4, 4\), got \(3, 4\)"):
+        g.project_points(np.eye(3), np.eye(4)[:3], np.zeros((5, 3)))
 
 
 # -- metrics --------------------------------------------------------------------------------------------------------
